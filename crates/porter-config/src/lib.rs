@@ -1,0 +1,461 @@
+//! porter's configuration: the TOML schema, its validation, and where the file is found.
+//!
+//! Every value is checked once here, at start-up, so the math crates can trust what they get.
+//! An error names the key path (`mpc.bounds.q_y_min`) and the reason; unknown keys are rejected
+//! (a typo must not silently fall back to a default).
+//!
+//! Symbols follow the paper (Hirose et al., "Reference Generation based on Model Predictive
+//! Control for Robust Quick Turning"): Table I for the robot, (6) for the roll loop, (17)–(25)
+//! for the MPC. SI units everywhere.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// Where an installed robot PC keeps its configuration.
+pub const INSTALLED_CONFIG: &str = "/etc/porter/porter.toml";
+/// Where a checkout keeps it, relative to the workspace root.
+pub const CHECKOUT_CONFIG: &str = "config/porter.toml";
+
+/// Why a configuration could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {key}: {reason}")]
+    Parse {
+        path: PathBuf,
+        /// Dotted key path, or `<root>` when the error is not inside a key.
+        key: String,
+        reason: String,
+    },
+    #[error("{path}: {key}: {reason}")]
+    Invalid {
+        path: PathBuf,
+        key: String,
+        reason: String,
+    },
+}
+
+impl ConfigError {
+    /// The dotted key path the error is about (`<file>` for I/O errors).
+    pub fn key(&self) -> &str {
+        match self {
+            ConfigError::Read { .. } => "<file>",
+            ConfigError::Parse { key, .. } | ConfigError::Invalid { key, .. } => key,
+        }
+    }
+}
+
+/// The whole configuration file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub robot: Robot,
+    pub roll_loop: RollLoop,
+    pub mpc: Mpc,
+    pub scenario: Scenarios,
+}
+
+/// Table I of the paper: the upper body on the roll axis (Fig. 5).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Robot {
+    /// M [kg], mass of the upper body.
+    #[serde(rename = "M")]
+    pub m: f64,
+    /// J [kg·m²], inertia of the upper body about its centre of gravity (roll).
+    #[serde(rename = "J")]
+    pub j: f64,
+    /// h [m], distance from the centre of gravity to the roll axis.
+    pub h: f64,
+    /// r [m], wheel radius.
+    pub r: f64,
+    /// g [m/s²], gravity acceleration.
+    pub g: f64,
+}
+
+/// The closed roll loop the MPC predicts with, (6): a 2nd-order pole pair times a 1st-order lag.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RollLoop {
+    /// ω_r [rad/s] (the paper: 2π·2.0).
+    pub omega_r: f64,
+    /// ζ_r [-] (the paper: 0.95).
+    pub zeta_r: f64,
+}
+
+/// The MPC reference generator, Section III and IV-A.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mpc {
+    /// T_s [s], sampling period.
+    #[serde(rename = "Ts")]
+    pub ts: f64,
+    /// N_p, prediction steps.
+    #[serde(rename = "Np")]
+    pub np: usize,
+    /// N_u, control moves.
+    #[serde(rename = "Nu")]
+    pub nu: usize,
+    /// Name of the active entry of `weight_presets`.
+    pub weights: String,
+    pub bounds: Bounds,
+    pub solver: Solver,
+    /// Named weight sets; `weights` picks one.
+    pub weight_presets: BTreeMap<String, Weights>,
+}
+
+impl Mpc {
+    /// The weight set named by `weights` (validated to exist).
+    pub fn active_weights(&self) -> &Weights {
+        &self.weight_presets[&self.weights]
+    }
+
+    /// A preset by name.
+    pub fn preset(&self, name: &str) -> Option<&Weights> {
+        self.weight_presets.get(name)
+    }
+}
+
+/// Inequality bounds (18)–(20), Table I.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Bounds {
+    /// q_ymin [m]
+    pub q_y_min: f64,
+    /// q_ymax [m]
+    pub q_y_max: f64,
+    /// τ_min [N·m]
+    pub tau_min: f64,
+    /// τ_max [N·m]
+    pub tau_max: f64,
+    /// θ_min [rad] (Table I prints it as a second "θ_max"; it is the lower bound).
+    pub theta_ref_min: f64,
+    /// θ_max [rad]
+    pub theta_ref_max: f64,
+}
+
+/// The weights of (17) named per output of (13) `[q_y, τ, ω, j_x]`, in SI units, and of W.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Weights {
+    /// Q_opt weight on q_y [1/m²]
+    pub q_y: f64,
+    /// Q_opt weight on τ [1/(N·m)²]
+    pub tau: f64,
+    /// Q_opt weight on ω − ω_refc [1/(rad/s)²]
+    pub omega: f64,
+    /// Q_opt weight on j_x = θ̈[k] − θ̈[k−1] [1/(rad/s²)²]
+    pub jerk: f64,
+    /// Q_optf (prediction step N_p only), same outputs.
+    pub q_y_terminal: f64,
+    pub tau_terminal: f64,
+    pub omega_terminal: f64,
+    pub jerk_terminal: f64,
+    /// W diagonal on Δθ_ref [1/rad²]
+    pub delta_theta_ref: f64,
+    /// W diagonal on Δω_ref [1/(rad/s)²]
+    pub delta_omega_ref: f64,
+}
+
+/// clarabel settings the MPC uses (presolve is always off: the solver is updated in place).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Solver {
+    pub max_iter: u32,
+    pub tol_gap_abs: f64,
+    pub tol_gap_rel: f64,
+    pub tol_feas: f64,
+    pub equilibrate: bool,
+    pub iterative_refinement: bool,
+}
+
+/// The paper's experiments (Section IV), used by `porter-sim paper`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenarios {
+    /// v_ref [m/s], travel speed of Fig. 7/8.
+    pub v_ref: f64,
+    /// ω_refc [rad/s] of Fig. 7 (0.3 g centripetal).
+    pub omega_refc_fig7: f64,
+    /// ω_refc [rad/s] of Fig. 8 (0.1 g centripetal).
+    pub omega_refc_fig8: f64,
+    /// Simulated duration [s].
+    pub duration: f64,
+    /// Integration step of the plant [s] (the paper's "1 ms grid").
+    pub plant_dt: f64,
+}
+
+impl Config {
+    /// Reads, parses and validates a file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parses and validates TOML text; `path` only labels errors.
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let parse_err = |key: String, reason: String| ConfigError::Parse {
+            path: path.to_owned(),
+            key,
+            reason,
+        };
+        let de = toml::Deserializer::parse(text)
+            .map_err(|e| parse_err("<root>".into(), one_line(&e.to_string())))?;
+        let cfg: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            let key = if key == "." || key.is_empty() {
+                "<root>".into()
+            } else {
+                key
+            };
+            parse_err(key, one_line(&e.into_inner().to_string()))
+        })?;
+        cfg.validate()
+            .map_err(|(key, reason)| ConfigError::Invalid {
+                path: path.to_owned(),
+                key,
+                reason,
+            })?;
+        Ok(cfg)
+    }
+
+    /// Semantic checks; returns the first failing key path and why.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let mut v = Validator::default();
+        let r = &self.robot;
+        v.positive("robot.M", r.m);
+        v.positive("robot.J", r.j);
+        v.positive("robot.h", r.h);
+        v.positive("robot.r", r.r);
+        v.positive("robot.g", r.g);
+        v.positive("roll_loop.omega_r", self.roll_loop.omega_r);
+        v.positive("roll_loop.zeta_r", self.roll_loop.zeta_r);
+
+        let m = &self.mpc;
+        v.positive("mpc.Ts", m.ts);
+        v.check("mpc.Nu", m.nu >= 1, || {
+            format!("must be >= 1, got {}", m.nu)
+        });
+        v.check("mpc.Np", m.np >= m.nu, || {
+            format!("must be >= mpc.Nu = {}, got {}", m.nu, m.np)
+        });
+        v.check("mpc.Np", m.np <= 1000, || {
+            format!(
+                "must be <= 1000 (a dense QP of that size will not run in real time), got {}",
+                m.np
+            )
+        });
+        let b = &m.bounds;
+        v.ordered("mpc.bounds", "q_y_min", b.q_y_min, "q_y_max", b.q_y_max);
+        v.ordered("mpc.bounds", "tau_min", b.tau_min, "tau_max", b.tau_max);
+        v.ordered(
+            "mpc.bounds",
+            "theta_ref_min",
+            b.theta_ref_min,
+            "theta_ref_max",
+            b.theta_ref_max,
+        );
+        // The MPC starts from rest (q_y = τ = θ_ref = 0); bounds that exclude it are infeasible.
+        v.check(
+            "mpc.bounds.q_y_min",
+            b.q_y_min < 0.0 && b.q_y_max > 0.0,
+            || "the q_y bounds must contain 0 (standing still)".into(),
+        );
+        v.check(
+            "mpc.bounds.tau_min",
+            b.tau_min < 0.0 && b.tau_max > 0.0,
+            || "the tau bounds must contain 0 (standing still)".into(),
+        );
+        v.check(
+            "mpc.bounds.theta_ref_min",
+            b.theta_ref_min < 0.0 && b.theta_ref_max > 0.0,
+            || "the theta_ref bounds must contain 0 (upright)".into(),
+        );
+        v.check(
+            "mpc.weights",
+            m.weight_presets.contains_key(&m.weights),
+            || {
+                let names: Vec<&str> = m.weight_presets.keys().map(String::as_str).collect();
+                format!(
+                    "no preset named {:?} in mpc.weight_presets (have: {names:?})",
+                    m.weights
+                )
+            },
+        );
+        for (name, w) in &m.weight_presets {
+            let p = format!("mpc.weight_presets.{name}");
+            for (key, value) in [
+                ("q_y", w.q_y),
+                ("tau", w.tau),
+                ("omega", w.omega),
+                ("jerk", w.jerk),
+                ("q_y_terminal", w.q_y_terminal),
+                ("tau_terminal", w.tau_terminal),
+                ("omega_terminal", w.omega_terminal),
+                ("jerk_terminal", w.jerk_terminal),
+            ] {
+                v.non_negative(&format!("{p}.{key}"), value);
+            }
+            // W must be positive definite for the QP's Hessian to be.
+            v.positive(&format!("{p}.delta_theta_ref"), w.delta_theta_ref);
+            v.positive(&format!("{p}.delta_omega_ref"), w.delta_omega_ref);
+        }
+        let s = &m.solver;
+        v.check("mpc.solver.max_iter", s.max_iter >= 1, || {
+            "must be >= 1".into()
+        });
+        v.positive("mpc.solver.tol_gap_abs", s.tol_gap_abs);
+        v.positive("mpc.solver.tol_gap_rel", s.tol_gap_rel);
+        v.positive("mpc.solver.tol_feas", s.tol_feas);
+
+        let sc = &self.scenario;
+        v.finite("scenario.v_ref", sc.v_ref);
+        v.finite("scenario.omega_refc_fig7", sc.omega_refc_fig7);
+        v.finite("scenario.omega_refc_fig8", sc.omega_refc_fig8);
+        v.positive("scenario.duration", sc.duration);
+        v.positive("scenario.plant_dt", sc.plant_dt);
+        v.check("scenario.plant_dt", sc.plant_dt <= m.ts, || {
+            format!("must be <= mpc.Ts = {}, got {}", m.ts, sc.plant_dt)
+        });
+        let ratio = m.ts / sc.plant_dt;
+        v.check(
+            "scenario.plant_dt",
+            (ratio - ratio.round()).abs() < 1e-9 * ratio,
+            || {
+                format!(
+                    "mpc.Ts = {} must be a whole multiple of it, got {}",
+                    m.ts, sc.plant_dt
+                )
+            },
+        );
+        v.finish()
+    }
+
+    /// Samples of plant integration per MPC period (validated to be whole).
+    pub fn plant_steps_per_sample(&self) -> usize {
+        (self.mpc.ts / self.scenario.plant_dt).round() as usize
+    }
+}
+
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// Collects the first failure with its key path.
+#[derive(Default)]
+struct Validator {
+    first: Option<(String, String)>,
+}
+
+impl Validator {
+    fn check(&mut self, key: &str, ok: bool, reason: impl FnOnce() -> String) {
+        if !ok && self.first.is_none() {
+            self.first = Some((key.to_owned(), reason()));
+        }
+    }
+    fn finite(&mut self, key: &str, x: f64) {
+        self.check(key, x.is_finite(), || {
+            format!("must be a finite number, got {x}")
+        });
+    }
+    fn positive(&mut self, key: &str, x: f64) {
+        self.finite(key, x);
+        self.check(key, x > 0.0, || format!("must be > 0, got {x}"));
+    }
+    fn non_negative(&mut self, key: &str, x: f64) {
+        self.finite(key, x);
+        self.check(key, x >= 0.0, || format!("must be >= 0, got {x}"));
+    }
+    fn ordered(&mut self, table: &str, lo_key: &str, lo: f64, hi_key: &str, hi: f64) {
+        self.finite(&format!("{table}.{lo_key}"), lo);
+        self.finite(&format!("{table}.{hi_key}"), hi);
+        self.check(&format!("{table}.{lo_key}"), lo < hi, || {
+            format!("must be < {table}.{hi_key} = {hi}, got {lo}")
+        });
+    }
+    fn finish(self) -> Result<(), (String, String)> {
+        match self.first {
+            None => Ok(()),
+            Some(e) => Err(e),
+        }
+    }
+}
+
+/// Which file a binary reads when `--config` is not given, and why (logged by the binaries).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DefaultConfigPath {
+    pub path: PathBuf,
+    pub source: DefaultSource,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DefaultSource {
+    /// `PORTER_CONFIG` environment variable.
+    Env,
+    /// A checkout: `config/porter.toml` found above the current directory or the executable.
+    Checkout,
+    /// An installed robot PC.
+    Installed,
+}
+
+impl fmt::Display for DefaultSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            DefaultSource::Env => "PORTER_CONFIG",
+            DefaultSource::Checkout => "checkout",
+            DefaultSource::Installed => "installed",
+        })
+    }
+}
+
+/// `PORTER_CONFIG` if set; else `config/porter.toml` of the checkout this runs in (searched
+/// upwards from the current directory, then from the executable); else [`INSTALLED_CONFIG`].
+pub fn default_config_path() -> DefaultConfigPath {
+    if let Some(p) = std::env::var_os("PORTER_CONFIG") {
+        return DefaultConfigPath {
+            path: PathBuf::from(p),
+            source: DefaultSource::Env,
+        };
+    }
+    let starts = [
+        std::env::current_dir().ok(),
+        std::env::current_exe()
+            .ok()
+            .and_then(|e| e.parent().map(Path::to_owned)),
+    ];
+    for start in starts.into_iter().flatten() {
+        for dir in start.ancestors() {
+            let candidate = dir.join(CHECKOUT_CONFIG);
+            if candidate.is_file() && dir.join("Cargo.toml").is_file() {
+                return DefaultConfigPath {
+                    path: candidate,
+                    source: DefaultSource::Checkout,
+                };
+            }
+        }
+    }
+    DefaultConfigPath {
+        path: PathBuf::from(INSTALLED_CONFIG),
+        source: DefaultSource::Installed,
+    }
+}
+
+/// Loads `explicit` if given, else the [`default_config_path`].
+pub fn load(explicit: Option<&Path>) -> Result<(Config, PathBuf), ConfigError> {
+    let path = match explicit {
+        Some(p) => p.to_owned(),
+        None => default_config_path().path,
+    };
+    Config::load(&path).map(|c| (c, path))
+}

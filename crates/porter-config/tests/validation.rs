@@ -1,0 +1,138 @@
+//! The shipped file loads; each kind of bad file gives its key path and reason.
+
+use std::path::{Path, PathBuf};
+
+use porter_config::{Config, ConfigError};
+
+fn shipped_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
+}
+
+fn shipped_text() -> String {
+    std::fs::read_to_string(shipped_path()).unwrap()
+}
+
+/// Replaces exactly one line starting with `prefix` (after trimming) by `line`.
+fn with_line(prefix: &str, line: &str) -> String {
+    let text = shipped_text();
+    let hits = text
+        .lines()
+        .filter(|l| l.trim_start().starts_with(prefix))
+        .count();
+    assert_eq!(hits, 1, "prefix {prefix:?} must match one line");
+    text.lines()
+        .map(|l| {
+            if l.trim_start().starts_with(prefix) {
+                line
+            } else {
+                l
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn err_of(text: &str) -> ConfigError {
+    Config::from_toml_str(text, Path::new("test.toml")).expect_err("must be rejected")
+}
+
+#[test]
+fn shipped_config_loads_with_table_one() {
+    let cfg = Config::load(&shipped_path()).unwrap();
+    assert_eq!(cfg.robot.m, 17.76);
+    assert_eq!(cfg.robot.j, 1.12);
+    assert_eq!(cfg.robot.h, 0.31);
+    assert_eq!(cfg.robot.r, 0.10);
+    assert_eq!((cfg.mpc.np, cfg.mpc.nu), (30, 5));
+    assert_eq!(cfg.mpc.ts, 0.08);
+    assert!((cfg.roll_loop.omega_r - 2.0 * std::f64::consts::PI * 2.0).abs() < 1e-12);
+    assert_eq!(cfg.mpc.bounds.theta_ref_min, -0.24);
+    assert_eq!(cfg.plant_steps_per_sample(), 80);
+    // The default reproduces the paper; the printed set is kept beside it.
+    let w = cfg.mpc.active_weights();
+    assert_eq!((w.tau, w.omega), (0.01, 20.0));
+    let p = cfg.mpc.preset("printed").unwrap();
+    assert_eq!((p.q_y, p.tau, p.omega, p.jerk), (10.0, 20.0, 0.01, 30.0));
+    assert_eq!(p.q_y_terminal, 1e5);
+}
+
+#[test]
+fn unknown_key_is_rejected_with_its_path() {
+    let text = with_line("q_y_max", "q_y_max = 0.080\nqy_maxx = 0.1");
+    let e = err_of(&text);
+    assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
+    assert!(e.key().starts_with("mpc.bounds"), "key {}", e.key());
+    assert!(e.to_string().contains("unknown field `qy_maxx`"), "{e}");
+}
+
+#[test]
+fn nan_is_rejected() {
+    let e = err_of(&with_line("J =", "J = nan"));
+    assert_eq!(e.key(), "robot.J");
+    assert!(e.to_string().contains("finite"), "{e}");
+}
+
+#[test]
+fn negative_mass_is_rejected() {
+    let e = err_of(&with_line("M =", "M = -17.76"));
+    assert_eq!(e.key(), "robot.M");
+    assert!(e.to_string().contains("must be > 0, got -17.76"), "{e}");
+}
+
+#[test]
+fn unordered_bounds_are_rejected() {
+    let e = err_of(&with_line("q_y_min", "q_y_min = 0.09"));
+    assert_eq!(e.key(), "mpc.bounds.q_y_min");
+    assert!(
+        e.to_string()
+            .contains("must be < mpc.bounds.q_y_max = 0.08"),
+        "{e}"
+    );
+}
+
+#[test]
+fn nu_greater_than_np_is_rejected() {
+    let e = err_of(&with_line("Nu =", "Nu = 31"));
+    assert_eq!(e.key(), "mpc.Np");
+    assert!(
+        e.to_string().contains("must be >= mpc.Nu = 31, got 30"),
+        "{e}"
+    );
+    let e = err_of(&with_line("Nu =", "Nu = 0"));
+    assert_eq!(e.key(), "mpc.Nu");
+}
+
+#[test]
+fn wrong_type_and_missing_key_name_the_key() {
+    let e = err_of(&with_line("Ts =", "Ts = \"fast\""));
+    assert_eq!(e.key(), "mpc.Ts");
+    assert!(e.to_string().contains("invalid type"), "{e}");
+    let e = err_of(&with_line("zeta_r", ""));
+    assert_eq!(e.key(), "roll_loop");
+    assert!(e.to_string().contains("missing field `zeta_r`"), "{e}");
+}
+
+#[test]
+fn unknown_preset_and_bad_weights_are_rejected() {
+    let e = err_of(&with_line("weights =", "weights = \"fastest\""));
+    assert_eq!(e.key(), "mpc.weights");
+    assert!(e.to_string().contains("\"fastest\""), "{e}");
+    let text = shipped_text().replacen("delta_omega_ref = 1.0", "delta_omega_ref = 0.0", 1);
+    let e = err_of(&text);
+    assert_eq!(e.key(), "mpc.weight_presets.paper.delta_omega_ref");
+}
+
+#[test]
+fn plant_step_must_divide_the_sampling_period() {
+    let e = err_of(&with_line("plant_dt", "plant_dt = 0.003"));
+    assert_eq!(e.key(), "scenario.plant_dt");
+}
+
+#[test]
+fn missing_file_and_bad_syntax_are_clear() {
+    let e = Config::load(Path::new("/nonexistent/porter.toml")).unwrap_err();
+    assert!(matches!(e, ConfigError::Read { .. }));
+    assert!(e.to_string().contains("/nonexistent/porter.toml"), "{e}");
+    let e = err_of("[robot\nM = 1");
+    assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
+}

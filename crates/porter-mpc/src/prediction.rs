@@ -1,0 +1,176 @@
+//! The condensed prediction (30)–(32): Z = Φ X[k] + Υ u[k−1] + Θ ΔU[k].
+//!
+//! C depends on v_ref (c3, c6) and on ω_ref[k−1]² (c2, c5), so Φ, Υ and Θ change every step
+//! during a turn. The *state* prediction does not: it is built once here, row by row for each
+//! state that C reads, and an output's rows are a linear combination of those rows with the
+//! coefficients of (14). That keeps the per-step rebuild to a few multiply-adds per entry.
+//!
+//! (31) as printed ends the u[k−1] column at Σ_{i<Nu} AⁱB; the derivation gives, for prediction
+//! step i (1-based), S_i = Σ_{m=0}^{i−1} A^m B, up to S_Np. Block (i, l) of Θ (l = 0 … Nu−1) is
+//! S_{i−l} for i > l, zero otherwise, since u(k+j) = u[k−1] + Σ_{l ≤ min(j, Nu−1)} Δu(k+l).
+
+use nalgebra::{DMatrix, SMatrix};
+use porter_model::{AugmentedModel, Matrix5, Matrix5x2, NU, NX, OutputCoefficients, state};
+
+/// The state rows that the output matrix C of (13) reads (θ̇ is not among them).
+const READ_STATES: [usize; 4] = [
+    state::THETA_DDOT,
+    state::THETA,
+    state::THETA_DDOT_PREV,
+    state::OMEGA_REF_PREV,
+];
+
+/// One state's rows of the state prediction over the horizon.
+#[derive(Debug, Clone)]
+pub struct StateRows {
+    /// Np × NX: row i is row `s` of A^{i+1}.
+    pub phi: DMatrix<f64>,
+    /// Np × NU: row i is row `s` of S_{i+1}.
+    pub upsilon: DMatrix<f64>,
+    /// Np × 2Nu: row i, column 2l+c is entry (s, c) of S_{i+1−l} for l ≤ i, else 0.
+    pub theta: DMatrix<f64>,
+}
+
+/// The state prediction of the augmented model (12) over N_p steps with N_u moves.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    pub np: usize,
+    pub nu: usize,
+    rows: [StateRows; 4],
+}
+
+impl Prediction {
+    pub fn new(model: &AugmentedModel, np: usize, nu: usize) -> Self {
+        assert!(
+            np >= nu && nu >= 1,
+            "Np >= Nu >= 1 (validated by porter-config)"
+        );
+        // A^i and S_i = Σ_{m<i} A^m B for i = 1 … Np.
+        let mut a_pow: Vec<Matrix5> = Vec::with_capacity(np + 1);
+        let mut s: Vec<Matrix5x2> = Vec::with_capacity(np + 1);
+        a_pow.push(Matrix5::identity());
+        s.push(Matrix5x2::zeros());
+        for i in 1..=np {
+            a_pow.push(model.a * a_pow[i - 1]);
+            s.push(s[i - 1] + a_pow[i - 1] * model.b);
+        }
+        let n = NU * nu;
+        let rows = READ_STATES.map(|st| {
+            let mut phi = DMatrix::zeros(np, NX);
+            let mut upsilon = DMatrix::zeros(np, NU);
+            let mut theta = DMatrix::zeros(np, n);
+            for i in 0..np {
+                let step = i + 1;
+                for c in 0..NX {
+                    phi[(i, c)] = a_pow[step][(st, c)];
+                }
+                for c in 0..NU {
+                    upsilon[(i, c)] = s[step][(st, c)];
+                }
+                for l in 0..nu.min(step) {
+                    for c in 0..NU {
+                        theta[(i, NU * l + c)] = s[step - l][(st, c)];
+                    }
+                }
+            }
+            StateRows {
+                phi,
+                upsilon,
+                theta,
+            }
+        });
+        Prediction { np, nu, rows }
+    }
+
+    /// Rows of one state the output matrix reads (`state::THETA_DDOT`, `THETA`,
+    /// `THETA_DDOT_PREV`, `OMEGA_REF_PREV`).
+    pub fn state_rows(&self, st: usize) -> &StateRows {
+        let idx = READ_STATES
+            .iter()
+            .position(|&s| s == st)
+            .expect("C of (13) reads only θ̈, θ, θ̈[k−1], ω_ref[k−1]");
+        &self.rows[idx]
+    }
+
+    /// Number of decision variables, 2·Nu.
+    pub fn n_du(&self) -> usize {
+        NU * self.nu
+    }
+
+    /// Fills one output's condensed rows `theta_out` (Np × 2Nu) and its free response, for the
+    /// output Σ_s coef_s · state_s. No allocation.
+    pub fn output_rows_into(
+        &self,
+        coefs: &[(usize, f64)],
+        x: &SMatrix<f64, NX, 1>,
+        u_prev: &SMatrix<f64, NU, 1>,
+        theta_out: &mut DMatrix<f64>,
+        free_out: &mut [f64],
+    ) {
+        theta_out.fill(0.0);
+        for &(st, k) in coefs {
+            if k != 0.0 {
+                theta_out.zip_apply(&self.state_rows(st).theta, |o, t| *o += k * t);
+            }
+        }
+        self.free_response_into(coefs, x, u_prev, free_out);
+    }
+
+    /// The free response Φ_o X + Υ_o u[k−1] (Np values) of the output Σ_s coef_s · state_s:
+    /// the prediction with ΔU = 0. No allocation.
+    pub fn free_response_into(
+        &self,
+        coefs: &[(usize, f64)],
+        x: &SMatrix<f64, NX, 1>,
+        u_prev: &SMatrix<f64, NU, 1>,
+        free_out: &mut [f64],
+    ) {
+        free_out.fill(0.0);
+        for &(st, k) in coefs {
+            if k == 0.0 {
+                continue;
+            }
+            let r = self.state_rows(st);
+            for (i, f) in free_out.iter_mut().enumerate() {
+                let mut acc = 0.0;
+                for c in 0..NX {
+                    acc += r.phi[(i, c)] * x[c];
+                }
+                for c in 0..NU {
+                    acc += r.upsilon[(i, c)] * u_prev[c];
+                }
+                *f += k * acc;
+            }
+        }
+    }
+}
+
+/// The linear combination of state rows that gives each output of (13).
+pub fn output_combinations(k: &OutputCoefficients) -> [[(usize, f64); 3]; 4] {
+    [
+        // q_y = c1 θ̈ + c2 θ + c3 ω, ω[k] = ω_ref[k−1] (10)
+        [
+            (state::THETA_DDOT, k.c1),
+            (state::THETA, k.c2),
+            (state::OMEGA_REF_PREV, k.c3),
+        ],
+        // τ = c4 θ̈ + c5 θ + c6 ω
+        [
+            (state::THETA_DDOT, k.c4),
+            (state::THETA, k.c5),
+            (state::OMEGA_REF_PREV, k.c6),
+        ],
+        // ω
+        [
+            (state::OMEGA_REF_PREV, 1.0),
+            (state::THETA, 0.0),
+            (state::THETA_DDOT, 0.0),
+        ],
+        // j_x = θ̈[k] − θ̈[k−1] (29)
+        [
+            (state::THETA_DDOT, 1.0),
+            (state::THETA_DDOT_PREV, -1.0),
+            (state::THETA, 0.0),
+        ],
+    ]
+}

@@ -1,0 +1,69 @@
+//! The condensed prediction (32) against an explicit rollout of (12)/(13), with random data.
+
+mod common;
+
+use nalgebra::{SVector, Vector2};
+use porter_model::{NU, OutputCoefficients};
+use porter_mpc::MpcInput;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+#[test]
+fn condensed_prediction_equals_explicit_rollout() {
+    let cfg = common::config();
+    let mut mpc = common::mpc();
+    let (np, nu) = (cfg.mpc.np, cfg.mpc.nu);
+    let model = mpc.params().model;
+    let robot = cfg.robot;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut worst = 0.0f64;
+    for _ in 0..50 {
+        let input = MpcInput {
+            x: std::array::from_fn(|_| rng.random_range(-2.0..2.0)),
+            u_prev: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+            v_ref: rng.random_range(0.0..2.0),
+            omega_refc: rng.random_range(-2.0..2.0),
+        };
+        let du: Vec<f64> = (0..NU * nu).map(|_| rng.random_range(-0.5..0.5)).collect();
+        // The QP's own matrices, with the input's coefficients.
+        let _ = mpc.step(&input);
+        let condensed = mpc.qp().predict(&du);
+
+        // Explicit rollout: u(k+j) = u[k−1] + Σ_{l ≤ min(j, Nu−1)} Δu(k+l), X ← AX + Bu, z = CX.
+        let c = OutputCoefficients::new(&robot, input.v_ref, input.x[4] * input.x[4]).c_matrix();
+        let mut x = SVector::<f64, 5>::from_column_slice(&input.x);
+        let mut u = Vector2::new(input.u_prev[0], input.u_prev[1]);
+        for (i, zc) in condensed.iter().enumerate().take(np) {
+            if i < nu {
+                u += Vector2::new(du[NU * i], du[NU * i + 1]);
+            }
+            x = model.a * x + model.b * u;
+            let z = c * x;
+            for o in 0..4 {
+                let err = (z[o] - zc[o]).abs() / (1.0 + z[o].abs());
+                worst = worst.max(err);
+            }
+        }
+    }
+    assert!(worst < 1e-10, "worst relative error {worst:e}");
+}
+
+#[test]
+fn prediction_blocks_have_the_31_structure() {
+    let mpc = common::mpc();
+    let pr = mpc.qp().prediction();
+    // Δu(k+l) does not act before prediction step l+1: block (i, l) = 0 for i ≤ l (1-based i).
+    let th = &pr.state_rows(porter_model::state::THETA).theta;
+    for i in 0..pr.np {
+        for l in 0..pr.nu {
+            let zero = th[(i, NU * l)] == 0.0;
+            assert_eq!(zero, i < l, "θ row, step {} move {l}", i + 1);
+        }
+    }
+    // The ω_ref[k−1] row is a pure delay (10): ω(k+i) = ω_ref(k+i−1) → Υ = 1 on ω_ref for all i.
+    let w = pr.state_rows(porter_model::state::OMEGA_REF_PREV);
+    for i in 0..pr.np {
+        assert_eq!(w.upsilon[(i, 1)], 1.0);
+        assert_eq!(w.phi[(i, 4)], 0.0);
+    }
+}

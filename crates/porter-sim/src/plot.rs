@@ -1,0 +1,258 @@
+//! Four panels laid out like Fig. 7 of the paper: [a] ω, [b] θ, [c] q_y, [d] τ.
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+use porter_config::Bounds;
+
+use crate::paper::Trajectory;
+
+const FONT: &str = "sans-serif";
+
+#[derive(Debug, thiserror::Error)]
+#[error("plotting {path}: {reason}")]
+pub struct PlotError {
+    path: String,
+    reason: String,
+}
+
+fn register_font() {
+    static ONCE: Once = Once::new();
+    // A font shipped in a crate, so the plot needs nothing from the system.
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular());
+    });
+}
+
+struct Series<'a> {
+    label: &'a str,
+    color: RGBColor,
+    points: Vec<(f64, f64)>,
+    dashed: bool,
+}
+
+/// ZOH steps of a per-sample reference, drawn as a staircase.
+fn staircase(
+    tr: &Trajectory,
+    f: impl Fn(&crate::paper::Row) -> f64,
+    t_end: f64,
+) -> Vec<(f64, f64)> {
+    let mut pts = Vec::new();
+    for (i, r) in tr.samples.iter().enumerate() {
+        let t_next = tr.samples.get(i + 1).map_or(t_end, |n| n.t);
+        pts.push((r.t, f(r)));
+        pts.push((t_next, f(r)));
+    }
+    pts
+}
+
+pub fn write_png(
+    tr: &Trajectory,
+    bounds: &Bounds,
+    title: &str,
+    path: &Path,
+) -> Result<(), PlotError> {
+    register_font();
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let t_end = tr.fine.last().map_or(1.0, |r| r.t);
+    let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (head, body) = root.split_vertically(40);
+    head.draw(&Text::new(
+        title.to_owned(),
+        (20, 10),
+        (FONT, 24).into_font(),
+    ))
+    .map_err(|e| err(&e))?;
+    let panels = body.split_evenly((2, 2));
+
+    let fine =
+        |f: fn(&crate::paper::Row) -> f64| tr.fine.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>();
+    let hline = |y: f64| vec![(0.0, y), (t_end, y)];
+    let blue = RGBColor(31, 119, 180);
+    let red = RGBColor(214, 39, 40);
+    let green = RGBColor(44, 160, 44);
+    let magenta = RGBColor(200, 0, 200);
+    let grey = RGBColor(90, 90, 90);
+
+    let specs: [(&str, &str, SeriesLabelPosition, Vec<Series>); 4] = [
+        (
+            "[a] turning angular velocity",
+            "ω [rad/s]",
+            SeriesLabelPosition::LowerRight,
+            vec![
+                Series {
+                    label: "ω",
+                    color: blue,
+                    points: fine(|r| r.omega),
+                    dashed: false,
+                },
+                Series {
+                    label: "ω_ref (MPC output)",
+                    color: red,
+                    points: staircase(tr, |r| r.omega_ref, t_end),
+                    dashed: false,
+                },
+                Series {
+                    label: "ω_refc",
+                    color: grey,
+                    points: fine(|r| r.omega_refc),
+                    dashed: true,
+                },
+            ],
+        ),
+        (
+            "[b] roll angle",
+            "θ [rad]",
+            SeriesLabelPosition::UpperRight,
+            vec![
+                Series {
+                    label: "θ",
+                    color: blue,
+                    points: fine(|r| r.theta),
+                    dashed: false,
+                },
+                Series {
+                    label: "θ_ref",
+                    color: red,
+                    points: staircase(tr, |r| r.theta_ref, t_end),
+                    dashed: false,
+                },
+                Series {
+                    label: "bounds",
+                    color: grey,
+                    points: hline(bounds.theta_ref_min),
+                    dashed: true,
+                },
+                Series {
+                    label: "",
+                    color: grey,
+                    points: hline(bounds.theta_ref_max),
+                    dashed: true,
+                },
+            ],
+        ),
+        (
+            "[c] zero moment point",
+            "q_y [m]",
+            SeriesLabelPosition::UpperRight,
+            vec![
+                Series {
+                    label: "q_y linear (26)",
+                    color: green,
+                    points: fine(|r| r.q_y),
+                    dashed: false,
+                },
+                Series {
+                    label: "q_y nonlinear (3)",
+                    color: magenta,
+                    points: fine(|r| r.q_y_nl),
+                    dashed: false,
+                },
+                Series {
+                    label: "bounds",
+                    color: grey,
+                    points: hline(bounds.q_y_min),
+                    dashed: true,
+                },
+                Series {
+                    label: "",
+                    color: grey,
+                    points: hline(bounds.q_y_max),
+                    dashed: true,
+                },
+            ],
+        ),
+        (
+            "[d] actuator torque",
+            "τ [N·m]",
+            SeriesLabelPosition::UpperRight,
+            vec![
+                Series {
+                    label: "τ linear (28)",
+                    color: green,
+                    points: fine(|r| r.tau),
+                    dashed: false,
+                },
+                Series {
+                    label: "τ nonlinear (27)",
+                    color: magenta,
+                    points: fine(|r| r.tau_nl),
+                    dashed: false,
+                },
+                Series {
+                    label: "bounds",
+                    color: grey,
+                    points: hline(bounds.tau_min),
+                    dashed: true,
+                },
+                Series {
+                    label: "",
+                    color: grey,
+                    points: hline(bounds.tau_max),
+                    dashed: true,
+                },
+            ],
+        ),
+    ];
+
+    for (area, (caption, ylabel, legend_at, series)) in panels.iter().zip(specs) {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for s in &series {
+            for &(_, y) in &s.points {
+                lo = lo.min(y);
+                hi = hi.max(y);
+            }
+        }
+        let pad = 0.08 * (hi - lo).max(1e-6);
+        let mut chart = ChartBuilder::on(area)
+            .caption(caption, (FONT, 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
+            .map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc("t [s]")
+            .y_desc(ylabel)
+            .label_style((FONT, 14))
+            .axis_desc_style((FONT, 16))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| err(&e))?;
+        for s in series {
+            let style = ShapeStyle::from(&s.color).stroke_width(2);
+            let anno = if s.dashed {
+                chart
+                    .draw_series(DashedLineSeries::new(s.points, 8, 6, style))
+                    .map_err(|e| err(&e))?
+            } else {
+                chart
+                    .draw_series(LineSeries::new(s.points, style))
+                    .map_err(|e| err(&e))?
+            };
+            if !s.label.is_empty() {
+                let c = s.color;
+                anno.label(s.label).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(legend_at)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
