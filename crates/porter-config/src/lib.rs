@@ -61,6 +61,8 @@ pub struct Config {
     pub roll_loop: RollLoop,
     pub mpc: Mpc,
     pub scenario: Scenarios,
+    pub can: Can,
+    pub plant: Plant,
 }
 
 /// Table I of the paper: the upper body on the roll axis (Fig. 5).
@@ -191,6 +193,89 @@ pub struct Scenarios {
     pub duration: f64,
     /// Integration step of the plant [s] (the paper's "1 ms grid").
     pub plant_dt: f64,
+}
+
+/// The CAN bus and the CANopen nodes on it (docs/can-protocol.md).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Can {
+    /// SocketCAN interface canio opens (`can0` on the robot, `vcan0` in tests).
+    pub interface: String,
+    /// Bus bit rate [bit/s] (for the bus-load figure; the interface itself is set up by the
+    /// system, see systemd/).
+    pub bitrate: u32,
+    /// SYNC rate = control rate [Hz].
+    pub control_rate_hz: f64,
+    /// Rate of the DriveStatus topic [Hz].
+    pub drive_status_rate_hz: f64,
+    /// canio's own node id (NMT master; heartbeat 0x700 + id).
+    pub master_node_id: u8,
+    /// canio's heartbeat producer time [ms].
+    pub master_heartbeat_ms: u16,
+    /// Heartbeat producer time written to every node, 0x1017 [ms].
+    pub node_heartbeat_ms: u16,
+    /// After this long without a node's heartbeat canio reports it lost [ms].
+    pub node_heartbeat_timeout_ms: u32,
+    /// Consumer time of the master's heartbeat written to each drive, 0x1016:01 [ms].
+    pub drive_heartbeat_consumer_ms: u16,
+    /// A drive quick-stops when its RPDO stops for this long [ms].
+    pub drive_rpdo_timeout_ms: u16,
+    /// SYNC cycles without a new ActuatorCommand after which canio quick-stops.
+    pub command_stale_cycles: u32,
+    /// Consecutive cycles without a node's TPDOs after which they count as lost.
+    pub tpdo_missing_cycles: u32,
+    /// A silent node gets an NMT reset after this long [ms].
+    pub bootup_wait_ms: u32,
+    pub sdo_timeout_ms: u32,
+    pub sdo_retries: u8,
+    /// Every drive should be in Operation enabled this long after start [ms].
+    pub boot_timeout_ms: u32,
+    /// Cycles a drive may stay in Fault after a reset edge before the reset counts as failed.
+    pub fault_reset_timeout_cycles: u32,
+    pub wheel_left: CanDrive,
+    pub wheel_right: CanDrive,
+    pub posture: CanDrive,
+    pub imu: CanImu,
+}
+
+/// A CiA 402 drive on the bus.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanDrive {
+    pub node_id: u8,
+    /// Rated torque 0x6076 [N·m]; torques travel in per mille of it.
+    pub rated_torque_nm: f64,
+    /// Encoder counts per output revolution.
+    pub counts_per_rev: u32,
+}
+
+/// The IMU node.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanImu {
+    pub node_id: u8,
+    /// LSB of the angular rate [rad/s].
+    pub rate_lsb_rad_s: f64,
+    /// LSB of the acceleration [m/s²].
+    pub accel_lsb_m_s2: f64,
+}
+
+/// The simulated robot behind the emulated drives (`porter-sim drives`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plant {
+    /// Integration rate [Hz].
+    pub rate_hz: f64,
+    /// Inertia of one wheel with its drive train, about the axle [kg·m²].
+    pub wheel_inertia: f64,
+    /// Viscous friction of one wheel [N·m·s/rad].
+    pub wheel_damping: f64,
+    /// Distance between the wheels' contact points [m].
+    pub track_width: f64,
+    /// Viscous friction of the roll joint [N·m·s/rad].
+    pub roll_damping: f64,
+    /// Mechanical end stops of the roll joint, ± [rad].
+    pub roll_limit: f64,
 }
 
 impl Config {
@@ -339,7 +424,160 @@ impl Config {
                 )
             },
         );
+        self.validate_can(&mut v);
+        let pl = &self.plant;
+        v.positive("plant.rate_hz", pl.rate_hz);
+        v.positive("plant.wheel_inertia", pl.wheel_inertia);
+        v.non_negative("plant.wheel_damping", pl.wheel_damping);
+        v.positive("plant.track_width", pl.track_width);
+        v.non_negative("plant.roll_damping", pl.roll_damping);
+        v.positive("plant.roll_limit", pl.roll_limit);
         v.finish()
+    }
+
+    fn validate_can(&self, v: &mut Validator) {
+        let c = &self.can;
+        v.check(
+            "can.interface",
+            !c.interface.is_empty() && c.interface.len() < 16,
+            || {
+                format!(
+                    "must be an interface name of 1..15 bytes, got {:?}",
+                    c.interface
+                )
+            },
+        );
+        v.check("can.bitrate", c.bitrate > 0, || "must be > 0".into());
+        v.positive("can.control_rate_hz", c.control_rate_hz);
+        v.check("can.control_rate_hz", c.control_rate_hz <= 10_000.0, || {
+            format!("must be <= 10000, got {}", c.control_rate_hz)
+        });
+        let period_us = 1e6 / c.control_rate_hz;
+        v.check(
+            "can.control_rate_hz",
+            (period_us - period_us.round()).abs() < 1e-6,
+            || {
+                format!(
+                    "the SYNC period 1/{} s must be a whole number of µs",
+                    c.control_rate_hz
+                )
+            },
+        );
+        v.positive("can.drive_status_rate_hz", c.drive_status_rate_hz);
+        v.check(
+            "can.drive_status_rate_hz",
+            c.drive_status_rate_hz <= c.control_rate_hz,
+            || format!("must be <= can.control_rate_hz = {}", c.control_rate_hz),
+        );
+        let nodes = [
+            ("can.master_node_id", c.master_node_id),
+            ("can.wheel_left.node_id", c.wheel_left.node_id),
+            ("can.wheel_right.node_id", c.wheel_right.node_id),
+            ("can.posture.node_id", c.posture.node_id),
+            ("can.imu.node_id", c.imu.node_id),
+        ];
+        for (i, (key, id)) in nodes.iter().enumerate() {
+            v.check(key, (1..=127).contains(id), || {
+                format!("a CANopen node id is 1..=127, got {id}")
+            });
+            if let Some((other, _)) = nodes[..i].iter().find(|(_, o)| o == id) {
+                v.check(key, false, || {
+                    format!("node id {id} is already used by {other}")
+                });
+            }
+        }
+        for (name, d) in [
+            ("wheel_left", &c.wheel_left),
+            ("wheel_right", &c.wheel_right),
+            ("posture", &c.posture),
+        ] {
+            v.positive(&format!("can.{name}.rated_torque_nm"), d.rated_torque_nm);
+            v.check(
+                &format!("can.{name}.rated_torque_nm"),
+                d.rated_torque_nm * 1000.0 <= u32::MAX as f64,
+                || "too large for 0x6076 (mN·m in 32 bits)".into(),
+            );
+            v.check(
+                &format!("can.{name}.counts_per_rev"),
+                d.counts_per_rev > 0,
+                || "must be > 0".into(),
+            );
+        }
+        // The MPC's torque bound must be reachable by the posture drive.
+        v.check(
+            "can.posture.rated_torque_nm",
+            c.posture.rated_torque_nm
+                >= self
+                    .mpc
+                    .bounds
+                    .tau_max
+                    .abs()
+                    .max(self.mpc.bounds.tau_min.abs()),
+            || {
+                format!(
+                    "must cover the MPC's torque bound ±{} N·m (mpc.bounds), got {}",
+                    self.mpc.bounds.tau_max, c.posture.rated_torque_nm
+                )
+            },
+        );
+        v.positive("can.imu.rate_lsb_rad_s", c.imu.rate_lsb_rad_s);
+        v.positive("can.imu.accel_lsb_m_s2", c.imu.accel_lsb_m_s2);
+        for (key, x) in [
+            ("can.master_heartbeat_ms", c.master_heartbeat_ms as u32),
+            ("can.node_heartbeat_ms", c.node_heartbeat_ms as u32),
+            ("can.node_heartbeat_timeout_ms", c.node_heartbeat_timeout_ms),
+            (
+                "can.drive_heartbeat_consumer_ms",
+                c.drive_heartbeat_consumer_ms as u32,
+            ),
+            ("can.drive_rpdo_timeout_ms", c.drive_rpdo_timeout_ms as u32),
+            ("can.command_stale_cycles", c.command_stale_cycles),
+            ("can.tpdo_missing_cycles", c.tpdo_missing_cycles),
+            ("can.bootup_wait_ms", c.bootup_wait_ms),
+            ("can.sdo_timeout_ms", c.sdo_timeout_ms),
+            ("can.boot_timeout_ms", c.boot_timeout_ms),
+            (
+                "can.fault_reset_timeout_cycles",
+                c.fault_reset_timeout_cycles,
+            ),
+        ] {
+            v.check(key, x > 0, || "must be > 0".into());
+        }
+        v.check(
+            "can.drive_heartbeat_consumer_ms",
+            c.drive_heartbeat_consumer_ms > c.master_heartbeat_ms,
+            || {
+                format!(
+                    "must exceed can.master_heartbeat_ms = {} (the drives would time out between heartbeats)",
+                    c.master_heartbeat_ms
+                )
+            },
+        );
+        v.check(
+            "can.node_heartbeat_timeout_ms",
+            c.node_heartbeat_timeout_ms > c.node_heartbeat_ms as u32,
+            || {
+                format!(
+                    "must exceed can.node_heartbeat_ms = {}",
+                    c.node_heartbeat_ms
+                )
+            },
+        );
+        v.check(
+            "can.drive_rpdo_timeout_ms",
+            c.drive_rpdo_timeout_ms as f64 * 1e3 >= 2.0 * period_us,
+            || {
+                format!(
+                    "must cover at least two SYNC periods ({} µs each)",
+                    period_us
+                )
+            },
+        );
+    }
+
+    /// SYNC period [µs] (validated to be whole).
+    pub fn sync_period_us(&self) -> u32 {
+        (1e6 / self.can.control_rate_hz).round() as u32
     }
 
     /// Samples of plant integration per MPC period (validated to be whole).

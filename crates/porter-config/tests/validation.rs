@@ -136,3 +136,33 @@ fn missing_file_and_bad_syntax_are_clear() {
     let e = err_of("[robot\nM = 1");
     assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
 }
+
+#[test]
+fn can_section_is_checked() {
+    let cfg = Config::load(&shipped_path()).unwrap();
+    assert_eq!(cfg.can.wheel_left.node_id, 1);
+    assert_eq!(cfg.can.imu.node_id, 4);
+    assert_eq!(cfg.sync_period_us(), 2000);
+    // A node id used twice names both keys.
+    let text = shipped_text().replacen("node_id = 2", "node_id = 1", 1);
+    let e = err_of(&text);
+    assert_eq!(e.key(), "can.wheel_right.node_id");
+    assert!(
+        e.to_string()
+            .contains("already used by can.wheel_left.node_id"),
+        "{e}"
+    );
+    // The drives would time out between the master's heartbeats.
+    let e = err_of(&with_line(
+        "drive_heartbeat_consumer_ms",
+        "drive_heartbeat_consumer_ms = 20",
+    ));
+    assert_eq!(e.key(), "can.drive_heartbeat_consumer_ms");
+    // The posture drive must reach the MPC's torque bound.
+    let text = shipped_text().replacen("rated_torque_nm = 20.0", "rated_torque_nm = 10.0", 1);
+    let e = err_of(&text);
+    assert_eq!(e.key(), "can.posture.rated_torque_nm");
+    // A SYNC period that is not a whole number of µs.
+    let e = err_of(&with_line("control_rate_hz", "control_rate_hz = 300.0"));
+    assert_eq!(e.key(), "can.control_rate_hz");
+}

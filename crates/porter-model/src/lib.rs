@@ -6,6 +6,8 @@
 //! centre of gravity is at p_y = −h·sin θ), ω turning rate [rad/s], v travel speed [m/s],
 //! q_y ZMP [m], τ posture-actuator torque [N·m]. Pure functions, no clock, no I/O.
 
+pub mod plant;
+
 use nalgebra::{Matrix3, Matrix4, SMatrix, Vector3};
 pub use porter_config::{Robot, RollLoop};
 
