@@ -1,0 +1,586 @@
+//! The CiA 301 part every emulated device shares: NMT state, boot-up, heartbeat producer and
+//! consumer, SDO server for the communication objects, EMCY producer, error register, and the
+//! fault-injection knobs for communication (mute heartbeat, drop/delay TPDOs).
+//!
+//! [`crate::drive::Drive`] and [`crate::imu::Imu`] embed a `DeviceCore` and add their
+//! application objects.
+
+use crate::codec::{
+    DecodeError, Emcy, NmtCommand, NmtState, encode_bootup, encode_emcy, encode_heartbeat,
+};
+use crate::frame::{CanFrame, FrameBuf, NodeId, cob};
+use crate::od::{self, ObjAddr, error_register};
+use crate::sdo::{AbortCode, SdoData, SdoRequest, SdoResponse, encode_sdo_response};
+
+/// The NMT state of an emulated device, including "no power".
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceNmt {
+    Off,
+    PreOperational,
+    Operational,
+    Stopped,
+}
+
+impl DeviceNmt {
+    /// The heartbeat byte for this state (`None` when off).
+    pub const fn heartbeat_state(self) -> Option<NmtState> {
+        match self {
+            Self::Off => None,
+            Self::PreOperational => Some(NmtState::PreOperational),
+            Self::Operational => Some(NmtState::Operational),
+            Self::Stopped => Some(NmtState::Stopped),
+        }
+    }
+}
+
+/// How an emulated device mistreats its TPDOs (fault injection).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TpdoFault {
+    #[default]
+    Normal,
+    /// TPDOs are not sent at all.
+    Drop,
+    /// TPDOs go out `delay_ns` after the SYNC (on the first `on_tick` past that); a cycle still
+    /// pending when the next SYNC comes is flushed first, so nothing is reordered.
+    Delay { delay_ns: u64 },
+}
+
+/// Counters of an emulated device, for the simulator's status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct DeviceCounters {
+    /// Frames addressed to this device that did not decode (wrong DLC, bad SDO command, …).
+    pub malformed: u32,
+    pub sdo_requests: u32,
+    pub sdo_aborts_sent: u32,
+    pub emcy_sent: u32,
+    pub heartbeats_sent: u32,
+    pub tpdos_sent: u32,
+    pub tpdos_dropped: u32,
+    /// Frames for this device that its NMT state does not allow (PDO in pre-operational, …).
+    pub ignored: u32,
+}
+
+/// What an NMT command did, so the application part can react (reset its objects, stop).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum NmtEffect {
+    None,
+    /// Left Operational (stop, pre-operational, reset): PDO exchange ends.
+    LeftOperational,
+    ResetNode,
+    ResetCommunication,
+}
+
+/// Communication errors a device keeps track of, for EMCY and the error register.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub(crate) struct ActiveErrors {
+    pub heartbeat: bool,
+    pub rpdo: bool,
+    pub pdo_length: bool,
+    /// An application fault code (drive fault injection).
+    pub fault: Option<u16>,
+}
+
+impl ActiveErrors {
+    pub fn any(&self) -> bool {
+        self.heartbeat || self.rpdo || self.pdo_length || self.fault.is_some()
+    }
+    pub fn register(&self) -> u8 {
+        let mut r = 0;
+        if self.heartbeat || self.rpdo || self.pdo_length {
+            r |= error_register::COMMUNICATION | error_register::GENERIC;
+        }
+        if let Some(code) = self.fault {
+            r |= error_register::GENERIC | register_bits_for(code);
+        }
+        r
+    }
+}
+
+/// Error register bit of an error code class (CiA 301 table 21).
+pub(crate) const fn register_bits_for(code: u16) -> u8 {
+    match code >> 12 {
+        0x2 => error_register::CURRENT,
+        0x3 => error_register::VOLTAGE,
+        0x4 => error_register::TEMPERATURE,
+        0x8 => error_register::COMMUNICATION,
+        0x6 | 0x7 | 0xF => error_register::PROFILE,
+        0xFF => error_register::MANUFACTURER,
+        _ => 0,
+    }
+}
+
+/// Static description of a device's PDOs for the SDO server of 0x14xx/0x16xx/0x18xx/0x1Axx.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct PdoLayout {
+    pub tpdo_maps: [&'static [u32]; 2],
+    /// `None` for a device without RPDO (the IMU).
+    pub rpdo1_map: Option<&'static [u32]>,
+}
+
+/// Communication-profile part of a device.
+#[derive(Debug, Clone)]
+pub(crate) struct DeviceCore {
+    pub id: NodeId,
+    pub nmt: DeviceNmt,
+    pub device_type: u32,
+    pub vendor_id: u32,
+    pub layout: PdoLayout,
+    /// 0x1017 value after reset communication.
+    pub default_heartbeat_ms: u16,
+    pub hb_producer_ms: u16,
+    next_hb_ns: u64,
+    /// 0x1016:01 raw value (node << 16 | ms).
+    pub consumer_entry: u32,
+    /// Last heartbeat of the consumed node; `None` = monitoring not armed yet (CiA 301: it
+    /// starts with the first heartbeat received after configuration).
+    consumer_last_ns: Option<u64>,
+    /// 0x1029:01.
+    pub error_behaviour: u8,
+    /// 0x1400:05 (RPDO1 deadline, ms; 0 = off).
+    pub rpdo_timer_ms: u16,
+    rpdo_last_ns: Option<u64>,
+    pub errors: ActiveErrors,
+    pub heartbeat_muted: bool,
+    pub tpdo_fault: TpdoFault,
+    pending: FrameBuf<4>,
+    pending_release_ns: u64,
+    pub counters: DeviceCounters,
+}
+
+impl DeviceCore {
+    pub fn new(id: NodeId, device_type: u32, default_heartbeat_ms: u16, layout: PdoLayout) -> Self {
+        Self {
+            id,
+            nmt: DeviceNmt::Off,
+            device_type,
+            vendor_id: 0,
+            layout,
+            default_heartbeat_ms,
+            hb_producer_ms: default_heartbeat_ms,
+            next_hb_ns: 0,
+            consumer_entry: 0,
+            consumer_last_ns: None,
+            error_behaviour: 0,
+            rpdo_timer_ms: 0,
+            rpdo_last_ns: None,
+            errors: ActiveErrors::default(),
+            heartbeat_muted: false,
+            tpdo_fault: TpdoFault::Normal,
+            pending: FrameBuf::new(),
+            pending_release_ns: 0,
+            counters: DeviceCounters::default(),
+        }
+    }
+
+    /// Resets the communication objects to their defaults and sends the boot-up message.
+    pub fn reset_communication<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        self.hb_producer_ms = self.default_heartbeat_ms;
+        self.consumer_entry = 0;
+        self.consumer_last_ns = None;
+        self.error_behaviour = 0;
+        self.rpdo_timer_ms = 0;
+        self.rpdo_last_ns = None;
+        self.errors.heartbeat = false;
+        self.errors.rpdo = false;
+        self.errors.pdo_length = false;
+        self.pending.clear();
+        self.nmt = DeviceNmt::PreOperational;
+        out.push(encode_bootup(self.id));
+        self.next_hb_ns = now_ns.saturating_add(ms_to_ns(self.hb_producer_ms));
+    }
+
+    pub fn power_off(&mut self) {
+        self.nmt = DeviceNmt::Off;
+        self.pending.clear();
+    }
+
+    pub fn is_on(&self) -> bool {
+        self.nmt != DeviceNmt::Off
+    }
+
+    /// Applies an NMT command addressed to this node.
+    pub fn on_nmt<const N: usize>(
+        &mut self,
+        cmd: NmtCommand,
+        now_ns: u64,
+        out: &mut FrameBuf<N>,
+    ) -> NmtEffect {
+        let was_op = self.nmt == DeviceNmt::Operational;
+        match cmd {
+            NmtCommand::Start => {
+                self.nmt = DeviceNmt::Operational;
+                NmtEffect::None
+            }
+            NmtCommand::Stop => {
+                self.nmt = DeviceNmt::Stopped;
+                if was_op {
+                    NmtEffect::LeftOperational
+                } else {
+                    NmtEffect::None
+                }
+            }
+            NmtCommand::EnterPreOperational => {
+                self.nmt = DeviceNmt::PreOperational;
+                if was_op {
+                    NmtEffect::LeftOperational
+                } else {
+                    NmtEffect::None
+                }
+            }
+            NmtCommand::ResetNode => {
+                self.reset_communication(now_ns, out);
+                NmtEffect::ResetNode
+            }
+            NmtCommand::ResetCommunication => {
+                self.reset_communication(now_ns, out);
+                NmtEffect::ResetCommunication
+            }
+        }
+    }
+
+    /// Heartbeat producer: emits when due (unless muted by fault injection).
+    pub fn tick_heartbeat<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        let Some(state) = self.nmt.heartbeat_state() else {
+            return;
+        };
+        if self.hb_producer_ms == 0 || now_ns < self.next_hb_ns {
+            return;
+        }
+        let period = ms_to_ns(self.hb_producer_ms);
+        // Catch up without a burst if the caller ticked late.
+        self.next_hb_ns = self
+            .next_hb_ns
+            .saturating_add(period)
+            .max(now_ns.saturating_add(period / 2));
+        if !self.heartbeat_muted {
+            out.push(encode_heartbeat(self.id, state));
+            self.counters.heartbeats_sent = self.counters.heartbeats_sent.saturating_add(1);
+        }
+    }
+
+    /// The consumed node and its time, if configured (0x1016:01 with node ≠ 0 and time ≠ 0).
+    pub fn consumer(&self) -> Option<(u8, u16)> {
+        let node = ((self.consumer_entry >> 16) & 0xFF) as u8;
+        let ms = (self.consumer_entry & 0xFFFF) as u16;
+        (node != 0 && ms != 0).then_some((node, ms))
+    }
+
+    /// A heartbeat (any state) of `node` was seen. Returns true when it ends a consumer error.
+    pub fn on_heartbeat(&mut self, node: NodeId, now_ns: u64) -> bool {
+        match self.consumer() {
+            Some((n, _)) if n == node.get() => {
+                self.consumer_last_ns = Some(now_ns);
+                core::mem::take(&mut self.errors.heartbeat)
+            }
+            _ => false,
+        }
+    }
+
+    /// True exactly once when the consumed heartbeat has been silent for longer than its time.
+    pub fn check_consumer(&mut self, now_ns: u64) -> bool {
+        let (Some((_, ms)), Some(last)) = (self.consumer(), self.consumer_last_ns) else {
+            return false;
+        };
+        if !self.errors.heartbeat && now_ns.saturating_sub(last) > ms_to_ns(ms) {
+            self.errors.heartbeat = true;
+            return true;
+        }
+        false
+    }
+
+    /// An RPDO arrived. Returns true when it ends an RPDO-timeout error.
+    pub fn on_rpdo(&mut self, now_ns: u64) -> bool {
+        self.rpdo_last_ns = Some(now_ns);
+        self.errors.pdo_length = false;
+        core::mem::take(&mut self.errors.rpdo)
+    }
+
+    /// True exactly once when RPDO1 has been missing for longer than 0x1400:05.
+    pub fn check_rpdo(&mut self, now_ns: u64) -> bool {
+        let Some(last) = self.rpdo_last_ns else {
+            return false;
+        };
+        if self.rpdo_timer_ms != 0
+            && !self.errors.rpdo
+            && now_ns.saturating_sub(last) > ms_to_ns(self.rpdo_timer_ms)
+        {
+            self.errors.rpdo = true;
+            return true;
+        }
+        false
+    }
+
+    /// CiA 301 error behaviour (0x1029:01) on a communication error.
+    pub fn apply_error_behaviour(&mut self) -> NmtEffect {
+        let was_op = self.nmt == DeviceNmt::Operational;
+        match self.error_behaviour {
+            1 => return NmtEffect::None,
+            2 => self.nmt = DeviceNmt::Stopped,
+            _ if was_op => self.nmt = DeviceNmt::PreOperational,
+            _ => {}
+        }
+        if was_op {
+            NmtEffect::LeftOperational
+        } else {
+            NmtEffect::None
+        }
+    }
+
+    /// Sends an EMCY (not in Stopped, as CiA 301 has it) with the current error register.
+    pub fn emcy<const N: usize>(&mut self, code: u16, vendor: [u8; 5], out: &mut FrameBuf<N>) {
+        if matches!(self.nmt, DeviceNmt::PreOperational | DeviceNmt::Operational) {
+            out.push(encode_emcy(
+                self.id,
+                &Emcy {
+                    code,
+                    register: self.errors.register(),
+                    vendor,
+                },
+            ));
+            self.counters.emcy_sent = self.counters.emcy_sent.saturating_add(1);
+        }
+    }
+
+    /// Sends "error reset" when the last active error went away.
+    pub fn emcy_if_clear<const N: usize>(&mut self, out: &mut FrameBuf<N>) {
+        if !self.errors.any() {
+            self.emcy(od::emcy_code::NO_ERROR, [0; 5], out);
+        }
+    }
+
+    /// Sends one cycle's TPDOs, subject to fault injection.
+    pub fn send_tpdos<const N: usize>(
+        &mut self,
+        now_ns: u64,
+        frames: &[CanFrame],
+        out: &mut FrameBuf<N>,
+    ) {
+        // A delayed cycle still pending goes out first so the order is kept.
+        self.flush_pending(out);
+        match self.tpdo_fault {
+            TpdoFault::Normal => {
+                for f in frames {
+                    out.push(*f);
+                }
+                self.counters.tpdos_sent =
+                    self.counters.tpdos_sent.saturating_add(frames.len() as u32);
+            }
+            TpdoFault::Drop => {
+                self.counters.tpdos_dropped = self
+                    .counters
+                    .tpdos_dropped
+                    .saturating_add(frames.len() as u32);
+            }
+            TpdoFault::Delay { delay_ns } => {
+                for f in frames {
+                    self.pending.push(*f);
+                }
+                self.pending_release_ns = now_ns.saturating_add(delay_ns);
+            }
+        }
+    }
+
+    /// Releases delayed TPDOs whose time has come.
+    pub fn tick_pending<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        if !self.pending.is_empty() && now_ns >= self.pending_release_ns {
+            self.flush_pending(out);
+        }
+    }
+
+    fn flush_pending<const N: usize>(&mut self, out: &mut FrameBuf<N>) {
+        for f in self.pending.iter() {
+            out.push(*f);
+        }
+        self.counters.tpdos_sent = self
+            .counters
+            .tpdos_sent
+            .saturating_add(self.pending.len() as u32);
+        self.pending.clear();
+    }
+
+    /// Serves the communication-profile objects; `None` when the object is not one of them.
+    pub fn read_comm(&self, addr: ObjAddr) -> Option<Result<SdoData, AbortCode>> {
+        let id = u32::from(self.id.get());
+        let r = match (addr.index, addr.sub) {
+            (od::DEVICE_TYPE, 0) => Ok(SdoData::u32(self.device_type)),
+            (od::ERROR_REGISTER, 0) => Ok(SdoData::u8(self.errors.register())),
+            (od::CONSUMER_HEARTBEAT_TIME, 0) => Ok(SdoData::u8(1)),
+            (od::CONSUMER_HEARTBEAT_TIME, 1) => Ok(SdoData::u32(self.consumer_entry)),
+            (od::PRODUCER_HEARTBEAT_TIME, 0) => Ok(SdoData::u16(self.hb_producer_ms)),
+            (od::IDENTITY, 0) => Ok(SdoData::u8(1)),
+            (od::IDENTITY, 1) => Ok(SdoData::u32(self.vendor_id)),
+            (od::ERROR_BEHAVIOUR, 0) => Ok(SdoData::u8(1)),
+            (od::ERROR_BEHAVIOUR, 1) => Ok(SdoData::u8(self.error_behaviour)),
+            (od::RPDO1_COMM, s) if self.layout.rpdo1_map.is_some() => match s {
+                0 => Ok(SdoData::u8(5)),
+                1 => Ok(SdoData::u32(u32::from(cob::RPDO1) + id)),
+                2 => Ok(SdoData::u8(od::TRANSMISSION_SYNC_EVERY)),
+                5 => Ok(SdoData::u16(self.rpdo_timer_ms)),
+                _ => Err(AbortCode::NO_SUBINDEX),
+            },
+            (od::TPDO1_COMM | od::TPDO2_COMM, s) => match s {
+                0 => Ok(SdoData::u8(2)),
+                1 => {
+                    let base = if addr.index == od::TPDO1_COMM {
+                        cob::TPDO1
+                    } else {
+                        cob::TPDO2
+                    };
+                    Ok(SdoData::u32(u32::from(base) + id))
+                }
+                2 => Ok(SdoData::u8(od::TRANSMISSION_SYNC_EVERY)),
+                _ => Err(AbortCode::NO_SUBINDEX),
+            },
+            (od::RPDO1_MAP, s) if self.layout.rpdo1_map.is_some() => {
+                map_read(self.layout.rpdo1_map.unwrap_or(&[]), s)
+            }
+            (od::TPDO1_MAP, s) => map_read(self.layout.tpdo_maps[0], s),
+            (od::TPDO2_MAP, s) => map_read(self.layout.tpdo_maps[1], s),
+            (od::DEVICE_TYPE | od::ERROR_REGISTER | od::PRODUCER_HEARTBEAT_TIME, _)
+            | (od::CONSUMER_HEARTBEAT_TIME | od::IDENTITY | od::ERROR_BEHAVIOUR, _) => {
+                Err(AbortCode::NO_SUBINDEX)
+            }
+            _ => return None,
+        };
+        Some(r)
+    }
+
+    /// Writes the communication-profile objects; `None` when the object is not one of them.
+    /// Read-only objects accept a write of their current value (a master that "configures"
+    /// the static mapping succeeds), anything else is refused with 0x06010002.
+    pub fn write_comm(
+        &mut self,
+        addr: ObjAddr,
+        data: SdoData,
+        now_ns: u64,
+    ) -> Option<Result<(), AbortCode>> {
+        let r = match (addr.index, addr.sub) {
+            (od::CONSUMER_HEARTBEAT_TIME, 1) => len_is(data, 4).and_then(|()| {
+                let v = data.as_u32();
+                if v >> 24 != 0 || ((v >> 16) & 0xFF) > 127 {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.consumer_entry = v;
+                self.consumer_last_ns = None;
+                self.errors.heartbeat = false;
+                Ok(())
+            }),
+            (od::PRODUCER_HEARTBEAT_TIME, 0) => len_is(data, 2).map(|()| {
+                self.hb_producer_ms = data.as_u32() as u16;
+                self.next_hb_ns = now_ns.saturating_add(ms_to_ns(self.hb_producer_ms));
+            }),
+            (od::ERROR_BEHAVIOUR, 1) => len_is(data, 1).and_then(|()| {
+                let v = data.as_u32() as u8;
+                if v > 2 {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.error_behaviour = v;
+                Ok(())
+            }),
+            (od::RPDO1_COMM, 5) if self.layout.rpdo1_map.is_some() => len_is(data, 2).map(|()| {
+                self.rpdo_timer_ms = data.as_u32() as u16;
+                self.rpdo_last_ns = None;
+                self.errors.rpdo = false;
+            }),
+            _ => match self.read_comm(addr)? {
+                Err(e) => Err(e),
+                Ok(cur) if cur.len() == data.len() && cur.as_u32() == data.as_u32() => Ok(()),
+                Ok(cur) if cur.len() != data.len() => Err(AbortCode::LENGTH_MISMATCH),
+                Ok(_) => Err(AbortCode::READ_ONLY),
+            },
+        };
+        Some(r)
+    }
+
+    /// Runs one SDO request through the communication objects, then the application's.
+    pub fn serve_sdo<A: AppObjects + ?Sized>(
+        &mut self,
+        app: &mut A,
+        req: SdoRequest,
+        now_ns: u64,
+    ) -> Option<SdoResponse> {
+        self.counters.sdo_requests = self.counters.sdo_requests.saturating_add(1);
+        let resp = match req {
+            SdoRequest::Upload { addr } => {
+                match self.read_comm(addr).unwrap_or_else(|| app.read(addr)) {
+                    Ok(data) => SdoResponse::Upload { addr, data },
+                    Err(code) => SdoResponse::Abort { addr, code },
+                }
+            }
+            SdoRequest::Download { addr, data } => {
+                match self
+                    .write_comm(addr, data, now_ns)
+                    .unwrap_or_else(|| app.write(addr, data, now_ns))
+                {
+                    Ok(()) => SdoResponse::DownloadAck { addr },
+                    Err(code) => SdoResponse::Abort { addr, code },
+                }
+            }
+            // An abort from the client ends nothing here: every transfer is one frame.
+            SdoRequest::Abort { .. } => return None,
+        };
+        if matches!(resp, SdoResponse::Abort { .. }) {
+            self.counters.sdo_aborts_sent = self.counters.sdo_aborts_sent.saturating_add(1);
+        }
+        Some(resp)
+    }
+
+    /// An SDO server answers a command it does not understand with an abort (the other
+    /// decode errors get no answer).
+    pub fn abort_malformed_sdo<const N: usize>(
+        &mut self,
+        e: &DecodeError,
+        f: &CanFrame,
+        out: &mut FrameBuf<N>,
+    ) {
+        let code = match e {
+            DecodeError::BadSdoCommand { .. } => AbortCode::BAD_COMMAND,
+            DecodeError::SdoNotExpedited { .. } => AbortCode::UNSUPPORTED_ACCESS,
+            _ => return,
+        };
+        let d = f.raw_data();
+        let addr = ObjAddr::new(u16::from_le_bytes([d[1], d[2]]), d[3]);
+        out.push(encode_sdo_response(
+            self.id,
+            &SdoResponse::Abort { addr, code },
+        ));
+        self.counters.sdo_aborts_sent = self.counters.sdo_aborts_sent.saturating_add(1);
+    }
+
+    pub fn count_malformed(&mut self) {
+        self.counters.malformed = self.counters.malformed.saturating_add(1);
+    }
+
+    pub fn count_ignored(&mut self) {
+        self.counters.ignored = self.counters.ignored.saturating_add(1);
+    }
+}
+
+/// Application objects of a device (the 0x2000.. and 0x6000.. areas).
+pub(crate) trait AppObjects {
+    fn read(&self, addr: ObjAddr) -> Result<SdoData, AbortCode>;
+    fn write(&mut self, addr: ObjAddr, data: SdoData, now_ns: u64) -> Result<(), AbortCode>;
+}
+
+fn map_read(map: &[u32], sub: u8) -> Result<SdoData, AbortCode> {
+    match sub {
+        0 => Ok(SdoData::u8(map.len() as u8)),
+        s => map
+            .get(usize::from(s) - 1)
+            .map(|&e| SdoData::u32(e))
+            .ok_or(AbortCode::NO_SUBINDEX),
+    }
+}
+
+/// An expedited write must carry exactly the object's size.
+pub(crate) fn len_is(data: SdoData, n: u8) -> Result<(), AbortCode> {
+    if data.len() == n {
+        Ok(())
+    } else {
+        Err(AbortCode::LENGTH_MISMATCH)
+    }
+}
+
+pub(crate) const fn ms_to_ns(ms: u16) -> u64 {
+    ms as u64 * 1_000_000
+}

@@ -1,0 +1,923 @@
+//! An emulated CiA 402 drive (CiA 301 node + power drive state machine, cyclic synchronous
+//! torque only), for the simulator. Pure: frames and time in, frames and the applied torque
+//! out; the plant (physics) lives in the caller and feeds back the actual values.
+//!
+//! It behaves as the real drive the master is written for would:
+//! - boot-up on power-on, NMT pre-operational / operational / stopped, PDOs only when
+//!   operational;
+//! - synchronous RPDO: a controlword / target torque received between SYNCs takes effect at
+//!   the next SYNC, and the TPDOs sent on that SYNC already show its effect;
+//! - heartbeat consumer of the master (0x1016) and RPDO deadline (0x1400:05): on expiry an EMCY
+//!   (0x8130 / 0x8250) and the abort-connection reaction 0x6007 (quick stop once the master has
+//!   configured it; a fresh drive faults);
+//! - quick stop brakes (velocity damping, limited) and stays in Quick stop active when 0x605A is
+//!   5..8; a fault needs a rising edge of controlword bit 7 and a gone cause to reset.
+
+use crate::cia402::{self, Command, State, cw, sw};
+use crate::codec::{DecodeError, NmtCommand, decode_heartbeat, decode_nmt, decode_sync};
+use crate::device::{
+    ActiveErrors, AppObjects, DeviceCore, DeviceCounters, DeviceNmt, NmtEffect, PdoLayout,
+    TpdoFault, len_is,
+};
+use crate::frame::{CanFrame, CobKind, FrameBuf, NodeId, classify};
+use crate::od::{self, ObjAddr, emcy_code};
+use crate::pdo::{
+    DriveRpdo1, DriveTpdo1, DriveTpdo2, decode_drive_rpdo1, encode_drive_tpdo1, encode_drive_tpdo2,
+};
+use crate::scaling::{Axis, DriveParams, ProtocolParams};
+use crate::sdo::{AbortCode, SdoData, SdoResponse, decode_sdo_request, encode_sdo_response};
+
+/// Static properties of an emulated drive.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveConfig {
+    pub node: NodeId,
+    /// 0x6076, mN·m.
+    pub rated_torque_mnm: u32,
+    /// 0x608F:01 with 0x608F:02 = 1: counts per output revolution.
+    pub counts_per_rev: u32,
+    /// 0x1000.
+    pub device_type: u32,
+    /// 0x1017 after reset (0 = no heartbeat until the master configures one, as most drives).
+    pub default_heartbeat_ms: u16,
+    /// Quick stop braking: torque = −damping · velocity …
+    pub quick_stop_damping_nm_per_rad_s: f64,
+    /// … limited to ± this.
+    pub quick_stop_max_torque_nm: f64,
+    /// Below this speed quick stop applies no torque (standstill).
+    pub standstill_rad_s: f64,
+}
+
+impl DriveConfig {
+    /// The drive the default bus expects on `axis`.
+    pub fn from_params(p: &ProtocolParams, axis: Axis) -> Self {
+        let d = p.drive(axis);
+        Self {
+            node: d.node,
+            rated_torque_mnm: d.rated_torque_mnm,
+            counts_per_rev: d.counts_per_rev,
+            device_type: od::DEVICE_TYPE_SERVO_DRIVE,
+            default_heartbeat_ms: 0,
+            quick_stop_damping_nm_per_rad_s: 1.0,
+            quick_stop_max_torque_nm: 0.3 * f64::from(d.rated_torque_mnm) / 1000.0,
+            standstill_rad_s: 0.05,
+        }
+    }
+}
+
+/// What the plant measured, fed back each cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ActualValues {
+    pub position_rad: f64,
+    pub velocity_rad_s: f64,
+    pub torque_nm: f64,
+}
+
+/// A snapshot for the simulator's status and for tests.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveStatus {
+    pub nmt: DeviceNmt,
+    pub state: State,
+    pub statusword: u16,
+    pub controlword: u16,
+    /// 0x6071 raw, ‰.
+    pub target_torque: i16,
+    pub applied_torque_nm: f64,
+    pub mode_of_operation: i8,
+    pub heartbeat_consumer_expired: bool,
+    pub rpdo_timeout: bool,
+    /// The code that caused the present Fault (or the last injected one), cleared by reset.
+    pub fault_code: Option<u16>,
+    pub counters: DeviceCounters,
+}
+
+/// The emulated drive.
+#[derive(Debug, Clone)]
+pub struct Drive {
+    core: DeviceCore,
+    cfg: DriveConfig,
+    scale: DriveParams,
+    app: DriveApp,
+}
+
+/// Application (CiA 402) part, split from the core so the SDO server can borrow both.
+#[derive(Debug, Clone)]
+struct DriveApp {
+    state: State,
+    controlword: u16,
+    target_torque: i16,
+    pending_rpdo: Option<DriveRpdo1>,
+    mode: i8,
+    abort_connection: i16,
+    quick_stop_option: i16,
+    rated_torque_mnm: u32,
+    counts_per_rev: u32,
+    actual: ActualValues,
+    scale: DriveParams,
+    fault_code: Option<u16>,
+    /// An injected fault whose cause persists until `clear_fault`.
+    fault_cause_active: bool,
+    /// Set by an SDO write of 0x6040 (applied by the drive after the SDO server returns).
+    sdo_controlword: Option<u16>,
+}
+
+impl DriveApp {
+    fn new(cfg: &DriveConfig, scale: DriveParams) -> Self {
+        Self {
+            state: State::NotReadyToSwitchOn,
+            controlword: 0,
+            target_torque: 0,
+            pending_rpdo: None,
+            mode: 0,
+            abort_connection: od::ABORT_CONNECTION_FAULT,
+            quick_stop_option: 2,
+            rated_torque_mnm: cfg.rated_torque_mnm,
+            counts_per_rev: cfg.counts_per_rev,
+            actual: ActualValues::default(),
+            scale,
+            fault_code: None,
+            fault_cause_active: false,
+            sdo_controlword: None,
+        }
+    }
+
+    fn stays_in_quick_stop(&self) -> bool {
+        (5..=8).contains(&self.quick_stop_option)
+    }
+
+    fn statusword(&self, errors: &ActiveErrors) -> u16 {
+        let mut w = self.state.state_bits() | sw::REMOTE;
+        if self.state != State::NotReadyToSwitchOn {
+            w |= sw::VOLTAGE_ENABLED;
+        }
+        if errors.any() {
+            w |= sw::WARNING;
+        }
+        w
+    }
+}
+
+/// A read-only object accepts a write of its present value, refuses others.
+fn ro_write(cur: SdoData, data: SdoData) -> Result<(), AbortCode> {
+    if cur.len() != data.len() {
+        Err(AbortCode::LENGTH_MISMATCH)
+    } else if cur.as_u32() == data.as_u32() {
+        Ok(())
+    } else {
+        Err(AbortCode::READ_ONLY)
+    }
+}
+
+impl AppObjects for DriveApp {
+    fn read(&self, a: ObjAddr) -> Result<SdoData, AbortCode> {
+        let scale = self.scale;
+        Ok(match (a.index, a.sub) {
+            (od::CONTROLWORD, 0) => SdoData::u16(self.controlword),
+            // Errors are not visible here; `Drive::on_sdo` patches in the full statusword.
+            (od::STATUSWORD, 0) => SdoData::u16(self.statusword(&ActiveErrors::default())),
+            (od::MODES_OF_OPERATION, 0) => SdoData::i8(self.mode),
+            (od::MODES_OF_OPERATION_DISPLAY, 0) => SdoData::i8(self.mode),
+            (od::ABORT_CONNECTION_OPTION, 0) => SdoData::i16(self.abort_connection),
+            (od::QUICK_STOP_OPTION, 0) => SdoData::i16(self.quick_stop_option),
+            (od::POSITION_ACTUAL, 0) => SdoData::i32(scale.rad_to_counts(self.actual.position_rad)),
+            (od::VELOCITY_ACTUAL, 0) => {
+                SdoData::i32(scale.rad_s_to_counts_s(self.actual.velocity_rad_s))
+            }
+            (od::TARGET_TORQUE, 0) => SdoData::i16(self.target_torque),
+            (od::RATED_TORQUE, 0) => SdoData::u32(self.rated_torque_mnm),
+            (od::TORQUE_ACTUAL, 0) => SdoData::i16(scale.nm_to_permille(self.actual.torque_nm)),
+            (od::POSITION_ENCODER_RESOLUTION, 0) => SdoData::u8(2),
+            (od::POSITION_ENCODER_RESOLUTION, 1) => SdoData::u32(self.counts_per_rev),
+            (od::POSITION_ENCODER_RESOLUTION, 2) => SdoData::u32(1),
+            (
+                od::CONTROLWORD
+                | od::STATUSWORD
+                | od::MODES_OF_OPERATION
+                | od::MODES_OF_OPERATION_DISPLAY
+                | od::ABORT_CONNECTION_OPTION
+                | od::QUICK_STOP_OPTION
+                | od::POSITION_ACTUAL
+                | od::VELOCITY_ACTUAL
+                | od::TARGET_TORQUE
+                | od::RATED_TORQUE
+                | od::TORQUE_ACTUAL
+                | od::POSITION_ENCODER_RESOLUTION,
+                _,
+            ) => return Err(AbortCode::NO_SUBINDEX),
+            _ => return Err(AbortCode::NO_OBJECT),
+        })
+    }
+
+    fn write(&mut self, a: ObjAddr, data: SdoData, _now_ns: u64) -> Result<(), AbortCode> {
+        match (a.index, a.sub) {
+            (od::CONTROLWORD, 0) => {
+                len_is(data, 2)?;
+                self.sdo_controlword = Some(data.as_u32() as u16);
+                Ok(())
+            }
+            (od::MODES_OF_OPERATION, 0) => {
+                len_is(data, 1)?;
+                let m = data.as_i32() as i8;
+                // This emulator implements only CST (and "no mode").
+                if m != 0 && m != od::MODE_CST {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.mode = m;
+                Ok(())
+            }
+            (od::ABORT_CONNECTION_OPTION, 0) => {
+                len_is(data, 2)?;
+                let v = data.as_i32() as i16;
+                if !(0..=3).contains(&v) {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.abort_connection = v;
+                Ok(())
+            }
+            (od::QUICK_STOP_OPTION, 0) => {
+                len_is(data, 2)?;
+                let v = data.as_i32() as i16;
+                if !(0..=8).contains(&v) {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.quick_stop_option = v;
+                Ok(())
+            }
+            (od::TARGET_TORQUE, 0) => {
+                len_is(data, 2)?;
+                self.target_torque = data.as_i32() as i16;
+                Ok(())
+            }
+            _ => ro_write(self.read(a)?, data),
+        }
+    }
+}
+
+impl Drive {
+    /// A drive without power; call [`Drive::power_on`].
+    pub fn new(cfg: DriveConfig) -> Self {
+        let scale = DriveParams {
+            node: cfg.node,
+            rated_torque_mnm: cfg.rated_torque_mnm.max(1),
+            counts_per_rev: cfg.counts_per_rev.max(1),
+        };
+        let layout = PdoLayout {
+            tpdo_maps: [&od::DRIVE_TPDO1_MAP, &od::DRIVE_TPDO2_MAP],
+            rpdo1_map: Some(&od::DRIVE_RPDO1_MAP),
+        };
+        Self {
+            core: DeviceCore::new(cfg.node, cfg.device_type, cfg.default_heartbeat_ms, layout),
+            app: DriveApp::new(&cfg, scale),
+            cfg,
+            scale,
+        }
+    }
+
+    pub fn node(&self) -> NodeId {
+        self.cfg.node
+    }
+
+    /// Power on: initialisation, boot-up message, pre-operational, Switch on disabled.
+    pub fn power_on<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        let actual = self.app.actual;
+        self.app = DriveApp::new(&self.cfg, self.scale);
+        self.app.actual = actual;
+        self.core.errors = ActiveErrors::default();
+        self.core.reset_communication(now_ns, out);
+        // Transition 1 (automatic after self-test).
+        self.app.state = State::SwitchOnDisabled;
+    }
+
+    /// Power off: the node goes silent and applies no torque.
+    pub fn power_off(&mut self) {
+        self.core.power_off();
+        self.app.state = State::NotReadyToSwitchOn;
+    }
+
+    /// The plant's measurements, sampled into the next TPDOs.
+    pub fn set_actual(&mut self, actual: ActualValues) {
+        self.app.actual = actual;
+    }
+
+    /// The torque the plant should apply now, N·m: the target torque in Operation enabled
+    /// (CST, halt bit low), braking in Quick stop active, zero otherwise.
+    pub fn applied_torque_nm(&self) -> f64 {
+        let a = &self.app;
+        match a.state {
+            State::OperationEnabled
+                if a.mode == od::MODE_CST && a.controlword & cw::HALT_BIT == 0 =>
+            {
+                self.scale.permille_to_nm(a.target_torque)
+            }
+            State::QuickStopActive => {
+                let v = a.actual.velocity_rad_s;
+                if !v.is_finite() || v.abs() < self.cfg.standstill_rad_s {
+                    0.0
+                } else {
+                    let lim = self.cfg.quick_stop_max_torque_nm.abs();
+                    (-self.cfg.quick_stop_damping_nm_per_rad_s * v).clamp(-lim, lim)
+                }
+            }
+            _ => 0.0,
+        }
+    }
+
+    pub fn state(&self) -> State {
+        self.app.state
+    }
+
+    pub fn statusword(&self) -> u16 {
+        self.app.statusword(&self.core.errors)
+    }
+
+    pub fn status(&self) -> DriveStatus {
+        DriveStatus {
+            nmt: self.core.nmt,
+            state: self.app.state,
+            statusword: self.statusword(),
+            controlword: self.app.controlword,
+            target_torque: self.app.target_torque,
+            applied_torque_nm: self.applied_torque_nm(),
+            mode_of_operation: self.app.mode,
+            heartbeat_consumer_expired: self.core.errors.heartbeat,
+            rpdo_timeout: self.core.errors.rpdo,
+            fault_code: self.app.fault_code,
+            counters: self.core.counters,
+        }
+    }
+
+    // --- fault injection --------------------------------------------------------------------
+
+    /// Raises a drive fault: EMCY with `code`, Fault reaction active, then Fault. With
+    /// `persistent`, a fault reset is refused until [`Drive::clear_fault`].
+    pub fn inject_fault<const N: usize>(
+        &mut self,
+        code: u16,
+        persistent: bool,
+        out: &mut FrameBuf<N>,
+    ) {
+        if !self.core.is_on() {
+            return;
+        }
+        self.core.errors.fault = Some(code);
+        self.app.fault_code = Some(code);
+        self.app.fault_cause_active = persistent;
+        if self.app.state != State::Fault {
+            self.app.state = State::FaultReactionActive;
+        }
+        self.core.emcy(code, [0; 5], out);
+    }
+
+    /// The cause of an injected fault is gone (a fault reset can now succeed).
+    pub fn clear_fault(&mut self) {
+        self.app.fault_cause_active = false;
+    }
+
+    /// Sends an EMCY without changing state (a warning).
+    pub fn send_emcy<const N: usize>(&mut self, code: u16, vendor: [u8; 5], out: &mut FrameBuf<N>) {
+        self.core.emcy(code, vendor, out);
+    }
+
+    /// Stops (or resumes) the heartbeat producer, the node otherwise working.
+    pub fn set_heartbeat_muted(&mut self, muted: bool) {
+        self.core.heartbeat_muted = muted;
+    }
+
+    pub fn set_tpdo_fault(&mut self, fault: TpdoFault) {
+        self.core.tpdo_fault = fault;
+    }
+
+    // --- protocol ---------------------------------------------------------------------------
+
+    /// Handles one received frame. Frames for other nodes are ignored (`Ok`); a malformed frame
+    /// addressed to this drive is counted and returned as the error.
+    pub fn on_frame<const N: usize>(
+        &mut self,
+        now_ns: u64,
+        f: &CanFrame,
+        out: &mut FrameBuf<N>,
+    ) -> Result<(), DecodeError> {
+        if !self.core.is_on() {
+            return Ok(());
+        }
+        let me = self.core.id;
+        let r = match classify(f.id()) {
+            CobKind::Nmt => decode_nmt(f).map(|nmt| {
+                if nmt.addresses(me) {
+                    self.on_nmt(nmt.command, now_ns, out);
+                }
+            }),
+            CobKind::Sync => decode_sync(f).map(|()| {
+                if self.core.nmt == DeviceNmt::Operational {
+                    self.on_sync(now_ns, out);
+                }
+            }),
+            CobKind::Heartbeat(node)
+                if self.core.consumer().is_some_and(|(n, _)| n == node.get()) =>
+            {
+                decode_heartbeat(f).map(|(node, _)| {
+                    if self.core.on_heartbeat(node, now_ns) {
+                        self.core.emcy_if_clear(out);
+                    }
+                })
+            }
+            CobKind::SdoRx(node) if node == me => self.on_sdo(f, now_ns, out),
+            CobKind::Rpdo(1, node) if node == me => self.on_rpdo(f, now_ns, out),
+            _ => Ok(()),
+        };
+        if r.is_err() {
+            self.core.count_malformed();
+        }
+        r
+    }
+
+    /// Advances time: heartbeat producer, consumer and RPDO deadlines, automatic transitions,
+    /// delayed TPDOs. Call at least once per SYNC period.
+    pub fn on_tick<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        if !self.core.is_on() {
+            return;
+        }
+        self.core.tick_pending(now_ns, out);
+        self.core.tick_heartbeat(now_ns, out);
+        if self.core.check_consumer(now_ns) {
+            self.core.emcy(emcy_code::HEARTBEAT, [0; 5], out);
+            self.connection_lost(emcy_code::HEARTBEAT);
+            if self.core.apply_error_behaviour() == NmtEffect::LeftOperational {
+                self.app.pending_rpdo = None;
+            }
+        }
+        if self.core.check_rpdo(now_ns) {
+            self.core.emcy(emcy_code::RPDO_TIMEOUT, [0; 5], out);
+            self.connection_lost(emcy_code::RPDO_TIMEOUT);
+            if self.core.apply_error_behaviour() == NmtEffect::LeftOperational {
+                self.app.pending_rpdo = None;
+            }
+        }
+        match self.app.state {
+            // Transition 14: the fault reaction (immediate here) is complete.
+            State::FaultReactionActive => self.app.state = State::Fault,
+            // Transition 12 (automatic) for quick stop option codes 0..4 once standing still.
+            State::QuickStopActive
+                if !self.app.stays_in_quick_stop() && self.applied_torque_nm() == 0.0 =>
+            {
+                self.app.state = State::SwitchOnDisabled;
+            }
+            _ => {}
+        }
+    }
+
+    /// CiA 402 0x6007: what the drive does when the master's heartbeat or its RPDOs stop (or
+    /// NMT takes it out of Operational) while the power stage is enabled.
+    fn connection_lost(&mut self, code: u16) {
+        // A command received before the loss must not be applied by a later SYNC (a restarted
+        // master's first SYNC would otherwise re-enable with the dead master's last command).
+        self.app.pending_rpdo = None;
+        if self.app.state != State::OperationEnabled {
+            return;
+        }
+        match self.app.abort_connection {
+            1 => {
+                self.app.state = State::FaultReactionActive;
+                self.app.fault_code = Some(code);
+            }
+            2 => self.app.state = State::SwitchOnDisabled,
+            3 => self.app.state = State::QuickStopActive,
+            _ => {}
+        }
+    }
+
+    fn on_nmt<const N: usize>(&mut self, cmd: NmtCommand, now_ns: u64, out: &mut FrameBuf<N>) {
+        if matches!(
+            cmd,
+            NmtCommand::ResetNode
+                | NmtCommand::ResetCommunication
+                | NmtCommand::Stop
+                | NmtCommand::EnterPreOperational
+        ) && self.core.nmt == DeviceNmt::Operational
+        {
+            self.connection_lost(emcy_code::GENERIC);
+        }
+        match self.core.on_nmt(cmd, now_ns, out) {
+            NmtEffect::ResetNode => {
+                let actual = self.app.actual;
+                self.app = DriveApp::new(&self.cfg, self.scale);
+                self.app.actual = actual;
+                self.core.errors = ActiveErrors::default();
+                self.app.state = State::SwitchOnDisabled;
+            }
+            NmtEffect::ResetCommunication | NmtEffect::LeftOperational => {
+                self.app.pending_rpdo = None
+            }
+            NmtEffect::None => {}
+        }
+    }
+
+    fn on_sync<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        if let Some(r) = self.app.pending_rpdo.take() {
+            self.apply_controlword(r.controlword, out);
+            self.app.target_torque = r.target_torque;
+        }
+        let a = &self.app;
+        let t1 = DriveTpdo1 {
+            statusword: self.statusword(),
+            torque_actual: self.scale.nm_to_permille(a.actual.torque_nm),
+        };
+        let t2 = DriveTpdo2 {
+            position_actual: self.scale.rad_to_counts(a.actual.position_rad),
+            velocity_actual: self.scale.rad_s_to_counts_s(a.actual.velocity_rad_s),
+        };
+        let frames = [
+            encode_drive_tpdo1(self.core.id, &t1),
+            encode_drive_tpdo2(self.core.id, &t2),
+        ];
+        self.core.send_tpdos(now_ns, &frames, out);
+    }
+
+    fn apply_controlword<const N: usize>(&mut self, word: u16, out: &mut FrameBuf<N>) {
+        let prev = core::mem::replace(&mut self.app.controlword, word);
+        if self.app.state == State::Fault {
+            // Transition 15: only a rising edge of bit 7, and only with the cause gone.
+            if cia402::fault_reset_edge(prev, word) && !self.app.fault_cause_active {
+                self.app.state = State::SwitchOnDisabled;
+                self.app.fault_code = None;
+                self.core.errors.fault = None;
+                self.core.emcy_if_clear(out);
+            }
+            return;
+        }
+        if let Some(cmd) = cia402::decode_controlword(word) {
+            let next = cia402::transition(self.app.state, cmd, self.app.stays_in_quick_stop());
+            if next == State::OperationEnabled
+                && self.app.state != State::OperationEnabled
+                && cmd == Command::EnableOperation
+            {
+                // Entering Operation enabled: start from zero torque until the next RPDO says
+                // otherwise (no stale command from before the disable).
+                self.app.target_torque = 0;
+            }
+            self.app.state = next;
+        }
+    }
+
+    fn on_rpdo<const N: usize>(
+        &mut self,
+        f: &CanFrame,
+        now_ns: u64,
+        out: &mut FrameBuf<N>,
+    ) -> Result<(), DecodeError> {
+        if self.core.nmt != DeviceNmt::Operational {
+            self.core.count_ignored();
+            return Ok(());
+        }
+        match decode_drive_rpdo1(f) {
+            Ok((_, pdo)) => {
+                self.app.pending_rpdo = Some(pdo);
+                if self.core.on_rpdo(now_ns) {
+                    self.core.emcy_if_clear(out);
+                }
+                Ok(())
+            }
+            Err(e) => {
+                // CiA 301: a PDO of the wrong length is not processed, and EMCY 0x8210 tells why
+                // (once, until a good one arrives).
+                if !self.core.errors.pdo_length {
+                    self.core.errors.pdo_length = true;
+                    self.core.emcy(emcy_code::PDO_LENGTH, [0; 5], out);
+                }
+                Err(e)
+            }
+        }
+    }
+
+    fn on_sdo<const N: usize>(
+        &mut self,
+        f: &CanFrame,
+        now_ns: u64,
+        out: &mut FrameBuf<N>,
+    ) -> Result<(), DecodeError> {
+        if !matches!(
+            self.core.nmt,
+            DeviceNmt::PreOperational | DeviceNmt::Operational
+        ) {
+            self.core.count_ignored();
+            return Ok(());
+        }
+        match decode_sdo_request(f) {
+            Ok((_, req)) => {
+                // The application part cannot see the communication errors, so a read of 0x6041
+                // gets the full statusword (warning bit included) here.
+                if let Some(resp) = self.core.serve_sdo(&mut self.app, req, now_ns) {
+                    let resp = match resp {
+                        SdoResponse::Upload { addr, .. }
+                            if addr == ObjAddr::new(od::STATUSWORD, 0) =>
+                        {
+                            SdoResponse::Upload {
+                                addr,
+                                data: SdoData::u16(self.statusword()),
+                            }
+                        }
+                        r => r,
+                    };
+                    out.push(encode_sdo_response(self.core.id, &resp));
+                }
+                // A controlword written by SDO acts at once: SDO is not synchronous.
+                if let Some(word) = self.app.sdo_controlword.take() {
+                    self.apply_controlword(word, out);
+                }
+                Ok(())
+            }
+            Err(e) => {
+                self.core.abort_malformed_sdo(&e, f, out);
+                Err(e)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::codec::{
+        Message, NmtState, decode_message, encode_heartbeat, encode_nmt, encode_sync,
+    };
+    use crate::frame::TxBuf;
+    use crate::pdo::encode_drive_rpdo1;
+    use crate::sdo::{SdoRequest, encode_sdo_request};
+
+    fn drive() -> (Drive, ProtocolParams) {
+        let p = ProtocolParams::default();
+        (Drive::new(DriveConfig::from_params(&p, Axis::WheelLeft)), p)
+    }
+
+    fn sdo(d: &mut Drive, now: u64, req: SdoRequest) -> SdoResponse {
+        let mut out = TxBuf::new();
+        d.on_frame(now, &encode_sdo_request(d.node(), &req), &mut out)
+            .unwrap();
+        let p = ProtocolParams::default();
+        match decode_message(&out.as_slice()[0], &p).unwrap() {
+            Message::SdoResponse { resp, .. } => resp,
+            m => panic!("not an SDO response: {m:?}"),
+        }
+    }
+
+    fn rpdo(d: &mut Drive, now: u64, controlword: u16, target_torque: i16) {
+        let mut out = TxBuf::new();
+        d.on_frame(
+            now,
+            &encode_drive_rpdo1(
+                d.node(),
+                &DriveRpdo1 {
+                    controlword,
+                    target_torque,
+                },
+            ),
+            &mut out,
+        )
+        .unwrap();
+        d.on_frame(now, &encode_sync(), &mut out).unwrap();
+    }
+
+    #[test]
+    fn boots_and_serves_sdo() {
+        let (mut d, _) = drive();
+        let mut out = TxBuf::new();
+        d.power_on(0, &mut out);
+        assert_eq!(
+            out.as_slice(),
+            &[encode_heartbeat(d.node(), NmtState::BootUp)]
+        );
+        assert_eq!(d.state(), State::SwitchOnDisabled);
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Upload {
+                addr: ObjAddr::new(od::DEVICE_TYPE, 0),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                addr: ObjAddr::new(0x1000, 0),
+                data: SdoData::u32(0x0002_0192)
+            }
+        );
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Upload {
+                addr: ObjAddr::new(od::RATED_TORQUE, 0),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                addr: ObjAddr::new(0x6076, 0),
+                data: SdoData::u32(10_000)
+            }
+        );
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Upload {
+                addr: ObjAddr::new(0x1A01, 2),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                addr: ObjAddr::new(0x1A01, 2),
+                data: SdoData::u32(0x606C_0020)
+            }
+        );
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Upload {
+                addr: ObjAddr::new(0x2345, 0),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Abort {
+                addr: ObjAddr::new(0x2345, 0),
+                code: AbortCode::NO_OBJECT
+            }
+        );
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Download {
+                addr: ObjAddr::new(0x6060, 0),
+                data: SdoData::u16(10),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Abort {
+                addr: ObjAddr::new(0x6060, 0),
+                code: AbortCode::LENGTH_MISMATCH
+            }
+        );
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Download {
+                addr: ObjAddr::new(0x6041, 0),
+                data: SdoData::u16(0),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Abort {
+                addr: ObjAddr::new(0x6041, 0),
+                code: AbortCode::READ_ONLY
+            }
+        );
+        // The static mapping accepts a write of its own value.
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Download {
+                addr: ObjAddr::new(0x1600, 1),
+                data: SdoData::u32(0x6040_0010),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::DownloadAck {
+                addr: ObjAddr::new(0x1600, 1)
+            }
+        );
+        // 402 walk by SDO.
+        for word in [cw::SHUTDOWN, cw::SWITCH_ON, cw::ENABLE_OPERATION] {
+            sdo(
+                &mut d,
+                1,
+                SdoRequest::Download {
+                    addr: ObjAddr::new(od::CONTROLWORD, 0),
+                    data: SdoData::u16(word),
+                },
+            );
+        }
+        assert_eq!(d.state(), State::OperationEnabled);
+        let r = sdo(
+            &mut d,
+            1,
+            SdoRequest::Upload {
+                addr: ObjAddr::new(od::STATUSWORD, 0),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                addr: ObjAddr::new(0x6041, 0),
+                data: SdoData::u16(0x0237)
+            }
+        );
+    }
+
+    #[test]
+    fn pdos_only_when_operational_and_synchronous() {
+        let (mut d, _) = drive();
+        let mut out = TxBuf::new();
+        d.power_on(0, &mut out);
+        sdo(
+            &mut d,
+            0,
+            SdoRequest::Download {
+                addr: ObjAddr::new(od::MODES_OF_OPERATION, 0),
+                data: SdoData::i8(10),
+            },
+        );
+        out.clear();
+        d.on_frame(1, &encode_sync(), &mut out).unwrap();
+        assert!(out.is_empty(), "no TPDO in pre-operational");
+        d.on_frame(1, &encode_nmt(NmtCommand::Start, None), &mut out)
+            .unwrap();
+        d.on_frame(2, &encode_sync(), &mut out).unwrap();
+        assert_eq!(
+            out.iter().map(CanFrame::id).collect::<Vec<_>>(),
+            vec![0x181, 0x281]
+        );
+        // RPDO takes effect at the next SYNC, and that SYNC's TPDO shows it.
+        rpdo(&mut d, 3, cw::SHUTDOWN, 0);
+        assert_eq!(d.state(), State::ReadyToSwitchOn);
+        rpdo(&mut d, 4, cw::SWITCH_ON, 0);
+        rpdo(&mut d, 5, cw::ENABLE_OPERATION, 250);
+        assert_eq!(d.state(), State::OperationEnabled);
+        assert_eq!(d.applied_torque_nm(), 2.5);
+        // Halt bit → no torque.
+        rpdo(&mut d, 6, cw::ENABLE_OPERATION | cw::HALT_BIT, 250);
+        assert_eq!(d.applied_torque_nm(), 0.0);
+        // Wrong DLC RPDO: not processed, EMCY 0x8210.
+        out.clear();
+        let bad = CanFrame::new(0x201, &[0x0F, 0, 0]).unwrap();
+        assert!(d.on_frame(7, &bad, &mut out).is_err());
+        assert_eq!(out.as_slice()[0].id(), 0x081);
+        assert_eq!(&out.as_slice()[0].data()[..2], &[0x10, 0x82]);
+        assert_eq!(d.status().counters.malformed, 1);
+    }
+
+    #[test]
+    fn quick_stop_brakes_and_fault_reset_needs_edge() {
+        let (mut d, _) = drive();
+        let mut out = TxBuf::new();
+        d.power_on(0, &mut out);
+        sdo(
+            &mut d,
+            0,
+            SdoRequest::Download {
+                addr: ObjAddr::new(od::MODES_OF_OPERATION, 0),
+                data: SdoData::i8(10),
+            },
+        );
+        sdo(
+            &mut d,
+            0,
+            SdoRequest::Download {
+                addr: ObjAddr::new(od::QUICK_STOP_OPTION, 0),
+                data: SdoData::i16(6),
+            },
+        );
+        d.on_frame(0, &encode_nmt(NmtCommand::Start, Some(d.node())), &mut out)
+            .unwrap();
+        for word in [cw::SHUTDOWN, cw::SWITCH_ON, cw::ENABLE_OPERATION] {
+            rpdo(&mut d, 1, word, 100);
+        }
+        d.set_actual(ActualValues {
+            velocity_rad_s: 2.0,
+            ..Default::default()
+        });
+        rpdo(&mut d, 2, cw::QUICK_STOP, 100);
+        assert_eq!(d.state(), State::QuickStopActive);
+        assert_eq!(d.applied_torque_nm(), -2.0);
+        d.set_actual(ActualValues {
+            velocity_rad_s: -50.0,
+            ..Default::default()
+        });
+        assert_eq!(d.applied_torque_nm(), 3.0); // limited to 0.3 × rated
+        d.on_tick(3, &mut out);
+        assert_eq!(d.state(), State::QuickStopActive, "0x605A = 6 stays");
+
+        // Fault: FRA then Fault; bit 7 held high does nothing, the edge resets.
+        out.clear();
+        d.inject_fault(od::emcy_code::OVER_CURRENT, true, &mut out);
+        assert_eq!(out.as_slice()[0].data()[..3], [0x10, 0x23, 0x03]);
+        assert_eq!(d.state(), State::FaultReactionActive);
+        d.on_tick(4, &mut out);
+        assert_eq!(d.state(), State::Fault);
+        assert_eq!(d.applied_torque_nm(), 0.0);
+        rpdo(&mut d, 5, cw::FAULT_RESET, 0);
+        assert_eq!(
+            d.state(),
+            State::Fault,
+            "no edge: the previous word had bit 7 low but the cause persists"
+        );
+        d.clear_fault();
+        rpdo(&mut d, 6, cw::FAULT_RESET, 0);
+        assert_eq!(d.state(), State::Fault, "bit 7 still high: no rising edge");
+        rpdo(&mut d, 7, cw::DISABLE_VOLTAGE, 0);
+        rpdo(&mut d, 8, cw::FAULT_RESET, 0);
+        assert_eq!(d.state(), State::SwitchOnDisabled);
+        assert_eq!(d.status().fault_code, None);
+    }
+}

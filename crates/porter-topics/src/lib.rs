@@ -1,0 +1,152 @@
+//! porter's IPC contract over iceoryx2 0.10: the payload types, the one registry of services,
+//! and the helpers a process shell opens its ports and sleeps with.
+//!
+//! - [`payloads`]: `#[repr(C)]`, `ZeroCopySend`, plain-data payloads with stable
+//!   `#[type_name("porter::<Type>::v1")]`, each starting with a [`Header`] (monotonic stamp,
+//!   sequence number, `valid`).
+//! - [`registry`]: [`TOPICS`], the table of every service (name, payload type and size, nominal
+//!   rate, publishing process, staleness, QoS), with typed constants ([`SENSOR_FRAME`], ...).
+//! - [`IpcConfig`]: the shared iceoryx2 root path (`$PORTER_IOX2_ROOT`) and the shared-memory
+//!   prefix derived from it.
+//! - [`IpcNode`]: the process's node; cleans dead nodes at start; opens [`Publisher`]s (only
+//!   for the registered publisher) and [`Subscriber`]s, each a publish-subscribe port paired
+//!   with the event service of the same name.
+//! - [`waitset`] / [`run`]: sleep in a WaitSet on data notifications, deadlines, intervals and
+//!   raw fds ([`Fd`]); SIGTERM / SIGINT return [`Exit::Terminated`].
+//!
+//! `docs/topics.md` in the workspace describes the contract for people; a test keeps its table
+//! equal to [`TOPICS`].
+//!
+//! A process shell (the same recipe as in `docs/topics.md`):
+//!
+//! ```no_run
+//! use porter_topics::*;
+//!
+//! fn main() -> Result<(), TopicsError> {
+//!     // Node named after the process; dead nodes cleaned first.
+//!     let ipc = IpcNode::open(process::CONTROL, &IpcConfig::from_env()?)?;
+//!     let estimate = ipc.subscriber(STATE_ESTIMATE)?;
+//!     let reference = ipc.subscriber(MPC_REFERENCE)?;
+//!     let command = ipc.publisher(ACTUATOR_COMMAND)?; // refused unless the registry says "control"
+//!     let rates = Rates::new(500.0, 0.08); // from the config
+//!
+//!     let waitset = waitset()?;
+//!     let attach = |what| move |source| TopicsError::Attach { what, source };
+//!     let estimate_guard = waitset
+//!         .attach_deadline(&estimate, STATE_ESTIMATE.spec().stale_after(&rates).unwrap())
+//!         .map_err(attach("porter/state_estimate"))?;
+//!     let reference_guard = waitset
+//!         .attach_notification(&reference)
+//!         .map_err(attach("porter/mpc_reference"))?;
+//!
+//!     let exit = run(&waitset, |id| {
+//!         if id.has_event_from(&estimate_guard) {
+//!             if let Ok(Some(x)) = estimate.latest() {
+//!                 // control law (a library) → command.publish(ActuatorCommand { .. })
+//!             }
+//!         } else if id.has_missed_deadline(&estimate_guard) {
+//!             // the estimate is stale: the safe reaction
+//!         } else if id.has_event_from(&reference_guard) {
+//!             let _ = reference.latest();
+//!         }
+//!         CallbackProgression::Continue
+//!     })?;
+//!     // Exit::Terminated { signal }: drop the guards, ports and node (in that order), exit 0.
+//!     Ok(())
+//! }
+//! ```
+
+mod config;
+mod error;
+mod header;
+mod node;
+pub mod payloads;
+mod ports;
+pub mod registry;
+mod wait;
+
+pub use config::{DEFAULT_ROOT, IpcConfig, ROOT_ENV, ScratchRoot};
+pub use error::TopicsError;
+pub use header::{Header, Payload, monotonic_ns, read_fixed_str, write_fixed_str};
+pub use node::{CleanupReport, IpcNode, NodeInfo, NodeLiveness, cleanup_dead_nodes, list_nodes};
+pub use payloads::*;
+pub use ports::{
+    AnySubscriber, Publisher, Service, Subscriber, SubscriberStats, Wake, event_id,
+    open_all_subscribers, open_publisher, open_subscriber,
+};
+pub use registry::{
+    ACTUATOR_COMMAND, DRIVE_STATUS, MOTION_COMMAND, MPC_REFERENCE, Qos, Rate, Rates,
+    SAFETY_RESET_REQUEST, SAFETY_STATE, SENSOR_FRAME, STATE_ESTIMATE, TOPICS, Topic, TopicSpec,
+    TopicVisitor, find_topic, process, visit_topics,
+};
+pub use wait::{
+    Exit, Fd, WaitSet, install_termination_handler, run, run_for, termination_requested, waitset,
+};
+
+/// iceoryx2 items a process shell needs next to this crate's (so it need not depend on
+/// iceoryx2 directly).
+pub use iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId, WaitSetGuard};
+
+/// Fixtures for the tests of porter crates (and this crate's peer binary and bench).
+#[doc(hidden)]
+pub mod testing {
+    pub use crate::config::ScratchRoot;
+    use crate::{DriveFeedback, ImuFeedback, SensorFrame};
+
+    /// A sensor frame whose every field is a known function of `i` (and `valid` = 1).
+    pub fn sensor_frame_for(i: u64) -> SensorFrame {
+        let x = i as f64;
+        let drive = |k: f64| DriveFeedback {
+            position: x * 0.001 + k,
+            velocity: x * 0.01 - k,
+            torque: k * 0.5,
+            statusword: 0x0237,
+            _reserved: [0; 6],
+        };
+        let mut frame = SensorFrame {
+            sync_counter: i,
+            sync_stamp_ns: 1_000 + i * 2_000_000,
+            wheel_left: drive(1.0),
+            wheel_right: drive(2.0),
+            posture: drive(3.0),
+            imu: ImuFeedback {
+                angular_rate: [x, -x, 0.5 * x],
+                acceleration: [0.0, 0.1 * x, 9.81],
+            },
+            missing: (i % 3) as u32,
+            ..SensorFrame::default()
+        };
+        frame.header.set_valid(true);
+        frame
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// The recipe in the crate docs (compiled as a doctest) is the one in docs/topics.md.
+    #[test]
+    fn docs_recipe_is_the_compiled_one() {
+        let doc =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../docs/topics.md"))
+                .expect("docs/topics.md");
+        let start = doc
+            .find("```rust\nuse porter_topics::*;")
+            .expect("recipe in docs")
+            + 8;
+        let end = start + doc[start..].find("```\n").unwrap();
+        let in_doc = &doc[start..end];
+
+        let src = include_str!("lib.rs");
+        let start = src.find("//! ```no_run\n").unwrap() + "//! ```no_run\n".len();
+        let end = start + src[start..].find("//! ```\n").unwrap();
+        let in_lib: String = src[start..end]
+            .lines()
+            .map(|l| {
+                l.strip_prefix("//! ")
+                    .unwrap_or(l.strip_prefix("//!").unwrap_or(l))
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert_eq!(in_lib, in_doc);
+    }
+}

@@ -1,0 +1,51 @@
+//! `ActuatorCommand`: what control asks canio to send to the drives.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::{Header, impl_payload};
+
+/// Torque set-points for the three drives, published by control once per sensor frame.
+///
+/// canio sends the latest one every SYNC cycle; when it is older than canio's limit, has
+/// `header.valid` = 0 or `enable` = 0, canio quick-stops the drives on its own.
+///
+/// Layout: 72 bytes, align 8.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("porter::ActuatorCommand::v1")]
+pub struct ActuatorCommand {
+    /// Header.
+    pub header: Header,
+    /// Left wheel torque, N·m.
+    pub wheel_left_torque: f64,
+    /// Right wheel torque, N·m.
+    pub wheel_right_torque: f64,
+    /// Posture (roll) actuator torque, N·m.
+    pub posture_torque: f64,
+    /// `header.seq` of the sensor frame this command was computed from (latency tracing).
+    pub sensor_seq: u64,
+    /// `header.stamp_ns` of that sensor frame, ns (sensor-to-command latency = own stamp − this).
+    pub sensor_stamp_ns: u64,
+    /// Fault-reset request counter: canio performs one fault reset (controlword bit 7 low, then
+    /// high, then checks the statusword left Fault) each time this value changes.
+    pub fault_reset_request: u32,
+    /// 1 = drives may be enabled and follow the torques; 0 = disable.
+    pub enable: u8,
+    /// Zero.
+    pub _reserved: [u8; 3],
+}
+impl_payload!(ActuatorCommand, "porter::ActuatorCommand::v1");
+
+impl ActuatorCommand {
+    /// `enable` as a bool.
+    pub const fn is_enabled(&self) -> bool {
+        self.enable != 0
+    }
+
+    /// True when every torque is finite (canio must not send NaN or ∞ to a drive).
+    pub fn torques_finite(&self) -> bool {
+        self.wheel_left_torque.is_finite()
+            && self.wheel_right_torque.is_finite()
+            && self.posture_torque.is_finite()
+    }
+}

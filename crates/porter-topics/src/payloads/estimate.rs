@@ -1,0 +1,85 @@
+//! `StateEstimate`: the estimator's output, one per sensor frame.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::{Header, impl_payload};
+
+/// Bits of [`StateEstimate::validity`]: which groups of quantities the estimator vouches for.
+/// `header.valid` = 1 only when every bit of [`estimate_valid::REQUIRED`] is set.
+pub mod estimate_valid {
+    /// `v`, `omega` (wheel odometry).
+    pub const ODOMETRY: u32 = 1 << 0;
+    /// `pitch`, `pitch_rate` (IMU).
+    pub const PITCH: u32 = 1 << 1;
+    /// `theta`, `theta_dot`, `theta_ddot` (posture encoder + IMU, filtered).
+    pub const ROLL: u32 = 1 << 2;
+    /// `lateral_accel`.
+    pub const LATERAL_ACCEL: u32 = 1 << 3;
+    /// `q_y` (measured ZMP, eq. (3)).
+    pub const ZMP: u32 = 1 << 4;
+    /// `tau` (posture actuator torque).
+    pub const TORQUE: u32 = 1 << 5;
+    /// `payload_mass` has converged (until then it holds the configured nominal mass).
+    pub const PAYLOAD_MASS: u32 = 1 << 6;
+    /// What control needs to balance: everything but the payload mass.
+    pub const REQUIRED: u32 = ODOMETRY | PITCH | ROLL | LATERAL_ACCEL | ZMP | TORQUE;
+    /// Name of each bit, index = bit number.
+    pub const NAMES: [&str; 7] = [
+        "odometry",
+        "pitch",
+        "roll",
+        "lateral_accel",
+        "zmp",
+        "torque",
+        "payload_mass",
+    ];
+}
+
+/// The robot's state as the estimator sees it, symbols as in the paper, SI units.
+///
+/// Layout: 136 bytes, align 8.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("porter::StateEstimate::v1")]
+pub struct StateEstimate {
+    /// Header.
+    pub header: Header,
+    /// Travel velocity v, m/s.
+    pub v: f64,
+    /// Turning angular velocity (yaw rate) ω, rad/s.
+    pub omega: f64,
+    /// Pitch angle of the body, rad.
+    pub pitch: f64,
+    /// Pitch rate, rad/s.
+    pub pitch_rate: f64,
+    /// Roll angle θ of the upper body, rad.
+    pub theta: f64,
+    /// Roll rate θ̇, rad/s.
+    pub theta_dot: f64,
+    /// Roll acceleration θ̈, rad/s².
+    pub theta_ddot: f64,
+    /// Lateral acceleration, m/s².
+    pub lateral_accel: f64,
+    /// Measured ZMP q_y by (3), m.
+    pub q_y: f64,
+    /// Posture actuator torque τ, N·m.
+    pub tau: f64,
+    /// Estimated payload (baggage) mass, kg.
+    pub payload_mass: f64,
+    /// `header.seq` of the sensor frame this estimate was computed from.
+    pub sensor_seq: u64,
+    /// `header.stamp_ns` of that sensor frame, ns.
+    pub sensor_stamp_ns: u64,
+    /// Bitmask, see [`estimate_valid`].
+    pub validity: u32,
+    /// Zero.
+    pub _reserved: [u8; 4],
+}
+impl_payload!(StateEstimate, "porter::StateEstimate::v1");
+
+impl StateEstimate {
+    /// True when every bit of `mask` is set in `validity`.
+    pub const fn has(&self, mask: u32) -> bool {
+        self.validity & mask == mask
+    }
+}

@@ -1,0 +1,112 @@
+//! `MpcReference`: the MPC reference generator's output, one per sampling period Ts.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::header::code_enum;
+use crate::{Header, impl_payload};
+
+code_enum! {
+    /// Outcome of the QP solve (a subset of clarabel's statuses, plus porter's own).
+    pub enum SolverStatus {
+        /// No solve has run yet.
+        NotRun = 0 => "not-run",
+        /// Solved to tolerance.
+        Solved = 1 => "solved",
+        /// Solved to the reduced tolerance.
+        AlmostSolved = 2 => "almost-solved",
+        /// Iteration limit reached.
+        MaxIterations = 3 => "max-iterations",
+        /// Time limit reached.
+        MaxTime = 4 => "max-time",
+        /// Primal infeasible (the bounds cannot be held).
+        PrimalInfeasible = 5 => "primal-infeasible",
+        /// Dual infeasible.
+        DualInfeasible = 6 => "dual-infeasible",
+        /// Numerical error / insufficient progress.
+        NumericalError = 7 => "numerical-error",
+        /// The inputs were invalid (NaN, stale estimate); no solve attempted.
+        InvalidInput = 8 => "invalid-input",
+    }
+}
+
+impl SolverStatus {
+    /// True for the statuses whose solution may be used as is.
+    pub const fn is_usable(self) -> bool {
+        matches!(self, SolverStatus::Solved | SolverStatus::AlmostSolved)
+    }
+}
+
+code_enum! {
+    /// Which fallback produced the reference when the solve was not usable.
+    pub enum FallbackKind {
+        /// No fallback: the reference is the QP solution.
+        None = 0 => "none",
+        /// The previous step's plan, shifted by one sample.
+        PreviousPlan = 1 => "previous-plan",
+        /// The conventional reference (5) with a rate-limited ω_ref inside the bounds.
+        Conventional = 2 => "conventional",
+        /// Hold θ_ref and ramp ω_ref to zero.
+        Stop = 3 => "stop",
+    }
+}
+
+/// References for the inner loops, published by mpc once per sampling period Ts.
+///
+/// Layout: 88 bytes, align 8.
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("porter::MpcReference::v1")]
+pub struct MpcReference {
+    /// Header. `valid` = 0 when neither the solve nor a fallback gave a usable reference.
+    pub header: Header,
+    /// Roll angle reference θ_ref, rad.
+    pub theta_ref: f64,
+    /// Modified turning angular velocity reference ω_ref, rad/s.
+    pub omega_ref: f64,
+    /// The target ω_refc this step answered, rad/s.
+    pub omega_refc: f64,
+    /// Predicted peak |q_y| over the horizon, m.
+    pub q_y_peak: f64,
+    /// Predicted peak |τ| over the horizon, N·m.
+    pub tau_peak: f64,
+    /// Wall time of the whole MPC step (build + solve), ns.
+    pub step_time_ns: u64,
+    /// `header.seq` of the state estimate the step used.
+    pub estimate_seq: u64,
+    /// Solver iterations.
+    pub iterations: u32,
+    /// [`SolverStatus`] code.
+    pub solver_status: u8,
+    /// [`FallbackKind`] code (0 = no fallback).
+    pub fallback_kind: u8,
+    /// Zero.
+    pub _reserved: [u8; 2],
+}
+impl_payload!(MpcReference, "porter::MpcReference::v1");
+
+impl MpcReference {
+    /// Solver status (`None` for an unknown code).
+    pub const fn status(&self) -> Option<SolverStatus> {
+        SolverStatus::from_code(self.solver_status)
+    }
+
+    /// Sets the solver status.
+    pub fn set_status(&mut self, status: SolverStatus) {
+        self.solver_status = status.code();
+    }
+
+    /// Fallback kind (`None` for an unknown code).
+    pub const fn fallback(&self) -> Option<FallbackKind> {
+        FallbackKind::from_code(self.fallback_kind)
+    }
+
+    /// Sets the fallback kind.
+    pub fn set_fallback(&mut self, kind: FallbackKind) {
+        self.fallback_kind = kind.code();
+    }
+
+    /// True when a fallback, not the QP solution, produced this reference.
+    pub const fn fallback_used(&self) -> bool {
+        self.fallback_kind != FallbackKind::None.code()
+    }
+}
