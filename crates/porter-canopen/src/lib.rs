@@ -22,6 +22,7 @@
 pub mod busload;
 pub mod cia402;
 pub mod codec;
+pub mod config;
 pub mod dbc;
 pub mod device;
 pub mod drive;
