@@ -1,0 +1,296 @@
+//! Harness for porter's end-to-end tests on vcan: start real processes (the simulated robot,
+//! canio, ...) on a private iceoryx2 root, watch the bus with a raw socket of our own, and
+//! stop everything we started, by PID, whatever happens.
+//!
+//! These tests need SocketCAN: they are `#[ignore]`d under a plain `cargo test` and run by
+//! `tests/vcan/run-tests` through `tests/vcan/with-vcan` (host vcan or a throwaway VM).
+//! Emulation runs ~4.5× slower than the host: every wait here is a bounded poll, never a
+//! fixed sleep that assumes a speed.
+
+use std::fs::File;
+use std::os::fd::AsRawFd;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use porter_canbus::{CanBus, Rx};
+use porter_canopen::CanFrame;
+pub use porter_topics::{ScratchRoot, monotonic_ns};
+
+/// The vcan interface the tests use (created by the runner).
+pub fn iface() -> String {
+    std::env::var("PORTER_TEST_IFACE").unwrap_or_else(|_| "vcan0".into())
+}
+
+/// Where the binaries under test are: `PORTER_BIN_DIR`, else the workspace's target/release,
+/// else target/debug.
+pub fn bin(name: &str) -> PathBuf {
+    if let Some(dir) = std::env::var_os("PORTER_BIN_DIR") {
+        return Path::new(&dir).join(name);
+    }
+    let target = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target");
+    for profile in ["release", "debug"] {
+        let p = target.join(profile).join(name);
+        if p.is_file() {
+            return p;
+        }
+    }
+    target.join("release").join(name)
+}
+
+/// The workspace's shipped configuration.
+pub fn config_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
+}
+
+pub fn config() -> porter_config::Config {
+    porter_config::Config::load(&config_path()).expect("shipped config")
+}
+
+/// A process we started; SIGTERM then SIGKILL on drop, and its stderr kept for the failure
+/// message.
+pub struct Proc {
+    pub name: String,
+    child: Option<Child>,
+    pub log: PathBuf,
+}
+
+impl Proc {
+    /// Starts `bin(name)` with `args`, joined to `root`, stderr and stdout to a log file.
+    pub fn spawn(
+        name: &str,
+        args: &[&str],
+        root: &ScratchRoot,
+        logdir: &Path,
+    ) -> anyhow::Result<Proc> {
+        let log = logdir.join(format!("{name}.log"));
+        let file = File::create(&log)?;
+        let (k, v) = root.env();
+        let child = Command::new(bin(name))
+            .args(args)
+            .env(k, v)
+            .env(
+                "RUST_LOG",
+                std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
+            )
+            .env_remove("PORTER_CONFIG")
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .spawn()
+            .with_context(|| format!("starting {}", bin(name).display()))?;
+        Ok(Proc {
+            name: name.to_owned(),
+            child: Some(child),
+            log,
+        })
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().map_or(0, |c| c.id() as i32)
+    }
+
+    /// Sends a signal to this process (and only it).
+    pub fn signal(&self, sig: i32) {
+        if let Some(c) = &self.child {
+            // SAFETY: plain syscall on a pid we own (our child, not yet reaped).
+            unsafe {
+                libc::kill(c.id() as i32, sig);
+            }
+        }
+    }
+
+    /// `Some(code)` once it has exited (signal deaths as 128 + n).
+    pub fn try_exit(&mut self) -> Option<i32> {
+        use std::os::unix::process::ExitStatusExt;
+        let c = self.child.as_mut()?;
+        match c.try_wait() {
+            Ok(Some(st)) => Some(st.code().unwrap_or_else(|| 128 + st.signal().unwrap_or(0))),
+            _ => None,
+        }
+    }
+
+    /// Waits up to `timeout` for the exit code.
+    pub fn wait_exit(&mut self, timeout: Duration) -> Option<i32> {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Some(c) = self.try_exit() {
+                return Some(c);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        None
+    }
+
+    /// SIGTERM, wait, SIGKILL if needed; returns the exit code.
+    pub fn stop(&mut self) -> Option<i32> {
+        if let Some(code) = self.try_exit() {
+            self.child = None;
+            return Some(code);
+        }
+        self.signal(libc::SIGTERM);
+        let code = self.wait_exit(Duration::from_secs(10)).or_else(|| {
+            self.signal(libc::SIGKILL);
+            self.wait_exit(Duration::from_secs(5))
+        });
+        self.child = None;
+        code
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits until the log contains `needle`.
+    pub fn wait_log(&self, needle: &str, timeout: Duration) -> anyhow::Result<()> {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if self.log_text().contains(needle) {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        bail!(
+            "{} did not log {needle:?} within {timeout:?}; log:\n{}",
+            self.name,
+            self.log_text()
+        )
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.child.is_some() {
+            self.stop();
+        }
+    }
+}
+
+/// One frame seen on the bus, with our monotonic receive time.
+#[derive(Debug, Clone, Copy)]
+pub struct Seen {
+    pub t_ns: u64,
+    pub frame: CanFrame,
+}
+
+/// Records every data frame on the bus from a raw socket of the test's own.
+pub struct Sniffer {
+    frames: Arc<Mutex<Vec<Seen>>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Sniffer {
+    pub fn start(iface: &str) -> anyhow::Result<Sniffer> {
+        let bus = CanBus::open(iface)?;
+        let frames = Arc::new(Mutex::new(Vec::with_capacity(1 << 20)));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (f, s) = (frames.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let mut pfd = libc::pollfd {
+                fd: bus.as_raw_fd(),
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            while !s.load(Ordering::Relaxed) {
+                // SAFETY: one valid pollfd.
+                unsafe { libc::poll(&mut pfd, 1, 20) };
+                while let Ok(Some(rx)) = bus.recv() {
+                    if let Rx::Frame(frame) = rx {
+                        f.lock().unwrap().push(Seen {
+                            t_ns: monotonic_ns(),
+                            frame,
+                        });
+                    }
+                }
+            }
+        });
+        Ok(Sniffer {
+            frames,
+            stop,
+            thread: Some(thread),
+        })
+    }
+
+    /// A copy of what was seen so far.
+    pub fn snapshot(&self) -> Vec<Seen> {
+        self.frames.lock().unwrap().clone()
+    }
+
+    /// Frames with this COB-ID seen at or after `since_ns`.
+    pub fn with_id(&self, id: u16, since_ns: u64) -> Vec<Seen> {
+        self.frames
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|s| s.frame.id() == id && s.t_ns >= since_ns)
+            .copied()
+            .collect()
+    }
+
+    /// Waits for a frame matching `pred` seen at or after `since_ns`.
+    pub fn wait_for(
+        &self,
+        since_ns: u64,
+        timeout: Duration,
+        pred: impl Fn(&CanFrame) -> bool,
+    ) -> Option<Seen> {
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout {
+            if let Some(s) = self
+                .frames
+                .lock()
+                .unwrap()
+                .iter()
+                .find(|s| s.t_ns >= since_ns && pred(&s.frame))
+            {
+                return Some(*s);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        None
+    }
+}
+
+impl Drop for Sniffer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// A temporary directory for a test's logs, kept on failure (its path is printed).
+pub fn logdir(test: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("porter-e2e-{test}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Polls `f` until it returns Some, for at most `timeout`.
+pub fn poll_until<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return Some(v);
+        }
+        if t0.elapsed() >= timeout {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// Percentile of a sorted slice.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}

@@ -1,0 +1,556 @@
+//! canio and the simulated robot on real SocketCAN (vcan): the integration tests.
+//!
+//! Run by `tests/vcan/run-tests` (host vcan or the throwaway VM); `#[ignore]`d under a plain
+//! `cargo test`, where the kernel may have no CAN. Every measured figure is printed
+//! (`--nocapture` shows them), so the note can report how close the bounds run.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use porter_canopen::od::emcy_code;
+use porter_canopen::pdo::{decode_drive_rpdo1, decode_drive_tpdo1};
+use porter_canopen::{CanFrame, cia402};
+use porter_e2e::*;
+use porter_topics::registry as topics;
+use porter_topics::{ActuatorCommand, Cia402State, DriveStatus, IpcNode, process};
+
+const SYNC: u16 = 0x080;
+
+fn is_enabled(sw: u16) -> bool {
+    cia402::State::from_statusword(sw) == Some(cia402::State::OperationEnabled)
+}
+
+fn is_quick_stop_cw(cw: u16) -> bool {
+    // CiA 402 "quick stop": bit 2 low, bit 1 high, no fault-reset edge.
+    cw & 0x0086 == 0x0002
+}
+
+/// The simulated robot, canio, a sniffer, and a publisher of commands acting as `control`.
+struct Stack {
+    root: ScratchRoot,
+    logdir: std::path::PathBuf,
+    sniffer: Sniffer,
+    sim: Proc,
+    canio: Option<Proc>,
+    canio_spawned_ns: u64,
+    commander: Option<Commander>,
+}
+
+impl Stack {
+    fn start(test: &str, sim_extra: &[&str]) -> Stack {
+        let root = ScratchRoot::new(test);
+        let logdir = logdir(test);
+        let iface = iface();
+        let cfg = config_path();
+        let cfg = cfg.to_str().unwrap();
+        let sniffer =
+            Sniffer::start(&iface).expect("sniffer on vcan (run through tests/vcan/run-tests)");
+        let t0 = monotonic_ns();
+        let mut args = vec!["--config", cfg, "drives", "--iface", &iface];
+        args.extend_from_slice(sim_extra);
+        let sim = Proc::spawn("porter-sim", &args, &root, &logdir).unwrap();
+        // The emulated nodes announce themselves with boot-up messages (0x700 + id, [0]).
+        for id in [0x701, 0x702, 0x703, 0x704] {
+            sniffer
+                .wait_for(t0, Duration::from_secs(20), |f| {
+                    f.id() == id && f.data() == [0]
+                })
+                .unwrap_or_else(|| panic!("no boot-up of {id:#x}; sim log:\n{}", sim.log_text()));
+        }
+        let canio_spawned_ns = monotonic_ns();
+        let canio = Proc::spawn(
+            "porter-canio",
+            &["--config", cfg, "--iface", &iface],
+            &root,
+            &logdir,
+        )
+        .unwrap();
+        Stack {
+            root,
+            logdir,
+            sniffer,
+            sim,
+            canio: Some(canio),
+            canio_spawned_ns,
+            commander: None,
+        }
+    }
+
+    fn canio(&mut self) -> &mut Proc {
+        self.canio.as_mut().unwrap()
+    }
+
+    /// Waits until every drive's TPDO1 statusword says Operation enabled; returns when (ns).
+    fn wait_enabled(&self, timeout: Duration) -> u64 {
+        let mut last = 0;
+        for id in [0x181u16, 0x182, 0x183] {
+            let seen = self
+                .sniffer
+                .wait_for(self.canio_spawned_ns, timeout, |f| {
+                    f.id() == id
+                        && decode_drive_tpdo1(f).is_ok_and(|(_, p)| is_enabled(p.statusword))
+                })
+                .unwrap_or_else(|| panic!("drive {id:#x} not enabled; {}", self.logs()));
+            last = last.max(seen.t_ns);
+        }
+        last
+    }
+
+    fn command(&mut self, torque_nm: [f64; 3]) {
+        self.commander = Some(Commander::start(&self.root, torque_nm));
+    }
+
+    fn logs(&self) -> String {
+        let canio = self
+            .canio
+            .as_ref()
+            .map(|c| c.log_text())
+            .unwrap_or_default();
+        format!(
+            "logs in {}\n--- sim ---\n{}\n--- canio ---\n{}",
+            self.logdir.display(),
+            tail(&self.sim.log_text()),
+            tail(&canio)
+        )
+    }
+}
+
+fn tail(s: &str) -> String {
+    let lines: Vec<&str> = s.lines().collect();
+    lines[lines.len().saturating_sub(40)..].join("\n")
+}
+
+/// Publishes an ActuatorCommand every 2 ms from its own thread, as the control process would.
+struct Commander {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Commander {
+    fn start(root: &ScratchRoot, torque_nm: [f64; 3]) -> Commander {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let cfg = root.config().clone();
+        let thread = std::thread::spawn(move || {
+            // iceoryx2 ports are not Send: the node lives in this thread.
+            let node = IpcNode::open(process::CONTROL, &cfg).expect("control node");
+            let publisher = node
+                .publisher(topics::ACTUATOR_COMMAND)
+                .expect("command publisher");
+            while !s.load(Ordering::Relaxed) {
+                let mut c = ActuatorCommand {
+                    wheel_left_torque: torque_nm[0],
+                    wheel_right_torque: torque_nm[1],
+                    posture_torque: torque_nm[2],
+                    enable: 1,
+                    ..Default::default()
+                };
+                c.header.set_valid(true);
+                let _ = publisher.publish(c);
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        });
+        Commander {
+            stop,
+            thread: Some(thread),
+        }
+    }
+}
+
+impl Drop for Commander {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The latest DriveStatus for which `pred` holds, within `timeout`; with our receive time.
+fn wait_status(
+    node: &IpcNode,
+    timeout: Duration,
+    pred: impl Fn(&DriveStatus) -> bool,
+) -> Option<(u64, DriveStatus)> {
+    let sub = node.subscriber(topics::DRIVE_STATUS).unwrap();
+    poll_until(timeout, || {
+        let mut hit = None;
+        let _ = sub.drain(|s| {
+            if hit.is_none() && pred(s) {
+                hit = Some(*s);
+            }
+        });
+        hit.map(|s| (monotonic_ns(), s))
+    })
+}
+
+fn ms(ns: u64) -> f64 {
+    ns as f64 / 1e6
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn nodes_enable_within_one_second_and_sync_keeps_its_period() {
+    let mut st = Stack::start("boot-sync", &[]);
+    let enabled = st.wait_enabled(Duration::from_secs(10));
+    let boot_ms = ms(enabled - st.canio_spawned_ns);
+    let first_frame = st
+        .sniffer
+        .wait_for(st.canio_spawned_ns, Duration::from_secs(1), |f| {
+            f.id() == 0x77F || f.id() == 0x000
+        })
+        .map(|s| ms(enabled - s.t_ns));
+    println!(
+        "boot: all drives Operation enabled {boot_ms:.1} ms after canio was spawned ({first_frame:?} ms after its first frame)"
+    );
+    assert!(boot_ms <= 1000.0, "took {boot_ms:.1} ms; {}", st.logs());
+
+    // The DriveStatus topic agrees.
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (_, status) = wait_status(&node, Duration::from_secs(2), |s| {
+        s.nodes[..3]
+            .iter()
+            .all(|n| n.cia402_state == Cia402State::OperationEnabled.code())
+    })
+    .unwrap_or_else(|| panic!("DriveStatus never showed all enabled; {}", st.logs()));
+    assert_eq!(status.nodes[3].node_id, 4);
+
+    // SYNC over 2 s: the mean period within 1 % of 2 ms.
+    let t0 = monotonic_ns();
+    std::thread::sleep(Duration::from_millis(2200));
+    let syncs: Vec<u64> = st
+        .sniffer
+        .with_id(SYNC, t0)
+        .iter()
+        .map(|s| s.t_ns)
+        .collect();
+    let window: Vec<u64> = syncs
+        .iter()
+        .copied()
+        .filter(|&t| t <= t0 + 2_000_000_000)
+        .collect();
+    assert!(
+        window.len() > 100,
+        "only {} SYNCs; {}",
+        window.len(),
+        st.logs()
+    );
+    let mean_us = (window[window.len() - 1] - window[0]) as f64 / (window.len() - 1) as f64 / 1e3;
+    let mut gaps: Vec<f64> = window
+        .windows(2)
+        .map(|w| (w[1] - w[0]) as f64 / 1e3)
+        .collect();
+    gaps.sort_by(f64::total_cmp);
+    println!(
+        "SYNC: {} periods, mean {mean_us:.2} µs (nominal 2000), p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs",
+        gaps.len(),
+        percentile(&gaps, 0.5),
+        percentile(&gaps, 0.99),
+        gaps[gaps.len() - 1]
+    );
+    assert!(
+        (mean_us - 2000.0).abs() <= 20.0,
+        "mean SYNC period {mean_us:.2} µs"
+    );
+    assert_eq!(
+        st.canio().stop(),
+        Some(0),
+        "canio exits 0 on SIGTERM; {}",
+        st.logs()
+    );
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn a_torque_command_comes_back_within_one_lsb() {
+    let mut st = Stack::start("torque", &[]);
+    st.wait_enabled(Duration::from_secs(10));
+    // Wheels rated 10 N·m (1 LSB = 0.01 N·m), posture 20 N·m (0.02 N·m).
+    let cmd = [1.234, -2.5, 3.21];
+    let lsb = [0.01, 0.01, 0.02];
+    st.command(cmd);
+    let t0 = monotonic_ns();
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let sensor = node.subscriber(topics::SENSOR_FRAME).unwrap();
+    let frame = poll_until(Duration::from_secs(5), || {
+        let f = sensor.latest().ok().flatten()?;
+        ((f.wheel_left.torque - cmd[0]).abs() <= lsb[0]).then_some(f)
+    })
+    .unwrap_or_else(|| panic!("the command never came back; {}", st.logs()));
+    let got = [
+        frame.wheel_left.torque,
+        frame.wheel_right.torque,
+        frame.posture.torque,
+    ];
+    for i in 0..3 {
+        assert!(
+            (got[i] - cmd[i]).abs() <= lsb[i],
+            "axis {i}: sent {} got {}",
+            cmd[i],
+            got[i]
+        );
+    }
+    // On the bus: the RPDO target torque and the TPDO torque actual, in per mille.
+    for (i, node_id) in [1u16, 2, 3].into_iter().enumerate() {
+        let rpdo = st
+            .sniffer
+            .wait_for(t0, Duration::from_secs(2), |f| {
+                f.id() == 0x200 + node_id
+                    && decode_drive_rpdo1(f).is_ok_and(|(_, p)| p.target_torque != 0)
+            })
+            .expect("RPDO with the command");
+        let (_, r) = decode_drive_rpdo1(&rpdo.frame).unwrap();
+        let tpdo = st
+            .sniffer
+            .wait_for(rpdo.t_ns, Duration::from_secs(2), |f| {
+                f.id() == 0x180 + node_id
+            })
+            .expect("TPDO after it");
+        let (_, t) = decode_drive_tpdo1(&tpdo.frame).unwrap();
+        println!(
+            "axis {i}: command {} N·m → RPDO {}‰ → TPDO {}‰ → SensorFrame {:.4} N·m",
+            cmd[i], r.target_torque, t.torque_actual, got[i]
+        );
+        assert!((i32::from(r.target_torque) - i32::from(t.torque_actual)).abs() <= 1);
+    }
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
+    let mut st = Stack::start("kill-canio", &[]);
+    st.wait_enabled(Duration::from_secs(10));
+    st.command([0.5, 0.5, 0.0]);
+    std::thread::sleep(Duration::from_millis(300));
+    let cfg = config();
+    st.canio().signal(libc::SIGKILL);
+    let kill_ns = monotonic_ns();
+    assert_eq!(
+        st.canio().wait_exit(Duration::from_secs(5)),
+        Some(128 + libc::SIGKILL)
+    );
+    // The master's last frame on the bus (heartbeat, SYNC or RPDO): the drives' clocks start there.
+    std::thread::sleep(Duration::from_millis(300));
+    let frames = st.sniffer.snapshot();
+    let master_ids = |id: u16| id == 0x77F || id == SYNC || (0x201..=0x203).contains(&id);
+    let last_master = frames
+        .iter()
+        .filter(|s| master_ids(s.frame.id()) && s.t_ns <= kill_ns + 50_000_000)
+        .map(|s| s.t_ns)
+        .max()
+        .unwrap();
+    let bound_ms = f64::from(
+        cfg.can
+            .drive_heartbeat_consumer_ms
+            .max(cfg.can.drive_rpdo_timeout_ms),
+    );
+    for node_id in [1u16, 2, 3] {
+        let emcy = frames
+            .iter()
+            .find(|s| s.frame.id() == 0x080 + node_id && s.t_ns > last_master)
+            .unwrap_or_else(|| {
+                panic!(
+                    "drive {node_id} sent no EMCY after canio died; {}",
+                    st.logs()
+                )
+            });
+        let code = u16::from_le_bytes([emcy.frame.data()[0], emcy.frame.data()[1]]);
+        let react_ms = ms(emcy.t_ns - last_master);
+        println!(
+            "drive {node_id}: EMCY {code:#06x} {react_ms:.1} ms after the master's last frame (RPDO timeout {} ms, heartbeat consumer {} ms)",
+            cfg.can.drive_rpdo_timeout_ms, cfg.can.drive_heartbeat_consumer_ms
+        );
+        assert!(
+            code == emcy_code::RPDO_TIMEOUT || code == emcy_code::HEARTBEAT,
+            "reason code {code:#06x}"
+        );
+        assert!(
+            react_ms <= bound_ms,
+            "drive {node_id} reacted after {react_ms:.1} ms > {bound_ms} ms"
+        );
+    }
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
+    let mut st = Stack::start("hb-loss", &["--inject", "4:wheel_right:heartbeat-stop"]);
+    st.wait_enabled(Duration::from_secs(10));
+    st.command([0.2, 0.2, 0.0]);
+    let cfg = config();
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
+        s.nodes[1].heartbeat_lost != 0
+    })
+    .unwrap_or_else(|| panic!("heartbeat loss never reported; {}", st.logs()));
+    let frames = st.sniffer.snapshot();
+    let last_hb = frames
+        .iter()
+        .filter(|s| s.frame.id() == 0x702 && s.t_ns < seen_ns)
+        .map(|s| s.t_ns)
+        .max()
+        .unwrap();
+    // canio's own reaction on the bus: quick-stop controlwords to the other drives.
+    for node_id in [1u16, 3] {
+        let qs = frames
+            .iter()
+            .find(|s| {
+                s.t_ns > last_hb
+                    && s.frame.id() == 0x200 + node_id
+                    && decode_drive_rpdo1(&s.frame)
+                        .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
+            })
+            .unwrap_or_else(|| panic!("no quick stop to drive {node_id}; {}", st.logs()));
+        let react_ms = ms(qs.t_ns - last_hb);
+        println!(
+            "drive 2 heartbeat lost → quick stop to drive {node_id} {react_ms:.1} ms after its last heartbeat (timeout {} ms); DriveStatus saw it {:.1} ms after",
+            cfg.can.node_heartbeat_timeout_ms,
+            ms(seen_ns - last_hb)
+        );
+        // Detection at the timeout, acted on at the next SYNC (2 ms) — 5 ms allowance.
+        assert!(
+            react_ms <= f64::from(cfg.can.node_heartbeat_timeout_ms) + 5.0,
+            "{react_ms:.1} ms"
+        );
+    }
+    assert_ne!(status.quick_stop_reason, 0, "DriveStatus says why");
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn random_frames_are_counted_and_the_command_stream_survives() {
+    use rand::{Rng, SeedableRng};
+    let mut st = Stack::start("random", &[]);
+    st.wait_enabled(Duration::from_secs(10));
+    let cmd = [1.0, -1.0, 2.0];
+    st.command(cmd);
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (_, before) = wait_status(&node, Duration::from_secs(5), |_| true).unwrap();
+    let expected_raw = [100i16, -100, 100]; // ‰ of 10, 10, 20 N·m
+    // Wait for the command to be on the bus before the flood.
+    st.sniffer
+        .wait_for(monotonic_ns(), Duration::from_secs(2), |f| {
+            f.id() == 0x201 && decode_drive_rpdo1(f).is_ok_and(|(_, p)| p.target_torque == 100)
+        })
+        .expect("command on the bus");
+
+    let bus = porter_canbus::CanBus::open(&iface()).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let known = [1u16, 2, 3, 4, 127];
+    let (mut n_unknown, mut n_malformed) = (0u64, 0u64);
+    let flood_start = monotonic_ns();
+    let t0 = Instant::now();
+    for i in 0..10_000 {
+        let mut data = [0u8; 8];
+        rng.fill(&mut data);
+        let frame = if i % 10 == 0 {
+            // A TPDO canio consumes, with a wrong length: malformed.
+            let (id, good) =
+                [(0x181u16, 4usize), (0x282, 8), (0x184, 6), (0x284, 6)][rng.random_range(0..4)];
+            let mut len = rng.random_range(0..=8usize);
+            if len == good {
+                len = (len + 1) % 9;
+            }
+            n_malformed += 1;
+            CanFrame::new(id, &data[..len]).unwrap()
+        } else {
+            // Any other id of a node that is not on this bus (never NMT 0x000 or SYNC 0x080).
+            let id = loop {
+                let id: u16 = rng.random_range(1..=0x7FF);
+                if id != SYNC && !known.contains(&(id & 0x7F)) {
+                    break id;
+                }
+            };
+            n_unknown += 1;
+            CanFrame::new(id, &data[..rng.random_range(0..=8usize)]).unwrap()
+        };
+        while bus.send(&frame).unwrap() == porter_canbus::Sent::QueueFull {
+            std::thread::yield_now();
+        }
+        // ~10 kHz: bursts of 10 frames each millisecond.
+        if i % 10 == 9 {
+            std::thread::sleep(Duration::from_micros(900));
+        }
+    }
+    let flood_s = t0.elapsed().as_secs_f64();
+    let flood_end = monotonic_ns();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(st.canio().try_exit(), None, "canio died; {}", st.logs());
+    let (_, after) = wait_status(&node, Duration::from_secs(5), |s| {
+        s.header.stamp_ns > flood_end + 50_000_000
+    })
+    .expect("DriveStatus after the flood");
+    let d_unknown = after.bus.unknown_id - before.bus.unknown_id;
+    let d_malformed = after.bus.malformed - before.bus.malformed;
+    // SYNC kept its cycle during the flood; the RPDOs kept the command.
+    let syncs: Vec<u64> = st
+        .sniffer
+        .with_id(SYNC, flood_start)
+        .iter()
+        .map(|s| s.t_ns)
+        .filter(|&t| t <= flood_end)
+        .collect();
+    let worst_gap_us = syncs
+        .windows(2)
+        .map(|w| (w[1] - w[0]) / 1000)
+        .max()
+        .unwrap_or(u64::MAX);
+    let rpdos = st.sniffer.snapshot();
+    let mut wrong = 0;
+    let mut checked = 0;
+    for s in rpdos
+        .iter()
+        .filter(|s| s.t_ns >= flood_start && s.t_ns <= flood_end)
+    {
+        for (k, id) in [0x201u16, 0x202, 0x203].into_iter().enumerate() {
+            if s.frame.id() == id {
+                checked += 1;
+                if decode_drive_rpdo1(&s.frame).map(|(_, p)| p.target_torque) != Ok(expected_raw[k])
+                {
+                    wrong += 1;
+                }
+            }
+        }
+    }
+    println!(
+        "flood: 10000 frames in {flood_s:.2} s ({n_unknown} unknown-id, {n_malformed} malformed); canio counted {d_unknown} unknown, {d_malformed} malformed; worst SYNC gap {worst_gap_us} µs; {checked} RPDOs checked, {wrong} wrong"
+    );
+    assert_eq!(d_unknown, n_unknown, "unknown ids counted");
+    assert_eq!(d_malformed, n_malformed, "malformed frames counted");
+    assert!(
+        checked > 100 && wrong == 0,
+        "{wrong} of {checked} RPDOs lost the command"
+    );
+    assert!(
+        worst_gap_us < 20_000,
+        "SYNC stalled {worst_gap_us} µs during the flood"
+    );
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn an_emcy_from_a_drive_reaches_drive_status() {
+    let st = Stack::start("emcy", &["--inject", "4:posture:emcy=0x2310"]);
+    st.wait_enabled(Duration::from_secs(10));
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
+        s.nodes[2].last_emcy_code == 0x2310
+    })
+    .unwrap_or_else(|| panic!("EMCY never reached DriveStatus; {}", st.logs()));
+    let emcy = st
+        .sniffer
+        .snapshot()
+        .into_iter()
+        .find(|s| s.frame.id() == 0x083 && s.frame.data().starts_with(&[0x10, 0x23]))
+        .expect("the EMCY on the bus");
+    println!(
+        "EMCY 0x2310 from the posture drive in DriveStatus {:.1} ms after it was on the bus (emcy_count {})",
+        ms(seen_ns - emcy.t_ns),
+        status.nodes[2].emcy_count
+    );
+    assert!(status.nodes[2].emcy_count >= 1);
+    assert_eq!(status.nodes[2].node_id, 3);
+    // A faulted drive quick-stops everyone.
+    assert_ne!(status.quick_stop_reason, 0);
+}
