@@ -1,0 +1,423 @@
+//! The simulated robot as seen from the bus: the three emulated CiA 402 drives and the IMU of
+//! `porter-canopen`, the plant of `porter-model` driven by the torques the drives apply, and a
+//! schedule of injected faults. Pure: frames and monotonic time in, frames out; no clock, no
+//! socket, no allocation after [`SimulatedRobot::new`]. `porter-sim drives` (the shell in
+//! [`crate::drives`]) moves the frames between it and SocketCAN.
+//!
+//! Wiring (DESIGN.md section 4):
+//! - wheel drives: torque → wheel φ̈; position / velocity actual = φ / φ̇ of that wheel;
+//! - posture drive: torque τ → the roll joint of (27); position / velocity actual = θ / θ̇;
+//! - torque actual = what the drive applies at that instant ([`Drive::applied_torque_nm`]);
+//! - IMU: [`RobotPlant::imu`] (body rate and specific force).
+//!
+//! The drives stop on their own when the master's heartbeat or RPDOs stop (their heartbeat
+//! consumer 0x1016 and RPDO deadline 0x1400:05, as canio configures them): that is
+//! `porter_canopen::Drive`'s behaviour; this module only keeps feeding the braking drives the
+//! plant's velocities so the quick stop really brakes.
+
+use core::ops::Range;
+
+use porter_canopen::config::{FromConfigError, from_config};
+use porter_canopen::od::emcy_code;
+use porter_canopen::{
+    ActualValues, Axis, CanFrame, DecodeError, Drive, DriveConfig, FrameBuf, Imu, ImuConfig,
+    ImuMeasurement, ProtocolParams, TpdoFault,
+};
+use porter_config::{Config, Plant, Robot};
+use porter_model::plant::{PlantTorques, RobotPlant};
+
+use crate::inject::{Fault, ScheduledFault, Target};
+
+/// At most this much plant time is integrated in one [`SimulatedRobot::tick`]; a longer gap
+/// (the process was stopped, a VM stalled) is skipped and counted instead of replayed.
+pub const MAX_CATCH_UP_NS: u64 = 1_000_000_000;
+
+/// What the simulator counted since [`SimulatedRobot::new`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SimCounters {
+    /// Frames passed to [`SimulatedRobot::on_frame`].
+    pub frames_rx: u64,
+    /// Frames at least one device refused as malformed (counted once per frame).
+    pub malformed: u64,
+    /// Plant integration steps.
+    pub plant_steps: u64,
+    /// Plant time skipped because a tick came more than [`MAX_CATCH_UP_NS`] late.
+    pub skipped_ns: u64,
+    /// Times the roll joint ran into an end stop (entries, not steps spent there).
+    pub end_stop_hits: u64,
+    /// Scheduled faults applied.
+    pub faults_fired: u32,
+}
+
+/// What one [`SimulatedRobot::tick`] did.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct TickReport {
+    /// Plant steps integrated.
+    pub steps: u32,
+    /// Indices into [`SimulatedRobot::schedule`] of the faults applied in this tick.
+    pub fired: Range<usize>,
+}
+
+/// Three drives, the IMU and the plant behind them.
+#[derive(Debug, Clone)]
+pub struct SimulatedRobot {
+    params: ProtocolParams,
+    /// Indexed by [`Axis::index`].
+    drives: [Drive; 3],
+    imu: Imu,
+    plant: RobotPlant,
+    step_ns: u64,
+    step_s: f64,
+    /// Power-on time; `None` before [`SimulatedRobot::power_on`].
+    start_ns: Option<u64>,
+    /// The instant the plant state describes.
+    plant_ns: u64,
+    /// Sorted by `at_ns`.
+    schedule: Vec<ScheduledFault>,
+    next_fault: usize,
+    counters: SimCounters,
+    at_end_stop: bool,
+}
+
+impl SimulatedRobot {
+    /// A robot with its devices unpowered. `schedule` is sorted here (stable) by time.
+    /// The plant steps at `1 / plant.rate_hz`, rounded to whole nanoseconds.
+    pub fn new(
+        params: ProtocolParams,
+        robot: Robot,
+        plant: Plant,
+        mut schedule: Vec<ScheduledFault>,
+    ) -> Self {
+        schedule.sort_by_key(|f| f.at_ns);
+        let step_ns = ((1e9 / plant.rate_hz).round() as u64).max(1);
+        let d = |a| Drive::new(DriveConfig::from_params(&params, a));
+        Self {
+            drives: [d(Axis::WheelLeft), d(Axis::WheelRight), d(Axis::Posture)],
+            imu: Imu::new(ImuConfig::from_params(&params)),
+            plant: RobotPlant::new(robot, plant),
+            params,
+            step_ns,
+            step_s: step_ns as f64 * 1e-9,
+            start_ns: None,
+            plant_ns: 0,
+            schedule,
+            next_fault: 0,
+            counters: SimCounters::default(),
+            at_end_stop: false,
+        }
+    }
+
+    /// The robot `[can]`, `[robot]` and `[plant]` of the configuration describe.
+    pub fn from_config(
+        cfg: &Config,
+        schedule: Vec<ScheduledFault>,
+    ) -> Result<Self, FromConfigError> {
+        let (params, _) = from_config(cfg)?;
+        Ok(Self::new(params, cfg.robot, cfg.plant, schedule))
+    }
+
+    /// Powers every device on (their boot-up messages go to `out`) and starts the clock of the
+    /// fault schedule and of the plant at `now_ns`.
+    pub fn power_on<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        self.start_ns = Some(now_ns);
+        self.plant_ns = now_ns;
+        self.next_fault = 0;
+        self.feed_actuals();
+        self.feed_imu();
+        for d in &mut self.drives {
+            d.power_on(now_ns, out);
+        }
+        self.imu.power_on(now_ns, out);
+    }
+
+    /// One frame from the bus, to every device. Frames for nobody are `Ok`; a frame some
+    /// device found malformed is counted once and its error returned (the devices answer
+    /// with SDO aborts / EMCY into `out` where the protocol says so).
+    pub fn on_frame<const N: usize>(
+        &mut self,
+        now_ns: u64,
+        f: &CanFrame,
+        out: &mut FrameBuf<N>,
+    ) -> Result<(), DecodeError> {
+        self.counters.frames_rx = self.counters.frames_rx.saturating_add(1);
+        let mut first_err = None;
+        for d in &mut self.drives {
+            if let Err(e) = d.on_frame(now_ns, f, out) {
+                first_err.get_or_insert(e);
+            }
+        }
+        if let Err(e) = self.imu.on_frame(now_ns, f, out) {
+            first_err.get_or_insert(e);
+        }
+        match first_err {
+            Some(e) => {
+                self.counters.malformed = self.counters.malformed.saturating_add(1);
+                Err(e)
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Advances to `now_ns`: integrates the plant in fixed steps up to `now_ns` (each step
+    /// with the torques the drives apply at its start), feeds the drives' actual values and
+    /// the IMU's measurement, applies the scheduled faults whose time has come, then runs the
+    /// devices' timers (heartbeats, consumer / RPDO deadlines, delayed TPDOs).
+    pub fn tick<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) -> TickReport {
+        let Some(start) = self.start_ns else {
+            return TickReport::default();
+        };
+        let mut steps = 0u32;
+        if now_ns.saturating_sub(self.plant_ns) > MAX_CATCH_UP_NS {
+            let skip = now_ns - MAX_CATCH_UP_NS - self.plant_ns;
+            self.counters.skipped_ns = self.counters.skipped_ns.saturating_add(skip);
+            self.plant_ns += skip;
+        }
+        while self.plant_ns + self.step_ns <= now_ns {
+            let u = self.applied_torques();
+            let before = self.plant.end_stop_hits;
+            self.plant.step(&u, self.step_s);
+            self.plant_ns += self.step_ns;
+            steps += 1;
+            let at_stop = self.plant.end_stop_hits != before;
+            if at_stop && !self.at_end_stop {
+                self.counters.end_stop_hits += 1;
+            }
+            self.at_end_stop = at_stop;
+            // Every step, so a braking drive sees the speed it is braking.
+            self.feed_actuals();
+        }
+        self.counters.plant_steps += u64::from(steps);
+        if steps > 0 {
+            self.feed_imu();
+        }
+        let first = self.next_fault;
+        while let Some(f) = self.schedule.get(self.next_fault).copied() {
+            if start.saturating_add(f.at_ns) > now_ns {
+                break;
+            }
+            self.apply(f, out);
+            self.next_fault += 1;
+            self.counters.faults_fired += 1;
+        }
+        for d in &mut self.drives {
+            d.on_tick(now_ns, out);
+        }
+        self.imu.on_tick(now_ns, out);
+        TickReport {
+            steps,
+            fired: first..self.next_fault,
+        }
+    }
+
+    fn apply<const N: usize>(&mut self, f: ScheduledFault, out: &mut FrameBuf<N>) {
+        let tpdo = |fault| match fault {
+            Fault::TpdoDrop => Some(TpdoFault::Drop),
+            Fault::TpdoDelay { delay_ns } => Some(TpdoFault::Delay { delay_ns }),
+            Fault::TpdoNormal => Some(TpdoFault::Normal),
+            _ => None,
+        };
+        match f.target {
+            Target::Drive(a) => {
+                let d = &mut self.drives[a.index()];
+                match f.fault {
+                    Fault::Emcy { code } => d.inject_fault(code, true, out),
+                    Fault::ClearFault => d.clear_fault(),
+                    Fault::HeartbeatStop => d.set_heartbeat_muted(true),
+                    Fault::HeartbeatResume => d.set_heartbeat_muted(false),
+                    t => d.set_tpdo_fault(tpdo(t).unwrap_or_default()),
+                }
+            }
+            Target::Imu => {
+                let imu = &mut self.imu;
+                match f.fault {
+                    Fault::Emcy { code } => imu.send_emcy(code, [0; 5], out),
+                    Fault::ClearFault => imu.send_emcy(emcy_code::NO_ERROR, [0; 5], out),
+                    Fault::HeartbeatStop => imu.set_heartbeat_muted(true),
+                    Fault::HeartbeatResume => imu.set_heartbeat_muted(false),
+                    t => imu.set_tpdo_fault(tpdo(t).unwrap_or_default()),
+                }
+            }
+        }
+    }
+
+    /// The torques the drives apply now, as the plant takes them.
+    pub fn applied_torques(&self) -> PlantTorques {
+        let t = |a: Axis| self.drives[a.index()].applied_torque_nm();
+        PlantTorques {
+            wheel_left: t(Axis::WheelLeft),
+            wheel_right: t(Axis::WheelRight),
+            posture: t(Axis::Posture),
+        }
+    }
+
+    fn feed_actuals(&mut self) {
+        let s = self.plant.state;
+        let pv = [
+            (s.phi_left, s.phi_dot_left),
+            (s.phi_right, s.phi_dot_right),
+            (s.theta, s.theta_dot),
+        ];
+        for (d, (position_rad, velocity_rad_s)) in self.drives.iter_mut().zip(pv) {
+            let mut a = ActualValues {
+                position_rad,
+                velocity_rad_s,
+                torque_nm: 0.0,
+            };
+            d.set_actual(a);
+            // The quick-stop torque depends on the velocity just fed.
+            a.torque_nm = d.applied_torque_nm();
+            d.set_actual(a);
+        }
+    }
+
+    fn feed_imu(&mut self) {
+        let m = self.plant.imu();
+        self.imu.set_measurement(ImuMeasurement {
+            rate_rad_s: m.rate,
+            accel_m_s2: m.accel,
+        });
+    }
+
+    pub fn params(&self) -> &ProtocolParams {
+        &self.params
+    }
+
+    pub fn drive(&self, axis: Axis) -> &Drive {
+        &self.drives[axis.index()]
+    }
+
+    pub fn imu(&self) -> &Imu {
+        &self.imu
+    }
+
+    pub fn plant(&self) -> &RobotPlant {
+        &self.plant
+    }
+
+    /// For tests and scenarios: set the plant's state (call [`SimulatedRobot::tick`] after, so
+    /// the devices see it).
+    pub fn plant_mut(&mut self) -> &mut RobotPlant {
+        &mut self.plant
+    }
+
+    /// The fault schedule, sorted by time.
+    pub fn schedule(&self) -> &[ScheduledFault] {
+        &self.schedule
+    }
+
+    pub fn counters(&self) -> &SimCounters {
+        &self.counters
+    }
+
+    /// Power-on time (`None` before [`SimulatedRobot::power_on`]).
+    pub fn start_ns(&self) -> Option<u64> {
+        self.start_ns
+    }
+
+    /// Plant integration step [ns].
+    pub fn step_ns(&self) -> u64 {
+        self.step_ns
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inject::{InjectSpec, schedule};
+    use porter_canopen::cia402::State;
+    use porter_canopen::codec::{NmtCommand, encode_nmt};
+    use porter_canopen::{DeviceNmt, TxBuf};
+
+    fn config() -> Config {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml");
+        Config::load(&path).unwrap()
+    }
+
+    fn robot(specs: &[&str]) -> SimulatedRobot {
+        let cfg = config();
+        let (p, _) = from_config(&cfg).unwrap();
+        let specs: Vec<InjectSpec> = specs.iter().map(|s| s.parse().unwrap()).collect();
+        SimulatedRobot::from_config(&cfg, schedule(&specs, &p).unwrap()).unwrap()
+    }
+
+    const MS: u64 = 1_000_000;
+    const T0: u64 = 5_000 * MS;
+
+    #[test]
+    fn power_on_boots_every_device() {
+        let mut r = robot(&[]);
+        let mut out = TxBuf::new();
+        assert_eq!(
+            r.tick(T0, &mut out),
+            TickReport::default(),
+            "unpowered: nothing"
+        );
+        r.power_on(T0, &mut out);
+        let ids: Vec<u16> = out.iter().map(CanFrame::id).collect();
+        assert_eq!(ids, [0x701, 0x702, 0x703, 0x704]);
+        assert!(out.iter().all(|f| f.data() == [0x00]));
+        for a in Axis::ALL {
+            assert_eq!(r.drive(a).state(), State::SwitchOnDisabled);
+            assert_eq!(r.drive(a).status().nmt, DeviceNmt::PreOperational);
+        }
+        assert_eq!(r.imu().nmt(), DeviceNmt::PreOperational);
+        assert_eq!(r.step_ns(), MS);
+    }
+
+    #[test]
+    fn tick_steps_the_plant_by_elapsed_time_in_fixed_steps() {
+        let mut r = robot(&[]);
+        let mut out = TxBuf::new();
+        r.power_on(T0, &mut out);
+        assert_eq!(r.tick(T0 + 10 * MS + MS / 2, &mut out).steps, 10);
+        assert_eq!(r.tick(T0 + 11 * MS, &mut out).steps, 1);
+        assert_eq!(r.tick(T0 + 11 * MS, &mut out).steps, 0);
+        assert_eq!(r.counters().plant_steps, 11);
+        // A 5 s gap integrates only the last second.
+        assert_eq!(r.tick(T0 + 5_011 * MS, &mut out).steps, 1000);
+        assert_eq!(r.counters().skipped_ns, 4_000 * MS);
+    }
+
+    #[test]
+    fn scheduled_faults_fire_in_time_order_relative_to_power_on() {
+        let mut r = robot(&[
+            "0.010:imu:tpdo-drop",
+            "0.005:wheel_left:heartbeat-stop",
+            "0.010:2:tpdo-normal",
+        ]);
+        let mut out = TxBuf::new();
+        r.power_on(T0, &mut out);
+        assert_eq!(r.tick(T0 + 4 * MS, &mut out).fired, 0..0);
+        let rep = r.tick(T0 + 5 * MS, &mut out);
+        assert_eq!(rep.fired, 0..1);
+        assert_eq!(r.schedule()[0].fault, Fault::HeartbeatStop);
+        let rep = r.tick(T0 + 30 * MS, &mut out);
+        assert_eq!(rep.fired, 1..3);
+        assert_eq!(r.counters().faults_fired, 3);
+        assert_eq!(r.tick(T0 + 40 * MS, &mut out).fired, 3..3);
+    }
+
+    #[test]
+    fn malformed_frames_are_counted_once() {
+        let mut r = robot(&[]);
+        let mut out = TxBuf::new();
+        r.power_on(T0, &mut out);
+        r.on_frame(T0, &encode_nmt(NmtCommand::Start, None), &mut out)
+            .unwrap();
+        out.clear();
+        // RPDO1 of drive 1 with 3 bytes: refused, EMCY 0x8210 (PDO length).
+        let bad_rpdo = CanFrame::new(0x201, &[0x0F, 0, 0]).unwrap();
+        assert!(r.on_frame(T0, &bad_rpdo, &mut out).is_err());
+        assert_eq!(out.as_slice()[0].id(), 0x081);
+        assert_eq!(&out.as_slice()[0].data()[..2], &[0x10, 0x82]);
+        // An NMT frame of 1 byte reaches all four devices, and is one malformed frame.
+        let bad_nmt = CanFrame::new(0x000, &[0x01]).unwrap();
+        assert!(r.on_frame(T0, &bad_nmt, &mut out).is_err());
+        // LSS (outside the pre-defined set) is nobody's business.
+        let lss = CanFrame::new(0x7E5, &[0; 8]).unwrap();
+        assert!(r.on_frame(T0, &lss, &mut out).is_ok());
+        assert_eq!(r.counters().frames_rx, 4);
+        assert_eq!(r.counters().malformed, 2);
+    }
+}
