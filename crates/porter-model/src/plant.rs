@@ -45,8 +45,9 @@ pub struct RobotPlant {
     /// θ̈ of the last step [rad/s²] and v̇ [m/s²] (for the IMU).
     pub theta_ddot: f64,
     pub v_dot: f64,
-    /// Times an end stop was hit (a real robot would have tipped or hit its stop).
+    /// Times the roll joint ran into an end stop (entries, not steps held there).
     pub end_stop_hits: u64,
+    at_end_stop: bool,
 }
 
 type X = [f64; 6];
@@ -60,6 +61,7 @@ impl RobotPlant {
             theta_ddot: 0.0,
             v_dot: 0.0,
             end_stop_hits: 0,
+            at_end_stop: false,
         }
     }
 
@@ -120,12 +122,16 @@ impl RobotPlant {
             theta_dot: x[5],
         };
         let lim = self.params.roll_limit;
-        if self.state.theta.abs() > lim {
+        let at_stop = self.state.theta.abs() > lim;
+        if at_stop {
             // An inelastic end stop.
             self.state.theta = lim.copysign(self.state.theta);
             self.state.theta_dot = 0.0;
-            self.end_stop_hits += 1;
+            if !self.at_end_stop {
+                self.end_stop_hits += 1;
+            }
         }
+        self.at_end_stop = at_stop;
     }
 
     /// What the IMU on the upper body measures now.
@@ -215,7 +221,7 @@ mod tests {
             p.step(&PlantTorques::default(), 0.001);
         }
         assert_eq!(p.state.theta, 0.35);
-        assert!(p.end_stop_hits > 0);
+        assert_eq!(p.end_stop_hits, 1, "one entry, however long it rests there");
     }
 
     #[test]

@@ -76,7 +76,6 @@ pub struct SimulatedRobot {
     schedule: Vec<ScheduledFault>,
     next_fault: usize,
     counters: SimCounters,
-    at_end_stop: bool,
 }
 
 impl SimulatedRobot {
@@ -103,7 +102,6 @@ impl SimulatedRobot {
             schedule,
             next_fault: 0,
             counters: SimCounters::default(),
-            at_end_stop: false,
         }
     }
 
@@ -174,19 +172,14 @@ impl SimulatedRobot {
         }
         while self.plant_ns + self.step_ns <= now_ns {
             let u = self.applied_torques();
-            let before = self.plant.end_stop_hits;
             self.plant.step(&u, self.step_s);
             self.plant_ns += self.step_ns;
             steps += 1;
-            let at_stop = self.plant.end_stop_hits != before;
-            if at_stop && !self.at_end_stop {
-                self.counters.end_stop_hits += 1;
-            }
-            self.at_end_stop = at_stop;
             // Every step, so a braking drive sees the speed it is braking.
             self.feed_actuals();
         }
         self.counters.plant_steps += u64::from(steps);
+        self.counters.end_stop_hits = self.plant.end_stop_hits;
         if steps > 0 {
             self.feed_imu();
         }
