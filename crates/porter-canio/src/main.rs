@@ -1,0 +1,96 @@
+//! porter-canio: the only process on the CAN bus. CANopen master (NMT, SYNC at the control
+//! rate, RPDOs, TPDO decode, heartbeats, EMCY); publishes one `SensorFrame` per SYNC cycle and
+//! a `DriveStatus` at a lower rate; sends the latest `ActuatorCommand`; quick-stops the drives
+//! on its own when that command is stale or disabled, a drive faults, a node is lost, the bus
+//! fails or the safety state says EMERGENCY. See docs/canio.md.
+//!
+//! Exit codes: 0 after SIGTERM / SIGINT (quick stop sent, last DriveStatus published);
+//! 1 on a start-up or fatal error (bad config, missing interface, IPC), with the reason on
+//! stderr; 2 on a bad command line.
+
+mod shell;
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+use porter_canbus::{CanBus, OpenError};
+use porter_canio::CanioCore;
+use porter_topics::{
+    ACTUATOR_COMMAND, DRIVE_STATUS, IpcConfig, IpcNode, SAFETY_STATE, SENSOR_FRAME, process,
+};
+
+/// porter's CAN bus process (CANopen master, SYNC producer, sensor frames, drive status).
+#[derive(Debug, Parser)]
+#[command(name = "porter-canio", version)]
+struct Cli {
+    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
+    /// else the installed one).
+    #[arg(long, value_name = "PATH")]
+    config: Option<PathBuf>,
+    /// CAN interface to open, overriding `can.interface` (e.g. vcan0).
+    #[arg(long, value_name = "IFACE")]
+    iface: Option<String>,
+    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
+    #[arg(long, value_name = "DIR")]
+    iox2_root: Option<String>,
+    /// Start even when the interface does not exist yet, and open it when it appears
+    /// (default: exit 1 at once).
+    #[arg(long)]
+    wait_for_iface: bool,
+    /// Quick-stop while no fresh porter/safety_state arrives (from start-up on). Without it a
+    /// safety state is obeyed when present (EMERGENCY → quick stop) but not required.
+    #[arg(long)]
+    require_safety_state: bool,
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("porter-canio: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
+    let iface = cli.iface.unwrap_or_else(|| cfg.can.interface.clone());
+    let core = CanioCore::from_config(&cfg, cli.require_safety_state)
+        .with_context(|| format!("{}", path.display()))?;
+    let bus = match CanBus::open(&iface) {
+        Ok(bus) => Some(bus),
+        Err(OpenError::NoSuchInterface { .. }) if cli.wait_for_iface => None,
+        Err(e) => return Err(e.into()),
+    };
+    let ipc = IpcNode::open(
+        process::CANIO,
+        &IpcConfig::resolve(cli.iox2_root.as_deref())?,
+    )?;
+    let ports = shell::Ports {
+        sensor: ipc.publisher(SENSOR_FRAME)?,
+        status: ipc.publisher(DRIVE_STATUS)?,
+        command: ipc.subscriber(ACTUATOR_COMMAND)?,
+        safety: ipc.subscriber(SAFETY_STATE)?,
+    };
+    tracing::info!(
+        iface = %iface,
+        config = %path.display(),
+        sync_hz = cfg.can.control_rate_hz,
+        status_every_cycles = core.config().status_every_cycles,
+        require_safety_state = cli.require_safety_state,
+        "canio started"
+    );
+    shell::run(core, &ports, bus, &iface)
+}
