@@ -465,7 +465,7 @@ vm_run() {
     if [[ $VM_ACCEL == kvm ]]; then
         accel_args=(-accel kvm -cpu host)
     else
-        accel_args=(-accel 'tcg,thread=multi' -cpu max)
+        accel_args=(-accel "tcg,thread=multi${PORTER_VM_TCG_OPTS:+,$PORTER_VM_TCG_OPTS}" -cpu max)
     fi
     kernel=$VM_KDIR/vmlinux
     [[ -f $kernel && ${PORTER_VM_BZIMAGE:-0} != 1 ]] || kernel=$VM_KDIR/bzImage

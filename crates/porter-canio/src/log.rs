@@ -193,9 +193,31 @@ fn log_master_event(e: &MasterEvent, p: &ProtocolParams) {
         MasterEvent::BusOff => tracing::error!("bus-off: nothing is sent until the bus restarts"),
         MasterEvent::BusErrorPassive => tracing::warn!("CAN controller error passive"),
         MasterEvent::BusRestarted => tracing::info!("bus restarted: rebooting every node"),
-        MasterEvent::SyncOverrun { late_ns } => tracing::warn!(
-            late_us = late_ns / 1_000,
-            "SYNC overrun: the tick came later than a whole period"
-        ),
+        MasterEvent::SyncOverrun { late_ns } => {
+            log_sync_overrun(late_ns, porter_topics::monotonic_ns())
+        }
+    }
+}
+
+/// SYNC overruns are logged at most once a second, with how many there were and the worst: on
+/// a loaded machine they come in bursts, and a log line per SYNC would add to the load that
+/// causes them (the counter in DriveStatus has every one).
+fn log_sync_overrun(late_ns: u64, now_ns: u64) {
+    use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+    static PENDING: AtomicU64 = AtomicU64::new(0);
+    static WORST_NS: AtomicU64 = AtomicU64::new(0);
+    static LAST_LOG_NS: AtomicU64 = AtomicU64::new(0);
+    let pending = PENDING.fetch_add(1, Relaxed) + 1;
+    let worst = WORST_NS.fetch_max(late_ns, Relaxed).max(late_ns);
+    let last = LAST_LOG_NS.load(Relaxed);
+    if last == 0 || now_ns.saturating_sub(last) >= 1_000_000_000 {
+        tracing::warn!(
+            overruns = pending,
+            worst_late_us = worst / 1_000,
+            "SYNC overrun: ticks came later than a whole period (logged at most once a second)"
+        );
+        PENDING.store(0, Relaxed);
+        WORST_NS.store(0, Relaxed);
+        LAST_LOG_NS.store(now_ns, Relaxed);
     }
 }

@@ -1361,7 +1361,10 @@ impl Master {
             let late_ns = now_ns - self.next_sync_ns + period;
             sat_inc(&mut self.counters.sync_overruns);
             self.event(MasterEvent::SyncOverrun { late_ns });
-            self.next_sync_ns = now_ns.saturating_add(period);
+            // Skip the missed cycles but stay on the SYNC grid: a late wake-up must not shift
+            // the phase of every later SYNC (the drives' clocks follow it).
+            let missed = (now_ns - self.next_sync_ns) / period + 1;
+            self.next_sync_ns = self.next_sync_ns.saturating_add(missed.saturating_mul(period));
         }
 
         // Close the cycle answered since the previous SYNC.
@@ -1586,5 +1589,25 @@ impl Master {
             sync_seq: self.sync_seq,
             counters: self.counters,
         }
+    }
+}
+
+#[cfg(test)]
+mod sync_grid_tests {
+    use super::*;
+
+    #[test]
+    fn a_late_tick_skips_cycles_but_keeps_the_sync_grid() {
+        let mut m = Master::new(ProtocolParams::default(), MasterConfig::default()).unwrap();
+        let mut out = crate::TxBuf::new();
+        let ms = 1_000_000u64;
+        m.on_tick(0, &mut out);
+        assert_eq!(m.next_sync_ns, 2 * ms);
+        // Woken 8.3 ms late: the SYNCs due at 2, 4, 6, 8 and 10 ms collapse into one, and the
+        // next stays on the 2 ms grid (12 ms), not 10.3 + 2 ms.
+        out.clear();
+        m.on_tick(10 * ms + 300_000, &mut out);
+        assert_eq!(m.next_sync_ns, 12 * ms);
+        assert_eq!(m.counters().sync_overruns, 1);
     }
 }

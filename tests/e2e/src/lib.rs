@@ -51,6 +51,43 @@ pub fn config() -> porter_config::Config {
     porter_config::Config::load(&config_path()).expect("shipped config")
 }
 
+/// Timeouts the vcan suite runs with, widened from the shipped ones.
+///
+/// The machines these tests run on (developers' and CI's) are shared VMs whose scheduler stalls
+/// a process for up to ~80 ms on the host and ~180 ms in the emulated guest about once a second
+/// (a plain 1 ms sleep loop shows it; docs/vcan.md). The shipped 20 ms RPDO timeout would trip
+/// on every stall. Each test asserts its reaction against these configured values.
+pub const TEST_TIMEOUTS: [(&str, u32); 5] = [
+    ("drive_rpdo_timeout_ms", 300),
+    ("drive_heartbeat_consumer_ms", 400),
+    ("node_heartbeat_timeout_ms", 500),
+    ("command_stale_cycles", 200),
+    ("tpdo_missing_cycles", 150),
+];
+
+/// How late a process may act on a deadline here because of those stalls [ms].
+pub const SCHEDULING_SLACK_MS: f64 = 200.0;
+
+/// Writes the shipped configuration with [`TEST_TIMEOUTS`] into `dir`; returns its path.
+pub fn write_test_config(dir: &Path) -> PathBuf {
+    let mut text = std::fs::read_to_string(config_path()).expect("shipped config");
+    for (key, value) in TEST_TIMEOUTS {
+        let start = text
+            .find(&format!("\n{key} = "))
+            .unwrap_or_else(|| panic!("{key} in the shipped config"))
+            + 1;
+        let end = start + text[start..].find('\n').unwrap();
+        text.replace_range(
+            start..end,
+            &format!("{key} = {value}   # widened for the vcan suite"),
+        );
+    }
+    let path = dir.join("porter.toml");
+    std::fs::write(&path, text).unwrap();
+    porter_config::Config::load(&path).expect("the test config is valid");
+    path
+}
+
 /// A process we started; SIGTERM then SIGKILL on drop, and its stderr kept for the failure
 /// message.
 pub struct Proc {
@@ -232,7 +269,9 @@ impl Sniffer {
             .collect()
     }
 
-    /// Waits for a frame matching `pred` seen at or after `since_ns`.
+    /// Waits for a frame matching `pred` seen at or after `since_ns`. Scans each frame once
+    /// (the guest's CPU is scarce: rescanning the whole recording every poll starved the
+    /// processes under test).
     pub fn wait_for(
         &self,
         since_ns: u64,
@@ -240,17 +279,19 @@ impl Sniffer {
         pred: impl Fn(&CanFrame) -> bool,
     ) -> Option<Seen> {
         let t0 = Instant::now();
+        let mut next = 0;
         while t0.elapsed() < timeout {
-            if let Some(s) = self
-                .frames
-                .lock()
-                .unwrap()
-                .iter()
-                .find(|s| s.t_ns >= since_ns && pred(&s.frame))
             {
-                return Some(*s);
+                let frames = self.frames.lock().unwrap();
+                if let Some(s) = frames[next..]
+                    .iter()
+                    .find(|s| s.t_ns >= since_ns && pred(&s.frame))
+                {
+                    return Some(*s);
+                }
+                next = frames.len();
             }
-            std::thread::sleep(Duration::from_millis(2));
+            std::thread::sleep(Duration::from_millis(5));
         }
         None
     }
@@ -266,8 +307,13 @@ impl Drop for Sniffer {
 }
 
 /// A temporary directory for a test's logs, kept on failure (its path is printed).
+///
+/// Under `PORTER_TEST_LOGDIR` if set: the runner points it at a tmpfs in the VM, because each
+/// log line written through the VM's shared filesystem is a round trip to the host.
 pub fn logdir(test: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("porter-e2e-{test}-{}", std::process::id()));
+    let base =
+        std::env::var_os("PORTER_TEST_LOGDIR").map_or_else(std::env::temp_dir, PathBuf::from);
+    let d = base.join(format!("porter-e2e-{test}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -283,7 +329,7 @@ pub fn poll_until<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Opt
         if t0.elapsed() >= timeout {
             return None;
         }
-        std::thread::sleep(Duration::from_millis(2));
+        std::thread::sleep(Duration::from_millis(5));
     }
 }
 
@@ -293,4 +339,60 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
         return f64::NAN;
     }
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// SYNC timing over a window, read against the SYNC grid.
+///
+/// canio keeps SYNC on a fixed grid and skips the cycles a scheduling stall swallows, so each
+/// SYNC's grid index is round((t − t_first)/T) and the producer's mean period is the slope over
+/// the window; the skipped cycles are counted separately.
+#[derive(Debug, Clone, Copy)]
+pub struct SyncStats {
+    pub count: usize,
+    /// Mean period on the grid [µs].
+    pub mean_us: f64,
+    /// Mean of the gaps actually seen [µs] (stalls included).
+    pub raw_mean_us: f64,
+    pub skipped: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+}
+
+impl SyncStats {
+    pub fn of(times_ns: &[u64], nominal_ns: f64) -> SyncStats {
+        assert!(times_ns.len() >= 2, "need at least two SYNCs");
+        let span = (times_ns[times_ns.len() - 1] - times_ns[0]) as f64;
+        let k_last = (span / nominal_ns).round();
+        let mut gaps: Vec<f64> = times_ns
+            .windows(2)
+            .map(|w| (w[1] - w[0]) as f64 / 1e3)
+            .collect();
+        gaps.sort_by(f64::total_cmp);
+        SyncStats {
+            count: times_ns.len(),
+            mean_us: span / k_last / 1e3,
+            raw_mean_us: span / (times_ns.len() - 1) as f64 / 1e3,
+            skipped: (k_last as usize + 1).saturating_sub(times_ns.len()),
+            p50_us: percentile(&gaps, 0.5),
+            p99_us: percentile(&gaps, 0.99),
+            max_us: gaps[gaps.len() - 1],
+        }
+    }
+}
+
+impl std::fmt::Display for SyncStats {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "mean period {:.2} µs on the grid, {} SYNCs, {} cycles skipped by stalls (mean of the gaps seen {:.2} µs); gaps p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs",
+            self.mean_us,
+            self.count,
+            self.skipped,
+            self.raw_mean_us,
+            self.p50_us,
+            self.p99_us,
+            self.max_us
+        )
+    }
 }
