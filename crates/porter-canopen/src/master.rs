@@ -1364,7 +1364,9 @@ impl Master {
             // Skip the missed cycles but stay on the SYNC grid: a late wake-up must not shift
             // the phase of every later SYNC (the drives' clocks follow it).
             let missed = (now_ns - self.next_sync_ns) / period + 1;
-            self.next_sync_ns = self.next_sync_ns.saturating_add(missed.saturating_mul(period));
+            self.next_sync_ns = self
+                .next_sync_ns
+                .saturating_add(missed.saturating_mul(period));
         }
 
         // Close the cycle answered since the previous SYNC.
