@@ -236,12 +236,20 @@ impl Sniffer {
             while !s.load(Ordering::Relaxed) {
                 // SAFETY: one valid pollfd.
                 unsafe { libc::poll(&mut pfd, 1, 20) };
-                while let Ok(Some(rx)) = bus.recv() {
-                    if let Rx::Frame(frame) = rx {
-                        f.lock().unwrap().push(Seen {
+                loop {
+                    match bus.recv() {
+                        Ok(Some(Rx::Frame(frame))) => f.lock().unwrap().push(Seen {
                             t_ns: monotonic_ns(),
                             frame,
-                        });
+                        }),
+                        Ok(Some(_)) => {}
+                        Ok(None) => break,
+                        // The interface is down (a test took it down): poll reports the error
+                        // at once, so back off instead of spinning.
+                        Err(_) => {
+                            std::thread::sleep(Duration::from_millis(10));
+                            break;
+                        }
                     }
                 }
             }

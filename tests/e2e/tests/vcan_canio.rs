@@ -13,7 +13,10 @@ use porter_canopen::pdo::{decode_drive_rpdo1, decode_drive_tpdo1};
 use porter_canopen::{CanFrame, cia402};
 use porter_e2e::*;
 use porter_topics::registry as topics;
-use porter_topics::{ActuatorCommand, Cia402State, DriveStatus, IpcNode, process};
+use porter_topics::{
+    ActuatorCommand, BusState, Cia402State, DriveStatus, IpcNode, MasterPhase, QuickStopReason,
+    process,
+};
 
 const SYNC: u16 = 0x080;
 
@@ -140,6 +143,8 @@ fn tail(s: &str) -> String {
 /// Publishes an ActuatorCommand every 2 ms from its own thread, as the control process would.
 struct Commander {
     stop: Arc<AtomicBool>,
+    /// `fault_reset_request` of every command; bump it to ask canio for a fault reset.
+    reset: Arc<std::sync::atomic::AtomicU32>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
@@ -147,6 +152,8 @@ impl Commander {
     fn start(root: &ScratchRoot, torque_nm: [f64; 3]) -> Commander {
         let stop = Arc::new(AtomicBool::new(false));
         let s = stop.clone();
+        let reset = Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let r = reset.clone();
         let cfg = root.config().clone();
         let thread = std::thread::spawn(move || {
             // iceoryx2 ports are not Send: the node lives in this thread.
@@ -160,6 +167,7 @@ impl Commander {
                     wheel_right_torque: torque_nm[1],
                     posture_torque: torque_nm[2],
                     enable: 1,
+                    fault_reset_request: r.load(Ordering::Relaxed),
                     ..Default::default()
                 };
                 c.header.set_valid(true);
@@ -169,6 +177,7 @@ impl Commander {
         });
         Commander {
             stop,
+            reset,
             thread: Some(thread),
         }
     }
@@ -585,4 +594,81 @@ fn an_emcy_from_a_drive_reaches_drive_status() {
         porter_topics::QuickStopReason::from_code(later.quick_stop_reason),
         Some(porter_topics::QuickStopReason::DriveFault)
     );
+}
+
+fn ip_link(iface: &str, state: &str) {
+    let st = std::process::Command::new("ip")
+        .args(["link", "set", iface, state])
+        .status()
+        .expect("ip");
+    assert!(st.success(), "ip link set {iface} {state}");
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn canio_rides_through_the_interface_going_down_and_up() {
+    let mut st = Stack::start("link-flap", &[]);
+    st.wait_enabled(Duration::from_secs(10));
+    st.command([0.3, 0.3, 0.0]);
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let iface = iface();
+    let bus_is = |s: &DriveStatus, b: BusState| s.bus_state == b.code();
+
+    let down_ns = monotonic_ns();
+    ip_link(&iface, "down");
+    let (seen_down, _) = wait_status(&node, Duration::from_secs(5), |s| bus_is(s, BusState::Down))
+        .unwrap_or_else(|| panic!("bus down never reported; {}", st.logs()));
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(
+        st.canio().try_exit(),
+        None,
+        "canio must not exit; {}",
+        st.logs()
+    );
+    let up_ns = monotonic_ns();
+    ip_link(&iface, "up");
+    // canio reopens, re-boots every node (boot-up messages again) and holds the quick stop:
+    // coming back from a bus failure needs an explicit reset.
+    let (seen_up, status) = wait_status(&node, Duration::from_secs(10), |s| {
+        !bus_is(s, BusState::Down) && s.master_phase == MasterPhase::Operational.code()
+    })
+    .unwrap_or_else(|| panic!("canio never came back; {}", st.logs()));
+    let rebooted = st
+        .sniffer
+        .wait_for(up_ns, Duration::from_secs(5), |f| {
+            f.id() == 0x701 && f.data() == [0]
+        })
+        .expect("the drives boot again");
+    assert_eq!(
+        QuickStopReason::from_code(status.quick_stop_reason),
+        Some(QuickStopReason::BusDown),
+        "the reason is held until a reset"
+    );
+    assert!(status.bus.reopens >= 1);
+    // The operator's reset: drives enabled again.
+    st.commander
+        .as_ref()
+        .unwrap()
+        .reset
+        .fetch_add(1, Ordering::Relaxed);
+    let reset_ns = monotonic_ns();
+    let mut enabled_ns = 0;
+    for id in [0x181u16, 0x182, 0x183] {
+        let seen = st
+            .sniffer
+            .wait_for(reset_ns, Duration::from_secs(10), |f| {
+                f.id() == id && decode_drive_tpdo1(f).is_ok_and(|(_, p)| is_enabled(p.statusword))
+            })
+            .unwrap_or_else(|| panic!("drive {id:#x} not enabled after the reset; {}", st.logs()));
+        enabled_ns = enabled_ns.max(seen.t_ns);
+    }
+    println!(
+        "link flap: down reported {:.1} ms after starting `ip link set down`; operational again {:.1} ms after starting `up` (boot-up seen after {:.1} ms); drives enabled {:.1} ms after the reset request; reopens {}",
+        ms(seen_down - down_ns),
+        ms(seen_up - up_ns),
+        ms(rebooted.t_ns - up_ns),
+        ms(enabled_ns - reset_ns),
+        status.bus.reopens
+    );
+    assert_eq!(st.canio().stop(), Some(0), "{}", st.logs());
 }
