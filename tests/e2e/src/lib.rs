@@ -47,10 +47,6 @@ pub fn config_path() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
 }
 
-pub fn config() -> porter_config::Config {
-    porter_config::Config::load(&config_path()).expect("shipped config")
-}
-
 /// Timeouts the vcan suite runs with, widened from the shipped ones.
 ///
 /// The machines these tests run on (developers' and CI's) are shared VMs whose scheduler stalls

@@ -102,11 +102,17 @@ impl Stack {
 
     /// Waits until every drive's TPDO1 statusword says Operation enabled; returns when (ns).
     fn wait_enabled(&self, timeout: Duration) -> u64 {
+        self.wait_enabled_since(self.canio_spawned_ns, timeout)
+    }
+
+    /// Waits until every drive's TPDO1 seen at or after `since_ns` says Operation enabled;
+    /// returns when the last of them did (ns).
+    fn wait_enabled_since(&self, since_ns: u64, timeout: Duration) -> u64 {
         let mut last = 0;
         for id in [0x181u16, 0x182, 0x183] {
             let seen = self
                 .sniffer
-                .wait_for(self.canio_spawned_ns, timeout, |f| {
+                .wait_for(since_ns, timeout, |f| {
                     f.id() == id
                         && decode_drive_tpdo1(f).is_ok_and(|(_, p)| is_enabled(p.statusword))
                 })
@@ -652,16 +658,7 @@ fn canio_rides_through_the_interface_going_down_and_up() {
         .reset
         .fetch_add(1, Ordering::Relaxed);
     let reset_ns = monotonic_ns();
-    let mut enabled_ns = 0;
-    for id in [0x181u16, 0x182, 0x183] {
-        let seen = st
-            .sniffer
-            .wait_for(reset_ns, Duration::from_secs(10), |f| {
-                f.id() == id && decode_drive_tpdo1(f).is_ok_and(|(_, p)| is_enabled(p.statusword))
-            })
-            .unwrap_or_else(|| panic!("drive {id:#x} not enabled after the reset; {}", st.logs()));
-        enabled_ns = enabled_ns.max(seen.t_ns);
-    }
+    let enabled_ns = st.wait_enabled_since(reset_ns, Duration::from_secs(10));
     println!(
         "link flap: down reported {:.1} ms after starting `ip link set down`; operational again {:.1} ms after starting `up` (boot-up seen after {:.1} ms); drives enabled {:.1} ms after the reset request; reopens {}",
         ms(seen_down - down_ns),
