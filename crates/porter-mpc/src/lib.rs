@@ -106,6 +106,24 @@ impl StepStatus {
     pub fn is_ok(self) -> bool {
         matches!(self, StepStatus::Solved | StepStatus::AlmostSolved)
     }
+
+    /// The status as a word for logs, tables and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            StepStatus::Solved => "Solved",
+            StepStatus::AlmostSolved => "AlmostSolved",
+            StepStatus::InvalidInput => "InvalidInput",
+            StepStatus::PrimalInfeasible => "PrimalInfeasible",
+            StepStatus::DualInfeasible => "DualInfeasible",
+            StepStatus::MaxIterations => "MaxIterations",
+            StepStatus::MaxTime => "MaxTime",
+            StepStatus::NumericalError => "NumericalError",
+            StepStatus::InsufficientProgress => "InsufficientProgress",
+            StepStatus::NonFiniteSolution => "NonFiniteSolution",
+            StepStatus::UpdateRejected => "UpdateRejected",
+            StepStatus::Other => "Other",
+        }
+    }
 }
 
 /// What a failed step applies instead of the QP's answer.

@@ -13,7 +13,7 @@ use porter_model::{
     DiscreteRollLoop, Robot, RollLoopModel, q_y_linear, q_y_nonlinear, tau_linear, tau_nonlinear,
     theta_ref_conventional,
 };
-use porter_mpc::{Mpc, MpcError, MpcInput, MpcParams, StepStatus};
+use porter_mpc::{Mpc, MpcError, MpcInput, MpcParams};
 use serde::Serialize;
 
 /// The scenarios of `porter-sim paper`.
@@ -232,7 +232,7 @@ pub fn run(
                 };
                 let out = mpc.step(&input);
                 diag.push(SampleDiag {
-                    status: status_name(out.status),
+                    status: out.status.name(),
                     iterations: out.iterations,
                     fallback: out.fallback.is_some(),
                 });
@@ -261,23 +261,6 @@ pub fn run(
         fine,
         diag,
     })
-}
-
-fn status_name(s: StepStatus) -> &'static str {
-    match s {
-        StepStatus::Solved => "Solved",
-        StepStatus::AlmostSolved => "AlmostSolved",
-        StepStatus::InvalidInput => "InvalidInput",
-        StepStatus::PrimalInfeasible => "PrimalInfeasible",
-        StepStatus::DualInfeasible => "DualInfeasible",
-        StepStatus::MaxIterations => "MaxIterations",
-        StepStatus::MaxTime => "MaxTime",
-        StepStatus::NumericalError => "NumericalError",
-        StepStatus::InsufficientProgress => "InsufficientProgress",
-        StepStatus::NonFiniteSolution => "NonFiniteSolution",
-        StepStatus::UpdateRejected => "UpdateRejected",
-        StepStatus::Other => "Other",
-    }
 }
 
 /// A bound counts as held when exceeded by no more than this (solver tolerance), in the
