@@ -9,6 +9,7 @@
 //! for the MPC. SI units everywhere.
 
 use std::collections::BTreeMap;
+use std::f64::consts::FRAC_PI_2;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
@@ -63,6 +64,8 @@ pub struct Config {
     pub scenario: Scenarios,
     pub can: Can,
     pub plant: Plant,
+    pub estimator: Estimator,
+    pub control: Control,
 }
 
 /// Table I of the paper: the upper body on the roll axis (Fig. 5).
@@ -276,6 +279,103 @@ pub struct Plant {
     pub roll_damping: f64,
     /// Mechanical end stops of the roll joint, ± [rad].
     pub roll_limit: f64,
+    /// Mass of one wheel [kg].
+    pub wheel_mass: f64,
+    /// Mass of the base: everything that pitches, without the upper body and the wheels [kg].
+    pub base_mass: f64,
+    /// Height of the base's centre of gravity above the wheel axle [m].
+    pub base_com_height: f64,
+    /// Pitch inertia of the base about its own centre of gravity [kg·m²].
+    pub base_pitch_inertia: f64,
+    /// Height of the roll axis above the wheel axle [m] (the upper body's CoG is h above it).
+    pub roll_axis_height: f64,
+    /// Yaw inertia of the whole robot about the vertical through the axle centre, wheels
+    /// excluded [kg·m²].
+    pub yaw_inertia: f64,
+    /// |pitch| at which the base touches the ground: tipped over, forward or backward [rad].
+    pub pitch_limit: f64,
+    /// Half the lateral support width: |q_y| beyond this is a tip-over sideways [m].
+    pub support_half_width: f64,
+    /// The longest gap of wall time one tick integrates; a longer one (the simulator process
+    /// was stalled) freezes the plant for the excess instead of replaying it open-loop [s].
+    pub max_catch_up: f64,
+    /// The sensor models of the emulated drives and IMU.
+    pub sensors: PlantSensors,
+}
+
+/// Sensor models behind the emulated drives and IMU: white Gaussian noise (standard
+/// deviations) plus constant biases, added to the true value before the protocol quantises
+/// it. Deterministic: the same `seed` gives the same noise.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSensors {
+    /// Seed of the noise generator.
+    pub seed: u64,
+    /// IMU angular rate noise, per axis [rad/s].
+    pub imu_rate_noise: f64,
+    /// IMU angular rate bias [x, y, z] [rad/s].
+    pub imu_rate_bias: [f64; 3],
+    /// IMU acceleration noise, per axis [m/s²].
+    pub imu_accel_noise: f64,
+    /// IMU acceleration bias [x, y, z] [m/s²].
+    pub imu_accel_bias: [f64; 3],
+    /// Drive position (encoder) noise [rad].
+    pub encoder_noise: f64,
+    /// Drive velocity noise [rad/s].
+    pub velocity_noise: f64,
+    /// Drive torque-actual noise [N·m].
+    pub torque_noise: f64,
+}
+
+/// The estimator's filters (`porter-estimator`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Estimator {
+    /// Time constant of the complementary pitch filter (gyro integrated, accelerometer tilt
+    /// trusted beyond it) [s].
+    pub pitch_filter_tau: f64,
+    /// Cut-off of the roll-rate filter (encoder differentiation blended with the gyro) [Hz].
+    pub roll_rate_cutoff_hz: f64,
+    /// Cut-off of the roll-acceleration filter (θ̈ from differentiated θ̇) [Hz].
+    pub roll_accel_cutoff_hz: f64,
+    /// Cut-off of the odometry (v, ω) and lateral-acceleration filters [Hz].
+    pub odometry_cutoff_hz: f64,
+    /// A sensor frame more than this many control periods after the previous one resets the
+    /// filters and marks the estimate invalid for `settle_frames` frames.
+    pub max_gap_periods: f64,
+    /// Frames after start or a reset before the estimate is valid.
+    pub settle_frames: u32,
+}
+
+/// The inner loops of Fig. 4 (`porter-control`). The roll loop's target behaviour is
+/// `[roll_loop]` (6); these are the WIP and yaw gains and the limits.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Control {
+    /// Balance PD: wheel torque (sum of both) per rad of pitch error [N·m/rad].
+    pub pitch_kp: f64,
+    /// Balance PD: per rad/s of pitch rate [N·m·s/rad].
+    pub pitch_kd: f64,
+    /// Speed PI → pitch set-point: rad per m/s of speed error.
+    pub speed_kp: f64,
+    /// Speed PI integral gain [rad/(m/s)/s].
+    pub speed_ki: f64,
+    /// Limit of the pitch set-point the speed loop may ask for, ± [rad].
+    pub pitch_ref_limit: f64,
+    /// Turn PI → differential wheel torque: N·m per rad/s of yaw-rate error.
+    pub yaw_kp: f64,
+    /// Turn PI integral gain [N·m/rad].
+    pub yaw_ki: f64,
+    /// Per-wheel torque limit [N·m].
+    pub wheel_torque_limit: f64,
+    /// Posture actuator torque limit [N·m].
+    pub posture_torque_limit: f64,
+    /// A state estimate older than this many control periods disables the drives [periods].
+    pub estimate_stale_periods: f64,
+    /// An MPC reference older than this many Ts falls back to the conventional (5) [samples].
+    pub reference_stale_samples: f64,
+    /// A motion command older than this ramps v_ref and ω_refc to zero [s].
+    pub motion_stale: f64,
 }
 
 impl Config {
@@ -432,6 +532,84 @@ impl Config {
         v.positive("plant.track_width", pl.track_width);
         v.non_negative("plant.roll_damping", pl.roll_damping);
         v.positive("plant.roll_limit", pl.roll_limit);
+        v.positive("plant.wheel_mass", pl.wheel_mass);
+        v.positive("plant.base_mass", pl.base_mass);
+        v.non_negative("plant.base_com_height", pl.base_com_height);
+        v.positive("plant.base_pitch_inertia", pl.base_pitch_inertia);
+        v.non_negative("plant.roll_axis_height", pl.roll_axis_height);
+        v.positive("plant.yaw_inertia", pl.yaw_inertia);
+        v.positive("plant.pitch_limit", pl.pitch_limit);
+        v.check("plant.pitch_limit", pl.pitch_limit < FRAC_PI_2, || {
+            format!("must be < pi/2, got {}", pl.pitch_limit)
+        });
+        v.positive("plant.support_half_width", pl.support_half_width);
+        v.check(
+            "plant.support_half_width",
+            pl.support_half_width <= pl.track_width / 2.0,
+            || {
+                format!(
+                    "must be <= plant.track_width / 2 = {}, got {}",
+                    pl.track_width / 2.0,
+                    pl.support_half_width
+                )
+            },
+        );
+        v.positive("plant.max_catch_up", pl.max_catch_up);
+        let sn = &pl.sensors;
+        v.non_negative("plant.sensors.imu_rate_noise", sn.imu_rate_noise);
+        v.non_negative("plant.sensors.imu_accel_noise", sn.imu_accel_noise);
+        v.non_negative("plant.sensors.encoder_noise", sn.encoder_noise);
+        v.non_negative("plant.sensors.velocity_noise", sn.velocity_noise);
+        v.non_negative("plant.sensors.torque_noise", sn.torque_noise);
+        for (i, b) in sn.imu_rate_bias.iter().enumerate() {
+            v.finite(&format!("plant.sensors.imu_rate_bias[{i}]"), *b);
+        }
+        for (i, b) in sn.imu_accel_bias.iter().enumerate() {
+            v.finite(&format!("plant.sensors.imu_accel_bias[{i}]"), *b);
+        }
+        let e = &self.estimator;
+        v.positive("estimator.pitch_filter_tau", e.pitch_filter_tau);
+        v.positive("estimator.roll_rate_cutoff_hz", e.roll_rate_cutoff_hz);
+        v.positive("estimator.roll_accel_cutoff_hz", e.roll_accel_cutoff_hz);
+        v.positive("estimator.odometry_cutoff_hz", e.odometry_cutoff_hz);
+        let nyquist = self.can.control_rate_hz / 2.0;
+        for (key, f) in [
+            ("estimator.roll_rate_cutoff_hz", e.roll_rate_cutoff_hz),
+            ("estimator.roll_accel_cutoff_hz", e.roll_accel_cutoff_hz),
+            ("estimator.odometry_cutoff_hz", e.odometry_cutoff_hz),
+        ] {
+            v.check(key, f < nyquist, || {
+                format!(
+                    "must be below the Nyquist rate can.control_rate_hz / 2 = {nyquist} Hz, got {f}"
+                )
+            });
+        }
+        v.check(
+            "estimator.max_gap_periods",
+            e.max_gap_periods >= 1.0,
+            || format!("must be >= 1, got {}", e.max_gap_periods),
+        );
+        let c = &self.control;
+        v.positive("control.pitch_kp", c.pitch_kp);
+        v.non_negative("control.pitch_kd", c.pitch_kd);
+        v.non_negative("control.speed_kp", c.speed_kp);
+        v.non_negative("control.speed_ki", c.speed_ki);
+        v.positive("control.pitch_ref_limit", c.pitch_ref_limit);
+        v.non_negative("control.yaw_kp", c.yaw_kp);
+        v.non_negative("control.yaw_ki", c.yaw_ki);
+        v.positive("control.wheel_torque_limit", c.wheel_torque_limit);
+        v.positive("control.posture_torque_limit", c.posture_torque_limit);
+        v.check(
+            "control.estimate_stale_periods",
+            c.estimate_stale_periods >= 1.0,
+            || format!("must be >= 1, got {}", c.estimate_stale_periods),
+        );
+        v.check(
+            "control.reference_stale_samples",
+            c.reference_stale_samples >= 1.0,
+            || format!("must be >= 1, got {}", c.reference_stale_samples),
+        );
+        v.positive("control.motion_stale", c.motion_stale);
         v.finish()
     }
 

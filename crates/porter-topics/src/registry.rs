@@ -11,8 +11,8 @@ use core::time::Duration;
 
 use crate::Payload;
 use crate::payloads::{
-    ActuatorCommand, DriveStatus, MotionCommand, MpcReference, SafetyResetRequest, SafetyState,
-    SensorFrame, StateEstimate,
+    ActuatorCommand, DriveStatus, MotionCommand, MpcReference, PlantTruth, SafetyResetRequest,
+    SafetyState, SensorFrame, StateEstimate,
 };
 
 /// Names of the porter processes, as iceoryx2 node names and as [`TopicSpec::publisher`].
@@ -32,7 +32,7 @@ pub mod process {
     /// The upper "follow the human" layer, or whatever stands in for it (the simulator's
     /// scenario, a teleop tool) by opening a node of this name.
     pub const MOTION: &str = "motion";
-    /// The simulator (drives and IMU on a vcan; publishes no topic itself).
+    /// The simulator (drives and IMU on a vcan; publishes only the plant's true state).
     pub const SIM: &str = "sim";
     /// Every process name.
     pub const ALL: [&str; 8] = [
@@ -352,6 +352,15 @@ registry! {
         qos: Qos::REQUEST,
         description: "explicit reset out of EMERGENCY",
     }
+    /// The simulated robot's true state (simulation only; a real robot has no such topic).
+    SIM_TRUTH: PlantTruth {
+        name: "porter/sim/truth",
+        publisher: process::SIM,
+        rate: Rate::Control,
+        stale_after_periods: Some(5),
+        qos: Qos::STREAM,
+        description: "true v, omega, pitch, roll, q_y by (3), torques, tip-over (simulation only)",
+    }
 }
 
 /// The registry as the Markdown table of `docs/topics.md` (default rates); a test checks the
@@ -431,7 +440,7 @@ mod tests {
             );
             assert!(t.payload_size > 0 && t.payload_size.is_multiple_of(t.payload_align));
         }
-        assert_eq!(types.len(), 8);
+        assert_eq!(types.len(), 9);
     }
 
     #[test]

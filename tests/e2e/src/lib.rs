@@ -345,6 +345,11 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
+/// A SYNC gap this many periods long or longer is the machine freezing the process (host
+/// stalls of ~80 ms and guest stalls of ~180 ms are seen here), not canio falling behind: its
+/// loop never blocks, so on its own it slips by a cycle or two at most.
+pub const MACHINE_STALL_PERIODS: usize = 10;
+
 /// SYNC timing over a window, read against the SYNC grid.
 ///
 /// canio keeps SYNC on a fixed grid and skips the cycles a scheduling stall swallows, so each
@@ -358,6 +363,9 @@ pub struct SyncStats {
     /// Mean of the gaps actually seen [µs] (stalls included).
     pub raw_mean_us: f64,
     pub skipped: usize,
+    /// Of `skipped`, the cycles lost in gaps shorter than [`MACHINE_STALL_PERIODS`] periods:
+    /// canio falling behind, rather than the whole machine (or the emulated guest) freezing.
+    pub skipped_short: usize,
     pub p50_us: f64,
     pub p99_us: f64,
     pub max_us: f64,
@@ -372,12 +380,19 @@ impl SyncStats {
             .windows(2)
             .map(|w| (w[1] - w[0]) as f64 / 1e3)
             .collect();
+        let skipped_short = gaps
+            .iter()
+            .map(|g| (g * 1e3 / nominal_ns).round() as usize)
+            .filter(|&n| n < MACHINE_STALL_PERIODS)
+            .map(|n| n.saturating_sub(1))
+            .sum();
         gaps.sort_by(f64::total_cmp);
         SyncStats {
             count: times_ns.len(),
             mean_us: span / k_last / 1e3,
             raw_mean_us: span / (times_ns.len() - 1) as f64 / 1e3,
             skipped: (k_last as usize + 1).saturating_sub(times_ns.len()),
+            skipped_short,
             p50_us: percentile(&gaps, 0.5),
             p99_us: percentile(&gaps, 0.99),
             max_us: gaps[gaps.len() - 1],
@@ -389,10 +404,11 @@ impl std::fmt::Display for SyncStats {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "mean period {:.2} µs on the grid, {} SYNCs, {} cycles skipped by stalls (mean of the gaps seen {:.2} µs); gaps p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs",
+            "mean period {:.2} µs on the grid, {} SYNCs, {} cycles skipped by stalls, {} of them in short gaps (mean of the gaps seen {:.2} µs); gaps p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs",
             self.mean_us,
             self.count,
             self.skipped,
+            self.skipped_short,
             self.raw_mean_us,
             self.p50_us,
             self.p99_us,

@@ -271,7 +271,7 @@ fn nodes_enable_within_one_second_and_sync_keeps_its_period() {
         (sync.mean_us * 1e3 - nominal_ns).abs() <= 0.01 * nominal_ns,
         "{sync}"
     );
-    assert!(sync.skipped * 10 <= sync.count, "{sync}");
+    assert!(sync.skipped_short * 10 <= sync.count, "{sync}");
     assert_eq!(
         st.canio().stop(),
         Some(0),
@@ -567,7 +567,7 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
         (sync.mean_us - nominal_us).abs() <= 0.01 * nominal_us,
         "{sync}"
     );
-    assert!(sync.skipped * 10 <= sync.count, "{sync}");
+    assert!(sync.skipped_short * 10 <= sync.count, "{sync}");
 }
 
 #[test]

@@ -16,6 +16,7 @@ mod motion;
 mod mpc;
 mod safety;
 mod sensor;
+mod truth;
 
 pub use actuator::ActuatorCommand;
 pub use drive::{
@@ -24,9 +25,10 @@ pub use drive::{
 };
 pub use estimate::{StateEstimate, estimate_valid};
 pub use motion::MotionCommand;
-pub use mpc::{FallbackKind, MpcReference, SolverStatus};
+pub use mpc::{FallbackKind, Generator, MpcReference, SolverStatus};
 pub use safety::{REASON_TEXT_LEN, SafetyLevel, SafetyReason, SafetyResetRequest, SafetyState};
 pub use sensor::{Drive, DriveFeedback, ImuFeedback, SensorFrame, missing};
+pub use truth::PlantTruth;
 
 #[cfg(test)]
 mod tests {
@@ -72,6 +74,7 @@ mod tests {
         check::<MotionCommand>(40);
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);
+        check::<PlantTruth>(152);
     }
 
     #[test]
@@ -87,6 +90,7 @@ mod tests {
         assert_eq!(offset_of!(MotionCommand, header), 0);
         assert_eq!(offset_of!(SafetyState, header), 0);
         assert_eq!(offset_of!(SafetyResetRequest, header), 0);
+        assert_eq!(offset_of!(PlantTruth, header), 0);
         // A few inner offsets other languages (the DBC tooling, a recorder) would rely on.
         assert_eq!(offset_of!(SensorFrame, sync_counter), 24);
         assert_eq!(offset_of!(SensorFrame, wheel_left), 40);
@@ -130,6 +134,7 @@ mod tests {
             FallbackKind::code,
             FallbackKind::from_code,
         );
+        round_trip(Generator::ALL, Generator::code, Generator::from_code);
         round_trip(SafetyLevel::ALL, SafetyLevel::code, SafetyLevel::from_code);
         round_trip(
             SafetyReason::ALL,

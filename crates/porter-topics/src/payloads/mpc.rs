@@ -50,6 +50,17 @@ code_enum! {
     }
 }
 
+code_enum! {
+    /// Which reference generator produced the stream (`porter-mpc --generator`).
+    pub enum Generator {
+        /// The paper's MPC (Section III).
+        Mpc = 0 => "mpc",
+        /// The conventional reference (5): ω_ref = ω_refc, θ_ref from the steady turn. Kept to
+        /// show, through the real stack, what the MPC prevents (Fig. 10).
+        Conventional = 1 => "conventional",
+    }
+}
+
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
 /// Layout: 88 bytes, align 8.
@@ -79,8 +90,10 @@ pub struct MpcReference {
     pub solver_status: u8,
     /// [`FallbackKind`] code (0 = no fallback).
     pub fallback_kind: u8,
+    /// [`Generator`] code: which reference generator the process runs.
+    pub generator: u8,
     /// Zero.
-    pub _reserved: [u8; 2],
+    pub _reserved: [u8; 1],
 }
 impl_payload!(MpcReference, "porter::MpcReference::v1");
 
@@ -103,6 +116,16 @@ impl MpcReference {
     /// Sets the fallback kind.
     pub fn set_fallback(&mut self, kind: FallbackKind) {
         self.fallback_kind = kind.code();
+    }
+
+    /// Generator (`None` for an unknown code).
+    pub const fn generator(&self) -> Option<Generator> {
+        Generator::from_code(self.generator)
+    }
+
+    /// Sets the generator.
+    pub fn set_generator(&mut self, g: Generator) {
+        self.generator = g.code();
     }
 
     /// True when a fallback, not the QP solution, produced this reference.
