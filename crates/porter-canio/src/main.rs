@@ -10,7 +10,6 @@
 
 mod shell;
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -47,21 +46,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("porter-canio: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    porter_proc::main("porter-canio", || run(Cli::parse()))
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {

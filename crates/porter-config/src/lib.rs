@@ -109,6 +109,14 @@ pub struct Mpc {
     /// N_u, control moves.
     #[serde(rename = "Nu")]
     pub nu: usize,
+    /// The q_y and τ bounds are held at this many points per sampling interval: 1 = at the
+    /// samples only, as the paper; S > 1 adds the points k·Ts + j·Ts/S, j = 1 … S−1, predicted
+    /// exactly (the roll loop (6) under the held θ_ref, ω at its held value (10)).
+    pub constraint_substeps: usize,
+    /// The MPC plans q_y inside the bounds tightened by this much on each side: the inner
+    /// loops' tracking error on the whole robot (sensor noise through the roll loop, the yaw
+    /// loop's overshoot) stays inside it, so the true ZMP holds the bound itself [m].
+    pub q_y_margin: f64,
     /// Name of the active entry of `weight_presets`.
     pub weights: String,
     pub bounds: Bounds,
@@ -196,6 +204,11 @@ pub struct Scenarios {
     pub duration: f64,
     /// Integration step of the plant [s] (the paper's "1 ms grid").
     pub plant_dt: f64,
+    /// The whole robot starts at rest: it accelerates to v_ref at this rate before the turn
+    /// (`--plant full`, `porter-sim scenario`) [m/s²].
+    pub approach_accel: f64,
+    /// Straight travel at v_ref after the acceleration, before ω_refc steps [s].
+    pub approach_settle: f64,
 }
 
 /// The CAN bus and the CANopen nodes on it (docs/can-protocol.md).
@@ -429,6 +442,24 @@ impl Config {
 
         let m = &self.mpc;
         v.positive("mpc.Ts", m.ts);
+        v.non_negative("mpc.q_y_margin", m.q_y_margin);
+        v.check(
+            "mpc.q_y_margin",
+            // (Unordered bounds are reported as such below.)
+            m.bounds.q_y_min >= m.bounds.q_y_max
+                || m.q_y_margin < (m.bounds.q_y_max - m.bounds.q_y_min) / 2.0,
+            || {
+                format!(
+                    "must leave room between the q_y bounds, got {}",
+                    m.q_y_margin
+                )
+            },
+        );
+        v.check(
+            "mpc.constraint_substeps",
+            (1..=20).contains(&m.constraint_substeps),
+            || format!("must be 1 … 20, got {}", m.constraint_substeps),
+        );
         v.check("mpc.Nu", m.nu >= 1, || {
             format!("must be >= 1, got {}", m.nu)
         });
@@ -510,6 +541,8 @@ impl Config {
         v.finite("scenario.omega_refc_fig8", sc.omega_refc_fig8);
         v.positive("scenario.duration", sc.duration);
         v.positive("scenario.plant_dt", sc.plant_dt);
+        v.positive("scenario.approach_accel", sc.approach_accel);
+        v.non_negative("scenario.approach_settle", sc.approach_settle);
         v.check("scenario.plant_dt", sc.plant_dt <= m.ts, || {
             format!("must be <= mpc.Ts = {}, got {}", m.ts, sc.plant_dt)
         });

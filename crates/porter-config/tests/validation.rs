@@ -166,3 +166,21 @@ fn can_section_is_checked() {
     let e = err_of(&with_line("control_rate_hz", "control_rate_hz = 300.0"));
     assert_eq!(e.key(), "can.control_rate_hz");
 }
+
+#[test]
+fn the_mpc_margin_and_substeps_are_checked() {
+    let e = err_of(&with_line("q_y_margin =", "q_y_margin = 0.09"));
+    assert_eq!(e.key(), "mpc.q_y_margin");
+    assert!(e.to_string().contains("must leave room"), "{e}");
+    let e = err_of(&with_line(
+        "constraint_substeps =",
+        "constraint_substeps = 0",
+    ));
+    assert_eq!(e.key(), "mpc.constraint_substeps");
+    let e = err_of(&with_line(
+        "support_half_width =",
+        "support_half_width = 0.3",
+    ));
+    assert_eq!(e.key(), "plant.support_half_width");
+    assert!(e.to_string().contains("plant.track_width / 2 = 0.2"), "{e}");
+}

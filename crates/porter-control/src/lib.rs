@@ -1,1 +1,615 @@
-//! porter-control: being written.
+//! porter-control: the inner loops of Fig. 4 of the paper, as a functional core.
+//!
+//! - **WIP control**: speed PI (v_ref − v → pitch set-point ψ_ref, limited to
+//!   `control.pitch_ref_limit`, conditional-integration anti-windup) → balance PD (pitch error,
+//!   pitch rate → the common wheel torque τ_c = τ_L + τ_R).
+//! - **Yaw-rate control**: PI on ω_ref − ω → the differential torque τ_d (τ_R = τ_c/2 + τ_d,
+//!   τ_L = τ_c/2 − τ_d). Balance has priority: τ_d gets what the per-wheel limit leaves; the
+//!   integrator stops while τ_d is cut (anti-windup).
+//! - **Roll 2-DOF control**: an internal reference model of (6), driven by θ_ref, gives θ_d, θ̇_d,
+//!   θ̈_d; the posture torque is the inverse of (27) at θ̈_d with the measured θ, v·ω, ω² (the
+//!   feed-forward, which cancels gravity and the lateral acceleration) plus a PD on θ − θ_d, θ̇ −
+//!   θ̇_d. With the plant equal to (27) the tracking error obeys I ë + k_d ė + k_p e = 0
+//!   (I = J + M h²), so θ follows (6) — what the MPC predicts with.
+//!
+//! The references (θ_ref, ω_ref) come from the MPC while its reference is valid and fresh (held
+//! between its samples, as the paper's ZOH); otherwise from the conventional (5) with a
+//! rate-limited ω_ref (DEGRADED); a stale motion command ramps v_ref and ω_ref to zero while
+//! balancing (SAFE_STOP). A stale, invalid or non-finite estimate disables the drives.
+//!
+//! Time is an input (`now_ns`, CLOCK_MONOTONIC); nothing here allocates after [`Controller::new`].
+
+pub mod tuning;
+
+use nalgebra::Vector3;
+use porter_config::{Bounds, Config, Robot};
+use porter_model::{DiscreteRollLoop, RollLoopModel, tau_nonlinear, theta_ref_conventional};
+use porter_topics::{ActuatorCommand, MotionCommand, MpcReference, StateEstimate, estimate_valid};
+
+/// The error dynamics of the roll feedback: ω_e = this × ω_r (the (6) bandwidth).
+/// `[control]` has no roll-gain keys; the gains follow from `[roll_loop]` and `[robot]`.
+pub const ROLL_ERROR_BANDWIDTH_FACTOR: f64 = 2.0;
+/// Damping ratio of the roll tracking-error dynamics.
+pub const ROLL_ERROR_ZETA: f64 = 1.0;
+/// Share of the MPC bounds (q_y, τ) the fallback reference may use (the rest covers the
+/// linearisation, the yaw lag and the estimator).
+pub const FALLBACK_MARGIN: f64 = 0.8;
+/// The v_ref slew rate is this share of the steady acceleration g·tan(pitch_ref_limit) a lean
+/// at the pitch set-point limit would give.
+pub const V_ACCEL_SHARE: f64 = 0.5;
+/// Largest |ω_ref| the fallback's static search looks at [rad/s].
+const OMEGA_SEARCH_MAX: f64 = 2.0 * std::f64::consts::PI;
+const OMEGA_SEARCH_STEP: f64 = 0.005;
+
+/// Where θ_ref and ω_ref come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReferenceSource {
+    /// The MPC's reference, valid and fresh.
+    Mpc,
+    /// The conventional (5) with a rate-limited ω_ref (the MPC is stale or invalid): DEGRADED.
+    Conventional,
+    /// The motion command is stale (or none came yet): v_ref, ω_ref ramp to zero, balancing.
+    Stopping,
+    /// The estimate is stale, invalid or not finite: drives disabled, zero torque.
+    Disabled,
+}
+
+impl ReferenceSource {
+    pub const fn name(self) -> &'static str {
+        match self {
+            ReferenceSource::Mpc => "mpc",
+            ReferenceSource::Conventional => "conventional",
+            ReferenceSource::Stopping => "stopping",
+            ReferenceSource::Disabled => "disabled",
+        }
+    }
+}
+
+/// All gains of the inner loops, SI units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gains {
+    pub pitch_kp: f64,
+    pub pitch_kd: f64,
+    pub speed_kp: f64,
+    pub speed_ki: f64,
+    pub pitch_ref_limit: f64,
+    pub yaw_kp: f64,
+    pub yaw_ki: f64,
+    /// L [m]: the speed loop feeds back v + L ψ̇, the velocity of the point whose acceleration
+    /// the wheel torque does not move at once (see [`speed_feedback_length`]).
+    pub speed_pitch_rate_length: f64,
+    /// Roll PD on θ − θ_d [N·m/rad]: I ω_e².
+    pub roll_kp: f64,
+    /// Roll PD on θ̇ − θ̇_d [N·m·s/rad]: 2 ζ_e ω_e I.
+    pub roll_kd: f64,
+}
+
+impl Gains {
+    pub fn from_config(cfg: &Config) -> Gains {
+        let c = &cfg.control;
+        let p = &cfg.robot;
+        let inertia = p.j + p.m * p.h * p.h;
+        let w_e = ROLL_ERROR_BANDWIDTH_FACTOR * cfg.roll_loop.omega_r;
+        Gains {
+            pitch_kp: c.pitch_kp,
+            pitch_kd: c.pitch_kd,
+            speed_kp: c.speed_kp,
+            speed_ki: c.speed_ki,
+            pitch_ref_limit: c.pitch_ref_limit,
+            yaw_kp: c.yaw_kp,
+            yaw_ki: c.yaw_ki,
+            speed_pitch_rate_length: speed_feedback_length(cfg),
+            roll_kp: inertia * w_e * w_e,
+            roll_kd: 2.0 * ROLL_ERROR_ZETA * w_e * inertia,
+        }
+    }
+}
+
+/// L of the speed feedback v + L ψ̇ [m].
+///
+/// Linearised at rest, the pitching body and the wheels obey [m_x, m_p l; m_p l, I_a] [v̇; ψ̈] =
+/// [Σ/r; m_p g l ψ − Σ] (porter_model::plant). The common torque Σ moves v̇ by (I_a/r + m_p l)/det
+/// and ψ̈ by −(m_x + m_p l/r)/det, so v̇ + L ψ̈ with L = (I_a + m_p l r)/(m_x r + m_p l) does not see
+/// Σ at all: it depends on ψ only (7.4 m/s² per rad for porter). Feeding v + L ψ̇ back instead of v removes
+/// the non-minimum-phase wheel kick-back (zeros at ±3.5 rad/s) from the speed loop, so the PI
+/// can be several times faster. The mass properties are the robot's own, given in `[plant]`
+/// (the simulator's model of it): the config has no other place for them.
+pub fn speed_feedback_length(cfg: &Config) -> f64 {
+    let k = porter_model::plant::Lumped::new(&cfg.robot, &cfg.plant);
+    let ml = k.m_p * k.l;
+    let r = cfg.robot.r;
+    (k.i_a + ml * r) / (k.m_x * r + ml)
+}
+
+/// What (6) does with a unit-slope ramp of θ_ref: the lag it settles to and the peak θ̈ at the
+/// ramp's start (the impulse response's peak). Used to bound the fallback's rate limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RampResponse {
+    /// θ_ref − θ in the ramp's steady state, per unit slope [s] ((2ζ_r + 1)/ω_r).
+    pub lag: f64,
+    /// max |θ̈| per unit slope [1/s].
+    pub theta_ddot_peak: f64,
+}
+
+impl RampResponse {
+    /// Simulates the discretised (6) on a unit ramp for 20/ω_r.
+    pub fn of(model: &DiscreteRollLoop, omega_r: f64) -> RampResponse {
+        let n = (20.0 / omega_r / model.dt).ceil() as usize;
+        let mut x = Vector3::zeros();
+        let mut peak: f64 = 0.0;
+        let mut t = 0.0;
+        for _ in 0..n {
+            // ZOH of the ramp at the step's midpoint: the exact ramp to first order.
+            x = model.step(&x, t + model.dt / 2.0);
+            t += model.dt;
+            peak = peak.max(x[0].abs());
+        }
+        RampResponse {
+            lag: t - x[2],
+            theta_ddot_peak: peak,
+        }
+    }
+}
+
+/// The DEGRADED / SAFE_STOP reference limits.
+///
+/// Quasi-static turn: ω ≈ ω_ref (the yaw loop is much faster than (6)) while θ follows
+/// θ_ref = (5)(v, ω_ref) through (6). (5) makes q_y of (26) zero at θ = θ_ref, so with ω_ref
+/// ramping at α the residual is what (6) lags: θ − θ_ref ≤ S α T_lag with S = |∂θ_ref/∂ω| ≤
+/// v (h + r)/(h g) (its value at ω = 0) and T_lag = (2ζ_r + 1)/ω_r, plus c1·θ̈ with θ̈ ≤ S α ·
+/// (peak of (6)'s impulse response) at the ramp's kinks. So by (26) and (28)
+///   |q_y| ≤ (|c2| T_lag + c1 θ̈_pk) S α,
+///   |τ|  ≤ τ_ss + (|c5| T_lag + c4 θ̈_pk) S α, τ_ss the steady torque of the turn,
+/// with c2, c5 at the largest ω the fallback allows. α is the largest rate keeping both inside
+/// FALLBACK_MARGIN of the MPC bounds. The largest |ω_ref| itself is where, with θ_ref clamped to
+/// its bounds, the steady (3) and (27) reach that margin (found by a scan, cached per v).
+#[derive(Debug, Clone)]
+pub struct FallbackLimits {
+    robot: Robot,
+    bounds: Bounds,
+    ramp: RampResponse,
+    /// v_ref slew rate [m/s²].
+    pub v_accel: f64,
+    cached_v: f64,
+    cached_omega_max: f64,
+}
+
+impl FallbackLimits {
+    pub fn new(cfg: &Config, model: &DiscreteRollLoop) -> FallbackLimits {
+        let mut f = FallbackLimits {
+            robot: cfg.robot,
+            bounds: cfg.mpc.bounds,
+            ramp: RampResponse::of(model, cfg.roll_loop.omega_r),
+            v_accel: V_ACCEL_SHARE * cfg.robot.g * cfg.control.pitch_ref_limit.tan(),
+            cached_v: f64::NAN,
+            cached_omega_max: 0.0,
+        };
+        f.omega_max(0.0);
+        f
+    }
+
+    pub fn ramp(&self) -> RampResponse {
+        self.ramp
+    }
+
+    /// θ_ref of (5), clamped to the MPC's θ_ref bounds (20).
+    pub fn theta_ref(&self, v_ref: f64, omega_ref: f64) -> f64 {
+        theta_ref_conventional(&self.robot, v_ref, omega_ref)
+            .clamp(self.bounds.theta_ref_min, self.bounds.theta_ref_max)
+    }
+
+    fn q_y_limit(&self) -> f64 {
+        FALLBACK_MARGIN * self.bounds.q_y_max.min(-self.bounds.q_y_min)
+    }
+
+    fn tau_limit(&self) -> f64 {
+        FALLBACK_MARGIN * self.bounds.tau_max.min(-self.bounds.tau_min)
+    }
+
+    /// Steady turn at (v, ω) with θ = clamped (5): q_y by (3) and τ by (27), θ̈ = 0.
+    pub fn steady(&self, v: f64, omega: f64) -> (f64, f64) {
+        let theta = self.theta_ref(v, omega);
+        (
+            porter_model::q_y_nonlinear(&self.robot, v, omega, theta, 0.0),
+            tau_nonlinear(&self.robot, v, omega, theta, 0.0),
+        )
+    }
+
+    /// The largest |ω_ref| whose steady turn keeps q_y and τ inside the margin [rad/s].
+    pub fn omega_max(&mut self, v: f64) -> f64 {
+        let v = v.abs();
+        if v == self.cached_v {
+            return self.cached_omega_max;
+        }
+        let (ql, tl) = (self.q_y_limit(), self.tau_limit());
+        let mut w = 0.0;
+        while w + OMEGA_SEARCH_STEP <= OMEGA_SEARCH_MAX {
+            let next = w + OMEGA_SEARCH_STEP;
+            let (q, t) = self.steady(v, next);
+            if q.abs() > ql || t.abs() > tl {
+                break;
+            }
+            w = next;
+        }
+        self.cached_v = v;
+        self.cached_omega_max = w;
+        w
+    }
+
+    /// The rate limit α of ω_ref at speed v [rad/s²] (see the type's doc).
+    pub fn omega_rate(&mut self, v: f64) -> f64 {
+        let v = v.abs();
+        let w = self.omega_max(v);
+        let p = &self.robot;
+        let k = porter_model::OutputCoefficients::new(p, v, w * w);
+        let slope = v * (p.h + p.r) / (p.h * p.g);
+        if slope <= 0.0 {
+            return f64::INFINITY;
+        }
+        // Steady torque over 0..=w (it peaks at ω = sqrt(g/(h+r)) unclamped).
+        let w_peak = (p.g / (p.h + p.r)).sqrt().min(w);
+        let tau_ss = self
+            .steady(v, w_peak)
+            .1
+            .abs()
+            .max(self.steady(v, w).1.abs());
+        let k_q = (k.c2.abs() * self.ramp.lag + k.c1 * self.ramp.theta_ddot_peak) * slope;
+        let k_t = (k.c5.abs() * self.ramp.lag + k.c4 * self.ramp.theta_ddot_peak) * slope;
+        let a_q = self.q_y_limit() / k_q;
+        let a_t = ((self.tau_limit() - tau_ss) / k_t).max(0.0);
+        a_q.min(a_t)
+    }
+}
+
+/// The loops' internal signals of the last step (diagnostics, plots, tests).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Terms {
+    pub v_ref: f64,
+    pub omega_ref: f64,
+    pub theta_ref: f64,
+    pub pitch_ref: f64,
+    /// Reference model (6): θ_d, θ̇_d, θ̈_d.
+    pub theta_d: f64,
+    pub theta_dot_d: f64,
+    pub theta_ddot_d: f64,
+    /// Common and differential wheel torque as applied [N·m].
+    pub tau_common: f64,
+    pub tau_diff: f64,
+    /// Roll feed-forward (inverse (27)) and feedback parts [N·m], before the clamp.
+    pub tau_ff: f64,
+    pub tau_fb: f64,
+    pub speed_integral: f64,
+    pub yaw_integral: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Stamped<T> {
+    stamp_ns: u64,
+    value: T,
+}
+
+/// The inner loops. See the crate doc.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    robot: Robot,
+    gains: Gains,
+    period: f64,
+    period_ns: u64,
+    wheel_limit: f64,
+    posture_limit: f64,
+    estimate_stale_ns: u64,
+    reference_stale_ns: u64,
+    motion_stale_ns: u64,
+    max_steps: u32,
+    bounds: Bounds,
+    roll_model: DiscreteRollLoop,
+    fallback: FallbackLimits,
+
+    motion: Option<Stamped<(f64, f64)>>,
+    reference: Option<Stamped<(f64, f64)>>,
+    reference_valid: bool,
+    /// ω_ref of the last valid MPC reference: the yaw loop tracks it over the next Ts (10).
+    omega_ref_prev_sample: Option<f64>,
+
+    source: ReferenceSource,
+    reason: &'static str,
+    engaged: bool,
+    last_sensor_stamp_ns: u64,
+    last_sensor_seq: u64,
+    last_sensor_stamp_seen_ns: u64,
+    v_ref: f64,
+    omega_ref: f64,
+    speed_integral: f64,
+    yaw_integral: f64,
+    x_r: Vector3<f64>,
+    terms: Terms,
+}
+
+fn secs_to_ns(s: f64) -> u64 {
+    (s * 1e9).round().max(0.0) as u64
+}
+
+fn toward(x: f64, target: f64, max_step: f64) -> f64 {
+    x + (target - x).clamp(-max_step, max_step)
+}
+
+impl Controller {
+    pub fn new(cfg: &Config) -> Controller {
+        let c = &cfg.control;
+        let period = 1.0 / cfg.can.control_rate_hz;
+        let roll_model = RollLoopModel::new(&cfg.roll_loop).discretize(period);
+        let fallback = FallbackLimits::new(cfg, &roll_model);
+        Controller {
+            robot: cfg.robot,
+            gains: Gains::from_config(cfg),
+            period,
+            period_ns: secs_to_ns(period),
+            wheel_limit: c.wheel_torque_limit,
+            posture_limit: c.posture_torque_limit,
+            estimate_stale_ns: secs_to_ns(c.estimate_stale_periods * period),
+            reference_stale_ns: secs_to_ns(c.reference_stale_samples * cfg.mpc.ts),
+            motion_stale_ns: secs_to_ns(c.motion_stale),
+            max_steps: c.estimate_stale_periods.ceil().max(1.0) as u32,
+            bounds: cfg.mpc.bounds,
+            roll_model,
+            fallback,
+            motion: None,
+            reference: None,
+            reference_valid: false,
+            omega_ref_prev_sample: None,
+            source: ReferenceSource::Disabled,
+            reason: "no estimate yet",
+            engaged: false,
+            last_sensor_stamp_ns: 0,
+            last_sensor_seq: 0,
+            last_sensor_stamp_seen_ns: 0,
+            v_ref: 0.0,
+            omega_ref: 0.0,
+            speed_integral: 0.0,
+            yaw_integral: 0.0,
+            x_r: Vector3::zeros(),
+            terms: Terms::default(),
+        }
+    }
+
+    pub fn gains(&self) -> &Gains {
+        &self.gains
+    }
+
+    /// The control period [s].
+    pub fn period(&self) -> f64 {
+        self.period
+    }
+
+    pub fn fallback(&mut self) -> &mut FallbackLimits {
+        &mut self.fallback
+    }
+
+    /// The source used by the last [`Controller::on_estimate`].
+    pub fn source(&self) -> ReferenceSource {
+        self.source
+    }
+
+    /// Why the last step used its source (one short phrase, for the log).
+    pub fn reason(&self) -> &'static str {
+        self.reason
+    }
+
+    pub fn terms(&self) -> &Terms {
+        &self.terms
+    }
+
+    /// A new motion command (v_ref, ω_refc). An invalid or non-finite one is ignored (the last
+    /// good one ages into "stale").
+    pub fn on_motion(&mut self, _now_ns: u64, m: &MotionCommand) {
+        if m.header.is_valid() && m.v_ref.is_finite() && m.omega_refc.is_finite() {
+            self.motion = Some(Stamped {
+                stamp_ns: m.header.stamp_ns,
+                value: (m.v_ref, m.omega_refc),
+            });
+        }
+    }
+
+    /// A new MPC reference (θ_ref, ω_ref), held until the next one. An invalid one switches to
+    /// the conventional fallback at once.
+    ///
+    /// θ_ref[k] applies at once; the yaw-rate loop tracks ω_ref[k−1], the previous sample's:
+    /// the MPC predicts with (10) — over [kTs, (k+1)Ts) the yaw loop delivers ω_ref[k−1] — so
+    /// the lean it plans comes before the turn rate that needs it. Tracking ω_ref[k] at once
+    /// (this yaw loop is faster than Ts) brings the centripetal load a sample early, before the
+    /// lean, and drives q_y and τ past the bounds the plan respected.
+    pub fn on_reference(&mut self, _now_ns: u64, r: &MpcReference) {
+        let ok = r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite();
+        self.reference_valid = ok;
+        let omega_prev = match self.omega_ref_prev_sample {
+            Some(w) if ok => w,
+            _ => r.omega_ref,
+        };
+        self.omega_ref_prev_sample = ok.then_some(r.omega_ref);
+        self.reference = Some(Stamped {
+            stamp_ns: r.header.stamp_ns,
+            value: (r.theta_ref, omega_prev),
+        });
+    }
+
+    fn disabled(&mut self, e: &StateEstimate, reason: &'static str) -> ActuatorCommand {
+        self.source = ReferenceSource::Disabled;
+        self.reason = reason;
+        self.engaged = false;
+        self.speed_integral = 0.0;
+        self.yaw_integral = 0.0;
+        self.terms = Terms::default();
+        let mut cmd = ActuatorCommand {
+            sensor_seq: e.sensor_seq,
+            sensor_stamp_ns: e.sensor_stamp_ns,
+            enable: 0,
+            ..ActuatorCommand::default()
+        };
+        // Valid: control vouches for "disable, zero torque".
+        cmd.header.set_valid(true);
+        cmd
+    }
+
+    fn estimate_finite(e: &StateEstimate) -> bool {
+        [e.v, e.omega, e.pitch, e.pitch_rate, e.theta, e.theta_dot]
+            .iter()
+            .all(|x| x.is_finite())
+    }
+
+    /// The command to publish when the process stops: drives disabled, zero torque, tagged
+    /// with the last estimate seen. Leaves the controller disengaged.
+    pub fn final_command(&mut self) -> ActuatorCommand {
+        let e = StateEstimate {
+            sensor_seq: self.last_sensor_seq,
+            sensor_stamp_ns: self.last_sensor_stamp_seen_ns,
+            ..StateEstimate::default()
+        };
+        self.disabled(&e, "shutdown")
+    }
+
+    /// One control step: one command per estimate.
+    pub fn on_estimate(&mut self, now_ns: u64, e: &StateEstimate) -> ActuatorCommand {
+        self.last_sensor_seq = e.sensor_seq;
+        self.last_sensor_stamp_seen_ns = e.sensor_stamp_ns;
+        if !e.header.is_valid() || !e.has(estimate_valid::REQUIRED) {
+            return self.disabled(e, "estimate invalid");
+        }
+        if !Self::estimate_finite(e) {
+            return self.disabled(e, "estimate not finite");
+        }
+        if e.header.age_ns(now_ns) > self.estimate_stale_ns {
+            return self.disabled(e, "estimate stale");
+        }
+
+        // Steps of the control grid since the last estimate (a missed one still advances the
+        // reference model and the integrators by its period).
+        let steps = if self.engaged && e.sensor_stamp_ns > self.last_sensor_stamp_ns {
+            let n = ((e.sensor_stamp_ns - self.last_sensor_stamp_ns) as f64
+                / self.period_ns as f64)
+                .round();
+            (n as u32).clamp(1, self.max_steps)
+        } else {
+            1
+        };
+        if !self.engaged {
+            // Bumpless start: the references and (6) begin where the robot is.
+            self.engaged = true;
+            self.v_ref = e.v;
+            self.omega_ref = e.omega;
+            self.speed_integral = 0.0;
+            self.yaw_integral = 0.0;
+            self.x_r = Vector3::new(0.0, e.theta_dot, e.theta);
+        }
+        self.last_sensor_stamp_ns = e.sensor_stamp_ns;
+        let dt = f64::from(steps) * self.period;
+
+        // Source and references.
+        let motion = self
+            .motion
+            .filter(|m| now_ns.saturating_sub(m.stamp_ns) <= self.motion_stale_ns);
+        let reference = self.reference.filter(|r| {
+            self.reference_valid && now_ns.saturating_sub(r.stamp_ns) <= self.reference_stale_ns
+        });
+        let (source, reason) = match (motion, reference) {
+            (None, _) if self.motion.is_none() => (ReferenceSource::Stopping, "no motion command"),
+            (None, _) => (ReferenceSource::Stopping, "motion command stale"),
+            (Some(_), Some(_)) => (ReferenceSource::Mpc, "MPC reference fresh"),
+            (Some(_), None) if self.reference.is_none() => {
+                (ReferenceSource::Conventional, "no MPC reference")
+            }
+            (Some(_), None) if !self.reference_valid => {
+                (ReferenceSource::Conventional, "MPC reference invalid")
+            }
+            (Some(_), None) => (ReferenceSource::Conventional, "MPC reference stale"),
+        };
+        self.source = source;
+        self.reason = reason;
+        let (v_target, omega_target) = motion.map_or((0.0, 0.0), |m| m.value);
+        self.v_ref = toward(self.v_ref, v_target, self.fallback.v_accel * dt);
+        let v_for_limits = self.v_ref.abs().max(v_target.abs());
+        let theta_ref = match (source, reference) {
+            (ReferenceSource::Mpc, Some(r)) => {
+                let (theta_ref, omega_ref) = r.value;
+                self.omega_ref = omega_ref;
+                theta_ref.clamp(self.bounds.theta_ref_min, self.bounds.theta_ref_max)
+            }
+            _ => {
+                let omega_max = self.fallback.omega_max(v_for_limits);
+                let alpha = self.fallback.omega_rate(v_for_limits);
+                let target = if source == ReferenceSource::Stopping {
+                    0.0
+                } else {
+                    omega_target.clamp(-omega_max, omega_max)
+                };
+                self.omega_ref = toward(self.omega_ref, target, alpha * dt);
+                self.fallback.theta_ref(self.v_ref, self.omega_ref)
+            }
+        };
+
+        // Roll reference model (6), θ_ref held over the steps.
+        for _ in 0..steps {
+            self.x_r = self.roll_model.step(&self.x_r, theta_ref);
+        }
+        let (theta_ddot_d, theta_dot_d, theta_d) = (self.x_r[0], self.x_r[1], self.x_r[2]);
+
+        let g = self.gains;
+        // WIP: speed PI → pitch set-point (anti-windup: no integration into the limit).
+        let e_v = self.v_ref - (e.v + g.speed_pitch_rate_length * e.pitch_rate);
+        let pitch_ref_raw = g.speed_kp * e_v + g.speed_ki * self.speed_integral;
+        let pitch_ref = pitch_ref_raw.clamp(-g.pitch_ref_limit, g.pitch_ref_limit);
+        if pitch_ref == pitch_ref_raw || pitch_ref_raw.signum() != e_v.signum() {
+            self.speed_integral += e_v * dt;
+        }
+        // Balance PD → common torque (both wheels), limited to what the wheels can give.
+        let tau_common = (g.pitch_kp * (e.pitch - pitch_ref) + g.pitch_kd * e.pitch_rate)
+            .clamp(-2.0 * self.wheel_limit, 2.0 * self.wheel_limit);
+        let half = tau_common / 2.0;
+        // Yaw PI → differential torque, inside what the wheel limit leaves.
+        let e_w = self.omega_ref - e.omega;
+        let tau_diff_raw = g.yaw_kp * e_w + g.yaw_ki * self.yaw_integral;
+        let room = self.wheel_limit - half.abs();
+        let tau_diff = tau_diff_raw.clamp(-room, room);
+        if tau_diff == tau_diff_raw || tau_diff_raw.signum() != e_w.signum() {
+            self.yaw_integral += e_w * dt;
+        }
+
+        // Roll 2-DOF: inverse of (27) at θ̈_d with the measured θ, v, ω, plus PD on the error.
+        let tau_ff = tau_nonlinear(&self.robot, e.v, e.omega, e.theta, theta_ddot_d);
+        let tau_fb = -g.roll_kp * (e.theta - theta_d) - g.roll_kd * (e.theta_dot - theta_dot_d);
+        let posture = (tau_ff + tau_fb).clamp(-self.posture_limit, self.posture_limit);
+
+        let wheel_left = (half - tau_diff).clamp(-self.wheel_limit, self.wheel_limit);
+        let wheel_right = (half + tau_diff).clamp(-self.wheel_limit, self.wheel_limit);
+        self.terms = Terms {
+            v_ref: self.v_ref,
+            omega_ref: self.omega_ref,
+            theta_ref,
+            pitch_ref,
+            theta_d,
+            theta_dot_d,
+            theta_ddot_d,
+            tau_common,
+            tau_diff,
+            tau_ff,
+            tau_fb,
+            speed_integral: self.speed_integral,
+            yaw_integral: self.yaw_integral,
+        };
+        let cmd = ActuatorCommand {
+            wheel_left_torque: wheel_left,
+            wheel_right_torque: wheel_right,
+            posture_torque: posture,
+            sensor_seq: e.sensor_seq,
+            sensor_stamp_ns: e.sensor_stamp_ns,
+            enable: 1,
+            ..ActuatorCommand::default()
+        };
+        if cmd.torques_finite() {
+            let mut cmd = cmd;
+            cmd.header.set_valid(true);
+            cmd
+        } else {
+            self.disabled(e, "torque not finite")
+        }
+    }
+}

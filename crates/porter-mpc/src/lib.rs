@@ -15,6 +15,7 @@
 //!   with F_xi = Σ_{j≥i} F_j, i.e. θ_ref(k+j|k) = θ_ref[k−1] + Σ_{l≤j} Δθ_ref(k+l|k) is bounded
 //!   for j = 0 … Nu−1 ((21) bounds θ_ref(k|k) … θ_ref(k+Nu−1|k), the ones actually applied).
 
+pub mod node;
 pub mod prediction;
 
 use clarabel::algebra::CscMatrix;
@@ -24,7 +25,9 @@ use clarabel::solver::{
 };
 use nalgebra::{DMatrix, SMatrix, Vector2};
 use porter_config::{Bounds, Config, Robot, Weights};
-use porter_model::{AugmentedModel, NU, NX, OutputCoefficients, input, state};
+use porter_model::{
+    AugmentedModel, Matrix5, Matrix5x2, NU, NX, OutputCoefficients, RollLoopModel, input, state,
+};
 
 pub use prediction::Prediction;
 
@@ -170,6 +173,13 @@ pub enum MpcError {
 pub struct MpcParams {
     pub robot: Robot,
     pub model: AugmentedModel,
+    /// The closed roll loop (6) and Ts it was discretised at (for the points between samples).
+    pub roll_loop: porter_config::RollLoop,
+    pub ts: f64,
+    /// q_y / τ constraint points per Ts (1: at the samples, as the paper).
+    pub constraint_substeps: usize,
+    /// The q_y bounds are tightened by this on each side in the QP [m] (0: the paper).
+    pub q_y_margin: f64,
     pub np: usize,
     pub nu: usize,
     pub weights: Weights,
@@ -192,6 +202,10 @@ impl MpcParams {
         Ok(MpcParams {
             robot: cfg.robot,
             model: AugmentedModel::from_config(&cfg.roll_loop, cfg.mpc.ts),
+            roll_loop: cfg.roll_loop,
+            ts: cfg.mpc.ts,
+            constraint_substeps: cfg.mpc.constraint_substeps,
+            q_y_margin: cfg.mpc.q_y_margin,
             np: cfg.mpc.np,
             nu: cfg.mpc.nu,
             weights,
@@ -266,9 +280,23 @@ pub struct Mpc {
 impl QpBuilder {
     pub fn new(params: MpcParams) -> Self {
         let (np, nu) = (params.np, params.nu);
-        let prediction = Prediction::new(&params.model, np, nu);
+        let sub: Vec<(Matrix5, Matrix5x2)> = (1..params.constraint_substeps)
+            .map(|j| {
+                let dt = params.ts * j as f64 / params.constraint_substeps as f64;
+                let r = RollLoopModel::new(&params.roll_loop).discretize(dt);
+                let mut a = Matrix5::identity();
+                a.fixed_view_mut::<3, 3>(0, 0).copy_from(&r.a_r);
+                let mut b = Matrix5x2::zeros();
+                b.fixed_view_mut::<3, 1>(0, input::THETA_REF)
+                    .copy_from(&r.b_r);
+                (a, b)
+            })
+            .collect();
+        let prediction = Prediction::new(&params.model, &sub, np, nu);
         let n = prediction.n_du();
-        let m = 4 * np + 2 * nu;
+        // Constraint points: the samples, then the points between them.
+        let npc = prediction.n_points();
+        let m = 4 * npc + 2 * nu;
         let w = &params.weights;
         let q_diag: Vec<[f64; 4]> = (0..np)
             .map(|i| {
@@ -323,25 +351,31 @@ impl QpBuilder {
             let l = col / NU;
             let blocks: [(usize, RowKind); 4] = [
                 (0, AEntry::QyUpper),
-                (np, AEntry::QyLower),
-                (2 * np, AEntry::TauUpper),
-                (3 * np, AEntry::TauLower),
+                (npc, AEntry::QyLower),
+                (2 * npc, AEntry::TauUpper),
+                (3 * npc, AEntry::TauLower),
             ];
+            let per = prediction.substeps - 1;
             for (offset, make) in blocks {
-                // Δu(k+l) first acts on the prediction step l+1 (row index l).
+                // Δu(k+l) first acts on the prediction step l+1 (row index l) and on the
+                // points of interval l (after X[k+l]), rows Np + l·(S−1) …
                 for i in l..np {
                     rowval.push(offset + i);
                     a_entries.push(make(i));
+                }
+                for r in (np + l * per)..npc {
+                    rowval.push(offset + r);
+                    a_entries.push(make(r));
                 }
             }
             if col % NU == input::THETA_REF {
                 // θ_ref(k+j|k) contains Δθ_ref(k+l|k) for j ≥ l.
                 for j in l..nu {
-                    rowval.push(4 * np + j);
+                    rowval.push(4 * npc + j);
                     a_entries.push(AEntry::ThetaUpper);
                 }
                 for j in l..nu {
-                    rowval.push(4 * np + nu + j);
+                    rowval.push(4 * npc + nu + j);
                     a_entries.push(AEntry::ThetaLower);
                 }
             }
@@ -358,10 +392,10 @@ impl QpBuilder {
             p_template,
             a_template,
             a_entries,
-            theta_q: DMatrix::zeros(np, n),
-            theta_tau: DMatrix::zeros(np, n),
-            free_q: vec![0.0; np],
-            free_tau: vec![0.0; np],
+            theta_q: DMatrix::zeros(npc, n),
+            theta_tau: DMatrix::zeros(npc, n),
+            free_q: vec![0.0; npc],
+            free_tau: vec![0.0; npc],
             free_omega: vec![0.0; np],
             free_jerk: vec![0.0; np],
             h: DMatrix::zeros(n, n),
@@ -381,7 +415,7 @@ impl QpBuilder {
         &self.prediction
     }
 
-    /// Number of constraint rows, 4·Np + 2·Nu.
+    /// Number of constraint rows, 4·Np·S + 2·Nu.
     pub fn n_constraints(&self) -> usize {
         self.b_vec.len()
     }
@@ -463,24 +497,33 @@ impl QpBuilder {
         // b: [max − free; −min + free] for q_y and τ ((35), (36) with the signs corrected), and
         // (43) for θ_ref.
         let bd = &self.params.bounds;
-        for i in 0..np {
-            self.b_vec[i] = bd.q_y_max - self.free_q[i];
-            self.b_vec[np + i] = -bd.q_y_min + self.free_q[i];
-            self.b_vec[2 * np + i] = bd.tau_max - self.free_tau[i];
-            self.b_vec[3 * np + i] = -bd.tau_min + self.free_tau[i];
+        let m_q = self.params.q_y_margin;
+        let npc = self.free_q.len();
+        for i in 0..npc {
+            self.b_vec[i] = bd.q_y_max - m_q - self.free_q[i];
+            self.b_vec[npc + i] = -(bd.q_y_min + m_q) + self.free_q[i];
+            self.b_vec[2 * npc + i] = bd.tau_max - self.free_tau[i];
+            self.b_vec[3 * npc + i] = -bd.tau_min + self.free_tau[i];
         }
         let nu = self.params.nu;
         let theta_prev = input.u_prev[input::THETA_REF];
         for j in 0..nu {
-            self.b_vec[4 * np + j] = bd.theta_ref_max - theta_prev;
-            self.b_vec[4 * np + nu + j] = -bd.theta_ref_min + theta_prev;
+            self.b_vec[4 * npc + j] = bd.theta_ref_max - theta_prev;
+            self.b_vec[4 * npc + nu + j] = -bd.theta_ref_min + theta_prev;
         }
     }
 
-    /// max |q̂_y| and |τ̂| over the horizon for a ΔU, from the last [`QpBuilder::build`].
+    /// The q_y and τ constraint rows of the last build at every constraint point (the Np
+    /// samples, then the points between them): free responses and condensed rows. For tests.
+    pub fn constraint_rows(&self) -> (&[f64], &[f64], &DMatrix<f64>, &DMatrix<f64>) {
+        (&self.free_q, &self.free_tau, &self.theta_q, &self.theta_tau)
+    }
+
+    /// max |q̂_y| and |τ̂| over the horizon (every constraint point) for a ΔU, from the last
+    /// [`QpBuilder::build`].
     pub fn peaks(&self, delta_u: &[f64]) -> (f64, f64) {
         let (mut pq, mut pt) = (0.0f64, 0.0f64);
-        for i in 0..self.params.np {
+        for i in 0..self.free_q.len() {
             let (mut q, mut t) = (self.free_q[i], self.free_tau[i]);
             for (a, du) in delta_u.iter().enumerate() {
                 q += self.theta_q[(i, a)] * du;

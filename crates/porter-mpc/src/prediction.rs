@@ -5,6 +5,11 @@
 //! state that C reads, and an output's rows are a linear combination of those rows with the
 //! coefficients of (14). That keeps the per-step rebuild to a few multiply-adds per entry.
 //!
+//! Constraint points between the samples (`mpc.constraint_substeps` S > 1): the state at
+//! (i + j/S)·Ts is A_j X[k+i] + B_j u[k+i], with (A_j, B_j) the roll loop (6) over j·Ts/S under
+//! the held θ_ref and ω held at ω_ref[k+i−1] (10) (the ω state is not advanced: it changes at
+//! the sample). Those rows follow the Np sample rows; only the constraints read them.
+//!
 //! (31) as printed ends the u[k−1] column at Σ_{i<Nu} AⁱB; the derivation gives, for prediction
 //! step i (1-based), S_i = Σ_{m=0}^{i−1} A^m B, up to S_Np. Block (i, l) of Θ (l = 0 … Nu−1) is
 //! S_{i−l} for i > l, zero otherwise, since u(k+j) = u[k−1] + Σ_{l ≤ min(j, Nu−1)} Δu(k+l).
@@ -20,14 +25,16 @@ const READ_STATES: [usize; 4] = [
     state::OMEGA_REF_PREV,
 ];
 
-/// One state's rows of the state prediction over the horizon.
+/// One state's rows of the state prediction over the horizon: Np sample rows, then
+/// Np·(S−1) rows between the samples (interval i, point j at row Np + i·(S−1) + j − 1).
 #[derive(Debug, Clone)]
 pub struct StateRows {
-    /// Np × NX: row i is row `s` of A^{i+1}.
+    /// row i < Np is row `s` of A^{i+1}; a sub row of interval i, point j: of A_j A^i.
     pub phi: DMatrix<f64>,
-    /// Np × NU: row i is row `s` of S_{i+1}.
+    /// row i < Np is row `s` of S_{i+1}; a sub row: of A_j S_i + B_j.
     pub upsilon: DMatrix<f64>,
-    /// Np × 2Nu: row i, column 2l+c is entry (s, c) of S_{i+1−l} for l ≤ i, else 0.
+    /// row i < Np, column 2l+c: entry (s, c) of S_{i+1−l} for l ≤ i, else 0; a sub row of
+    /// interval i: of A_j S_{i−l} + B_j for l ≤ i.
     pub theta: DMatrix<f64>,
 }
 
@@ -36,15 +43,20 @@ pub struct StateRows {
 pub struct Prediction {
     pub np: usize,
     pub nu: usize,
+    /// Constraint points per interval, S (1: the samples only).
+    pub substeps: usize,
     rows: [StateRows; 4],
 }
 
 impl Prediction {
-    pub fn new(model: &AugmentedModel, np: usize, nu: usize) -> Self {
+    /// `sub[j − 1]` = (A_j, B_j) for j = 1 … S−1 (empty: constraints at the samples only).
+    pub fn new(model: &AugmentedModel, sub: &[(Matrix5, Matrix5x2)], np: usize, nu: usize) -> Self {
         assert!(
             np >= nu && nu >= 1,
             "Np >= Nu >= 1 (validated by porter-config)"
         );
+        let per = sub.len();
+        let rows_total = np * (1 + per);
         // A^i and S_i = Σ_{m<i} A^m B for i = 1 … Np.
         let mut a_pow: Vec<Matrix5> = Vec::with_capacity(np + 1);
         let mut s: Vec<Matrix5x2> = Vec::with_capacity(np + 1);
@@ -56,9 +68,9 @@ impl Prediction {
         }
         let n = NU * nu;
         let rows = READ_STATES.map(|st| {
-            let mut phi = DMatrix::zeros(np, NX);
-            let mut upsilon = DMatrix::zeros(np, NU);
-            let mut theta = DMatrix::zeros(np, n);
+            let mut phi = DMatrix::zeros(rows_total, NX);
+            let mut upsilon = DMatrix::zeros(rows_total, NU);
+            let mut theta = DMatrix::zeros(rows_total, n);
             for i in 0..np {
                 let step = i + 1;
                 for c in 0..NX {
@@ -72,6 +84,24 @@ impl Prediction {
                         theta[(i, NU * l + c)] = s[step - l][(st, c)];
                     }
                 }
+                // Between X[k+i] and X[k+i+1]: u[k+i] = u[k−1] + Σ_{l ≤ min(i, Nu−1)} Δu(k+l).
+                for (j, (aj, bj)) in sub.iter().enumerate() {
+                    let r = np + i * per + j;
+                    let ph = aj * a_pow[i];
+                    let up = aj * s[i] + bj;
+                    for c in 0..NX {
+                        phi[(r, c)] = ph[(st, c)];
+                    }
+                    for c in 0..NU {
+                        upsilon[(r, c)] = up[(st, c)];
+                    }
+                    for l in 0..nu.min(i + 1) {
+                        let blk = aj * s[i - l] + bj;
+                        for c in 0..NU {
+                            theta[(r, NU * l + c)] = blk[(st, c)];
+                        }
+                    }
+                }
             }
             StateRows {
                 phi,
@@ -79,7 +109,12 @@ impl Prediction {
                 theta,
             }
         });
-        Prediction { np, nu, rows }
+        Prediction {
+            np,
+            nu,
+            substeps: per + 1,
+            rows,
+        }
     }
 
     /// Rows of one state the output matrix reads (`state::THETA_DDOT`, `THETA`,
@@ -92,13 +127,18 @@ impl Prediction {
         &self.rows[idx]
     }
 
+    /// Constraint points: Np samples plus Np·(S−1) between them.
+    pub fn n_points(&self) -> usize {
+        self.np * self.substeps
+    }
+
     /// Number of decision variables, 2·Nu.
     pub fn n_du(&self) -> usize {
         NU * self.nu
     }
 
-    /// Fills one output's condensed rows `theta_out` (Np × 2Nu) and its free response, for the
-    /// output Σ_s coef_s · state_s. No allocation.
+    /// Fills one output's condensed rows `theta_out` (every constraint point × 2Nu) and its
+    /// free response, for the output Σ_s coef_s · state_s. No allocation.
     pub fn output_rows_into(
         &self,
         coefs: &[(usize, f64)],
@@ -116,8 +156,9 @@ impl Prediction {
         self.free_response_into(coefs, x, u_prev, free_out);
     }
 
-    /// The free response Φ_o X + Υ_o u[k−1] (Np values) of the output Σ_s coef_s · state_s:
-    /// the prediction with ΔU = 0. No allocation.
+    /// The free response Φ_o X + Υ_o u[k−1] of the output Σ_s coef_s · state_s at the first
+    /// `free_out.len()` points (Np: the samples; [`Prediction::n_points`]: with the points
+    /// between them): the prediction with ΔU = 0. No allocation.
     pub fn free_response_into(
         &self,
         coefs: &[(usize, f64)],

@@ -64,18 +64,20 @@ fn solution_is_feasible_and_optimal() {
         assert!(viol < 1e-7, "constraint violation {viol:e}");
         assert!(neg_dual < 1e-9, "negative dual {neg_dual:e}");
         assert!(compl < 1e-6, "complementarity {compl:e}");
-        // Predicted peaks respect the bounds.
+        // Predicted peaks (at every constraint point) respect the bounds.
         assert!(out.predicted_peak_q_y <= 0.080 + 1e-7);
         assert!(out.predicted_peak_tau <= 12.06 + 1e-6);
         assert!(out.theta_ref.abs() <= 0.24 + 1e-9);
     }
-    // At rest with a full-rate request, the q_y bound is what limits the turn.
+    // At rest with a full-rate request, the q_y bound (tightened by mpc.q_y_margin) is what
+    // limits the turn.
     let out = mpc.step(&MpcInput::at_rest(1.667, 1.766));
     let (.., active) = check_kkt(&mpc);
     assert!(active >= 1, "expected an active constraint, got {active}");
+    let planned_bound = 0.080 - common::config().mpc.q_y_margin;
     assert!(
-        (out.predicted_peak_q_y - 0.080).abs() < 1e-6,
-        "{}",
+        (out.predicted_peak_q_y - planned_bound).abs() < 1e-6,
+        "{} vs {planned_bound}",
         out.predicted_peak_q_y
     );
 }
@@ -89,8 +91,10 @@ fn reused_solver_matches_a_fresh_solver() {
     for _ in 0..6 {
         let a = reused.step(&input);
         let b = fresh.step_with_fresh_solver(&input);
-        assert!((a.theta_ref - b.theta_ref).abs() < 1e-7, "{a:?} vs {b:?}");
-        assert!((a.omega_ref - b.omega_ref).abs() < 1e-7, "{a:?} vs {b:?}");
+        // Both solve to the gap tolerance 1e-8; with 4·Np·S constraint rows the two solutions
+        // differ by up to ~1.5e-7 rad/s (measured), far below anything the robot can follow.
+        assert!((a.theta_ref - b.theta_ref).abs() < 1e-6, "{a:?} vs {b:?}");
+        assert!((a.omega_ref - b.omega_ref).abs() < 1e-6, "{a:?} vs {b:?}");
         input.x[4] = a.omega_ref;
         input.x[2] = 0.5 * a.theta_ref;
         input.u_prev = [a.theta_ref, a.omega_ref];

@@ -4,11 +4,15 @@
 //! socket, no allocation after [`SimulatedRobot::new`]. `porter-sim drives` (the shell in
 //! [`crate::drives`]) moves the frames between it and SocketCAN.
 //!
-//! Wiring (DESIGN.md section 4):
-//! - wheel drives: torque → wheel φ̈; position / velocity actual = φ / φ̇ of that wheel;
+//! Wiring (DESIGN.md section 4, docs of `porter_model::plant`, the shared sign conventions):
+//! - wheel drives: torque τ_i on wheel i, its reaction −τ_i on the base's pitch; position /
+//!   velocity actual = the wheel RELATIVE to the base, φ_i − ψ / φ̇_i − ψ̇
+//!   ([`RobotPlant::encoder`]: the stators sit on the base);
 //! - posture drive: torque τ → the roll joint of (27); position / velocity actual = θ / θ̇;
 //! - torque actual = what the drive applies at that instant ([`Drive::applied_torque_nm`]);
-//! - IMU: [`RobotPlant::imu`] (body rate and specific force).
+//! - IMU: [`RobotPlant::imu`] (body rate and specific force at the roll axis);
+//! - every measurement gets the noise and biases of `[plant.sensors]` ([`SensorModel`]) before
+//!   the devices quantise it into their TPDOs (counts, ‰ of the rated torque, the IMU's LSBs).
 //!
 //! The drives stop on their own when the master's heartbeat or RPDOs stop (their heartbeat
 //! consumer 0x1016 and RPDO deadline 0x1400:05, as canio configures them): that is
@@ -24,13 +28,11 @@ use porter_canopen::{
     ImuMeasurement, ProtocolParams, TpdoFault,
 };
 use porter_config::{Config, Plant, Robot};
-use porter_model::plant::{PlantTorques, RobotPlant};
+use porter_model::plant::{PlantTorques, RobotPlant, TipCause, TipOver};
+use porter_topics::PlantTruth;
 
 use crate::inject::{Fault, ScheduledFault, Target};
-
-/// At most this much plant time is integrated in one [`SimulatedRobot::tick`]; a longer gap
-/// (the process was stopped, a VM stalled) is skipped and counted instead of replayed.
-pub const MAX_CATCH_UP_NS: u64 = 1_000_000_000;
+use crate::sensors::SensorModel;
 
 /// What the simulator counted since [`SimulatedRobot::new`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -41,10 +43,13 @@ pub struct SimCounters {
     pub malformed: u64,
     /// Plant integration steps.
     pub plant_steps: u64,
-    /// Plant time skipped because a tick came more than [`MAX_CATCH_UP_NS`] late.
+    /// Plant time skipped because a tick came more than `plant.max_catch_up` late.
     pub skipped_ns: u64,
     /// Times the roll joint ran into an end stop (entries, not steps spent there).
     pub end_stop_hits: u64,
+    /// Tip-overs (the plant latches one and freezes; [`SimulatedRobot::set_cruise`] may start
+    /// a new run that tips again).
+    pub tip_overs: u32,
     /// Scheduled faults applied.
     pub faults_fired: u32,
 }
@@ -66,8 +71,14 @@ pub struct SimulatedRobot {
     drives: [Drive; 3],
     imu: Imu,
     plant: RobotPlant,
+    sensors: SensorModel,
     step_ns: u64,
     step_s: f64,
+    /// At most this much plant time is integrated in one tick; a longer gap (the process was
+    /// stopped, a VM stalled) is skipped and counted instead of replayed open-loop.
+    max_catch_up_ns: u64,
+    /// The plant's tip-over is in `counters.tip_overs`.
+    tip_counted: bool,
     /// Power-on time; `None` before [`SimulatedRobot::power_on`].
     start_ns: Option<u64>,
     /// The instant the plant state describes.
@@ -80,7 +91,8 @@ pub struct SimulatedRobot {
 
 impl SimulatedRobot {
     /// A robot with its devices unpowered. `schedule` is sorted here (stable) by time.
-    /// The plant steps at `1 / plant.rate_hz`, rounded to whole nanoseconds.
+    /// The plant steps at `1 / plant.rate_hz`, rounded to whole nanoseconds; one tick
+    /// integrates at most `plant.max_catch_up` (at least one step).
     pub fn new(
         params: ProtocolParams,
         robot: Robot,
@@ -94,9 +106,12 @@ impl SimulatedRobot {
             drives: [d(Axis::WheelLeft), d(Axis::WheelRight), d(Axis::Posture)],
             imu: Imu::new(ImuConfig::from_params(&params)),
             plant: RobotPlant::new(robot, plant),
+            sensors: SensorModel::new(&plant.sensors),
             params,
             step_ns,
             step_s: step_ns as f64 * 1e-9,
+            max_catch_up_ns: ((plant.max_catch_up * 1e9).round() as u64).max(step_ns),
+            tip_counted: false,
             start_ns: None,
             plant_ns: 0,
             schedule,
@@ -165,8 +180,8 @@ impl SimulatedRobot {
             return TickReport::default();
         };
         let mut steps = 0u32;
-        if now_ns.saturating_sub(self.plant_ns) > MAX_CATCH_UP_NS {
-            let skip = now_ns - MAX_CATCH_UP_NS - self.plant_ns;
+        if now_ns.saturating_sub(self.plant_ns) > self.max_catch_up_ns {
+            let skip = now_ns - self.max_catch_up_ns - self.plant_ns;
             self.counters.skipped_ns = self.counters.skipped_ns.saturating_add(skip);
             self.plant_ns += skip;
         }
@@ -180,6 +195,10 @@ impl SimulatedRobot {
         }
         self.counters.plant_steps += u64::from(steps);
         self.counters.end_stop_hits = self.plant.end_stop_hits;
+        if self.plant.tipped().is_some() && !self.tip_counted {
+            self.tip_counted = true;
+            self.counters.tip_overs = self.counters.tip_overs.saturating_add(1);
+        }
         if steps > 0 {
             self.feed_imu();
         }
@@ -243,32 +262,86 @@ impl SimulatedRobot {
         }
     }
 
+    /// The drives' measurements: [`RobotPlant::encoder`] (wheels relative to the base) and the
+    /// applied torques, with the sensor noise.
     fn feed_actuals(&mut self) {
-        let s = self.plant.state;
-        let pv = [
-            (s.phi_left, s.phi_dot_left),
-            (s.phi_right, s.phi_dot_right),
-            (s.theta, s.theta_dot),
-        ];
-        for (d, (position_rad, velocity_rad_s)) in self.drives.iter_mut().zip(pv) {
+        let joints = self.plant.encoder();
+        for (d, (position, velocity)) in self.drives.iter_mut().zip(joints) {
+            let (position_rad, velocity_rad_s) = self.sensors.encoder(position, velocity);
             let mut a = ActualValues {
                 position_rad,
                 velocity_rad_s,
                 torque_nm: 0.0,
             };
             d.set_actual(a);
-            // The quick-stop torque depends on the velocity just fed.
-            a.torque_nm = d.applied_torque_nm();
+            // The quick-stop torque depends on the velocity just fed (the drive brakes on its
+            // own measurement).
+            a.torque_nm = self.sensors.torque(d.applied_torque_nm());
             d.set_actual(a);
         }
     }
 
     fn feed_imu(&mut self) {
         let m = self.plant.imu();
+        let (rate_rad_s, accel_m_s2) = self.sensors.imu(m.rate, m.accel);
         self.imu.set_measurement(ImuMeasurement {
-            rate_rad_s: m.rate,
-            accel_m_s2: m.accel,
+            rate_rad_s,
+            accel_m_s2,
         });
+    }
+
+    /// The plant's true state now, for the `porter/sim/truth` topic: every field of
+    /// [`PlantTruth`]; `header.valid` = 1 once powered, `header.stamp_ns` = the plant time
+    /// (the instant the state describes); `header.seq` is the publisher's.
+    pub fn truth(&self) -> PlantTruth {
+        let p = &self.plant;
+        let s = &p.state;
+        let (v, omega) = p.current_v_omega();
+        let u = self.applied_torques();
+        let (tipped, tip_cause) = match p.tipped() {
+            None => (0, PlantTruth::TIP_NONE),
+            Some(TipOver {
+                cause: TipCause::Pitch,
+                ..
+            }) => (1, PlantTruth::TIP_PITCH),
+            Some(TipOver {
+                cause: TipCause::Sideways,
+                ..
+            }) => (1, PlantTruth::TIP_SIDEWAYS),
+        };
+        let mut t = PlantTruth {
+            v,
+            omega,
+            pitch: s.pitch,
+            pitch_rate: s.pitch_rate,
+            theta: s.theta,
+            theta_dot: s.theta_dot,
+            theta_ddot: p.theta_ddot,
+            lateral_accel: p.lateral_accel(),
+            q_y: p.q_y(),
+            tau: u.posture,
+            wheel_torque: [u.wheel_left, u.wheel_right],
+            yaw: s.yaw,
+            distance: s.distance,
+            plant_steps: self.counters.plant_steps,
+            end_stop_hits: u32::try_from(p.end_stop_hits).unwrap_or(u32::MAX),
+            tipped,
+            tip_cause,
+            ..PlantTruth::default()
+        };
+        t.header.stamp_ns = self.plant_ns;
+        t.header.set_valid(self.start_ns.is_some());
+        t
+    }
+
+    /// Puts the plant at steady straight travel at `v` [m/s] ([`RobotPlant::set_cruise`]: wheel
+    /// rates v/r, pitch 0, the rest 0, the tip-over latch cleared) and feeds the devices the
+    /// new measurements. For runs that start mid-motion, like the paper's Fig. 7.
+    pub fn set_cruise(&mut self, v: f64) {
+        self.plant.set_cruise(v);
+        self.tip_counted = false;
+        self.feed_actuals();
+        self.feed_imu();
     }
 
     pub fn params(&self) -> &ProtocolParams {
@@ -367,9 +440,67 @@ mod tests {
         assert_eq!(r.tick(T0 + 11 * MS, &mut out).steps, 1);
         assert_eq!(r.tick(T0 + 11 * MS, &mut out).steps, 0);
         assert_eq!(r.counters().plant_steps, 11);
-        // A 5 s gap integrates only the last second.
-        assert_eq!(r.tick(T0 + 5_011 * MS, &mut out).steps, 1000);
-        assert_eq!(r.counters().skipped_ns, 4_000 * MS);
+        // A 5 s gap integrates only plant.max_catch_up = 20 ms of it.
+        assert_eq!(r.tick(T0 + 5_011 * MS, &mut out).steps, 20);
+        assert_eq!(r.counters().skipped_ns, 4_980 * MS);
+        assert_eq!(r.truth().header.stamp_ns, T0 + 5_011 * MS);
+    }
+
+    #[test]
+    fn truth_reports_the_plant_and_each_tip_over_is_counted_once() {
+        let mut r = robot(&[]);
+        let mut out = TxBuf::new();
+        assert!(!r.truth().header.is_valid(), "unpowered");
+        r.power_on(T0, &mut out);
+        r.set_cruise(1.0);
+        r.tick(T0 + 10 * MS, &mut out);
+        let t = r.truth();
+        assert!(t.header.is_valid());
+        assert_eq!(t.header.stamp_ns, T0 + 10 * MS);
+        assert_eq!(t.plant_steps, 10);
+        // The drives are not enabled (no torque): the wheel friction b φ̇ = 0.5 N·m per wheel
+        // brakes the wheels and, as reaction, pitches the base forward: Σ = −1 N·m, the
+        // mirror image of porter-model's hand values, v̇ = −0.454761 m/s², ψ̈ = +0.765176.
+        assert!((t.v - (1.0 - 0.454_761e-2)).abs() < 2e-5, "{}", t.v);
+        let d = 0.01 - 0.5 * 0.454_761e-4;
+        assert!((t.distance - d).abs() < 1e-7, "{}", t.distance);
+        assert!(t.pitch > 0.0 && t.pitch_rate > 0.0);
+        assert_eq!(
+            (t.omega, t.yaw, t.theta, t.lateral_accel),
+            (0.0, 0.0, 0.0, 0.0)
+        );
+        assert_eq!((t.tau, t.wheel_torque), (0.0, [0.0, 0.0]));
+        assert_eq!((t.tipped, t.tip_cause), (0, PlantTruth::TIP_NONE));
+        // Nobody balances it: it falls forward onto its bumper, once.
+        let mut now = T0 + 10 * MS;
+        while r.counters().tip_overs == 0 {
+            now += MS;
+            r.tick(now, &mut out);
+            out.clear();
+            assert!(now < T0 + 3_000 * MS, "never tipped");
+        }
+        let t = r.truth();
+        eprintln!("fell at {} ms", (now - T0) / MS);
+        assert_eq!((t.tipped, t.tip_cause), (1, PlantTruth::TIP_PITCH));
+        assert!(t.has_tipped());
+        assert_eq!(t.pitch, r.plant().params.pitch_limit);
+        for _ in 0..100 {
+            now += MS;
+            r.tick(now, &mut out);
+            out.clear();
+        }
+        assert_eq!(r.counters().tip_overs, 1, "latched: counted once");
+        assert_eq!(r.truth().plant_steps, (now - T0) / MS);
+        // A new run mid-motion, and a second fall.
+        r.set_cruise(0.5);
+        assert_eq!(r.truth().tipped, 0);
+        while r.counters().tip_overs == 1 {
+            now += MS;
+            r.tick(now, &mut out);
+            out.clear();
+            assert!(now < T0 + 10_000 * MS, "never tipped again");
+        }
+        assert_eq!(r.counters().tip_overs, 2);
     }
 
     #[test]

@@ -2,10 +2,15 @@
 //! WaitSet with the socket and a 1 ms interval, `CLOCK_MONOTONIC` as the clock.
 //!
 //! On every wake-up: read the socket until it is empty, feed each frame, tick, send what the
-//! devices queued. The interface going down (`ip link set vcan0 down`) does not stop the
-//! simulation: the plant and the devices keep running (their frames are dropped and counted,
-//! and the drives notice the master's silence as a real drive would), the socket is reopened
-//! with a back-off once the interface is up again.
+//! devices queued. Once per control period (`can.control_rate_hz`, decimated from the wake-ups
+//! on the plant's clock) the plant's true state goes out on `porter/sim/truth`
+//! ([`porter_topics::registry::SIM_TRUTH`], node [`process::SIM`]); a tip-over is logged once,
+//! as a warning with its cause.
+//!
+//! The interface going down (`ip link set vcan0 down`) does not stop the simulation: the plant
+//! and the devices keep running (their frames are dropped and counted, and the drives notice
+//! the master's silence as a real drive would), the socket is reopened with a back-off once the
+//! interface is up again.
 
 use core::time::Duration;
 use std::os::fd::AsFd;
@@ -13,7 +18,12 @@ use std::os::fd::AsFd;
 use anyhow::Context;
 use porter_canbus::{BusIoError, CanBus, Rx, Sent};
 use porter_canopen::{Axis, FrameBuf};
-use porter_topics::{CallbackProgression, Exit, Fd, WaitSet, monotonic_ns};
+use porter_model::plant::TipCause;
+use porter_topics::registry::SIM_TRUTH;
+use porter_topics::{
+    CallbackProgression, Exit, Fd, IpcConfig, IpcNode, PlantTruth, Publisher, WaitSet,
+    monotonic_ns, process,
+};
 
 use crate::bus_sim::{SimCounters, SimulatedRobot};
 
@@ -51,6 +61,9 @@ pub struct RunSummary {
     pub read_errors: u64,
     /// Frames the output buffer refused (sized so that this stays 0).
     pub tx_overflow: u64,
+    /// Samples published on `porter/sim/truth`, and publishes that failed.
+    pub truth_published: u64,
+    pub truth_errors: u64,
 }
 
 impl core::fmt::Display for RunSummary {
@@ -66,7 +79,8 @@ impl core::fmt::Display for RunSummary {
             f,
             "exit={why} elapsed_s={:.3} rx={} tx={} tx_dropped={} malformed={} foreign={} \
              error_frames={} bus_down={} reopened={} faults_fired={} end_stop_hits={} \
-             plant_steps={} skipped_ms={} read_errors={} tx_overflow={}",
+             plant_steps={} skipped_ms={} read_errors={} tx_overflow={} tip_overs={} \
+             truth_published={} truth_errors={}",
             self.elapsed_ns as f64 * 1e-9,
             self.sim.frames_rx,
             self.frames_tx,
@@ -82,25 +96,46 @@ impl core::fmt::Display for RunSummary {
             self.sim.skipped_ns / 1_000_000,
             self.read_errors,
             self.tx_overflow,
+            self.sim.tip_overs,
+            self.truth_published,
+            self.truth_errors,
         )
     }
 }
 
-/// Runs the simulator on `iface` until SIGTERM / SIGINT or until `duration` has passed.
-/// Fails (before simulating anything) when the interface cannot be opened.
+/// Runs the simulator on `iface` until SIGTERM / SIGINT or until `duration` has passed, with
+/// the iceoryx2 root of `$PORTER_IOX2_ROOT` (else the default). Fails (before simulating
+/// anything) when the interface or the truth topic cannot be opened.
 pub fn run(
     robot: SimulatedRobot,
     iface: &str,
     duration: Option<Duration>,
 ) -> anyhow::Result<RunSummary> {
+    let ipc = IpcConfig::from_env().context("the iceoryx2 root")?;
+    run_with_ipc(robot, iface, duration, &ipc)
+}
+
+/// [`run`] with an explicit iceoryx2 configuration (`--iox2-root`).
+pub fn run_with_ipc(
+    robot: SimulatedRobot,
+    iface: &str,
+    duration: Option<Duration>,
+    ipc: &IpcConfig,
+) -> anyhow::Result<RunSummary> {
     let bus =
         CanBus::open(iface).with_context(|| format!("cannot open CAN interface {iface:?}"))?;
+    let node = IpcNode::open(process::SIM, ipc)
+        .with_context(|| format!("opening the iceoryx2 node {:?}", process::SIM))?;
+    let truth = node
+        .publisher(SIM_TRUTH)
+        .context("opening the porter/sim/truth publisher")?;
     let ws = porter_topics::waitset().context("creating the WaitSet")?;
     let interval = ws.attach_interval(INTERVAL).map_err(|e| {
         anyhow::anyhow!("attaching the {INTERVAL:?} interval to the WaitSet: {e:?}")
     })?;
 
     let p = *robot.params();
+    let truth_period_ns = u64::from(p.sync_period_us.max(1)) * 1_000;
     tracing::info!(
         iface = %iface,
         plant_rate_hz = 1e9 / robot.step_ns() as f64,
@@ -110,6 +145,8 @@ pub fn run(
         imu = p.imu.node.get(),
         master = p.master_node.get(),
         faults_scheduled = robot.schedule().len(),
+        truth_rate_hz = 1e9 / truth_period_ns as f64,
+        iox2_root = ipc.root(),
         "porter-sim drives: simulating the drives and the IMU"
     );
     for f in robot.schedule() {
@@ -133,9 +170,14 @@ pub fn run(
         next_reopen_ns: 0,
         down_since_ns: 0,
         dropped_at_down: 0,
+        truth,
+        truth_every: Every::new(truth_period_ns, 0),
+        tips_logged: 0,
     };
     let now = monotonic_ns();
     sh.start_ns = now;
+    // The plant's clock starts at power-on: samples on its control-period grid from there.
+    sh.truth_every = Every::new(truth_period_ns, now);
     sh.end_ns = duration.map(|d| now.saturating_add(d.as_nanos().min(u128::from(u64::MAX)) as u64));
     sh.robot.power_on(now, &mut sh.out);
     let mut bus = Some(bus);
@@ -175,6 +217,11 @@ struct Shell {
     next_reopen_ns: u64,
     down_since_ns: u64,
     dropped_at_down: u64,
+    truth: Publisher<PlantTruth>,
+    /// The truth's decimation, on plant time.
+    truth_every: Every,
+    /// Tip-overs already logged.
+    tips_logged: u32,
 }
 
 impl Shell {
@@ -325,6 +372,8 @@ impl Shell {
 
     fn tick(&mut self, now: u64) {
         let rep = self.robot.tick(now, &mut self.out);
+        self.publish_truth();
+        self.log_tip_over(now);
         for f in &self.robot.schedule()[rep.fired] {
             tracing::info!(
                 t_s = format_args!("{:.3}", self.t_s(now)),
@@ -335,6 +384,46 @@ impl Shell {
                 "injected fault"
             );
         }
+    }
+
+    /// The truth sample, once per control period of plant time (a stall skips the missed ones).
+    fn publish_truth(&mut self) {
+        let t = self.robot.truth();
+        let at = t.header.stamp_ns;
+        if !self.truth_every.due(at) {
+            return;
+        }
+        match self.truth.publish_at(at, t) {
+            Ok(_) => self.sum.truth_published += 1,
+            Err(e) => {
+                self.sum.truth_errors += 1;
+                if self.sum.truth_errors == 1 {
+                    tracing::warn!(error = %e, "publishing porter/sim/truth failed");
+                }
+            }
+        }
+    }
+
+    fn log_tip_over(&mut self, now: u64) {
+        let tips = self.robot.counters().tip_overs;
+        if tips == self.tips_logged {
+            return;
+        }
+        self.tips_logged = tips;
+        let p = self.robot.plant();
+        let Some(tip) = p.tipped() else { return };
+        let cause = match tip.cause {
+            TipCause::Pitch => "pitch beyond plant.pitch_limit",
+            TipCause::Sideways => "ZMP q_y beyond plant.support_half_width",
+        };
+        tracing::warn!(
+            t_s = format_args!("{:.3}", self.t_s(now)),
+            cause,
+            pitch = p.state.pitch,
+            q_y = p.q_y(),
+            plant_step = tip.at_step,
+            "the robot tipped over: the plant is frozen from here on"
+        );
     }
 
     /// Sends what the devices queued. `Err` when the interface is down (the rest is dropped).
@@ -367,6 +456,33 @@ impl Shell {
         self.sum.tx_overflow += u64::from(self.out.take_overflowed());
         self.sum.tx_dropped += self.out.len() as u64;
         self.out.clear();
+    }
+}
+
+/// Once per period of a monotonic time, on the grid `first + k · period`; a gap of several
+/// periods gives one sample and skips the missed ones (back on the grid after it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Every {
+    period_ns: u64,
+    next_ns: u64,
+}
+
+impl Every {
+    fn new(period_ns: u64, first_ns: u64) -> Self {
+        Self {
+            period_ns: period_ns.max(1),
+            next_ns: first_ns,
+        }
+    }
+
+    /// True when a sample is due at `at_ns` (and books the next one).
+    fn due(&mut self, at_ns: u64) -> bool {
+        if at_ns < self.next_ns {
+            return false;
+        }
+        let behind = (at_ns - self.next_ns) / self.period_ns;
+        self.next_ns += (behind + 1) * self.period_ns;
+        true
     }
 }
 
@@ -410,6 +526,29 @@ mod tests {
         }
         assert_eq!(iface_is_up("porter-nosuch0"), Some(false));
         assert_eq!(iface_is_up("../lo"), None, "not a path into sysfs");
+    }
+
+    #[test]
+    fn truth_is_decimated_to_the_control_period_on_plant_time() {
+        const MS: u64 = 1_000_000;
+        let t0 = 7_000 * MS;
+        let mut e = Every::new(2 * MS, t0);
+        // Plant time advancing in 1 ms steps: every other one, starting at power-on.
+        let due: Vec<u64> = (0..10)
+            .map(|k| t0 + k * MS)
+            .filter(|&t| e.due(t))
+            .map(|t| (t - t0) / MS)
+            .collect();
+        assert_eq!(due, [0, 2, 4, 6, 8]);
+        // The same plant time twice (a wake-up without a step): once.
+        assert!(e.due(t0 + 10 * MS));
+        assert!(!e.due(t0 + 10 * MS));
+        // A 20 ms stall: one sample, then back on the 2 ms grid (no burst of the missed ones).
+        assert!(e.due(t0 + 31 * MS));
+        assert!(!e.due(t0 + 31 * MS + MS / 2));
+        assert!(e.due(t0 + 32 * MS));
+        assert!(!e.due(t0 + 33 * MS));
+        assert!(e.due(t0 + 34 * MS));
     }
 
     #[test]

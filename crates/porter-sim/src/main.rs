@@ -1,10 +1,12 @@
-//! `porter-sim`: the simulated robot. `porter-sim paper` reproduces the paper's figures;
-//! `porter-sim drives` emulates the drives and the IMU on a (v)can interface.
+//! `porter-sim`: the simulated robot. `porter-sim paper` reproduces the paper's figures (on the
+//! paper's ideal plant, or `--plant full` on the whole robot with every process's core
+//! in-process); `porter-sim drives` emulates the drives and the IMU on a (v)can interface;
+//! `porter-sim scenario` plays a scenario through a running stack and records it;
+//! `porter-sim up` starts the whole stack on a (v)can interface (and plays a scenario).
 //!
 //! Exit codes: 0 done (also on SIGTERM / SIGINT), 1 failure (configuration, CAN interface),
 //! 2 bad command line (clap's own errors, a bad `--inject` spec or `--duration`).
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
@@ -14,6 +16,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use porter_sim::bus_sim::SimulatedRobot;
 use porter_sim::inject::{self, InjectSpec};
 use porter_sim::paper::{self, Scenario, Summary};
+use porter_sim::scenario::{LiveScenario, MotionProfile};
 use porter_sim::{drives, report};
 
 #[derive(Parser)]
@@ -31,6 +34,10 @@ struct Cli {
 enum Plant {
     /// The paper's assumptions: (6) for roll, ω = ω_ref[k−1], v = v_ref.
     Ideal,
+    /// The whole robot (pitch, yaw, roll (27), sensors with noise and quantisation) behind the
+    /// emulated drives, with canio's, the estimator's, control's and the MPC node's cores
+    /// in-process on a simulated clock (deterministic).
+    Full,
 }
 
 #[derive(Subcommand)]
@@ -64,6 +71,41 @@ enum Command {
         #[arg(long, value_name = "SECONDS")]
         duration: Option<f64>,
     },
+    /// Play a scenario through a running stack (as the motion-command source) and record every
+    /// topic of the run; writes the paper's CSVs and plot from the plant's truth.
+    Scenario {
+        #[arg(value_enum)]
+        scenario: LiveScenario,
+        /// Output directory.
+        #[arg(long, default_value = "out/live")]
+        out: PathBuf,
+        /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
+        #[arg(long, value_name = "DIR")]
+        iox2_root: Option<String>,
+        /// Seconds to wait for the stack to become ready.
+        #[arg(long, default_value_t = 60.0)]
+        ready_timeout: f64,
+    },
+    /// Start the simulated robot and every porter process on a (v)can interface; with
+    /// --scenario play it and stop everything after, else run until SIGTERM / SIGINT. Stops
+    /// cleanly (SIGTERM, reaped) and checks no iceoryx2 resource is left.
+    Up {
+        /// CAN interface (default: can.interface of the configuration).
+        #[arg(long)]
+        iface: Option<String>,
+        /// Scenario to play (fig10 runs porter-mpc --generator conventional).
+        #[arg(long, value_enum)]
+        scenario: Option<LiveScenario>,
+        /// Output directory (recordings, logs/).
+        #[arg(long, default_value = "out/live")]
+        out: PathBuf,
+        /// iceoryx2 root path for the whole stack, overriding $PORTER_IOX2_ROOT.
+        #[arg(long, value_name = "DIR")]
+        iox2_root: Option<String>,
+        /// Seconds to wait for the stack to become ready.
+        #[arg(long, default_value_t = 60.0)]
+        ready_timeout: f64,
+    },
 }
 
 /// A command-line value that parsed but makes no sense: exit 2, like clap's own errors.
@@ -72,14 +114,7 @@ enum Command {
 struct UsageError(String);
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+    porter_proc::init_logging();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -99,7 +134,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Drives {
             inject, duration, ..
         } => Some(drives_args(inject, *duration)?),
-        Command::Paper { .. } => None,
+        _ => None,
     };
     let (cfg, path) = porter_config::load(cli.config.as_deref())?;
     tracing::info!(config = %path.display(), "configuration loaded");
@@ -113,14 +148,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             scenarios,
             plant,
         } => {
-            let Plant::Ideal = plant;
             let wanted = if scenarios.is_empty() {
-                Scenario::ALL.to_vec()
+                match plant {
+                    Plant::Ideal => Scenario::ALL.to_vec(),
+                    Plant::Full => vec![Scenario::Fig7, Scenario::Fig8, Scenario::Fig10],
+                }
             } else {
                 scenarios
             };
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let trajectories = paper::run_all(&cfg, &wanted)?;
+            let trajectories = match plant {
+                Plant::Ideal => paper::run_all(&cfg, &wanted)?,
+                Plant::Full => run_full(&cfg, &wanted, &out)?,
+            };
             let mut summaries = Vec::new();
             for tr in &trajectories {
                 report::write_scenario(&cfg, tr, &out)?;
@@ -136,7 +176,235 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Scenario {
+            scenario,
+            out,
+            iox2_root,
+            ready_timeout,
+        } => {
+            let ipc = porter_topics::IpcConfig::resolve(iox2_root.as_deref())?;
+            let timeout = positive_seconds("--ready-timeout", ready_timeout)?;
+            run_live(&cfg, &ipc, scenario, &out, timeout)
+        }
+        Command::Up {
+            iface,
+            scenario,
+            out,
+            iox2_root,
+            ready_timeout,
+        } => {
+            let ipc = porter_topics::IpcConfig::resolve(iox2_root.as_deref())?;
+            let timeout = positive_seconds("--ready-timeout", ready_timeout)?;
+            let iface = iface.unwrap_or_else(|| cfg.can.interface.clone());
+            run_up(&cfg, &path, &ipc, &iface, scenario, &out, timeout)
+        }
     }
+}
+
+fn positive_seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
+    if s.is_finite() && s > 0.0 && s <= 1e6 {
+        Ok(Duration::from_secs_f64(s))
+    } else {
+        Err(UsageError(format!(
+            "{flag} {s}: must be a finite number of seconds > 0"
+        ))
+        .into())
+    }
+}
+
+/// `paper --plant full`: each scenario on the whole robot, in-process.
+fn run_full(
+    cfg: &porter_config::Config,
+    wanted: &[Scenario],
+    out: &std::path::Path,
+) -> anyhow::Result<Vec<paper::Trajectory>> {
+    let mut trs = Vec::new();
+    for &sc in wanted {
+        eprintln!(
+            "porter-sim: {} on the whole robot (in-process stack) ...",
+            sc.name()
+        );
+        let run = porter_sim::full::run(cfg, sc)?;
+        porter_sim::live::write_whole(
+            &run.observations,
+            &out.join(format!("{}_whole.csv", sc.name())),
+        )?;
+        let switches: Vec<String> = run
+            .sources
+            .iter()
+            .map(|(t, s)| format!("{s} at {t:+.2} s"))
+            .collect();
+        println!(
+            "{}: ready {:.2} s after power-on; control's reference source: {}; {}",
+            sc.name(),
+            run.ready_after_s,
+            switches.join(", "),
+            match run.tipped {
+                Some((t, cause)) => format!("TIPPED OVER at {t:+.2} s ({cause})"),
+                None => "no tip-over".to_owned(),
+            }
+        );
+        trs.push(run.trajectory);
+    }
+    let steps = porter_control::tuning::roll_step_response(cfg, 0.1, 1.5);
+    let rows: Vec<(f64, f64, f64, f64)> = steps
+        .iter()
+        .map(|s| (s.t, s.theta_ref, s.theta, s.theta_model))
+        .collect();
+    let png = out.join("roll_step.png");
+    porter_sim::plot::write_roll_step_png(
+        cfg.roll_loop.omega_r,
+        cfg.roll_loop.zeta_r,
+        &rows,
+        &png,
+    )?;
+    println!(
+        "roll loop step response (0.1 rad) vs (6): {}",
+        png.display()
+    );
+    Ok(trs)
+}
+
+/// `porter-sim scenario`: play and record against a running stack.
+fn run_live(
+    cfg: &porter_config::Config,
+    ipc: &porter_topics::IpcConfig,
+    scenario: LiveScenario,
+    out: &std::path::Path,
+    ready_timeout: Duration,
+) -> anyhow::Result<()> {
+    MotionProfile::live(cfg, scenario).map_err(|e| UsageError(e.to_string()))?;
+    let run = porter_sim::live::run(
+        cfg,
+        ipc,
+        &porter_sim::live::LiveOptions {
+            scenario,
+            out: out.to_owned(),
+            ready_timeout,
+        },
+    )?;
+    if run.interrupted {
+        anyhow::bail!("interrupted before the scenario ended (partial recording kept)");
+    }
+    if let Some(tr) = &run.trajectory {
+        report::write_scenario(cfg, tr, out)?;
+        let s = Summary::of(cfg, tr);
+        print!("{}", report::table(cfg, &s));
+        report::write_summary(
+            std::slice::from_ref(&s),
+            &out.join(format!("{}_summary.json", scenario.name())),
+        )?;
+    }
+    let peak_pitch = run
+        .observations
+        .iter()
+        .map(|o| o.truth.pitch.abs())
+        .fold(0.0, f64::max);
+    println!(
+        "{}: peak |pitch| {:.4} rad over {} truth samples",
+        scenario.name(),
+        peak_pitch,
+        run.observations.len()
+    );
+    let missed: u64 = run.recorded.iter().map(|(_, _, m)| m).sum();
+    println!(
+        "{}: ready {:.2} s after start; generator {}; {} topic samples recorded ({} missed); {}",
+        scenario.name(),
+        run.ready_after_s,
+        run.generators.join("+"),
+        run.recorded.iter().map(|(_, n, _)| n).sum::<u64>(),
+        missed,
+        match run.tipped {
+            Some((t, cause)) => format!("TIPPED OVER at {t:+.2} s ({cause})"),
+            None => "no tip-over".to_owned(),
+        }
+    );
+    Ok(())
+}
+
+/// `porter-sim up`.
+fn run_up(
+    cfg: &porter_config::Config,
+    config_path: &std::path::Path,
+    ipc: &porter_topics::IpcConfig,
+    iface: &str,
+    scenario: Option<LiveScenario>,
+    out: &std::path::Path,
+    ready_timeout: Duration,
+) -> anyhow::Result<()> {
+    use porter_sim::up;
+    if let Some(sc) = scenario {
+        MotionProfile::live(cfg, sc).map_err(|e| UsageError(e.to_string()))?;
+    }
+    let generator = scenario.map_or("mpc", |s| s.generator().name());
+    let log_dir = out.join("logs");
+    std::fs::create_dir_all(&log_dir).with_context(|| format!("creating {}", log_dir.display()))?;
+    let bin_dir = up::bin_dir()?;
+    let config_path = std::fs::canonicalize(config_path)
+        .with_context(|| format!("resolving {}", config_path.display()))?;
+    let mut procs = Vec::new();
+    let mut result = (|| -> anyhow::Result<()> {
+        for spec in up::stack(iface, generator) {
+            procs.push(up::spawn(
+                &spec,
+                &bin_dir,
+                &config_path,
+                ipc.root(),
+                &log_dir,
+            )?);
+        }
+        match scenario {
+            Some(sc) => {
+                std::thread::sleep(Duration::from_millis(300));
+                up::check_alive(&mut procs)?;
+                run_live(cfg, ipc, sc, out, ready_timeout)?;
+                up::check_alive(&mut procs)
+            }
+            None => {
+                println!("porter-sim up: the stack runs on {iface}; SIGINT / SIGTERM stops it");
+                up::wait_for_signal(&mut procs)
+            }
+        }
+    })();
+    let stopped = up::stop_all(procs, Duration::from_secs(5));
+    for s in &stopped {
+        println!(
+            "stopped {:<10} exit {:>4}  after {:>5.0} ms{}",
+            s.name,
+            s.code.map_or("sig".to_owned(), |c| c.to_string()),
+            s.after.as_secs_f64() * 1e3,
+            if s.killed {
+                "  (SIGKILL: did not stop on SIGTERM)"
+            } else {
+                ""
+            }
+        );
+    }
+    let unclean: Vec<&str> = stopped
+        .iter()
+        .filter(|s| s.killed || s.code != Some(0))
+        .map(|s| s.name)
+        .collect();
+    let left = up::leftover_resources(ipc)?;
+    if left.is_empty() {
+        println!("no iceoryx2 resources left under {}", ipc.root());
+    } else {
+        println!("iceoryx2 resources left under {}:", ipc.root());
+        for l in &left {
+            println!("  {l}");
+        }
+    }
+    if result.is_ok() && !unclean.is_empty() {
+        result = Err(anyhow::anyhow!(
+            "not stopped cleanly: {} (see {})",
+            unclean.join(", "),
+            log_dir.display()
+        ));
+    }
+    if result.is_ok() && !left.is_empty() {
+        result = Err(anyhow::anyhow!("{} iceoryx2 resource(s) left", left.len()));
+    }
+    result
 }
 
 fn drives_args(

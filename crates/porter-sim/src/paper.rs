@@ -5,7 +5,9 @@
 //! - Yaw: ω(t) = ω_ref[k−1] on [k·Ts, (k+1)·Ts) (10); v = v_ref throughout.
 //! - From rest: X[0] = 0, u[−1] = 0; the step in ω_refc is seen by the MPC at k = 0.
 //!
-//! The same MPC library the live `porter-mpc` process will run computes the references.
+//! The same MPC library the live `porter-mpc` process runs computes the references, with the
+//! constraints at the samples only and at the bounds themselves, as the paper
+//! (`mpc.constraint_substeps` = 1 and `mpc.q_y_margin` = 0 here).
 
 use nalgebra::Vector3;
 use porter_config::Config;
@@ -187,7 +189,15 @@ pub fn run(
     fig7_omega_ref: Option<&[f64]>,
 ) -> Result<Trajectory, SimError> {
     let mut refs = match scenario.preset(cfg) {
-        Some(preset) => References::Mpc(Box::new(Mpc::new(MpcParams::with_preset(cfg, &preset)?)?)),
+        Some(preset) => {
+            // The paper's MPC holds q_y and τ at the samples only, at the bounds themselves
+            // (mpc.constraint_substeps and mpc.q_y_margin are the whole robot's; between the
+            // samples this plant shows what the paper's choice costs).
+            let mut params = MpcParams::with_preset(cfg, &preset)?;
+            params.constraint_substeps = 1;
+            params.q_y_margin = 0.0;
+            References::Mpc(Box::new(Mpc::new(params)?))
+        }
         None => References::Conventional {
             omega_ref: fig7_omega_ref.ok_or(SimError::NeedsFig7)?.to_vec(),
         },

@@ -256,3 +256,86 @@ pub fn write_png(
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
+
+/// The roll loop's step response on the whole robot against the closed loop (6) it is tuned
+/// to: rows of (t [s], θ_ref, θ (plant), θ of (6)) [rad].
+pub fn write_roll_step_png(
+    omega_r: f64,
+    zeta_r: f64,
+    rows: &[(f64, f64, f64, f64)],
+    path: &Path,
+) -> Result<(), PlotError> {
+    register_font();
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let t_end = rows.last().map_or(1.0, |r| r.0);
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for r in rows {
+        for y in [r.1, r.2, r.3] {
+            lo = lo.min(y);
+            hi = hi.max(y);
+        }
+    }
+    let pad = 0.08 * (hi - lo).max(1e-6);
+    let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let caption = format!(
+        "roll loop step response: whole robot vs (6) (ω_r = {:.2} rad/s, ζ_r = {zeta_r})",
+        omega_r
+    );
+    let mut chart = ChartBuilder::on(&root)
+        .caption(caption, (FONT, 20))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("t [s]")
+        .y_desc("θ [rad]")
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 16))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+    type Pick = fn(&(f64, f64, f64, f64)) -> f64;
+    let series: [(&str, RGBColor, Pick, bool); 3] = [
+        ("θ_ref", RGBColor(90, 90, 90), |r| r.1, true),
+        ("θ of (6)", RGBColor(214, 39, 40), |r| r.3, false),
+        (
+            "θ (plant, roll 2-DOF control)",
+            RGBColor(31, 119, 180),
+            |r| r.2,
+            false,
+        ),
+    ];
+    for (label, color, f, dashed) in series {
+        let pts: Vec<(f64, f64)> = rows.iter().map(|r| (r.0, f(r))).collect();
+        let style = ShapeStyle::from(&color).stroke_width(2);
+        let anno = if dashed {
+            chart
+                .draw_series(DashedLineSeries::new(pts, 8, 6, style))
+                .map_err(|e| err(&e))?
+        } else {
+            chart
+                .draw_series(LineSeries::new(pts, style))
+                .map_err(|e| err(&e))?
+        };
+        anno.label(label).legend(move |(x, y)| {
+            PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+        });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FONT, 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}

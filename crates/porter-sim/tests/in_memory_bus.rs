@@ -20,7 +20,7 @@ fn stopped(s: State) -> bool {
 
 #[test]
 fn boots_to_operation_enabled_and_cycles_at_the_sync_rate() {
-    let mut r = Rig::new(&[]);
+    let mut r = Rig::ideal(&[]);
     let t = r.boot();
     eprintln!("all drives Operation enabled {} ms after power-on", t / MS);
     assert!(t < 100 * MS, "enabled after {} ms", t / MS);
@@ -59,7 +59,8 @@ fn boots_to_operation_enabled_and_cycles_at_the_sync_rate() {
     assert_eq!(c.incomplete_cycles, inc0);
     assert_eq!(r.robot.counters().malformed, 0);
     assert_eq!(r.master.quick_stop_reason(), None);
-    // Standing still: the IMU reads g on z, the drives read zero.
+    // Standing still (upright: pitch 0 is an equilibrium without torque), ideal sensors: the IMU
+    // reads g on z, the drives read zero.
     let cy = r.master.cycle();
     assert_eq!(cy.imu.accel_m_s2, [0.0, 0.0, 9.81]);
     assert!(
@@ -70,65 +71,173 @@ fn boots_to_operation_enabled_and_cycles_at_the_sync_rate() {
 }
 
 #[test]
-fn wheel_torque_spins_the_wheel_to_torque_over_damping() {
-    let mut r = Rig::new(&[]);
+fn differential_wheel_torque_spins_the_robot_in_place_to_torque_over_damping() {
+    // The wheels carry the whole robot now (no-slip, the WIP in pitch): a common torque would
+    // tip it over without a balance controller, an opposite one (Σ = 0) turns it on the spot
+    // and leaves pitch and travel alone. τ_R = −τ_L = τ: I_ω ω̇ = (d/2r)(2τ − b d ω / r), so
+    // each wheel goes to φ̇ = τ/b with T = I_ω · 2r² / (b d²).
+    let mut r = Rig::ideal(&[]);
     r.boot();
-    let (jw, bw) = (r.cfg.plant.wheel_inertia, r.cfg.plant.wheel_damping);
+    let (p, rb) = (r.cfg.plant, r.cfg.robot);
+    let (d, bw) = (p.track_width, p.wheel_damping);
+    let i_omega = p.yaw_inertia
+        + p.wheel_mass * d * d / 2.0
+        + p.wheel_inertia * d * d / (2.0 * rb.r * rb.r)
+        + p.wheel_inertia;
+    let t_yaw = i_omega * 2.0 * rb.r * rb.r / (bw * d * d);
+    assert!((t_yaw - 7.775).abs() < 1e-9, "{t_yaw}");
     let tau = 0.5;
     r.command = Some(TorqueCommand {
-        torque_nm: [tau, tau, 0.0],
+        torque_nm: [-tau, tau, 0.0],
     });
     r.run_until(10 * MS, |r| {
-        r.robot.drive(Axis::WheelLeft).applied_torque_nm() == tau
+        r.robot.drive(Axis::WheelRight).applied_torque_nm() == tau
+            && r.robot.drive(Axis::WheelLeft).applied_torque_nm() == -tau
     })
-    .expect("the drive applies the command");
-    // The command reached the drive in the step at `ta`, which integrated its 1 ms with it:
-    // after 999 more steps it has acted for exactly 1 s. φ̇(t) = τ/b (1 − e^(−b t / J)).
+    .expect("the drives apply the command");
+    // The command reached the drives in the step at `ta`, which integrated its 1 ms with it:
+    // after 999 more steps it has acted for exactly 1 s. φ̇_R(t) = τ/b (1 − e^(−t/T)).
     r.run_for(999 * MS);
-    let want = tau / bw * (1.0 - (-bw * 1.0 / jw).exp());
+    let want = tau / bw * (1.0 - (-1.0 / t_yaw).exp());
     let st = r.robot.plant().state;
     assert!(
-        (st.phi_dot_left - want).abs() < 1e-9,
+        (st.phi_dot_right - want).abs() < 1e-9,
         "{} vs {want}",
-        st.phi_dot_left
+        st.phi_dot_right
     );
-    assert_eq!(st.phi_dot_left, st.phi_dot_right);
-    // The master reads it through TPDO2 (sampled at the last SYNC, ≤ 2 ms ago: φ̈ ≈ 3.7 rad/s²).
+    assert_eq!(st.phi_dot_left, -st.phi_dot_right);
+    assert_eq!((st.pitch, st.pitch_rate, st.distance), (0.0, 0.0, 0.0));
+    // The master reads it through TPDO2 (sampled at the last SYNC, ≤ 2 ms ago: φ̈ ≈ 1.1 rad/s²).
     let cy = *r.master.cycle();
-    assert!((cy.drives[0].velocity_rad_s - st.phi_dot_left).abs() < 0.01);
-    assert!((cy.drives[0].torque_nm - tau).abs() < 1e-12);
-    // Steady state τ/b = 10 rad/s (J/b = 1 s; 20 s later e^−20 is 2e-9).
+    assert!((cy.drives[1].velocity_rad_s - st.phi_dot_right).abs() < 0.01);
+    assert!((cy.drives[1].torque_nm - tau).abs() < 1e-12);
+    assert!((cy.drives[0].torque_nm + tau).abs() < 1e-12);
+    // 20 s later: e^(−21/T) = 0.067 of the way is left.
     r.run_for(20_000 * MS);
     let st = r.robot.plant().state;
+    let want = tau / bw * (1.0 - (-21.0 / t_yaw).exp());
     assert!(
-        (st.phi_dot_left - tau / bw).abs() < 1e-6,
-        "{}",
-        st.phi_dot_left
+        (st.phi_dot_right - want).abs() < 1e-6,
+        "{} vs {want}",
+        st.phi_dot_right
     );
     let cy = *r.master.cycle();
     let lsb = r.params.drive(Axis::WheelLeft).rad_per_count();
-    for i in 0..2 {
-        assert!(
-            (cy.drives[i].velocity_rad_s - tau / bw).abs() <= lsb,
-            "master reads {} rad/s",
-            cy.drives[i].velocity_rad_s
-        );
-        // Position sampled at the SYNC, ≤ 2 ms before now, at 10 rad/s.
-        assert!((cy.drives[i].position_rad - st.phi_left).abs() <= 10.0 * 2e-3 + lsb);
-    }
-    let (v, w) = r.robot.plant().v_omega(st.phi_dot_left, st.phi_dot_right);
-    assert!((v - 1.0).abs() < 1e-6 && w == 0.0);
+    // φ̈ = (τ/b)/T e^(−21/T) = 0.087 rad/s²: the last SYNC's sample differs by < 0.2 mrad/s.
+    assert!((cy.drives[1].velocity_rad_s - st.phi_dot_right).abs() <= lsb + 2e-4);
+    assert!((cy.drives[0].velocity_rad_s - st.phi_dot_left).abs() <= lsb + 2e-4);
+    // Position sampled at the SYNC, ≤ 2 ms before now, at ≈ 9.3 rad/s.
+    assert!((cy.drives[1].position_rad - st.phi_right).abs() <= 10.0 * 2e-3 + lsb);
+    let (v, w) = r.robot.plant().current_v_omega();
+    assert_eq!(v, 0.0);
+    assert!((w - rb.r * 2.0 * st.phi_dot_right / d).abs() < 1e-12 && w > 4.6);
     assert_eq!(
         r.robot.plant().state.theta,
         0.0,
-        "no turn: the roll stays upright"
+        "turning on the spot, v·ω = 0: the roll stays upright"
     );
+    assert_eq!(r.robot.truth().tipped, 0);
     assert_eq!(r.master.quick_stop_reason(), None);
 }
 
 #[test]
-fn posture_torque_minus_h_m_g_sin_theta_holds_the_roll_and_zero_lets_it_fall() {
+fn a_common_wheel_torque_tips_it_backward_and_the_encoders_read_relative_to_the_base() {
+    let mut r = Rig::ideal(&[]);
+    r.boot();
+    let lim = r.cfg.plant.pitch_limit;
+    r.command = Some(TorqueCommand {
+        torque_nm: [0.5, 0.5, 0.0],
+    });
+    let t_cmd = r.now;
+    // The drives' reaction pitches the base backward (ψ̈ = −0.765 rad/s² at first), and the
+    // unstable WIP (λ = 5.16 /s) does the rest.
+    let t_tip = r
+        .run_until(3_000 * MS, |r| r.robot.plant().tipped().is_some())
+        .expect("tips over");
+    eprintln!(
+        "tipped backward {} ms after the command",
+        (t_tip - t_cmd) / MS
+    );
+    // ψ ≈ ψ̈0/λ² (cosh λt − 1) = 0.6 → cosh λt = 21.9: t ≈ 0.73 s (the nonlinear fall is slower).
+    assert!((700..1000).contains(&((t_tip - t_cmd) / MS)));
+    let p = r.robot.plant();
+    assert_eq!(p.state.pitch, -lim);
+    let truth = r.robot.truth();
+    assert_eq!(
+        (truth.tipped, truth.tip_cause),
+        (1, porter_topics::PlantTruth::TIP_PITCH)
+    );
+    assert_eq!(r.robot.counters().tip_overs, 1);
+    // Lying still on the rear bumper: the drives read φ_i − ψ = φ_i + 0.6 rad, no speed.
+    r.run_for(10 * MS);
+    let p = r.robot.plant();
+    let cy = *r.master.cycle();
+    let lsb = r.params.drive(Axis::WheelLeft).rad_per_count();
+    assert!((cy.drives[0].position_rad - (p.state.phi_left + lim)).abs() <= lsb / 2.0 + 1e-12);
+    assert!((cy.drives[1].position_rad - (p.state.phi_right + lim)).abs() <= lsb / 2.0 + 1e-12);
+    assert_eq!(
+        (cy.drives[0].velocity_rad_s, cy.drives[1].velocity_rad_s),
+        (0.0, 0.0)
+    );
+    // The IMU reads gravity rotated by R_y(−0.6)ᵀ: [g sin 0.6, 0, g cos 0.6].
+    let g = r.cfg.robot.g;
+    let al = r.params.imu.accel_lsb_m_s2;
+    assert!((cy.imu.accel_m_s2[0] - g * lim.sin()).abs() <= al / 2.0 + 1e-12);
+    assert_eq!(cy.imu.accel_m_s2[1], 0.0);
+    assert!((cy.imu.accel_m_s2[2] - g * lim.cos()).abs() <= al / 2.0 + 1e-12);
+}
+
+#[test]
+fn shipped_sensor_noise_and_biases_reach_the_master() {
+    // The shipped [plant.sensors], robot at rest: 1000 SYNC cycles (2 s) of what canio reads.
     let mut r = Rig::new(&[]);
+    r.boot();
+    let sn = r.cfg.plant.sensors;
+    let g = r.cfg.robot.g;
+    let mut seen = 0;
+    let mut x: Vec<[f64; 5]> = Vec::new();
+    while x.len() < 1000 {
+        r.step();
+        if r.complete_cycles != seen {
+            seen = r.complete_cycles;
+            let cy = r.master.cycle();
+            x.push([
+                cy.imu.accel_m_s2[0],
+                cy.imu.accel_m_s2[2],
+                cy.imu.rate_rad_s[1],
+                cy.drives[0].velocity_rad_s,
+                cy.drives[2].torque_nm,
+            ]);
+        }
+    }
+    let n = x.len() as f64;
+    // (true value + bias, std): accel x, accel z, rate y, wheel velocity, posture torque.
+    let want = [
+        (sn.imu_accel_bias[0], sn.imu_accel_noise),
+        (g + sn.imu_accel_bias[2], sn.imu_accel_noise),
+        (sn.imu_rate_bias[1], sn.imu_rate_noise),
+        (0.0, sn.velocity_noise),
+        (0.0, sn.torque_noise),
+    ];
+    for (k, (mean_want, std_want)) in want.into_iter().enumerate() {
+        let mean = x.iter().map(|s| s[k]).sum::<f64>() / n;
+        let std = (x.iter().map(|s| (s[k] - mean).powi(2)).sum::<f64>() / n).sqrt();
+        eprintln!("channel {k}: mean {mean:.5} (want {mean_want}), std {std:.5} (want {std_want})");
+        // 1000 samples: the mean within 5 standard errors, the std within 12 % (its standard
+        // error is 2.2 %; the quantisation adds LSB²/12 to the variance: ≤ 1 % for these).
+        assert!(
+            (mean - mean_want).abs() < 5.0 * std_want / n.sqrt(),
+            "channel {k}: {mean}"
+        );
+        assert!((std / std_want - 1.0).abs() < 0.12, "channel {k}: {std}");
+    }
+    // The plant itself is untouched by the noise: still upright and still.
+    assert_eq!(r.robot.plant().state.pitch, 0.0);
+}
+
+#[test]
+fn posture_torque_minus_h_m_g_sin_theta_holds_the_roll_and_zero_lets_it_fall() {
+    let mut r = Rig::ideal(&[]);
     r.boot();
     let rb = r.cfg.robot;
     let hmg = rb.h * rb.m * rb.g;
@@ -186,17 +295,42 @@ fn posture_torque_minus_h_m_g_sin_theta_holds_the_roll_and_zero_lets_it_fall() {
 
 #[test]
 fn imu_reports_the_turn_through_the_bus() {
-    let mut r = Rig::new(&[]);
+    // A steady level turn, set on the plant: φ̇ = 12, 20 rad/s (v = 1.6 m/s, ω = 2 rad/s), the
+    // wheels' torques b φ̇ (0.6, 1.0 N·m: the friction; ψ = 0 is then an equilibrium) and the
+    // roll held upright against v·ω by τ = −h M v ω (quantised to the posture drive's ‰).
+    let mut r = Rig::ideal(&[]);
     r.boot();
+    let rb = r.cfg.robot;
     r.command = Some(TorqueCommand {
-        torque_nm: [0.3, 0.5, 0.0],
+        torque_nm: [0.6, 1.0, -rb.h * rb.m * 3.2],
     });
-    r.run_for(3_000 * MS);
+    r.run_until(10 * MS, |r| {
+        r.robot.drive(Axis::WheelRight).applied_torque_nm() == 1.0
+    })
+    .expect("the drives apply the command");
+    {
+        let p = r.robot.plant_mut();
+        p.state = porter_model::plant::PlantState {
+            phi_dot_left: 12.0,
+            phi_dot_right: 20.0,
+            ..Default::default()
+        };
+    }
+    r.run_for(100 * MS);
     let truth = r.robot.plant().imu();
     let st = r.robot.plant().state;
-    let (_, w) = r.robot.plant().v_omega(st.phi_dot_left, st.phi_dot_right);
-    assert!(w > 0.9, "turning at {w} rad/s");
-    assert!((truth.rate[2] - w * st.theta.cos()).abs() < 1e-12);
+    let (v, w) = r.robot.plant().current_v_omega();
+    assert!(
+        (w - 2.0).abs() < 1e-9 && (v - 1.6).abs() < 1e-9,
+        "v {v}, ω {w}"
+    );
+    assert!(st.pitch.abs() < 1e-9 && st.theta.abs() < 1e-4, "{st:?}");
+    // Rate R_x(θ)ᵀ [−ω sin ψ, ψ̇, ω cos ψ] + [θ̇, 0, 0]; specific force ≈ [0, vω, g].
+    let (s, c) = st.theta.sin_cos();
+    let want_z = -s * st.pitch_rate + c * w * st.pitch.cos();
+    assert!((truth.rate[2] - want_z).abs() < 1e-12);
+    assert!((truth.accel[1] - 3.2).abs() < 1e-3 && (truth.accel[2] - rb.g).abs() < 1e-3);
+    assert!((r.robot.plant().lateral_accel() - 3.2).abs() < 1e-9);
     let cy = *r.master.cycle();
     let (rl, al) = (r.params.imu.rate_lsb_rad_s, r.params.imu.accel_lsb_m_s2);
     for k in 0..3 {
@@ -213,6 +347,15 @@ fn imu_reports_the_turn_through_the_bus() {
             truth.accel[k]
         );
     }
+    // The truth topic's payload: q_y by (3) = −vω (h + r)/g at θ = θ̈ ≈ 0.
+    let t = r.robot.truth();
+    assert!(
+        (t.q_y + 3.2 * (rb.h + rb.r) / rb.g).abs() < 1e-3,
+        "{}",
+        t.q_y
+    );
+    assert_eq!(t.wheel_torque, [0.6, 1.0]);
+    assert_eq!(t.tipped, 0);
 }
 
 #[test]
@@ -400,14 +543,21 @@ fn tpdo_delay_shifts_the_tpdos_behind_the_sync() {
 
 #[test]
 fn drives_quick_stop_on_their_own_when_the_master_dies() {
-    let mut r = Rig::new(&[]);
+    // Spinning on the spot (τ_L = −τ_R: no pitch, no travel; a common torque would tip the
+    // unbalanced robot over), then canio dies and the drives brake on their own.
+    let mut r = Rig::ideal(&[]);
     r.boot();
+    let (p, rb) = (r.cfg.plant, r.cfg.robot);
+    let d = p.track_width;
+    let i_omega = r.robot.plant().lumped().yaw_inertia(0.0);
+    let t_yaw = i_omega * 2.0 * rb.r * rb.r / (p.wheel_damping * d * d);
     r.command = Some(TorqueCommand {
-        torque_nm: [0.5, 0.5, 0.0],
+        torque_nm: [0.5, -0.5, 0.0],
     });
     r.run_for(2_000 * MS);
     let v0 = r.robot.plant().state.phi_dot_left;
-    assert!((v0 - 8.647).abs() < 0.01, "{v0}");
+    // τ/b (1 − e^(−2/7.775)) = 2.268 rad/s (less the ≤ 4 ms before the drives applied it).
+    assert!((v0 - 2.268).abs() < 0.01, "{v0}");
     // canio dies: no SYNC, RPDO or heartbeat any more.
     r.master_on = false;
     let last_rpdo = r.frames(0x201).last().unwrap().0;
@@ -419,18 +569,38 @@ fn drives_quick_stop_on_their_own_when_the_master_dies() {
         .expect("quick stop");
     let deadline = u64::from(r.cfg.can.drive_rpdo_timeout_ms) * MS;
     assert!(t_qs - last_rpdo > deadline && t_qs - last_rpdo <= deadline + MS);
+    assert_eq!(
+        r.robot.drive(Axis::WheelRight).state(),
+        State::QuickStopActive
+    );
     // It reports why: EMCY 0x8250 (RPDO timeout), at the moment it stopped.
     assert!(r.emcys(1).contains(&(t_qs, emcy_code::RPDO_TIMEOUT)));
     assert!(r.emcys(2).contains(&(t_qs, emcy_code::RPDO_TIMEOUT)));
-    // Braking: −min(1 N·m·s/rad · φ̇, 3 N·m) until 0.05 rad/s; analytically
-    // ln(68.6/63) + ln(3/0.05)/21 = 0.086 + 0.195 s.
+    // Braking: −min(1 N·m·s/rad · φ̇, 3 N·m) on each wheel (φ̇ < 3 rad/s here: linear) plus
+    // the friction b: the yaw decays with T = I_ω · 2r² / ((1 + b) d²) = 0.370 s, until
+    // 0.05 rad/s: T ln(φ̇_qs / 0.05).
+    let v_qs = r.robot.plant().state.phi_dot_left;
+    let t_b = i_omega * 2.0 * rb.r * rb.r / ((1.0 + p.wheel_damping) * d * d);
+    let want = t_b * (v_qs / 0.05).ln();
     let t_still = r
-        .run_until(1_000 * MS, |r| {
+        .run_until(3_000 * MS, |r| {
             r.robot.plant().state.phi_dot_left.abs() < 0.05
         })
         .unwrap();
     let brake = (t_still - t_qs) as f64 * 1e-9;
-    assert!((brake - 0.281).abs() < 0.01, "braked in {brake} s");
+    eprintln!(
+        "spun up to {v0:.3} rad/s (T = {t_yaw:.3} s), braked from {v_qs:.3} in {brake:.3} s \
+         (hand {want:.3} s)"
+    );
+    assert!(
+        (brake - want).abs() < 0.01,
+        "braked in {brake} s, hand {want} s"
+    );
+    assert_eq!(
+        r.robot.plant().state.pitch,
+        0.0,
+        "symmetric braking: no pitch"
+    );
     r.run_for(5 * MS);
     for a in Axis::ALL {
         assert_eq!(r.robot.drive(a).state(), State::SwitchOnDisabled, "{a:?}");
@@ -448,10 +618,11 @@ fn drives_quick_stop_on_their_own_when_the_master_dies() {
 
 #[test]
 fn drives_quick_stop_on_their_own_when_only_the_master_heartbeat_stops() {
-    let mut r = Rig::new(&[]);
+    // Spinning on the spot (a common torque would tip the unbalanced robot over meanwhile).
+    let mut r = Rig::ideal(&[]);
     r.boot();
     r.command = Some(TorqueCommand {
-        torque_nm: [0.5, 0.5, 0.0],
+        torque_nm: [0.5, -0.5, 0.0],
     });
     r.run_for(500 * MS);
     let hb = 0x700 + u16::from(r.params.master_node.get());

@@ -18,7 +18,7 @@ use iceoryx2::prelude::ZeroCopySend;
 ///   PDO, a failed solve...). Consumers must check it; a `Default` header is not valid.
 ///
 /// Layout: 24 bytes, align 8, no implicit padding.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::Header::v1")]
 pub struct Header {
@@ -29,6 +29,7 @@ pub struct Header {
     /// 1 = content valid, 0 = not.
     pub valid: u8,
     /// Zero. Keeps the layout explicit.
+    #[serde(skip)]
     pub _reserved: [u8; 7],
 }
 
@@ -71,7 +72,9 @@ pub fn monotonic_ns() -> u64 {
 ///
 /// Implemented with [`impl_payload!`](crate::impl_payload) next to each payload type; the layout
 /// tests check that `TYPE_NAME` equals the `#[type_name]` iceoryx2 sees.
-pub trait Payload: ZeroCopySend + Copy + Default + Debug + Send + 'static {
+pub trait Payload:
+    ZeroCopySend + Copy + Default + Debug + Send + serde::Serialize + 'static
+{
     /// The stable, versioned type name (`porter::SensorFrame::v1`). iceoryx2 refuses to connect
     /// ports whose type names, sizes or alignments differ, so a layout change must bump `vN`.
     const TYPE_NAME: &'static str;
@@ -180,6 +183,15 @@ pub fn read_fixed_str(buf: &[u8]) -> &str {
         // SAFETY-free fallback: `valid_up_to` marks a prefix that is valid UTF-8.
         Err(e) => core::str::from_utf8(&bytes[..e.valid_up_to()]).unwrap_or(""),
     }
+}
+
+/// Serialises a fixed NUL-padded text field as the string [`read_fixed_str`] reads (serde has
+/// no impl for arrays longer than 32, and a string is what a log reader wants).
+pub fn serialize_fixed_str<S: serde::Serializer, const N: usize>(
+    buf: &[u8; N],
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    s.serialize_str(read_fixed_str(buf))
 }
 
 #[cfg(test)]

@@ -412,6 +412,9 @@ pub trait AnySubscriber: SynchronousMultiplexing + Debug {
     fn stats(&self) -> SubscriberStats;
     /// [`Subscriber::publisher_count`].
     fn publisher_count(&self) -> usize;
+    /// [`Subscriber::drain`], handing out each sample's header and the sample as one line of
+    /// JSON (the recorder).
+    fn drain_json(&self, f: &mut dyn FnMut(&Header, &str)) -> Result<Wake, TopicsError>;
 }
 
 impl<T: Payload> AnySubscriber for Subscriber<T> {
@@ -429,6 +432,18 @@ impl<T: Payload> AnySubscriber for Subscriber<T> {
 
     fn publisher_count(&self) -> usize {
         Subscriber::publisher_count(self)
+    }
+
+    fn drain_json(&self, f: &mut dyn FnMut(&Header, &str)) -> Result<Wake, TopicsError> {
+        let mut line = String::new();
+        self.drain(|p| {
+            line.clear();
+            // Plain data of numbers and fixed strings: serialising cannot fail.
+            if let Ok(s) = serde_json::to_string(p) {
+                line.push_str(&s);
+            }
+            f(p.header(), &line)
+        })
     }
 }
 

@@ -103,10 +103,12 @@ pub struct Qos {
 }
 
 impl Qos {
-    /// Control-rate streams: history 1, 32 samples (64 ms at 500 Hz) of slack per subscriber.
+    /// Control-rate streams: history 1, 128 samples (256 ms at 500 Hz) of slack per subscriber:
+    /// a recorder or a consumer stalled by the scheduler (stalls of 180 ms are seen in an
+    /// emulated guest) loses nothing.
     pub const STREAM: Qos = Qos {
         history: 1,
-        subscriber_buffer: 32,
+        subscriber_buffer: 128,
         max_subscribers: 16,
     };
     /// Low-rate state: history 1, 8 samples buffered.

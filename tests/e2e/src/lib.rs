@@ -100,7 +100,18 @@ impl Proc {
         root: &ScratchRoot,
         logdir: &Path,
     ) -> anyhow::Result<Proc> {
-        let log = logdir.join(format!("{name}.log"));
+        Self::spawn_as(name, name, args, root, logdir)
+    }
+
+    /// [`Proc::spawn`] with its own log name (`<log_name>.log`), for two processes of one binary.
+    pub fn spawn_as(
+        log_name: &str,
+        name: &str,
+        args: &[&str],
+        root: &ScratchRoot,
+        logdir: &Path,
+    ) -> anyhow::Result<Proc> {
+        let log = logdir.join(format!("{log_name}.log"));
         let file = File::create(&log)?;
         let (k, v) = root.env();
         let child = Command::new(bin(name))
@@ -117,7 +128,7 @@ impl Proc {
             .spawn()
             .with_context(|| format!("starting {}", bin(name).display()))?;
         Ok(Proc {
-            name: name.to_owned(),
+            name: log_name.to_owned(),
             child: Some(child),
             log,
         })

@@ -50,10 +50,32 @@ pub fn config() -> Config {
         .expect("the shipped configuration")
 }
 
+/// `cfg` with ideal sensors: no noise, no bias (only the protocol's quantisation is left).
+pub fn ideal_sensors(mut cfg: Config) -> Config {
+    let s = &mut cfg.plant.sensors;
+    s.imu_rate_noise = 0.0;
+    s.imu_rate_bias = [0.0; 3];
+    s.imu_accel_noise = 0.0;
+    s.imu_accel_bias = [0.0; 3];
+    s.encoder_noise = 0.0;
+    s.velocity_noise = 0.0;
+    s.torque_noise = 0.0;
+    cfg
+}
+
 impl Rig {
-    /// The shipped configuration, with the given `--inject` specs.
+    /// The shipped configuration (with its sensor noise), with the given `--inject` specs.
     pub fn new(specs: &[&str]) -> Self {
-        let cfg = config();
+        Self::with_config(config(), specs)
+    }
+
+    /// The shipped configuration with ideal sensors ([`ideal_sensors`]): what the master reads
+    /// is the plant's truth quantised by the protocol, exactly.
+    pub fn ideal(specs: &[&str]) -> Self {
+        Self::with_config(ideal_sensors(config()), specs)
+    }
+
+    pub fn with_config(cfg: Config, specs: &[&str]) -> Self {
         let (params, mcfg) = from_config(&cfg).unwrap();
         let specs: Vec<InjectSpec> = specs.iter().map(|s| s.parse().unwrap()).collect();
         let robot = SimulatedRobot::from_config(&cfg, schedule(&specs, &params).unwrap()).unwrap();

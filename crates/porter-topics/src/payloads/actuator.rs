@@ -10,7 +10,7 @@ use crate::{Header, impl_payload};
 /// `header.valid` = 0 or `enable` = 0, canio quick-stops the drives on its own.
 ///
 /// Layout: 72 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::ActuatorCommand::v1")]
 pub struct ActuatorCommand {
@@ -32,6 +32,7 @@ pub struct ActuatorCommand {
     /// 1 = drives may be enabled and follow the torques; 0 = disable.
     pub enable: u8,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 3],
 }
 impl_payload!(ActuatorCommand, "porter::ActuatorCommand::v1");

@@ -130,7 +130,7 @@ pub const NODE_COUNT: usize = 4;
 /// Status of one CANopen node.
 ///
 /// Layout: 32 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::NodeStatus::v1")]
 pub struct NodeStatus {
@@ -155,6 +155,7 @@ pub struct NodeStatus {
     /// Error register (0x1001) of the last EMCY.
     pub emcy_error_register: u8,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 3],
 }
 
@@ -188,7 +189,7 @@ impl NodeStatus {
 /// Bus-wide counters since canio started (monotonic; they survive interface re-opens).
 ///
 /// Layout: 88 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::BusCounters::v1")]
 pub struct BusCounters {
@@ -220,7 +221,7 @@ pub struct BusCounters {
 /// phase or quick-stop reason).
 ///
 /// Layout: 248 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::DriveStatus::v1")]
 pub struct DriveStatus {
@@ -237,6 +238,7 @@ pub struct DriveStatus {
     /// [`BusState`] code.
     pub bus_state: u8,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 5],
 }
 impl_payload!(DriveStatus, "porter::DriveStatus::v1");

@@ -38,7 +38,7 @@ pub mod estimate_valid {
 /// The robot's state as the estimator sees it, symbols as in the paper, SI units.
 ///
 /// Layout: 136 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::StateEstimate::v1")]
 pub struct StateEstimate {
@@ -73,6 +73,7 @@ pub struct StateEstimate {
     /// Bitmask, see [`estimate_valid`].
     pub validity: u32,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 4],
 }
 impl_payload!(StateEstimate, "porter::StateEstimate::v1");

@@ -47,6 +47,8 @@ code_enum! {
         Conventional = 2 => "conventional",
         /// Hold θ_ref and ramp ω_ref to zero.
         Stop = 3 => "stop",
+        /// Hold θ_ref and ω_ref (u[k−1]): no usable plan left.
+        Hold = 4 => "hold",
     }
 }
 
@@ -64,7 +66,7 @@ code_enum! {
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
 /// Layout: 88 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::MpcReference::v1")]
 pub struct MpcReference {
@@ -93,6 +95,7 @@ pub struct MpcReference {
     /// [`Generator`] code: which reference generator the process runs.
     pub generator: u8,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 1],
 }
 impl_payload!(MpcReference, "porter::MpcReference::v1");

@@ -8,7 +8,7 @@ use crate::{Header, impl_payload};
 /// ratio and the encoder scaling configured for the drive).
 ///
 /// Layout: 32 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::DriveFeedback::v1")]
 pub struct DriveFeedback {
@@ -21,13 +21,14 @@ pub struct DriveFeedback {
     /// CiA 402 statusword (0x6041) as received.
     pub statusword: u16,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 6],
 }
 
 /// IMU reading of one SYNC cycle, in the IMU's body frame (x forward, y left, z up).
 ///
 /// Layout: 48 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::ImuFeedback::v1")]
 pub struct ImuFeedback {
@@ -125,7 +126,7 @@ pub mod missing {
 /// with `valid` = 0 the fields whose bits are clear in `missing` are still fresh.
 ///
 /// Layout: 192 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::SensorFrame::v1")]
 pub struct SensorFrame {
@@ -146,6 +147,7 @@ pub struct SensorFrame {
     /// Bitmask of expected PDOs that did not arrive this cycle, see [`missing`].
     pub missing: u32,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 4],
 }
 impl_payload!(SensorFrame, "porter::SensorFrame::v1");

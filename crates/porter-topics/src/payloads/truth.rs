@@ -10,7 +10,7 @@ use crate::{Header, impl_payload};
 /// `CLOCK_MONOTONIC` axis), SI units, symbols as in the paper.
 ///
 /// Layout: 152 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
 #[type_name("porter::PlantTruth::v1")]
 pub struct PlantTruth {
@@ -52,6 +52,7 @@ pub struct PlantTruth {
     /// Why: 0 none, 1 pitch forward/backward, 2 sideways (ZMP outside the support).
     pub tip_cause: u8,
     /// Zero.
+    #[serde(skip)]
     pub _reserved: [u8; 2],
 }
 impl_payload!(PlantTruth, "porter::PlantTruth::v1");

@@ -1,0 +1,144 @@
+//! The WaitSet loop: the estimate drives the control step (one command per estimate, in order);
+//! the MPC reference and the motion command are drained on their notifications. Every decision
+//! is the library's; this file moves samples and time in and out.
+
+use std::time::Duration;
+
+use anyhow::Context;
+use porter_control::{Controller, ReferenceSource};
+use porter_topics::{
+    ActuatorCommand, CallbackProgression, Exit, MotionCommand, MpcReference, Publisher, Rates,
+    STATE_ESTIMATE, StateEstimate, Subscriber, TopicsError, monotonic_ns, run as run_waitset,
+    waitset,
+};
+
+pub struct Ports {
+    pub estimate: Subscriber<StateEstimate>,
+    pub reference: Subscriber<MpcReference>,
+    pub motion: Subscriber<MotionCommand>,
+    pub command: Publisher<ActuatorCommand>,
+}
+
+macro_rules! attach {
+    ($what:literal) => {
+        |source| TopicsError::Attach {
+            what: $what,
+            source,
+        }
+    };
+}
+
+/// Logs the first of a run of recurring errors, then every 1000th (no flood at 500 Hz).
+#[derive(Default)]
+struct Throttle(u64);
+
+impl Throttle {
+    fn hit(&mut self) -> bool {
+        self.0 += 1;
+        self.0 % 1000 == 1
+    }
+}
+
+pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result<()> {
+    let ws = waitset()?;
+    let stale = STATE_ESTIMATE
+        .spec()
+        .stale_after(rates)
+        .unwrap_or(Duration::from_millis(10));
+    let estimate_guard = ws
+        .attach_deadline(&ports.estimate, stale)
+        .map_err(attach!("porter/state_estimate"))?;
+    let reference_guard = ws
+        .attach_notification(&ports.reference)
+        .map_err(attach!("porter/mpc_reference"))?;
+    let motion_guard = ws
+        .attach_notification(&ports.motion)
+        .map_err(attach!("porter/motion_command"))?;
+
+    let mut source = core.source();
+    let mut estimate_missing = false;
+    // Silent until the first enabled command: canio gives enabled drives 0 N·m until a first
+    // command arrives, but latches a quick stop on a disabled one (which then needs a reset).
+    // Control starts before the estimate settles, so its first commands would be disabled.
+    let mut armed = false;
+    let mut publish_trouble = Throttle::default();
+    let mut receive_trouble = Throttle::default();
+    let exit = run_waitset(&ws, |id| {
+        if id.has_event_from(&motion_guard) {
+            let r = ports.motion.drain(|m| core.on_motion(monotonic_ns(), m));
+            if let Err(e) = r
+                && receive_trouble.hit()
+            {
+                tracing::warn!(error = %e, "reading porter/motion_command");
+            }
+        }
+        if id.has_event_from(&reference_guard) {
+            let r = ports
+                .reference
+                .drain(|m| core.on_reference(monotonic_ns(), m));
+            if let Err(e) = r
+                && receive_trouble.hit()
+            {
+                tracing::warn!(error = %e, "reading porter/mpc_reference");
+            }
+        }
+        if id.has_event_from(&estimate_guard) {
+            let r = ports.estimate.drain(|e| {
+                let cmd = core.on_estimate(monotonic_ns(), e);
+                if !armed && cmd.is_enabled() {
+                    armed = true;
+                    tracing::info!("first valid estimate: commanding the drives");
+                }
+                if armed
+                    && let Err(err) = ports.command.publish(cmd)
+                    && publish_trouble.hit()
+                {
+                    tracing::error!(error = %err, "publishing porter/actuator_command");
+                }
+                if core.source() != source {
+                    tracing::info!(
+                        from = source.name(),
+                        to = core.source().name(),
+                        reason = core.reason(),
+                        "reference source changed"
+                    );
+                    source = core.source();
+                }
+            });
+            if let Err(e) = r
+                && receive_trouble.hit()
+            {
+                tracing::warn!(error = %e, "reading porter/state_estimate");
+            }
+            estimate_missing = false;
+        } else if id.has_missed_deadline(&estimate_guard) && !estimate_missing {
+            // canio quick-stops on its own when the commands stop (can.command_stale_cycles).
+            estimate_missing = true;
+            tracing::warn!(
+                after_ms = stale.as_secs_f64() * 1e3,
+                "no state estimate: no commands until it returns"
+            );
+        }
+        CallbackProgression::Continue
+    })?;
+    match exit {
+        Exit::Terminated { signal } => {
+            tracing::info!(signal, "termination requested: disabling the drives");
+        }
+        Exit::Stopped => {}
+    }
+    let last = core.final_command();
+    ports
+        .command
+        .publish(last)
+        .context("publishing the final (disabled) actuator command")?;
+    if source != ReferenceSource::Disabled {
+        tracing::info!(
+            from = source.name(),
+            to = ReferenceSource::Disabled.name(),
+            reason = "shutdown",
+            "reference source changed"
+        );
+    }
+    Ok(())
+}

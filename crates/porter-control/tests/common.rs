@@ -1,0 +1,12 @@
+//! Shared by the closed-loop tests.
+#![allow(dead_code)]
+
+use std::path::Path;
+
+use porter_config::Config;
+
+pub const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+
+pub fn cfg() -> Config {
+    Config::load(Path::new(CONFIG)).expect("config/porter.toml")
+}

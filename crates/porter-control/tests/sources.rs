@@ -1,0 +1,348 @@
+//! Reference-source switching, the fallback's limits, and the enable/limit guarantees, on
+//! synthetic estimates (no plant).
+
+mod common;
+
+use porter_control::tuning::{motion_command, mpc_reference};
+use porter_control::{Controller, ReferenceSource};
+use porter_model::{q_y_nonlinear, tau_nonlinear, theta_ref_conventional};
+use porter_topics::{Header, StateEstimate, estimate_valid};
+
+const MS: u64 = 1_000_000;
+const T0: u64 = 10_000 * MS;
+
+fn estimate(stamp_ns: u64, seq: u64) -> StateEstimate {
+    StateEstimate {
+        header: Header {
+            stamp_ns,
+            seq,
+            valid: 1,
+            _reserved: [0; 7],
+        },
+        sensor_seq: seq,
+        sensor_stamp_ns: stamp_ns,
+        validity: estimate_valid::REQUIRED,
+        ..StateEstimate::default()
+    }
+}
+
+#[test]
+fn fallback_limits_from_the_bounds() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let f = c.fallback();
+    let ramp = f.ramp();
+    // (6) on a ramp: lag (2ζ_r + 1)/ω_r = 2.9/(4π) = 0.2308 s; impulse-response peak.
+    let lag = (2.0 * cfg.roll_loop.zeta_r + 1.0) / cfg.roll_loop.omega_r;
+    assert!((ramp.lag - lag).abs() < 1e-3, "{} vs {lag}", ramp.lag);
+    let v = cfg.scenario.v_ref;
+    let w_max = f.omega_max(v);
+    let alpha = f.omega_rate(v);
+    let (q, tau) = f.steady(v, w_max);
+    eprintln!(
+        "lag {:.4} s, θ̈ peak/slope {:.3} 1/s; at v = {v}: |ω_ref| ≤ {w_max:.3} rad/s \
+         (steady q_y {q:.4} m, τ {tau:.3} N m), α = {alpha:.3} rad/s², v slew {:.3} m/s²",
+        ramp.lag, ramp.theta_ddot_peak, f.v_accel
+    );
+    // The steady turn at the limit uses 80 % of a bound, not more.
+    let qm = 0.8 * cfg.mpc.bounds.q_y_max;
+    let tm = 0.8 * cfg.mpc.bounds.tau_max;
+    assert!(q.abs() <= qm + 1e-12 && tau.abs() <= tm + 1e-12);
+    assert!(
+        q.abs() > qm - 0.002 || tau.abs() > tm - 0.3,
+        "the limit is tight"
+    );
+    // Fig. 7's 0.3 g turn is reachable by the fallback, only slower.
+    assert!(w_max >= cfg.scenario.omega_refc_fig7, "{w_max}");
+    assert!((0.3..3.0).contains(&alpha), "{alpha}");
+    // Slower travel allows a faster ω ramp (α ∝ 1/v).
+    assert!(f.omega_rate(0.5 * v) > 1.9 * alpha);
+}
+
+/// The conventional fallback turning 0 → 1.766 rad/s at 1.667 m/s with ideal inner loops
+/// (ω = ω_ref, θ = the (6) model the controller runs): (3) and (27) stay inside the MPC bounds.
+#[test]
+fn fallback_turn_stays_inside_the_bounds() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
+    let mut e = estimate(T0, 1);
+    e.v = v;
+    c.on_motion(T0, &motion_command(T0, v, w_c));
+    let (mut q_peak, mut tau_peak, mut t90) = (0.0f64, 0.0f64, None);
+    for k in 0..2500u64 {
+        let now = T0 + 2 * MS * k;
+        if k % 40 == 0 {
+            c.on_motion(now, &motion_command(now, v, w_c));
+        }
+        e.header.stamp_ns = now;
+        e.sensor_stamp_ns = now;
+        e.sensor_seq = k + 1;
+        let _ = c.on_estimate(now, &e);
+        assert_eq!(c.source(), ReferenceSource::Conventional);
+        let t = c.terms();
+        let q = q_y_nonlinear(&cfg.robot, v, t.omega_ref, t.theta_d, t.theta_ddot_d);
+        let tau = tau_nonlinear(&cfg.robot, v, t.omega_ref, t.theta_d, t.theta_ddot_d);
+        q_peak = q_peak.max(q.abs());
+        tau_peak = tau_peak.max(tau.abs());
+        if t90.is_none() && t.omega_ref >= 0.9 * w_c {
+            t90 = Some(k as f64 * 0.002);
+        }
+        // The ideal loops: ω follows ω_ref, θ follows (6).
+        e.omega = t.omega_ref;
+        e.theta = t.theta_d;
+        e.theta_dot = t.theta_dot_d;
+    }
+    let t = c.terms();
+    eprintln!(
+        "fallback turn: peak |q_y| {q_peak:.4} m, peak |τ| {tau_peak:.3} N m, t90 {t90:?} s, \
+         final ω_ref {:.3}, θ_ref {:.4} (5 unclamped {:.4})",
+        t.omega_ref,
+        t.theta_ref,
+        theta_ref_conventional(&cfg.robot, v, w_c)
+    );
+    assert!(q_peak <= cfg.mpc.bounds.q_y_max, "{q_peak}");
+    assert!(tau_peak <= cfg.mpc.bounds.tau_max, "{tau_peak}");
+    assert!((t.omega_ref - w_c).abs() < 1e-9);
+    assert_eq!(
+        t.theta_ref, cfg.mpc.bounds.theta_ref_min,
+        "(5) clamped to (20)"
+    );
+}
+
+#[test]
+fn source_switches_at_the_staleness_limits() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let ref_stale = (cfg.control.reference_stale_samples * cfg.mpc.ts * 1e9) as u64;
+    let motion_stale = (cfg.control.motion_stale * 1e9) as u64;
+    let mut seq = 0;
+    let mut at = |c: &mut Controller, now: u64| {
+        seq += 1;
+        let cmd = c.on_estimate(now, &estimate(now, seq));
+        assert_eq!(cmd.enable, 1);
+        assert_eq!(cmd.sensor_seq, seq);
+        c.source()
+    };
+    assert_eq!(at(&mut c, T0), ReferenceSource::Stopping);
+    assert_eq!(c.reason(), "no motion command");
+    c.on_motion(T0, &motion_command(T0, 1.0, 0.5));
+    assert_eq!(at(&mut c, T0 + 2 * MS), ReferenceSource::Conventional);
+    assert_eq!(c.reason(), "no MPC reference");
+    let r0 = T0 + 4 * MS;
+    c.on_reference(r0, &mpc_reference(r0, -0.05, 0.3));
+    assert_eq!(at(&mut c, r0), ReferenceSource::Mpc);
+    assert_eq!(c.terms().omega_ref, 0.3);
+    assert_eq!(c.terms().theta_ref, -0.05);
+    // Held between samples, up to reference_stale_samples × Ts (240 ms) ...
+    assert_eq!(at(&mut c, r0 + ref_stale), ReferenceSource::Mpc);
+    assert_eq!(c.terms().omega_ref, 0.3);
+    // ... and one nanosecond later: the conventional (5), ω_ref ramping from where it was.
+    c.on_motion(r0 + ref_stale, &motion_command(r0 + ref_stale, 1.0, 0.5));
+    assert_eq!(
+        at(&mut c, r0 + ref_stale + 1),
+        ReferenceSource::Conventional
+    );
+    assert_eq!(c.reason(), "MPC reference stale");
+    let w = c.terms().omega_ref;
+    assert!(w > 0.3 && w < 0.31, "rate-limited from 0.3 toward 0.5: {w}");
+    // An invalid reference switches at once.
+    let r1 = r0 + ref_stale + 2 * MS;
+    c.on_reference(r1, &mpc_reference(r1, -0.05, 0.3));
+    assert_eq!(at(&mut c, r1), ReferenceSource::Mpc);
+    let mut bad = mpc_reference(r1 + MS, -0.05, 0.3);
+    bad.header.valid = 0;
+    c.on_reference(r1 + MS, &bad);
+    assert_eq!(at(&mut c, r1 + 2 * MS), ReferenceSource::Conventional);
+    assert_eq!(c.reason(), "MPC reference invalid");
+    let mut nan = mpc_reference(r1 + 3 * MS, f64::NAN, 0.3);
+    c.on_reference(r1 + 3 * MS, &mpc_reference(r1 + 3 * MS, -0.05, 0.3));
+    assert_eq!(at(&mut c, r1 + 3 * MS), ReferenceSource::Mpc);
+    nan.header.stamp_ns = r1 + 4 * MS;
+    c.on_reference(r1 + 4 * MS, &nan);
+    assert_eq!(at(&mut c, r1 + 4 * MS), ReferenceSource::Conventional);
+    // The motion command ages: fresh up to motion_stale, then stopping, even with a fresh MPC.
+    let m0 = r1 + 5 * MS;
+    c.on_motion(m0, &motion_command(m0, 1.0, 0.5));
+    c.on_reference(m0, &mpc_reference(m0, -0.05, 0.3));
+    assert_eq!(at(&mut c, m0), ReferenceSource::Mpc);
+    c.on_reference(
+        m0 + motion_stale,
+        &mpc_reference(m0 + motion_stale, -0.05, 0.3),
+    );
+    assert_eq!(at(&mut c, m0 + motion_stale), ReferenceSource::Mpc);
+    assert_eq!(at(&mut c, m0 + motion_stale + 1), ReferenceSource::Stopping);
+    assert_eq!(c.reason(), "motion command stale");
+    // A fresh motion command brings the MPC back.
+    let m1 = m0 + motion_stale + 2 * MS;
+    c.on_motion(m1, &motion_command(m1, 1.0, 0.5));
+    assert_eq!(at(&mut c, m1), ReferenceSource::Mpc);
+}
+
+#[test]
+fn stopping_ramps_v_and_omega_to_zero() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let mut e = estimate(T0, 1);
+    c.on_motion(T0, &motion_command(T0, 1.667, 1.0));
+    // Start moving (the estimate says so) in the conventional mode.
+    e.v = 1.667;
+    e.omega = 1.0;
+    let _ = c.on_estimate(T0, &e);
+    assert_eq!(c.source(), ReferenceSource::Conventional);
+    assert!((c.terms().v_ref - 1.667).abs() < 1e-12, "bumpless start");
+    let stale = (cfg.control.motion_stale * 1e9) as u64;
+    let a_v = c.fallback().v_accel;
+    let alpha = c.fallback().omega_rate(1.667);
+    let mut k = 0u64;
+    let mut stop_v = None;
+    let mut stop_w = None;
+    let mut prev = (1.667f64, 1.0f64);
+    let mut stopping_since = None;
+    while k < 5000 {
+        k += 1;
+        let now = T0 + 2 * MS * k;
+        e.header.stamp_ns = now;
+        e.sensor_stamp_ns = now;
+        e.sensor_seq = k + 1;
+        let cmd = c.on_estimate(now, &e);
+        assert_eq!(cmd.enable, 1, "balancing while it stops");
+        if now <= T0 + stale {
+            assert_eq!(c.source(), ReferenceSource::Conventional);
+            prev = (c.terms().v_ref, c.terms().omega_ref);
+            continue;
+        }
+        assert_eq!(c.source(), ReferenceSource::Stopping);
+        let since = *stopping_since.get_or_insert(k);
+        let k = k - since + 1;
+        let t = *c.terms();
+        // Never faster than the limits.
+        assert!(prev.0 - t.v_ref <= a_v * 0.002 + 1e-12);
+        // α grows as v falls (∝ 1/v): check against the rate at this step's v_ref.
+        let alpha_now = c.fallback().omega_rate(t.v_ref);
+        assert!(alpha_now >= alpha);
+        assert!(prev.1 - t.omega_ref <= alpha_now * 0.002 + 1e-12);
+        prev = (t.v_ref, t.omega_ref);
+        if stop_v.is_none() && t.v_ref == 0.0 {
+            stop_v = Some(k as f64 * 0.002);
+        }
+        if stop_w.is_none() && t.omega_ref == 0.0 {
+            stop_w = Some(k as f64 * 0.002);
+        }
+    }
+    let (tv, tw) = (stop_v.unwrap(), stop_w.unwrap());
+    eprintln!("stopping: v_ref 0 after {tv:.3} s (a = {a_v:.3} m/s²), ω_ref 0 after {tw:.3} s");
+    assert!((tv - 1.667 / a_v).abs() < 0.01, "{tv}");
+    assert!(tw <= 1.0 / alpha + 0.01, "{tw}");
+    assert_eq!(c.terms().theta_ref, 0.0);
+}
+
+#[test]
+fn a_bad_estimate_disables_with_zero_torque() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    c.on_motion(T0, &motion_command(T0, 0.0, 0.0));
+    let mut e = estimate(T0, 1);
+    e.pitch = 0.1;
+    e.theta = 0.05;
+    let ok = c.on_estimate(T0, &e);
+    assert_eq!(ok.enable, 1);
+    assert!(
+        ok.wheel_left_torque.abs() > 1.0,
+        "a leaning robot gets torque"
+    );
+    let stale_ns = (cfg.control.estimate_stale_periods / cfg.can.control_rate_hz * 1e9) as u64;
+    type Spoil = Box<dyn Fn(&mut StateEstimate)>;
+    let cases: [(&str, Spoil, u64); 6] = [
+        ("header invalid", Box::new(|e| e.header.valid = 0), 0),
+        (
+            "validity bit missing",
+            Box::new(|e| e.validity &= !estimate_valid::PITCH),
+            0,
+        ),
+        ("NaN pitch", Box::new(|e| e.pitch = f64::NAN), 0),
+        (
+            "inf theta_dot",
+            Box::new(|e| e.theta_dot = f64::INFINITY),
+            0,
+        ),
+        ("stale", Box::new(|_| {}), stale_ns + 1),
+        ("NaN v", Box::new(|e| e.v = f64::NAN), 0),
+    ];
+    for (i, (what, spoil, age)) in cases.iter().enumerate() {
+        let now = T0 + 2 * MS * (2 * i as u64 + 1);
+        let mut bad = e;
+        bad.header.stamp_ns = now - age;
+        bad.sensor_seq = 100 + i as u64;
+        spoil(&mut bad);
+        let cmd = c.on_estimate(now, &bad);
+        assert_eq!(cmd.enable, 0, "{what}");
+        assert_eq!(
+            (
+                cmd.wheel_left_torque,
+                cmd.wheel_right_torque,
+                cmd.posture_torque
+            ),
+            (0.0, 0.0, 0.0),
+            "{what}"
+        );
+        assert_eq!(cmd.sensor_seq, 100 + i as u64, "{what}");
+        assert_eq!(c.source(), ReferenceSource::Disabled, "{what}");
+        // Exactly at the limit it is still fresh; a good estimate re-enables.
+        let now = now + 2 * MS;
+        let mut good = e;
+        good.header.stamp_ns = now - stale_ns;
+        let cmd = c.on_estimate(now, &good);
+        assert_eq!(cmd.enable, 1, "after {what}");
+    }
+}
+
+#[test]
+fn torques_never_exceed_the_limits() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let (wl, pl) = (
+        cfg.control.wheel_torque_limit,
+        cfg.control.posture_torque_limit,
+    );
+    // A deterministic sweep of wild states and references (xorshift).
+    let mut s = 0x9e37_79b9_7f4a_7c15u64;
+    let mut rnd = move |scale: f64| {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        ((s >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) * scale
+    };
+    let mut e = estimate(T0, 1);
+    let mut max = (0.0f64, 0.0f64);
+    for k in 0..20_000u64 {
+        let now = T0 + 2 * MS * k;
+        if k % 40 == 0 {
+            c.on_motion(now, &motion_command(now, rnd(3.0), rnd(4.0)));
+            if k % 80 == 0 {
+                c.on_reference(now, &mpc_reference(now, rnd(0.5), rnd(4.0)));
+            }
+        }
+        e.header.stamp_ns = now;
+        e.sensor_stamp_ns = now;
+        e.sensor_seq = k + 1;
+        e.v = rnd(3.0);
+        e.omega = rnd(4.0);
+        e.pitch = rnd(0.6);
+        e.pitch_rate = rnd(5.0);
+        e.theta = rnd(0.35);
+        e.theta_dot = rnd(5.0);
+        let cmd = c.on_estimate(now, &e);
+        assert!(cmd.torques_finite());
+        assert_eq!(cmd.enable, 1);
+        max.0 = max.0.max(
+            cmd.wheel_left_torque
+                .abs()
+                .max(cmd.wheel_right_torque.abs()),
+        );
+        max.1 = max.1.max(cmd.posture_torque.abs());
+    }
+    assert!(max.0 <= wl && max.1 <= pl, "{max:?}");
+    assert_eq!(max.0, wl, "the sweep reaches the wheel limit");
+    assert_eq!(max.1, pl, "and the posture limit");
+}

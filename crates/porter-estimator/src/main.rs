@@ -1,0 +1,69 @@
+//! porter-estimator: the state estimator process. Sleeps in a WaitSet on the sensor-frame
+//! notification, runs [`porter_estimator::Estimator`] over every frame in order and publishes
+//! one `StateEstimate` per frame. Logs once when the frames stop (no frame for the topic's
+//! stale-after deadline) and once when they resume.
+//!
+//! Exit codes: 0 after SIGTERM / SIGINT; 1 on a start-up or fatal error; 2 on a bad command line.
+
+mod shell;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+use porter_estimator::Estimator;
+use porter_topics::{IpcConfig, IpcNode, Rates, SENSOR_FRAME, STATE_ESTIMATE, process};
+
+/// porter's state estimator (odometry, pitch, roll, measured ZMP; one estimate per frame).
+#[derive(Debug, Parser)]
+#[command(name = "porter-estimator", version)]
+struct Cli {
+    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
+    /// else the installed one).
+    #[arg(long, value_name = "PATH")]
+    config: Option<PathBuf>,
+    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
+    #[arg(long, value_name = "DIR")]
+    iox2_root: Option<String>,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    porter_proc::main("porter-estimator", || run(cli))
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
+    let estimator = Estimator::new(&cfg);
+    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+    let stale_after = SENSOR_FRAME
+        .spec()
+        .stale_after(&rates)
+        .context("porter/sensor_frame has no stale-after deadline in the registry")?;
+    let ipc = IpcNode::open(
+        process::ESTIMATOR,
+        &IpcConfig::resolve(cli.iox2_root.as_deref())?,
+    )?;
+    let ports = shell::Ports {
+        sensor: ipc.subscriber(SENSOR_FRAME)?,
+        estimate: ipc.publisher(STATE_ESTIMATE)?,
+    };
+    let e = &cfg.estimator;
+    tracing::info!(
+        config = %path.display(),
+        control_hz = cfg.can.control_rate_hz,
+        pitch_filter_tau_s = e.pitch_filter_tau,
+        roll_rate_cutoff_hz = e.roll_rate_cutoff_hz,
+        roll_accel_cutoff_hz = e.roll_accel_cutoff_hz,
+        odometry_cutoff_hz = e.odometry_cutoff_hz,
+        settle_frames = e.settle_frames,
+        stale_after_ms = stale_after.as_secs_f64() * 1e3,
+        "estimator started"
+    );
+    let frames = shell::run(estimator, &ports, stale_after)?;
+    drop(ports);
+    drop(ipc);
+    tracing::info!(frames, "estimator stopped");
+    Ok(())
+}

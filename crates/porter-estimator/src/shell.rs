@@ -1,0 +1,146 @@
+//! The WaitSet loop: the sensor-frame subscriber with a deadline (its stale-after), nothing
+//! else. Every number is the library's; this file moves frames in and estimates out.
+
+use std::time::Duration;
+
+use porter_estimator::Estimator;
+use porter_topics::{
+    CallbackProgression, Exit, Publisher, SensorFrame, StateEstimate, Subscriber, TopicsError,
+    estimate_valid, run as run_waitset, waitset,
+};
+
+pub struct Ports {
+    pub sensor: Subscriber<SensorFrame>,
+    pub estimate: Publisher<StateEstimate>,
+}
+
+/// Logs the first of a kind of recurring error, then every 1000th (no flood at 500 Hz).
+#[derive(Default)]
+struct Throttle(u64);
+
+impl Throttle {
+    fn hit(&mut self) -> bool {
+        self.0 += 1;
+        self.0 % 1000 == 1
+    }
+}
+
+/// What the loop logs on transitions only.
+#[derive(Default)]
+struct Watch {
+    /// Frames are arriving (false at start and after a missed deadline).
+    flowing: bool,
+    frames: u64,
+    resets: u64,
+    valid: bool,
+    publish: Throttle,
+    receive: Throttle,
+}
+
+impl Watch {
+    fn on_estimate(&mut self, est: &Estimator, e: &StateEstimate) {
+        self.frames += 1;
+        if est.resets() != self.resets {
+            self.resets = est.resets();
+            if let Some(reason) = est.last_reset()
+                && self.frames > 1
+            {
+                tracing::info!(
+                    reason = reason.name(),
+                    sensor_seq = e.sensor_seq,
+                    "filters reset; settling"
+                );
+            }
+        }
+        let valid = e.header.is_valid();
+        if est.frames_since_reset() == est.params().settle_frames.saturating_add(1) {
+            // Once per reset, never a flood.
+            tracing::info!(
+                sensor_seq = e.sensor_seq,
+                valid,
+                validity = %format_args!("{:#04x}", e.validity),
+                "filters settled"
+            );
+        }
+        if valid != self.valid {
+            // A flaky PDO can toggle this every frame: debug only.
+            self.valid = valid;
+            if valid {
+                tracing::debug!(sensor_seq = e.sensor_seq, "estimate valid");
+            } else {
+                // Bits of estimate_valid that are required and clear (no allocation here).
+                let lost = estimate_valid::REQUIRED & !e.validity;
+                tracing::debug!(
+                    sensor_seq = e.sensor_seq,
+                    lost = %format_args!("{lost:#04x}"),
+                    "estimate not valid"
+                );
+            }
+        }
+    }
+}
+
+/// Runs until SIGTERM / SIGINT; returns the number of frames processed.
+pub fn run(
+    mut estimator: Estimator,
+    ports: &Ports,
+    stale_after: Duration,
+) -> Result<u64, TopicsError> {
+    let ws = waitset()?;
+    let guard = ws
+        .attach_deadline(&ports.sensor, stale_after)
+        .map_err(|source| TopicsError::Attach {
+            what: "porter/sensor_frame",
+            source,
+        })?;
+    let mut watch = Watch::default();
+    let exit = run_waitset(&ws, |id| {
+        if id.has_event_from(&guard) {
+            let before = watch.frames;
+            let drained = ports.sensor.drain(|frame| {
+                let e = estimator.update(frame);
+                if let Err(err) = ports.estimate.publish(e)
+                    && watch.publish.hit()
+                {
+                    tracing::error!(error = %err, "publishing porter/state_estimate (first of a run)");
+                }
+                watch.on_estimate(&estimator, &e);
+            });
+            match drained {
+                Ok(wake) => {
+                    if wake.publisher_died {
+                        tracing::warn!("the sensor-frame publisher (canio) died");
+                    } else if wake.publisher_left {
+                        tracing::info!("the sensor-frame publisher (canio) left");
+                    }
+                }
+                Err(err) => {
+                    if watch.receive.hit() {
+                        tracing::warn!(error = %err, "reading porter/sensor_frame (first of a run)");
+                    }
+                }
+            }
+            if watch.frames > before && !watch.flowing {
+                watch.flowing = true;
+                if before == 0 {
+                    tracing::info!("first sensor frame");
+                } else {
+                    tracing::info!(frames = watch.frames, "sensor frames resumed");
+                }
+            }
+        } else if id.has_missed_deadline(&guard) && watch.flowing {
+            watch.flowing = false;
+            tracing::warn!(
+                stale_after_ms = stale_after.as_secs_f64() * 1e3,
+                frames = watch.frames,
+                "sensor frames stopped"
+            );
+        }
+        CallbackProgression::Continue
+    })?;
+    if let Exit::Terminated { signal } = exit {
+        tracing::info!(signal, "termination requested");
+    }
+    drop(guard);
+    Ok(watch.frames)
+}

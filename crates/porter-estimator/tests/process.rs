@@ -1,0 +1,214 @@
+//! The real binary under a scratch iceoryx2 root: this test is canio (the registered
+//! publisher of porter/sensor_frame), publishes synthetic frames in bursts and checks one
+//! estimate per frame, in order, equal to what the library computes from the same frames; a
+//! pause is logged once when the frames stop and once when they resume; SIGTERM → exit 0.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{Receiver, channel};
+use std::time::{Duration, Instant};
+
+use common::{CONFIG, Synth, Truth, config};
+use porter_estimator::Estimator;
+use porter_topics::{
+    IpcNode, SENSOR_FRAME, STATE_ESTIMATE, ScratchRoot, StateEstimate, monotonic_ns, process,
+};
+
+const BIN: &str = env!("CARGO_BIN_EXE_porter-estimator");
+const LONG: Duration = Duration::from_secs(20);
+
+/// The child, its stderr lines as they come, killed on drop if still running.
+struct Proc {
+    child: Child,
+    lines: Receiver<String>,
+    seen: Vec<String>,
+}
+
+impl Proc {
+    fn spawn(args: &[&str]) -> Proc {
+        let mut child = Command::new(BIN)
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn porter-estimator");
+        let stderr = child.stderr.take().unwrap();
+        let (tx, lines) = channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Proc {
+            child,
+            lines,
+            seen: Vec::new(),
+        }
+    }
+
+    /// The lines logged since the last call.
+    fn new_lines(&mut self) -> Vec<String> {
+        let fresh: Vec<String> = self.lines.try_iter().collect();
+        self.seen.extend(fresh.iter().cloned());
+        fresh
+    }
+
+    fn alive(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+
+    fn wait(&mut self, timeout: Duration) -> Option<i32> {
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s.code();
+            }
+            assert!(t.elapsed() < timeout, "no exit within {timeout:?}");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.alive() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn count(lines: &[String], what: &str) -> usize {
+    lines.iter().filter(|l| l.contains(what)).count()
+}
+
+#[test]
+fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
+    let cfg = config();
+    let root = ScratchRoot::new("estimator");
+    let (_, root_path) = root.env();
+    let mut proc = Proc::spawn(&["--config", CONFIG, "--iox2-root", root_path]);
+
+    let ipc = IpcNode::open(process::CANIO, root.config()).unwrap();
+    let frames = ipc.publisher(SENSOR_FRAME).unwrap();
+    let estimates = ipc.subscriber(STATE_ESTIMATE).unwrap();
+    let t = Instant::now();
+    while frames.subscriber_count() < 1 || estimates.publisher_count() < 1 {
+        assert!(proc.alive(), "estimator exited: {:?}", proc.new_lines());
+        assert!(t.elapsed() < LONG, "estimator never connected");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    let t_start = monotonic_ns();
+    let mut synth = Synth::new(&cfg, 31);
+    synth.t0_ns = t_start;
+    let motion = |t: f64| {
+        Truth {
+            v: 1.667,
+            omega: 1.766,
+            ..Truth::at(t)
+        }
+        .with_roll_step(-0.24, 0.2, 0.4)
+    };
+    let mut local = Estimator::new(&cfg);
+    let mut expected: Vec<StateEstimate> = Vec::new();
+    let mut received: Vec<StateEstimate> = Vec::new();
+    const BURST: u64 = 10;
+    const BURSTS: u64 = 30;
+    const PAUSE_AFTER: u64 = 15;
+    // The pause shows in the stamps too: the estimator resets on the gap (so does the local one).
+    let pause_ns = 300_000_000;
+    let mut shift_ns = 0;
+    for burst in 0..BURSTS {
+        if burst == PAUSE_AFTER {
+            proc.new_lines();
+            std::thread::sleep(Duration::from_nanos(pause_ns));
+            shift_ns = pause_ns;
+            let during = proc.new_lines();
+            // 30 deadlines passed; logged once.
+            assert_eq!(count(&during, "sensor frames stopped"), 1, "{during:?}");
+            assert_eq!(count(&during, "resumed"), 0, "{during:?}");
+        }
+        for i in burst * BURST..(burst + 1) * BURST {
+            let frame = synth.frame(i, &motion(i as f64 * 0.002));
+            let stamp = frame.header.stamp_ns + shift_ns;
+            let seq = frames.publish_at(stamp, frame).unwrap();
+            let mut sent = frame;
+            sent.header.seq = seq;
+            sent.header.stamp_ns = stamp;
+            expected.push(local.update(&sent));
+        }
+        let t = Instant::now();
+        while received.len() < expected.len() {
+            estimates.drain(|e| received.push(*e)).unwrap();
+            assert!(
+                t.elapsed() < LONG,
+                "{} of {} estimates",
+                received.len(),
+                expected.len()
+            );
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    }
+    assert_eq!(received.len(), expected.len(), "one estimate per frame");
+    let now = monotonic_ns();
+    for (i, (got, want)) in received.iter().zip(&expected).enumerate() {
+        assert_eq!(got.sensor_seq, i as u64 + 1, "in order, none missed");
+        assert_eq!(got.header.seq, want.header.seq);
+        // The publisher stamps the publish time.
+        assert!((t_start..=now).contains(&got.header.stamp_ns));
+        let mut got = *got;
+        got.header.stamp_ns = want.header.stamp_ns;
+        assert_eq!(got, *want, "estimate {}", i + 1);
+    }
+    // The run covered both: settling (twice: start and the gap) and valid estimates.
+    let settle = cfg.estimator.settle_frames as usize;
+    let pause_at = (PAUSE_AFTER * BURST) as usize;
+    assert!(!received[settle - 1].header.is_valid() && received[settle].header.is_valid());
+    assert!(!received[pause_at + settle - 1].header.is_valid());
+    assert!(received[pause_at + settle].header.is_valid());
+    assert_eq!(local.resets(), 2);
+
+    // Frames stop before the signal: logged once more.
+    std::thread::sleep(Duration::from_millis(100));
+    // SAFETY: signalling our own child.
+    assert_eq!(
+        unsafe { libc::kill(proc.child.id() as i32, libc::SIGTERM) },
+        0
+    );
+    assert_eq!(proc.wait(LONG), Some(0), "{:?}", proc.new_lines());
+    std::thread::sleep(Duration::from_millis(50));
+    proc.new_lines();
+    let all = proc.seen.clone();
+    println!("{}", all.join("\n"));
+    assert_eq!(count(&all, "estimator started"), 1, "{all:?}");
+    assert_eq!(count(&all, "first sensor frame"), 1, "{all:?}");
+    assert!(count(&all, "filters reset") >= 1, "{all:?}");
+    let (stops, resumes) = (
+        count(&all, "sensor frames stopped"),
+        count(&all, "sensor frames resumed"),
+    );
+    // Every stop but the last one is followed by one resume (bursts may also be slow enough
+    // for a deadline to pass between them on a busy machine).
+    assert!(stops >= 2 && resumes == stops - 1, "{all:?}");
+    assert_eq!(count(&all, "estimator stopped"), 1, "{all:?}");
+}
+
+#[test]
+fn start_up_errors_are_exit_1_and_a_bad_command_line_exit_2() {
+    let out = Command::new(BIN)
+        .args(["--config", "/nonexistent/porter.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("porter-estimator: error:"), "{err}");
+    assert!(err.contains("/nonexistent/porter.toml"), "{err}");
+    let out = Command::new(BIN).args(["--bogus"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+}

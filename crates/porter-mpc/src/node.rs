@@ -1,0 +1,366 @@
+//! The reference generator as a process core: topic payloads in, one [`MpcReference`] per
+//! sampling period Ts out. No I/O and no clock: the shell (`src/main.rs`) passes the monotonic
+//! time in and fills `step_time_ns` from its own clock around [`ReferenceGenerator::step`].
+//!
+//! Each step builds the MPC input of (11) from the latest [`StateEstimate`]:
+//! X[k] = [θ̈, θ̇, θ, θ̈[k−1], ω_ref[k−1]], where θ̈[k−1] is the θ̈ of the estimate the previous
+//! step used and ω_ref[k−1] is this generator's own previous output; u[k−1] = [θ_ref[k−1],
+//! ω_ref[k−1]] is its own previous output; v_ref and ω_refc come from the latest
+//! [`MotionCommand`].
+//!
+//! Inputs that cannot be trusted:
+//! - **Estimate** missing, not valid (`header.valid` = 0), or older than `STATE_ESTIMATE`'s
+//!   `stale_after` (its `header.stamp_ns`, CLOCK_MONOTONIC in every process, against `now_ns`):
+//!   no solve. The library gets a non-finite state, reports `InvalidInput` and applies its own
+//!   fallback (the last plan's next move, then hold u[k−1]); θ̈[k−1] keeps the last used value.
+//! - **Motion command** missing or older than `MOTION_COMMAND`'s `stale_after` (measured from
+//!   its arrival, the `now_ns` given to [`ReferenceGenerator::on_motion`]): ω_refc = 0 (turn
+//!   back to straight, upright), and **v_ref is held** at the last commanded value (0 before the
+//!   first command). v_ref only parameterises the prediction (c3, c6 of (14)); the robot keeps
+//!   the speed it has until the layers that own the speed stop it, so the prediction keeps it
+//!   too. A command that is not valid or holds NaN / infinity is ignored (it does not refresh).
+//!
+//! [`Generator::Conventional`] is the paper's conventional approach (5), kept to show through
+//! the real stack what the MPC prevents (Fig. 10, "the conventional approach of (5) to realize
+//! the same performance of the turning angular velocity as in Fig. 7[a]"): ω_ref is the paper's
+//! MPC's (constraints at the samples, no margin), planned on its own model — a shadow MPC fed
+//! the state of the ideal closed roll loop (6) it drives, exactly as `porter-sim paper`
+//! computes fig7 — and θ_ref =
+//! `porter_model::theta_ref_conventional(v_ref, ω_ref)` = −v ω / (h/(h+r)·g + h ω²), not clamped
+//! to the θ_ref bounds. The estimate is not used: `estimate_seq` 0, predicted peaks NaN (the
+//! shadow plan's peaks are not this reference's), status and iterations the shadow solve's.
+
+use porter_config::{Config, Robot};
+use porter_model::{NU, NX, theta_ref_conventional};
+use porter_topics::{
+    FallbackKind, Generator, MOTION_COMMAND, MotionCommand, MpcReference, Rates, STATE_ESTIMATE,
+    SolverStatus, StateEstimate,
+};
+
+use crate::{Fallback, Mpc, MpcError, MpcInput, MpcParams, StepStatus};
+
+/// The library's step status as the topic's [`SolverStatus`] code. The topic has fewer codes:
+/// insufficient progress, a non-finite solution, a rejected update and "other" all read as
+/// `NumericalError`.
+pub fn solver_status(s: StepStatus) -> SolverStatus {
+    match s {
+        StepStatus::Solved => SolverStatus::Solved,
+        StepStatus::AlmostSolved => SolverStatus::AlmostSolved,
+        StepStatus::InvalidInput => SolverStatus::InvalidInput,
+        StepStatus::PrimalInfeasible => SolverStatus::PrimalInfeasible,
+        StepStatus::DualInfeasible => SolverStatus::DualInfeasible,
+        StepStatus::MaxIterations => SolverStatus::MaxIterations,
+        StepStatus::MaxTime => SolverStatus::MaxTime,
+        StepStatus::NumericalError
+        | StepStatus::InsufficientProgress
+        | StepStatus::NonFiniteSolution
+        | StepStatus::UpdateRejected
+        | StepStatus::Other => SolverStatus::NumericalError,
+    }
+}
+
+/// The library's fallback as the topic's [`FallbackKind`] code.
+pub fn fallback_kind(f: Option<Fallback>) -> FallbackKind {
+    match f {
+        None => FallbackKind::None,
+        Some(Fallback::ShiftedPlan) => FallbackKind::PreviousPlan,
+        Some(Fallback::Hold) => FallbackKind::Hold,
+    }
+}
+
+/// The reference generator's core: latest inputs in, one reference per [`step`](Self::step).
+pub struct ReferenceGenerator {
+    generator: Generator,
+    /// The MPC (only for [`Generator::Mpc`]).
+    mpc: Option<Box<Mpc>>,
+    robot: Robot,
+    estimate_stale_after_ns: u64,
+    motion_stale_after_ns: u64,
+    period_ns: u64,
+    estimate: Option<StateEstimate>,
+    /// Arrival time of the last accepted motion command, ns.
+    motion_at_ns: Option<u64>,
+    /// Last commanded v_ref and ω_refc.
+    v_ref: f64,
+    omega_refc: f64,
+    /// u[k−1] = [θ_ref[k−1], ω_ref[k−1]], this generator's previous output.
+    u_prev: [f64; NU],
+    /// θ̈ of the estimate the previous solved step used (θ̈[k−1] of (11)).
+    theta_ddot_prev: f64,
+    /// Conventional only: the ideal roll loop (6) at Ts the shadow MPC drives, its state
+    /// x_r = [θ̈, θ̇, θ] and the shadow's previous output.
+    shadow: Option<Shadow>,
+}
+
+struct Shadow {
+    roll: porter_model::DiscreteRollLoop,
+    x_r: nalgebra::Vector3<f64>,
+    theta_ddot_prev: f64,
+    u_prev: [f64; NU],
+}
+
+impl ReferenceGenerator {
+    /// Built from the validated configuration: the MPC with the active weight preset, the
+    /// staleness deadlines from the topic registry at the configured rates.
+    pub fn new(cfg: &Config, generator: Generator) -> Result<Self, MpcError> {
+        let mut params = MpcParams::from_config(cfg);
+        if generator == Generator::Conventional {
+            // The paper's Fig. 7 ω_ref: its MPC, constraints at the samples, no margin.
+            params.constraint_substeps = 1;
+            params.q_y_margin = 0.0;
+        }
+        let mpc = Some(Box::new(Mpc::new(params)?));
+        let shadow = match generator {
+            Generator::Mpc => None,
+            Generator::Conventional => Some(Shadow {
+                roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts),
+                x_r: nalgebra::Vector3::zeros(),
+                theta_ddot_prev: 0.0,
+                u_prev: [0.0; NU],
+            }),
+        };
+        let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+        let ns = |d: Option<core::time::Duration>| {
+            d.map_or(u64::MAX, |d| {
+                u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+            })
+        };
+        Ok(Self {
+            generator,
+            mpc,
+            robot: cfg.robot,
+            estimate_stale_after_ns: ns(STATE_ESTIMATE.spec().stale_after(&rates)),
+            motion_stale_after_ns: ns(MOTION_COMMAND.spec().stale_after(&rates)),
+            period_ns: (cfg.mpc.ts * 1e9).round() as u64,
+            estimate: None,
+            motion_at_ns: None,
+            v_ref: 0.0,
+            omega_refc: 0.0,
+            u_prev: [0.0; NU],
+            theta_ddot_prev: 0.0,
+            shadow,
+        })
+    }
+
+    /// Which generator runs.
+    pub fn generator(&self) -> Generator {
+        self.generator
+    }
+
+    /// The sampling period Ts, ns: call [`step`](Self::step) once per period.
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// An estimate older than this (by its stamp) is stale, ns.
+    pub fn estimate_stale_after_ns(&self) -> u64 {
+        self.estimate_stale_after_ns
+    }
+
+    /// A motion command older than this (by its arrival) is stale, ns.
+    pub fn motion_stale_after_ns(&self) -> u64 {
+        self.motion_stale_after_ns
+    }
+
+    /// The MPC (`None` for the conventional generator).
+    pub fn mpc(&self) -> Option<&Mpc> {
+        self.mpc.as_deref()
+    }
+
+    /// u[k−1]: the last published [θ_ref, ω_ref].
+    pub fn u_prev(&self) -> [f64; NU] {
+        self.u_prev
+    }
+
+    /// A new state estimate (the latest one wins; validity is judged at the step).
+    pub fn on_estimate(&mut self, e: &StateEstimate) {
+        self.estimate = Some(*e);
+    }
+
+    /// A new motion command, received at `now_ns`. Ignored unless valid and finite.
+    pub fn on_motion(&mut self, now_ns: u64, m: &MotionCommand) {
+        if m.header.is_valid() && m.v_ref.is_finite() && m.omega_refc.is_finite() {
+            self.v_ref = m.v_ref;
+            self.omega_refc = m.omega_refc;
+            self.motion_at_ns = Some(now_ns);
+        }
+    }
+
+    /// The estimate to use at `now_ns`: valid and not stale.
+    fn usable_estimate(&self, now_ns: u64) -> Option<&StateEstimate> {
+        self.estimate.as_ref().filter(|e| {
+            e.header.is_valid() && e.header.age_ns(now_ns) <= self.estimate_stale_after_ns
+        })
+    }
+
+    /// ω_refc to answer at `now_ns`: the command's, or 0 when it is stale or missing.
+    fn omega_refc_at(&self, now_ns: u64) -> f64 {
+        match self.motion_at_ns {
+            Some(t) if now_ns.saturating_sub(t) <= self.motion_stale_after_ns => self.omega_refc,
+            _ => 0.0,
+        }
+    }
+
+    /// One sample at `now_ns`: the reference to publish (`step_time_ns` 0: the shell's).
+    pub fn step(&mut self, now_ns: u64) -> MpcReference {
+        let omega_refc = self.omega_refc_at(now_ns);
+        let v_ref = self.v_ref;
+        let mut r = MpcReference {
+            omega_refc,
+            ..MpcReference::default()
+        };
+        r.set_generator(self.generator);
+        match self.generator {
+            Generator::Conventional => {
+                // The MPC's ω_ref, planned on the ideal roll loop (6) it drives (Fig. 7[a]) ...
+                let sh = self
+                    .shadow
+                    .as_mut()
+                    .expect("the conventional generator has a shadow");
+                let mpc = self.mpc.as_mut().expect("the generator has an MPC");
+                let out = mpc.step(&MpcInput {
+                    x: [
+                        sh.x_r[0],
+                        sh.x_r[1],
+                        sh.x_r[2],
+                        sh.theta_ddot_prev,
+                        sh.u_prev[1],
+                    ],
+                    u_prev: sh.u_prev,
+                    v_ref,
+                    omega_refc,
+                });
+                sh.theta_ddot_prev = sh.x_r[0];
+                sh.x_r = sh.roll.step(&sh.x_r, out.theta_ref);
+                sh.u_prev = [out.theta_ref, out.omega_ref];
+                // ... and (5), the steady-turn lean for it, in place of the MPC's θ_ref.
+                r.omega_ref = out.omega_ref;
+                r.theta_ref = theta_ref_conventional(&self.robot, v_ref, out.omega_ref);
+                r.q_y_peak = f64::NAN;
+                r.tau_peak = f64::NAN;
+                r.iterations = out.iterations;
+                r.set_status(solver_status(out.status));
+                r.set_fallback(fallback_kind(out.fallback));
+            }
+            Generator::Mpc => {
+                let used = self.usable_estimate(now_ns).copied();
+                let x: [f64; NX] = match &used {
+                    // (11): X[k] = [θ̈, θ̇, θ, θ̈[k−1], ω_ref[k−1]].
+                    Some(e) => [
+                        e.theta_ddot,
+                        e.theta_dot,
+                        e.theta,
+                        self.theta_ddot_prev,
+                        self.u_prev[1],
+                    ],
+                    // No trustworthy state: the library refuses it and falls back.
+                    None => [f64::NAN; NX],
+                };
+                let input = MpcInput {
+                    x,
+                    u_prev: self.u_prev,
+                    v_ref,
+                    omega_refc,
+                };
+                let mpc = self.mpc.as_mut().expect("the MPC generator has an MPC");
+                let out = mpc.step(&input);
+                if let Some(e) = &used
+                    && e.theta_ddot.is_finite()
+                {
+                    self.theta_ddot_prev = e.theta_ddot;
+                }
+                r.theta_ref = out.theta_ref;
+                r.omega_ref = out.omega_ref;
+                // A fallback predicts nothing: NaN, not the library's 0, so a reader never
+                // mistakes it for a plan with zero ZMP.
+                let predicted = out.fallback.is_none();
+                r.q_y_peak = if predicted {
+                    out.predicted_peak_q_y
+                } else {
+                    f64::NAN
+                };
+                r.tau_peak = if predicted {
+                    out.predicted_peak_tau
+                } else {
+                    f64::NAN
+                };
+                r.iterations = out.iterations;
+                r.estimate_seq = used.map_or(0, |e| e.header.seq);
+                r.set_status(solver_status(out.status));
+                r.set_fallback(fallback_kind(out.fallback));
+            }
+        }
+        r.header
+            .set_valid(r.theta_ref.is_finite() && r.omega_ref.is_finite());
+        self.u_prev = [r.theta_ref, r.omega_ref];
+        r
+    }
+}
+
+/// At most one log line per `interval_ns` for a recurring condition, counting what it held back.
+#[derive(Debug, Clone, Copy)]
+pub struct Throttle {
+    interval_ns: u64,
+    last_ns: Option<u64>,
+    suppressed: u64,
+}
+
+impl Throttle {
+    /// One line per `interval_ns` at most.
+    pub const fn new(interval_ns: u64) -> Self {
+        Self {
+            interval_ns,
+            last_ns: None,
+            suppressed: 0,
+        }
+    }
+
+    /// The condition happened at `now_ns`: `Some(suppressed since the last line)` when a line
+    /// may be logged now, `None` when it is held back.
+    pub fn hit(&mut self, now_ns: u64) -> Option<u64> {
+        match self.last_ns {
+            Some(t) if now_ns.saturating_sub(t) < self.interval_ns => {
+                self.suppressed += 1;
+                None
+            }
+            _ => {
+                self.last_ns = Some(now_ns);
+                Some(core::mem::take(&mut self.suppressed))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn throttle_lets_one_line_per_interval_through() {
+        let mut t = Throttle::new(1_000);
+        assert_eq!(t.hit(10), Some(0));
+        assert_eq!(t.hit(500), None);
+        assert_eq!(t.hit(1_009), None);
+        assert_eq!(t.hit(1_010), Some(2));
+        assert_eq!(t.hit(5_000), Some(0));
+    }
+
+    #[test]
+    fn status_and_fallback_codes() {
+        assert_eq!(solver_status(StepStatus::Solved), SolverStatus::Solved);
+        assert_eq!(
+            solver_status(StepStatus::InvalidInput),
+            SolverStatus::InvalidInput
+        );
+        assert_eq!(
+            solver_status(StepStatus::NonFiniteSolution),
+            SolverStatus::NumericalError
+        );
+        assert_eq!(fallback_kind(None), FallbackKind::None);
+        assert_eq!(
+            fallback_kind(Some(Fallback::ShiftedPlan)),
+            FallbackKind::PreviousPlan
+        );
+        assert_eq!(fallback_kind(Some(Fallback::Hold)), FallbackKind::Hold);
+    }
+}

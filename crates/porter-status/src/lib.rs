@@ -1,0 +1,17 @@
+//! porter-status: a one-shot view of a running porter stack (docs/status.md).
+//!
+//! - [`gather`]: the I/O — a node named `status`, a subscriber per registry topic (opened
+//!   generically with [`porter_topics::visit_topics`]), one window of samples while sleeping in
+//!   a WaitSet, then iceoryx2's node list.
+//! - [`snapshot`]: the pure part — [`Observations`] fed sample by sample with time as an input,
+//!   and the [`Snapshot`] built from them: process liveness, per-topic measured rate vs nominal,
+//!   age, valid flag and staleness, and the safety-relevant values (q_y margins, MPC step time,
+//!   solver status and fallback, safety level, drive states, canio's phase).
+//! - [`format`]: the table and the JSON object.
+
+pub mod format;
+pub mod gather;
+pub mod snapshot;
+
+pub use gather::{Settings, StatusError, gather};
+pub use snapshot::{Observations, Snapshot};

@@ -1,0 +1,378 @@
+//! The whole robot through the real stack on vcan: the simulated robot (`porter-sim drives`,
+//! full plant with sensor noise) → canio → estimator → (mpc, control) → canio → drives, each a
+//! real process on a private iceoryx2 root, the scenario played and recorded by
+//! `porter-sim scenario` (or `porter-sim up --scenario`). Judged by the plant's truth
+//! (`porter/sim/truth`), not by the estimator.
+//!
+//! Run through `tests/vcan/run-tests` (the host's vcan or a throwaway VM). The control rate is the
+//! shipped 500 Hz, also in the emulated guest; the timeouts are the suite's widened ones
+//! (`TEST_TIMEOUTS`), because the guest stalls processes for up to ~180 ms.
+
+use std::path::Path;
+use std::time::Duration;
+
+use porter_e2e::{Proc, ScratchRoot, iface, logdir, poll_until, write_test_config};
+use porter_topics::{ACTUATOR_COMMAND, IpcNode, process};
+
+/// The stack's processes: (log name, binary, extra args).
+fn stack(iface: &str, generator: &str) -> Vec<(&'static str, &'static str, Vec<String>)> {
+    let s = |v: &[&str]| v.iter().map(|x| (*x).to_owned()).collect::<Vec<_>>();
+    vec![
+        ("sim", "porter-sim", s(&["drives", "--iface", iface])),
+        (
+            "canio",
+            "porter-canio",
+            s(&["--iface", iface, "--wait-for-iface"]),
+        ),
+        ("estimator", "porter-estimator", vec![]),
+        ("control", "porter-control", vec![]),
+        ("mpc", "porter-mpc", s(&["--generator", generator])),
+    ]
+}
+
+struct Started {
+    procs: Vec<Proc>,
+}
+
+impl Started {
+    /// Starts the stack's processes in the order given by `order` (indices into [`stack`]).
+    fn start(root: &ScratchRoot, dir: &Path, cfg: &Path, order: &[usize]) -> Started {
+        let all = stack(&iface(), "mpc");
+        let mut procs = Vec::new();
+        for &i in order {
+            let (name, binary, extra) = &all[i];
+            let mut args: Vec<&str> = vec!["--config", cfg.to_str().unwrap()];
+            args.extend(extra.iter().map(String::as_str));
+            procs.push(Proc::spawn_as(name, binary, &args, root, dir).unwrap());
+        }
+        Started { procs }
+    }
+
+    /// SIGTERM each in `order`; every one must exit 0.
+    fn stop_in(&mut self, order: &[usize]) -> Vec<(String, Option<i32>)> {
+        let mut codes = Vec::new();
+        for &i in order {
+            let p = &mut self.procs[i];
+            codes.push((p.name.clone(), p.stop()));
+        }
+        codes
+    }
+
+    fn logs(&self) -> String {
+        self.procs
+            .iter()
+            .map(|p| {
+                let t = p.log_text();
+                let tail: Vec<&str> = t.lines().rev().take(15).collect();
+                format!(
+                    "--- {} ---\n{}",
+                    p.log.display(),
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+}
+
+/// Runs `porter-sim scenario NAME` against the root; returns its exit code and stdout+stderr.
+fn play(root: &ScratchRoot, dir: &Path, cfg: &Path, scenario: &str, out: &Path) -> (i32, String) {
+    let mut p = Proc::spawn_as(
+        "scenario",
+        "porter-sim",
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "scenario",
+            scenario,
+            "--out",
+            out.to_str().unwrap(),
+            "--ready-timeout",
+            "60",
+        ],
+        root,
+        dir,
+    )
+    .unwrap();
+    let code = p.wait_exit(Duration::from_secs(180)).unwrap_or(-1);
+    let log = p.log_text();
+    (code, log)
+}
+
+/// Columns of a CSV by name.
+fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<String> = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    let rows = lines
+        .map(|l| l.split(',').map(|x| x.parse::<f64>().unwrap()).collect())
+        .collect();
+    (header, rows)
+}
+
+fn col(h: &[String], name: &str) -> usize {
+    h.iter()
+        .position(|c| c == name)
+        .unwrap_or_else(|| panic!("column {name}"))
+}
+
+/// iceoryx2 resources left under the root: nodes, files under the root, shm segments.
+fn leftovers(root: &ScratchRoot) -> Vec<String> {
+    let cfg = root.config();
+    let mut left: Vec<String> = porter_topics::list_nodes(cfg)
+        .unwrap()
+        .into_iter()
+        .map(|n| format!("node {:?} pid {:?} {:?}", n.name, n.pid, n.liveness))
+        .collect();
+    fn walk(d: &Path, out: &mut Vec<String>) {
+        for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else {
+                out.push(format!("file {}", p.display()));
+            }
+        }
+    }
+    walk(Path::new(cfg.root()), &mut left);
+    for e in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if n.starts_with(cfg.prefix()) {
+            left.push(format!("shm {n}"));
+        }
+    }
+    left
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn the_robot_balances_standing_still_for_5_s_and_sigterm_leaves_nothing() {
+    let root = ScratchRoot::new("stand");
+    let dir = logdir("stand");
+    let cfg = write_test_config(&dir);
+    // Started downstream first (mpc, control, estimator, canio, then the robot): every process
+    // waits for its inputs, so the order does not matter.
+    let order = [4, 3, 2, 1, 0];
+    let mut st = Started::start(&root, &dir, &cfg, &order);
+    let out = dir.join("out");
+    let (code, log) = play(&root, &dir, &cfg, "stand", &out);
+    assert_eq!(code, 0, "porter-sim scenario stand:\n{log}\n{}", st.logs());
+    let (h, rows) = csv(&out.join("stand_whole.csv"));
+    let (t, pitch, v, tipped) = (
+        col(&h, "t"),
+        col(&h, "pitch"),
+        col(&h, "v"),
+        col(&h, "tipped"),
+    );
+    let span = rows.last().unwrap()[t] - rows[0][t];
+    let peak_pitch = rows.iter().map(|r| r[pitch].abs()).fold(0.0, f64::max);
+    let peak_v = rows.iter().map(|r| r[v].abs()).fold(0.0, f64::max);
+    println!(
+        "stand: {:.2} s recorded ({} truth samples), peak |pitch| {peak_pitch:.4} rad, peak |v| {peak_v:.4} m/s",
+        span,
+        rows.len()
+    );
+    assert!(span >= 4.9, "recorded {span} s");
+    assert!(rows.iter().all(|r| r[tipped] == 0.0), "tipped over");
+    // Standing still with sensor noise and IMU biases: the base stays within 0.05 rad (2.9°).
+    assert!(peak_pitch < 0.05, "peak |pitch| {peak_pitch} rad");
+    assert!(peak_v < 0.2, "peak |v| {peak_v} m/s");
+
+    // SIGTERM in yet another order (the robot first, then canio, ...): each exits 0.
+    let codes = st.stop_in(&[4, 3, 0, 1, 2]);
+    println!("stopped: {codes:?}");
+    for (name, c) in &codes {
+        assert_eq!(
+            *c,
+            Some(0),
+            "{name} did not exit 0 on SIGTERM\n{}",
+            st.logs()
+        );
+    }
+    let left = leftovers(&root);
+    assert!(left.is_empty(), "left behind: {left:#?}");
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
+    let root = ScratchRoot::new("order");
+    let dir = logdir("order");
+    let cfg = write_test_config(&dir);
+    let order = [2, 0, 4, 1, 3]; // estimator, sim, mpc, canio, control
+    let mut st = Started::start(&root, &dir, &cfg, &order);
+    let node = IpcNode::open(process::STATUS, root.config()).unwrap();
+    let sub = node.subscriber(ACTUATOR_COMMAND).unwrap();
+    let enabled = poll_until(Duration::from_secs(60), || {
+        let mut hit = None;
+        sub.drain(|c| {
+            if c.header.is_valid() && c.is_enabled() {
+                hit = Some(*c);
+            }
+        })
+        .unwrap();
+        if hit.is_none() {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        hit
+    });
+    assert!(
+        enabled.is_some(),
+        "no enabled actuator command within 60 s\n{}",
+        st.logs()
+    );
+    drop(sub);
+    drop(node);
+    let codes = st.stop_in(&[1, 3, 0, 4, 2]);
+    for (name, c) in &codes {
+        assert_eq!(
+            *c,
+            Some(0),
+            "{name} did not exit 0 on SIGTERM\n{}",
+            st.logs()
+        );
+    }
+    let left = leftovers(&root);
+    assert!(left.is_empty(), "left behind: {left:#?}");
+}
+
+struct Turn {
+    t50: Option<f64>,
+    t90: Option<f64>,
+    q_y_peak: f64,
+    tau_peak: f64,
+    theta_track_max: f64,
+    tipped: bool,
+    stdout: String,
+}
+
+/// `porter-sim up --scenario NAME`: the launcher starts everything, plays, stops, checks.
+fn up(scenario: &str) -> Turn {
+    let root = ScratchRoot::new(scenario);
+    let dir = logdir(scenario);
+    let cfg = write_test_config(&dir);
+    let out = dir.join("out");
+    let mut p = Proc::spawn_as(
+        "up",
+        "porter-sim",
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "up",
+            "--iface",
+            &iface(),
+            "--scenario",
+            scenario,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &root,
+        &dir,
+    )
+    .unwrap();
+    let code = p.wait_exit(Duration::from_secs(240)).unwrap_or(-1);
+    let stdout = p.log_text();
+    let logs: String = ["sim", "canio", "estimator", "control", "mpc"]
+        .iter()
+        .map(|n| {
+            let t = std::fs::read_to_string(out.join("logs").join(format!("{n}.log")))
+                .unwrap_or_default();
+            let tail: Vec<&str> = t.lines().rev().take(12).collect();
+            format!(
+                "--- {n} ---\n{}",
+                tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert_eq!(
+        code, 0,
+        "porter-sim up --scenario {scenario}:\n{stdout}\n{logs}"
+    );
+    assert!(stdout.contains("no iceoryx2 resources left"), "{stdout}");
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join(format!("{scenario}_summary.json"))).unwrap(),
+    )
+    .unwrap();
+    let s = &summary[0];
+    let (h, rows) = csv(&out.join(format!("{scenario}_fine.csv")));
+    let (theta, theta_ref) = (col(&h, "theta"), col(&h, "theta_ref"));
+    let (wh, whole) = csv(&out.join(format!("{scenario}_whole.csv")));
+    let tipped = whole.iter().any(|r| r[col(&wh, "tipped")] != 0.0);
+    // θ follows θ_ref as (6) does: the closed roll loop (6) driven by the recorded θ_ref
+    // staircase, against the plant's θ.
+    let c = porter_config::Config::load(&cfg).unwrap();
+    let dt = rows[1][0] - rows[0][0];
+    let model = porter_model::RollLoopModel::new(&c.roll_loop).discretize(dt);
+    let mut x = nalgebra::Vector3::new(0.0, 0.0, rows[0][theta]);
+    let mut worst: f64 = 0.0;
+    for r in &rows {
+        worst = worst.max((r[theta] - x[2]).abs());
+        x = model.step(&x, r[theta_ref]);
+    }
+    Turn {
+        t50: s["t50"].as_f64(),
+        t90: s["t90"].as_f64(),
+        q_y_peak: s["q_y_nl_fine"]["peak_abs"].as_f64().unwrap(),
+        tau_peak: s["tau_nl_fine"]["peak_abs"].as_f64().unwrap(),
+        theta_track_max: worst,
+        tipped,
+        stdout,
+    }
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn fig7_quick_turn_through_the_stack_holds_the_zmp_bound_and_conventional_5_does_not() {
+    let mpc = up("fig7");
+    println!(
+        "fig7 live (MPC): t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}",
+        mpc.t50,
+        mpc.t90,
+        mpc.q_y_peak,
+        0.080 - mpc.q_y_peak,
+        mpc.tau_peak,
+        mpc.theta_track_max,
+        mpc.tipped
+    );
+    let conventional = up("fig10");
+    println!(
+        "fig10 live (conventional (5)): t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m, peak |τ| {:.2} N·m, tipped {}",
+        conventional.t50,
+        conventional.t90,
+        conventional.q_y_peak,
+        conventional.tau_peak,
+        conventional.tipped
+    );
+    assert!(!mpc.tipped, "{}", mpc.stdout);
+    assert!(
+        mpc.t90.is_some(),
+        "ω never reached 90 % of ω_refc\n{}",
+        mpc.stdout
+    );
+    assert!(mpc.t90.unwrap() <= 1.0, "t90 {:?}", mpc.t90);
+    assert!(
+        mpc.q_y_peak <= 0.080,
+        "MPC: peak |q_y| {} m > 0.080 m",
+        mpc.q_y_peak
+    );
+    assert!(
+        mpc.theta_track_max < 0.03,
+        "θ vs (6): {}",
+        mpc.theta_track_max
+    );
+    assert!(
+        conventional.q_y_peak > 0.080,
+        "conventional (5): peak |q_y| {} m within the bound",
+        conventional.q_y_peak
+    );
+}
