@@ -117,6 +117,13 @@ pub struct Mpc {
     /// loops' tracking error on the whole robot (sensor noise through the roll loop, the yaw
     /// loop's overshoot) stays inside it, so the true ZMP holds the bound itself [m].
     pub q_y_margin: f64,
+    /// The MPC solves from a state estimate no older than this; an older one (or none) is
+    /// invalid input and the step falls back [s].
+    pub estimate_max_age: f64,
+    /// The MPC plans from the state of its own closed-roll-loop model (6) — the reference
+    /// model the inner roll loop tracks — and re-synchronises that state to the estimate when
+    /// the estimated θ departs from it by more than this [rad]. 0: always the estimate.
+    pub resync_theta: f64,
     /// Name of the active entry of `weight_presets`.
     pub weights: String,
     pub bounds: Bounds,
@@ -358,6 +365,9 @@ pub struct Estimator {
     pub max_gap_periods: f64,
     /// Frames after start or a reset before the estimate is valid.
     pub settle_frames: u32,
+    /// An input whose PDO is missing (lost, late, not finite) for up to this many control
+    /// periods keeps its groups valid on its last value; longer clears them.
+    pub hold_periods: f64,
 }
 
 /// The inner loops of Fig. 4 (`porter-control`). The roll loop's target behaviour is
@@ -443,6 +453,8 @@ impl Config {
         let m = &self.mpc;
         v.positive("mpc.Ts", m.ts);
         v.non_negative("mpc.q_y_margin", m.q_y_margin);
+        v.positive("mpc.estimate_max_age", m.estimate_max_age);
+        v.non_negative("mpc.resync_theta", m.resync_theta);
         v.check(
             "mpc.q_y_margin",
             // (Unordered bounds are reported as such below.)

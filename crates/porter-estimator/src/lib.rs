@@ -46,7 +46,9 @@
 //!
 //! Each group of [`estimate_valid`] needs the inputs listed in [`GROUPS`]; an input counts
 //! when its PDO arrived this frame (`SensorFrame::missing`) and every field of it is finite and
-//! within ±[`INPUT_LIMIT`]. A group is valid when all its inputs count and the filters have
+//! within ±[`INPUT_LIMIT`], or when it did so no more than `estimator.hold_periods` control
+//! periods ago (a lost or late PDO: its last value stands in, so one lost frame does not
+//! disable the drives). A group is valid when all its inputs count and the filters have
 //! settled: more than `settle_frames` frames since the start or the last reset (τ has no
 //! filter and needs no settling). `header.valid` iff every bit of `estimate_valid::REQUIRED`.
 //! An input that does not count is replaced by its last good value (the filters keep running
@@ -198,6 +200,8 @@ pub struct EstimatorParams {
     pub odometry_tc: f64,
     /// A stamp gap (or a filtered input's outage) beyond this many periods resets the filters.
     pub max_gap_periods: f64,
+    /// A missing input keeps its groups valid on its last value this many periods.
+    pub hold_periods: f64,
     /// Frames after a reset before the filtered groups are valid.
     pub settle_frames: u32,
 }
@@ -220,6 +224,7 @@ impl EstimatorParams {
             odometry_tc: tc(e.odometry_cutoff_hz),
             max_gap_periods: e.max_gap_periods,
             settle_frames: e.settle_frames,
+            hold_periods: e.hold_periods,
         }
     }
 }
@@ -587,10 +592,17 @@ impl Estimator {
         let x = &self.filters;
         let theta = self.held.theta;
         let settled = self.since_reset > p.settle_frames;
+        // Fresh this frame, or missing no longer than `hold_periods` (held value).
+        let mut current = self.fresh;
+        for i in 0..input::COUNT {
+            if self.outage_periods[i] <= p.hold_periods {
+                current |= 1 << i;
+            }
+        }
         let mut validity = 0;
         for (bit, needs) in GROUPS {
             let settled = settled || bit == estimate_valid::TORQUE;
-            if self.fresh & needs == needs && settled {
+            if current & needs == needs && settled {
                 validity |= bit;
             }
         }

@@ -421,3 +421,38 @@ fn garbage_never_panics_and_never_comes_out_non_finite() {
     assert_eq!(last.validity, ev::REQUIRED);
     assert!((last.v - V).abs() < 0.01 && (last.theta + 0.2).abs() < 1e-3);
 }
+
+/// With the shipped `estimator.hold_periods` = 3: a PDO lost for up to 3 cycles keeps its
+/// groups valid on the held value (one late or lost frame must not disable the drives); the
+/// 4th cycle without it clears them, and the next good frame restores them.
+#[test]
+fn a_short_outage_is_held_and_a_longer_one_clears() {
+    let cfg = common::shipped_config();
+    assert_eq!(cfg.estimator.hold_periods, 3.0);
+    let mut synth = Synth::new(&cfg, 23);
+    let mut est = Estimator::new(&cfg);
+    let mut k = 0;
+    while k < 200 {
+        est.update(&synth.frame(k, &turn(k as f64 * 0.002)));
+        k += 1;
+    }
+    let mut seen = Vec::new();
+    for _ in 0..4 {
+        let mut f = synth.frame(k, &turn(k as f64 * 0.002));
+        spoil(&mut f, missing::IMU_TPDO1_RATE);
+        seen.push(est.update(&f).validity);
+        k += 1;
+    }
+    assert_eq!(seen[..3], [ev::REQUIRED; 3], "held for 3 periods");
+    assert_eq!(
+        seen[3], ONLY_TORQUE,
+        "the 4th clears everything that reads the gyro"
+    );
+    let e = est.update(&synth.frame(k, &turn(k as f64 * 0.002)));
+    assert_eq!(e.validity, ev::REQUIRED, "back at once");
+    assert_eq!(
+        est.resets(),
+        1,
+        "a 4-period outage is no reset (max_gap_periods 10)"
+    );
+}

@@ -9,8 +9,8 @@
 //! [`MotionCommand`].
 //!
 //! Inputs that cannot be trusted:
-//! - **Estimate** missing, not valid (`header.valid` = 0), or older than `STATE_ESTIMATE`'s
-//!   `stale_after` (its `header.stamp_ns`, CLOCK_MONOTONIC in every process, against `now_ns`):
+//! - **Estimate** missing, not valid (`header.valid` = 0), or older than `mpc.estimate_max_age`
+//!   (its `header.stamp_ns`, CLOCK_MONOTONIC in every process, against `now_ns`):
 //!   no solve. The library gets a non-finite state, reports `InvalidInput` and applies its own
 //!   fallback (the last plan's next move, then hold u[k−1]); θ̈[k−1] keeps the last used value.
 //! - **Motion command** missing or older than `MOTION_COMMAND`'s `stale_after` (measured from
@@ -33,8 +33,8 @@
 use porter_config::{Config, Robot};
 use porter_model::{NU, NX, theta_ref_conventional};
 use porter_topics::{
-    FallbackKind, Generator, MOTION_COMMAND, MotionCommand, MpcReference, Rates, STATE_ESTIMATE,
-    SolverStatus, StateEstimate,
+    FallbackKind, Generator, MOTION_COMMAND, MotionCommand, MpcReference, Rates, SolverStatus,
+    StateEstimate,
 };
 
 use crate::{Fallback, Mpc, MpcError, MpcInput, MpcParams, StepStatus};
@@ -90,6 +90,19 @@ pub struct ReferenceGenerator {
     /// Conventional only: the ideal roll loop (6) at Ts the shadow MPC drives, its state
     /// x_r = [θ̈, θ̇, θ] and the shadow's previous output.
     shadow: Option<Shadow>,
+    /// MPC only: the closed roll loop (6) at Ts driven by the published θ_ref — the state
+    /// the MPC plans from, re-synchronised to the estimate beyond `resync_theta`.
+    model: RollModel,
+    resync_theta: f64,
+    /// Times the model state was re-synchronised to the estimate.
+    resyncs: u64,
+}
+
+struct RollModel {
+    roll: porter_model::DiscreteRollLoop,
+    x_r: nalgebra::Vector3<f64>,
+    theta_ddot_prev: f64,
+    synced: bool,
 }
 
 struct Shadow {
@@ -101,7 +114,8 @@ struct Shadow {
 
 impl ReferenceGenerator {
     /// Built from the validated configuration: the MPC with the active weight preset, the
-    /// staleness deadlines from the topic registry at the configured rates.
+    /// estimate's deadline `mpc.estimate_max_age`, the motion command's from the topic
+    /// registry at the configured rates.
     pub fn new(cfg: &Config, generator: Generator) -> Result<Self, MpcError> {
         let mut params = MpcParams::from_config(cfg);
         if generator == Generator::Conventional {
@@ -129,7 +143,7 @@ impl ReferenceGenerator {
             generator,
             mpc,
             robot: cfg.robot,
-            estimate_stale_after_ns: ns(STATE_ESTIMATE.spec().stale_after(&rates)),
+            estimate_stale_after_ns: (cfg.mpc.estimate_max_age * 1e9).round() as u64,
             motion_stale_after_ns: ns(MOTION_COMMAND.spec().stale_after(&rates)),
             period_ns: (cfg.mpc.ts * 1e9).round() as u64,
             estimate: None,
@@ -139,6 +153,14 @@ impl ReferenceGenerator {
             u_prev: [0.0; NU],
             theta_ddot_prev: 0.0,
             shadow,
+            model: RollModel {
+                roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts),
+                x_r: nalgebra::Vector3::zeros(),
+                theta_ddot_prev: 0.0,
+                synced: false,
+            },
+            resync_theta: cfg.mpc.resync_theta,
+            resyncs: 0,
         })
     }
 
@@ -160,6 +182,12 @@ impl ReferenceGenerator {
     /// A motion command older than this (by its arrival) is stale, ns.
     pub fn motion_stale_after_ns(&self) -> u64 {
         self.motion_stale_after_ns
+    }
+
+    /// Times the MPC's model state was re-synchronised to the estimate (the first sync
+    /// included).
+    pub fn resyncs(&self) -> u64 {
+        self.resyncs
     }
 
     /// The MPC (`None` for the conventional generator).
@@ -244,17 +272,33 @@ impl ReferenceGenerator {
             }
             Generator::Mpc => {
                 let used = self.usable_estimate(now_ns).copied();
+                let m = &mut self.model;
                 let x: [f64; NX] = match &used {
-                    // (11): X[k] = [θ̈, θ̇, θ, θ̈[k−1], ω_ref[k−1]].
-                    Some(e) => [
-                        e.theta_ddot,
-                        e.theta_dot,
-                        e.theta,
-                        self.theta_ddot_prev,
-                        self.u_prev[1],
-                    ],
-                    // No trustworthy state: the library refuses it and falls back.
-                    None => [f64::NAN; NX],
+                    // (11): X[k] = [θ̈, θ̇, θ, θ̈[k−1], ω_ref[k−1]], the roll states from the
+                    // model (6) the roll loop tracks, re-synchronised when θ departs from it.
+                    Some(e) => {
+                        if !m.synced || (e.theta - m.x_r[2]).abs() > self.resync_theta {
+                            m.x_r = nalgebra::Vector3::new(e.theta_ddot, e.theta_dot, e.theta);
+                            if !m.synced {
+                                m.theta_ddot_prev = e.theta_ddot;
+                            }
+                            m.synced = true;
+                            self.resyncs += 1;
+                        }
+                        [
+                            m.x_r[0],
+                            m.x_r[1],
+                            m.x_r[2],
+                            m.theta_ddot_prev,
+                            self.u_prev[1],
+                        ]
+                    }
+                    // No trustworthy state: the library refuses it and falls back; the model
+                    // re-synchronises when estimates return.
+                    None => {
+                        m.synced = false;
+                        [f64::NAN; NX]
+                    }
                 };
                 let input = MpcInput {
                     x,
@@ -268,6 +312,11 @@ impl ReferenceGenerator {
                     && e.theta_ddot.is_finite()
                 {
                     self.theta_ddot_prev = e.theta_ddot;
+                }
+                let m = &mut self.model;
+                if m.synced && out.theta_ref.is_finite() {
+                    m.theta_ddot_prev = m.x_r[0];
+                    m.x_r = m.roll.step(&m.x_r, out.theta_ref);
                 }
                 r.theta_ref = out.theta_ref;
                 r.omega_ref = out.omega_ref;

@@ -124,7 +124,10 @@ fn fig7_references_equal_a_direct_mpc_rollout() {
         last.theta_ref,
         last.omega_ref
     );
-    assert!(max_dev <= 1e-12, "{max_dev:e}");
+    // The node plans from its own model of (6) stepped once per Ts; the plant here steps 80 ×
+    // 1 ms: the same exact ZOH up to rounding (the estimates stay within resync_theta).
+    assert!(max_dev <= 1e-9, "{max_dev:e}");
+    assert_eq!(node.resyncs(), 1, "synchronised once, at the start");
     assert_eq!(n, 37);
     // fig7's end state: ω_ref = 1.75599 rad/s, within 0.6 % of ω_refc = 1.766 rad/s (θ_ref sits
     // on its bound −0.24 rad, where (5) would ask for −0.351), and the predicted ZMP respected
@@ -139,6 +142,47 @@ fn fig7_references_equal_a_direct_mpc_rollout() {
     assert!(peak_q_y <= 0.08 + 1e-6, "{peak_q_y}");
 }
 
+/// The MPC plans from its model of (6) and re-synchronises to the estimate only when θ departs
+/// from it by more than mpc.resync_theta: a measured θ̈ full of noise does not reach the plan,
+/// a real departure does.
+#[test]
+fn the_model_state_resynchronises_beyond_resync_theta() {
+    let cfg = common::config();
+    assert_eq!(cfg.mpc.resync_theta, 0.02);
+    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+    let mut plain = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+    // At rest, straight: the same references whatever noisy θ̈ the estimate carries.
+    for k in 0..5u64 {
+        let t = T0 + k * ts_ns;
+        let noisy = if k % 2 == 0 { 3.0 } else { -3.0 };
+        node.on_motion(t, &motion(1.0, 0.0));
+        plain.on_motion(t, &motion(1.0, 0.0));
+        node.on_estimate(&estimate(
+            k + 1,
+            t,
+            if k == 0 { 0.0 } else { noisy },
+            0.0,
+            0.001,
+        ));
+        plain.on_estimate(&estimate(k + 1, t, 0.0, 0.0, 0.001));
+        let (a, b) = (node.step(t), plain.step(t));
+        assert!((a.theta_ref - b.theta_ref).abs() < 1e-12, "k = {k}");
+    }
+    assert_eq!(node.resyncs(), 1);
+    // θ 0.05 rad off the model: re-synchronised, and the plan answers it.
+    let t = T0 + 5 * ts_ns;
+    node.on_motion(t, &motion(1.0, 0.0));
+    node.on_estimate(&estimate(6, t, 0.0, 0.0, 0.05));
+    let r = node.step(t);
+    assert_eq!(node.resyncs(), 2);
+    assert!(
+        r.theta_ref > 0.01,
+        "pulls θ back toward upright from 0.05: θ_ref {}",
+        r.theta_ref
+    );
+}
+
 /// A few solved steps into the fig7 turn, then the estimate stops: InvalidInput, the library's
 /// shifted plan for Nu − 1 = 4 steps, then hold; identical to the library fed a NaN state.
 #[test]
@@ -146,22 +190,22 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
     let cfg = common::config();
     let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
     let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
-    // STATE_ESTIMATE: 5 periods at 500 Hz; MOTION_COMMAND: 5 periods at 20 Hz.
-    assert_eq!(node.estimate_stale_after_ns(), 10 * MS);
+    // mpc.estimate_max_age = 20 ms; MOTION_COMMAND: 5 periods at 20 Hz.
+    assert_eq!(node.estimate_stale_after_ns(), 20 * MS);
     assert_eq!(node.motion_stale_after_ns(), 250 * MS);
     assert_eq!(node.period_ns(), 80 * MS);
     let mut mpc = Mpc::new(MpcParams::from_config(&cfg)).unwrap();
 
-    // Step 0 at rest, fresh: solved. Exactly at the deadline (age = 10 ms) still fresh.
+    // Step 0 at rest, fresh: solved. Exactly at the deadline (age = 20 ms) still fresh.
     node.on_estimate(&estimate(1, T0, 0.0, 0.0, 0.0));
     node.on_motion(T0, &motion(v, w_c));
-    let r0 = node.step(T0 + 10 * MS);
+    let r0 = node.step(T0 + 20 * MS);
     let d0 = mpc.step(&MpcInput::at_rest(v, w_c));
     assert_eq!(r0.status(), Some(SolverStatus::Solved));
     assert_eq!((r0.theta_ref, r0.omega_ref), (d0.theta_ref, d0.omega_ref));
     assert!(d0.omega_ref > 0.1, "the turn has started: {}", d0.omega_ref);
 
-    // Steps 1 … 6: the same estimate, now older than 10 ms (1 ns over at step 1).
+    // Steps 1 … 6: the same estimate, now older than 20 ms (1 ns over at step 1).
     let mut u = [d0.theta_ref, d0.omega_ref];
     let expected = [
         FallbackKind::PreviousPlan,
@@ -173,7 +217,7 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
     ];
     for (j, kind) in expected.iter().enumerate() {
         let now = if j == 0 {
-            T0 + 10 * MS + 1
+            T0 + 20 * MS + 1
         } else {
             T0 + (j as u64 + 1) * 80 * MS
         };

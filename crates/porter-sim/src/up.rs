@@ -14,9 +14,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use porter_topics::{
-    CallbackProgression, IpcConfig, ROOT_ENV, list_nodes, run as run_waitset, waitset,
-};
+use porter_topics::{CallbackProgression, IpcConfig, ROOT_ENV, run as run_waitset, waitset};
 
 /// One process of the stack.
 #[derive(Debug, Clone)]
@@ -154,44 +152,10 @@ pub fn stop_all(mut procs: Vec<Running>, grace: Duration) -> Vec<Stopped> {
     out
 }
 
-/// iceoryx2 resources left under the root after everything stopped: nodes (dead or alive),
-/// files under the root directory, and `/dev/shm` segments with the root's prefix. A clean
-/// shutdown leaves none.
+/// iceoryx2 resources left under the root after everything stopped (none after a clean
+/// shutdown): [`porter_topics::leftover_resources`].
 pub fn leftover_resources(ipc: &IpcConfig) -> anyhow::Result<Vec<String>> {
-    let mut left: Vec<String> = list_nodes(ipc)?
-        .into_iter()
-        .map(|n| {
-            format!(
-                "node {} (pid {:?}, {:?})",
-                n.name.as_deref().unwrap_or("?"),
-                n.pid,
-                n.liveness
-            )
-        })
-        .collect();
-    fn walk(dir: &Path, out: &mut Vec<String>) {
-        let Ok(rd) = std::fs::read_dir(dir) else {
-            return;
-        };
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(&p, out);
-            } else {
-                out.push(format!("file {}", p.display()));
-            }
-        }
-    }
-    walk(Path::new(ipc.root()), &mut left);
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            let n = e.file_name().to_string_lossy().into_owned();
-            if n.starts_with(ipc.prefix()) {
-                left.push(format!("shm /dev/shm/{n}"));
-            }
-        }
-    }
-    Ok(left)
+    Ok(porter_topics::leftover_resources(ipc)?)
 }
 
 /// Waits for SIGTERM / SIGINT (no scenario: the stack runs until then), watching the children:

@@ -68,7 +68,10 @@ mod wait;
 pub use config::{DEFAULT_ROOT, IpcConfig, ROOT_ENV, ScratchRoot};
 pub use error::TopicsError;
 pub use header::{Header, Payload, monotonic_ns, read_fixed_str, write_fixed_str};
-pub use node::{CleanupReport, IpcNode, NodeInfo, NodeLiveness, cleanup_dead_nodes, list_nodes};
+pub use node::{
+    CleanupReport, IpcNode, NodeInfo, NodeLiveness, cleanup_dead_nodes, leftover_resources,
+    list_nodes,
+};
 pub use payloads::*;
 pub use ports::{
     AnySubscriber, Publisher, Service, Subscriber, SubscriberStats, Wake, event_id,

@@ -228,3 +228,48 @@ impl IpcNode {
         &self.node
     }
 }
+
+/// iceoryx2 0.10's per-domain node counter (`<prefix>node.<version>.global_mgmt`): persistent by
+/// design (created without ownership, never removed while the domain may be in use), so it is
+/// not a leftover of a process.
+const GLOBAL_MGMT_SUFFIX: &str = ".global_mgmt";
+
+/// iceoryx2 resources left under the root after everything stopped: nodes (dead or alive),
+/// files under the root directory, and `/dev/shm` segments with the root's prefix. A clean
+/// shutdown leaves none.
+pub fn leftover_resources(ipc: &IpcConfig) -> Result<Vec<String>, TopicsError> {
+    let mut left: Vec<String> = list_nodes(ipc)?
+        .into_iter()
+        .map(|n| {
+            format!(
+                "node {} (pid {:?}, {:?})",
+                n.name.as_deref().unwrap_or("?"),
+                n.pid,
+                n.liveness
+            )
+        })
+        .collect();
+    fn walk(dir: &std::path::Path, out: &mut Vec<String>) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else {
+                out.push(format!("file {}", p.display()));
+            }
+        }
+    }
+    walk(std::path::Path::new(ipc.root()), &mut left);
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if !n.ends_with(GLOBAL_MGMT_SUFFIX) && n.starts_with(ipc.prefix()) {
+                left.push(format!("shm /dev/shm/{n}"));
+            }
+        }
+    }
+    Ok(left)
+}

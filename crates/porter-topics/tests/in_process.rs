@@ -206,3 +206,29 @@ fn raw_fd_interval_and_deadline_wake_the_waitset() {
     );
     assert_eq!(fd_events, 1);
 }
+
+/// A node and its ports are iceoryx2 resources under the root; once dropped, nothing is left
+/// but iceoryx2's persistent per-domain node counter, which `leftover_resources` ignores.
+#[test]
+fn leftover_resources_lists_what_a_live_node_holds_and_nothing_after_it() {
+    let root = ScratchRoot::new("leftover");
+    assert_eq!(
+        leftover_resources(root.config()).unwrap(),
+        Vec::<String>::new()
+    );
+    {
+        let node = IpcNode::open(process::ESTIMATOR, root.config()).unwrap();
+        let _p = node.publisher(STATE_ESTIMATE).unwrap();
+        let left = leftover_resources(root.config()).unwrap();
+        assert!(
+            left.iter().any(|l| l.starts_with("node estimator")),
+            "{left:#?}"
+        );
+        assert!(
+            left.len() > 1,
+            "the node and the service's resources: {left:#?}"
+        );
+    }
+    let left = leftover_resources(root.config()).unwrap();
+    assert!(left.is_empty(), "{left:#?}");
+}

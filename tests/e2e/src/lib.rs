@@ -53,21 +53,55 @@ pub fn config_path() -> PathBuf {
 /// a process for up to ~80 ms on the host and ~180 ms in the emulated guest about once a second
 /// (a plain 1 ms sleep loop shows it; docs/vcan.md). The shipped 20 ms RPDO timeout would trip
 /// on every stall. Each test asserts its reaction against these configured values.
-pub const TEST_TIMEOUTS: [(&str, u32); 5] = [
-    ("drive_rpdo_timeout_ms", 300),
-    ("drive_heartbeat_consumer_ms", 400),
-    ("node_heartbeat_timeout_ms", 500),
-    ("command_stale_cycles", 200),
-    ("tpdo_missing_cycles", 150),
+pub const TEST_TIMEOUTS: [(&str, &str); 11] = [
+    ("drive_rpdo_timeout_ms", "300"),
+    ("drive_heartbeat_consumer_ms", "400"),
+    ("node_heartbeat_timeout_ms", "500"),
+    ("command_stale_cycles", "200"),
+    ("tpdo_missing_cycles", "150"),
+    // The whole stack: a stalled process must not reset the estimator's filters or disable
+    // the drives (which latches canio's quick stop) on the shipped real-time deadlines.
+    ("max_gap_periods", "100.0"),
+    ("hold_periods", "50.0"),
+    ("estimate_stale_periods", "100.0"),
+    ("reference_stale_samples", "4.0"),
+    ("motion_stale", "1.0"),
+    ("estimate_max_age", "0.2"),
 ];
 
 /// How late a process may act on a deadline here because of those stalls [ms].
 pub const SCHEDULING_SLACK_MS: f64 = 200.0;
 
+/// In the emulated guest (`PORTER_IN_VM=1`) the whole stack runs at half the shipped rates:
+/// SYNC and the inner loops at 250 Hz, the plant at 500 Hz. At the shipped 500 Hz / 1 kHz the
+/// six processes overload the guest's two emulated CPUs, the inner loops stall for tens of ms
+/// and the posture drive holds a saturated torque through the stall (the robot behaves, but
+/// not as the real-time robot would). The roll loop (ω_e = 25 rad/s) still runs 60× faster
+/// than its bandwidth. On a host with vcan the shipped rates stay.
+pub const GUEST_RATES: [(&str, &str); 2] = [("control_rate_hz", "250.0"), ("rate_hz", "500.0")];
+
+/// True inside the vcan runner's VM.
+pub fn in_guest() -> bool {
+    std::env::var("PORTER_IN_VM").is_ok_and(|v| v == "1")
+}
+
 /// Writes the shipped configuration with [`TEST_TIMEOUTS`] into `dir`; returns its path.
 pub fn write_test_config(dir: &Path) -> PathBuf {
+    write_config_with(dir, &[])
+}
+
+/// [`write_test_config`] for the whole stack: also [`GUEST_RATES`] in the guest.
+pub fn write_stack_config(dir: &Path) -> PathBuf {
+    if in_guest() {
+        write_config_with(dir, &GUEST_RATES)
+    } else {
+        write_config_with(dir, &[])
+    }
+}
+
+fn write_config_with(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
     let mut text = std::fs::read_to_string(config_path()).expect("shipped config");
-    for (key, value) in TEST_TIMEOUTS {
+    for &(key, value) in TEST_TIMEOUTS.iter().chain(extra) {
         let start = text
             .find(&format!("\n{key} = "))
             .unwrap_or_else(|| panic!("{key} in the shipped config"))
@@ -332,6 +366,34 @@ pub fn logdir(test: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
+}
+
+/// Copies a test's output directory to `$PORTER_TEST_ARTIFACTS/<name>` when that is set (the
+/// runner points it at the host's target/e2e-artifacts: the logs and recordings of a run in
+/// the VM would vanish with its tmpfs). Best effort: a failed copy is reported, not fatal.
+pub fn keep_artifacts(dir: &Path, name: &str) {
+    let Some(base) = std::env::var_os("PORTER_TEST_ARTIFACTS") else {
+        return;
+    };
+    let dst = Path::new(&base).join(name);
+    let _ = std::fs::remove_dir_all(&dst);
+    fn copy(src: &Path, dst: &Path) -> std::io::Result<()> {
+        std::fs::create_dir_all(dst)?;
+        for e in std::fs::read_dir(src)? {
+            let e = e?;
+            let to = dst.join(e.file_name());
+            if e.file_type()?.is_dir() {
+                copy(&e.path(), &to)?;
+            } else {
+                std::fs::copy(e.path(), &to)?;
+            }
+        }
+        Ok(())
+    }
+    match copy(dir, &dst) {
+        Ok(()) => println!("artifacts of {name}: {}", dst.display()),
+        Err(e) => println!("artifacts of {name}: copy to {} failed: {e}", dst.display()),
+    }
 }
 
 /// Polls `f` until it returns Some, for at most `timeout`.

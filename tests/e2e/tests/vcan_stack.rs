@@ -4,14 +4,17 @@
 //! `porter-sim scenario` (or `porter-sim up --scenario`). Judged by the plant's truth
 //! (`porter/sim/truth`), not by the estimator.
 //!
-//! Run through `tests/vcan/run-tests` (the host's vcan or a throwaway VM). The control rate is the
-//! shipped 500 Hz, also in the emulated guest; the timeouts are the suite's widened ones
-//! (`TEST_TIMEOUTS`), because the guest stalls processes for up to ~180 ms.
+//! Run through `tests/vcan/run-tests` (the host's vcan or a throwaway VM). The timeouts are the
+//! suite's widened ones (`TEST_TIMEOUTS`), because the guest stalls processes for up to
+//! ~180 ms; in the emulated guest the control rate is lowered to 250 Hz and the plant's to
+//! 500 Hz (`GUEST_RATES`, the reason is there); on a host with vcan the shipped 500 Hz / 1 kHz.
 
 use std::path::Path;
 use std::time::Duration;
 
-use porter_e2e::{Proc, ScratchRoot, iface, logdir, poll_until, write_test_config};
+use porter_e2e::{
+    Proc, ScratchRoot, iface, keep_artifacts, logdir, poll_until, write_stack_config,
+};
 use porter_topics::{ACTUATOR_COMMAND, IpcNode, process};
 
 /// The stack's processes: (log name, binary, extra args).
@@ -123,34 +126,7 @@ fn col(h: &[String], name: &str) -> usize {
 
 /// iceoryx2 resources left under the root: nodes, files under the root, shm segments.
 fn leftovers(root: &ScratchRoot) -> Vec<String> {
-    let cfg = root.config();
-    let mut left: Vec<String> = porter_topics::list_nodes(cfg)
-        .unwrap()
-        .into_iter()
-        .map(|n| format!("node {:?} pid {:?} {:?}", n.name, n.pid, n.liveness))
-        .collect();
-    fn walk(d: &Path, out: &mut Vec<String>) {
-        for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(&p, out);
-            } else {
-                out.push(format!("file {}", p.display()));
-            }
-        }
-    }
-    walk(Path::new(cfg.root()), &mut left);
-    for e in std::fs::read_dir("/dev/shm")
-        .into_iter()
-        .flatten()
-        .flatten()
-    {
-        let n = e.file_name().to_string_lossy().into_owned();
-        if n.starts_with(cfg.prefix()) {
-            left.push(format!("shm {n}"));
-        }
-    }
-    left
+    porter_topics::leftover_resources(root.config()).unwrap()
 }
 
 #[test]
@@ -158,13 +134,14 @@ fn leftovers(root: &ScratchRoot) -> Vec<String> {
 fn the_robot_balances_standing_still_for_5_s_and_sigterm_leaves_nothing() {
     let root = ScratchRoot::new("stand");
     let dir = logdir("stand");
-    let cfg = write_test_config(&dir);
+    let cfg = write_stack_config(&dir);
     // Started downstream first (mpc, control, estimator, canio, then the robot): every process
     // waits for its inputs, so the order does not matter.
     let order = [4, 3, 2, 1, 0];
     let mut st = Started::start(&root, &dir, &cfg, &order);
     let out = dir.join("out");
     let (code, log) = play(&root, &dir, &cfg, "stand", &out);
+    keep_artifacts(&dir, "stand");
     assert_eq!(code, 0, "porter-sim scenario stand:\n{log}\n{}", st.logs());
     let (h, rows) = csv(&out.join("stand_whole.csv"));
     let (t, pitch, v, tipped) = (
@@ -207,7 +184,7 @@ fn the_robot_balances_standing_still_for_5_s_and_sigterm_leaves_nothing() {
 fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
     let root = ScratchRoot::new("order");
     let dir = logdir("order");
-    let cfg = write_test_config(&dir);
+    let cfg = write_stack_config(&dir);
     let order = [2, 0, 4, 1, 3]; // estimator, sim, mpc, canio, control
     let mut st = Started::start(&root, &dir, &cfg, &order);
     let node = IpcNode::open(process::STATUS, root.config()).unwrap();
@@ -259,7 +236,7 @@ struct Turn {
 fn up(scenario: &str) -> Turn {
     let root = ScratchRoot::new(scenario);
     let dir = logdir(scenario);
-    let cfg = write_test_config(&dir);
+    let cfg = write_stack_config(&dir);
     let out = dir.join("out");
     let mut p = Proc::spawn_as(
         "up",
@@ -281,6 +258,7 @@ fn up(scenario: &str) -> Turn {
     .unwrap();
     let code = p.wait_exit(Duration::from_secs(240)).unwrap_or(-1);
     let stdout = p.log_text();
+    keep_artifacts(&dir, scenario);
     let logs: String = ["sim", "canio", "estimator", "control", "mpc"]
         .iter()
         .map(|n| {
@@ -334,6 +312,7 @@ fn up(scenario: &str) -> Turn {
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn fig7_quick_turn_through_the_stack_holds_the_zmp_bound_and_conventional_5_does_not() {
     let mpc = up("fig7");
+    println!("{}", mpc.stdout);
     println!(
         "fig7 live (MPC): t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}",
         mpc.t50,
@@ -345,6 +324,7 @@ fn fig7_quick_turn_through_the_stack_holds_the_zmp_bound_and_conventional_5_does
         mpc.tipped
     );
     let conventional = up("fig10");
+    println!("{}", conventional.stdout);
     println!(
         "fig10 live (conventional (5)): t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m, peak |τ| {:.2} N·m, tipped {}",
         conventional.t50,

@@ -15,7 +15,16 @@ use porter_topics::{DriveFeedback, ImuFeedback, SensorFrame, StateEstimate};
 
 pub const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
 
+/// The shipped configuration with `estimator.hold_periods` = 0: these tests check each
+/// frame's validity on its own inputs (the hold has its own test).
 pub fn config() -> Config {
+    let mut c = Config::load(Path::new(CONFIG)).expect("config/porter.toml");
+    c.estimator.hold_periods = 0.0;
+    c
+}
+
+/// The shipped configuration as is.
+pub fn shipped_config() -> Config {
     Config::load(Path::new(CONFIG)).expect("config/porter.toml")
 }
 
