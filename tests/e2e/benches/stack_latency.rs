@@ -18,7 +18,7 @@
 use std::collections::HashMap;
 use std::time::Duration;
 
-use porter_e2e::{Proc, ScratchRoot, Sniffer, iface, logdir, percentile, write_test_config};
+use porter_e2e::{Proc, ScratchRoot, Sniffer, iface, logdir, percentile, write_stack_config};
 use porter_topics::{
     ACTUATOR_COMMAND, IpcNode, SENSOR_FRAME, STATE_ESTIMATE, monotonic_ns, process,
 };
@@ -37,7 +37,7 @@ fn main() {
     }
     let root = ScratchRoot::new("latency");
     let dir = logdir("latency");
-    let cfg = write_test_config(&dir);
+    let cfg = write_stack_config(&dir);
     let c = cfg.to_str().unwrap();
     let sniffer = Sniffer::start(&iface).unwrap();
     let mut procs = Vec::new();

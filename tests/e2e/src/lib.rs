@@ -85,12 +85,26 @@ pub fn in_guest() -> bool {
     std::env::var("PORTER_IN_VM").is_ok_and(|v| v == "1")
 }
 
-/// Writes the shipped configuration with [`TEST_TIMEOUTS`] into `dir`; returns its path.
+/// The simulator's sensors without noise and bias: the bus tests check values to the
+/// protocol's LSB (a torque round trip), which is the protocol's business, not the sensors'.
+pub const IDEAL_SENSORS: [(&str, &str); 7] = [
+    ("imu_rate_noise", "0.0"),
+    ("imu_rate_bias", "[0.0, 0.0, 0.0]"),
+    ("imu_accel_noise", "0.0"),
+    ("imu_accel_bias", "[0.0, 0.0, 0.0]"),
+    ("encoder_noise", "0.0"),
+    ("velocity_noise", "0.0"),
+    ("torque_noise", "0.0"),
+];
+
+/// Writes the shipped configuration with [`TEST_TIMEOUTS`] and [`IDEAL_SENSORS`] into `dir`
+/// (the bus tests); returns its path.
 pub fn write_test_config(dir: &Path) -> PathBuf {
-    write_config_with(dir, &[])
+    write_config_with(dir, &IDEAL_SENSORS)
 }
 
-/// [`write_test_config`] for the whole stack: also [`GUEST_RATES`] in the guest.
+/// The configuration of the whole-stack tests: [`TEST_TIMEOUTS`], the shipped sensor noise,
+/// and [`GUEST_RATES`] in the guest.
 pub fn write_stack_config(dir: &Path) -> PathBuf {
     if in_guest() {
         write_config_with(dir, &GUEST_RATES)
