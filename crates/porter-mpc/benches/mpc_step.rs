@@ -125,6 +125,22 @@ fn main() {
         .fold(0.0, f64::max);
     rows.push(("fresh solver each step".into(), stats(fresh), Some(dev), it));
 
+    // The paper's QP: q_y, τ at the samples only, at the bounds (4·Np + 2·Nu rows).
+    let mut paper = params.clone();
+    paper.constraint_substeps = 1;
+    paper.q_y_margin = 0.0;
+    let mut mpc = Mpc::new(paper).unwrap();
+    let it_paper = iters(&mut mpc);
+    let t_paper = time_steps(steps, &inputs, |i| {
+        black_box(mpc.step(black_box(i)));
+    });
+    rows.push((
+        "the paper's QP (samples only)".into(),
+        stats(t_paper),
+        None,
+        it_paper,
+    ));
+
     let mut qp = QpBuilder::new(params.clone());
     let build = time_steps(steps, &inputs, |i| {
         qp.build(black_box(i));
@@ -175,7 +191,7 @@ fn main() {
         "MPC step, Np = {}, Nu = {}, {} rows; {} timed steps per variant over the {} fig7 inputs",
         cfg.mpc.np,
         cfg.mpc.nu,
-        4 * cfg.mpc.np + 2 * cfg.mpc.nu,
+        4 * cfg.mpc.np * cfg.mpc.constraint_substeps + 2 * cfg.mpc.nu,
         steps,
         inputs.len()
     );
