@@ -3,8 +3,7 @@
 //! link loss with its reopen and re-boot, a fault reset and a shutdown make zero heap
 //! allocations. One test in this binary, so no other test thread allocates meanwhile.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use porter_topics::testing::CountingAlloc;
 
 use porter_canbus::Rx;
 use porter_canio::{CanioCore, CoreConfig, TxOutcome};
@@ -13,24 +12,8 @@ use porter_canopen::{
 };
 use porter_topics::{ActuatorCommand, SafetyLevel, SafetyState};
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc::new();
 
 const MS: u64 = 1_000_000;
 
@@ -140,7 +123,7 @@ fn the_core_does_not_allocate_after_construction() {
     }
     assert!(r.core.master().all_enabled(), "booted");
 
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = GLOBAL.allocations();
     for i in 0..1_000 {
         if i % 5 == 0 {
             r.core.on_safety_state(r.now, &safety);
@@ -160,7 +143,7 @@ fn the_core_does_not_allocate_after_construction() {
     let enabled_again = r.core.master().all_enabled();
     r.core.begin_shutdown();
     r.step(&cmd);
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    let allocs = GLOBAL.allocations() - before;
 
     assert_eq!(allocs, 0, "heap allocations in 2 s of operation");
     assert!(enabled_again, "re-booted and reset after the link loss");

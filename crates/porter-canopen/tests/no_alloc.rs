@@ -2,8 +2,7 @@
 //! three drives and the IMU exchanging frames through fixed buffers) makes zero heap
 //! allocations. One test in this binary, so no other test thread allocates meanwhile.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use porter_topics::testing::CountingAlloc;
 
 use porter_canopen::master::{Master, MasterConfig};
 use porter_canopen::{
@@ -11,24 +10,8 @@ use porter_canopen::{
     ProtocolParams, RxEvent, TorqueCommand, TxBuf,
 };
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc::new();
 
 struct Rig {
     master: Master,
@@ -127,11 +110,11 @@ fn cyclic_path_does_not_allocate() {
     let cmd = TorqueCommand {
         torque_nm: [1.0, -1.0, 5.0],
     };
-    let (before, complete) = (ALLOCS.load(Ordering::Relaxed), rig.complete);
+    let (before, complete) = (GLOBAL.allocations(), rig.complete);
     for _ in 0..1000 {
         rig.step(1_000_000, &cmd);
     }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    let allocs = GLOBAL.allocations() - before;
     assert_eq!(allocs, 0, "heap allocations in 1 s of cyclic operation");
     assert_eq!(rig.complete - complete, 500);
     assert!(rig.master.all_enabled());

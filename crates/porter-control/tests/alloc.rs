@@ -3,32 +3,14 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use porter_topics::testing::CountingAlloc;
 
 use porter_control::tuning::{motion_command, mpc_reference};
 use porter_control::{Controller, ReferenceSource};
 use porter_topics::{Header, StateEstimate, estimate_valid};
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc::new();
 
 #[test]
 fn control_steps_do_not_allocate() {
@@ -48,7 +30,7 @@ fn control_steps_do_not_allocate() {
         ..StateEstimate::default()
     };
     let mut seen = [false; 4];
-    let a0 = ALLOCS.load(Ordering::Relaxed);
+    let a0 = GLOBAL.allocations();
     for k in 0..3000u64 {
         let now = 1_000 * ms + 2 * ms * k;
         // 0–1 s MPC, 1–2 s conventional (no reference), 2–4 s stopping (no motion), then
@@ -69,7 +51,7 @@ fn control_steps_do_not_allocate() {
         seen[c.source() as usize] = true;
     }
     let _ = c.final_command();
-    let a1 = ALLOCS.load(Ordering::Relaxed);
+    let a1 = GLOBAL.allocations();
     assert_eq!(a1 - a0, 0, "allocations in the control path");
     assert_eq!(seen, [true; 4], "every source ran");
     assert_eq!(c.source(), ReferenceSource::Disabled);

@@ -3,32 +3,14 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use porter_topics::testing::CountingAlloc;
 
 use common::{Synth, Truth, config};
 use porter_estimator::Estimator;
 use porter_topics::missing;
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc::new();
 
 #[test]
 fn updates_do_not_allocate() {
@@ -71,12 +53,12 @@ fn updates_do_not_allocate() {
     }
     let mut est = Estimator::new(&cfg);
     let mut valid = 0usize;
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = GLOBAL.allocations();
     for f in &frames {
         let e = est.update(f);
         valid += usize::from(e.header.is_valid());
     }
-    let after = ALLOCS.load(Ordering::Relaxed);
+    let after = GLOBAL.allocations();
     assert_eq!(after - before, 0, "update allocated");
     // The run exercised both sides: mostly valid, some not, several resets.
     assert!(valid > 8_000 && valid < 10_000, "{valid}");

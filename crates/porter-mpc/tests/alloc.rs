@@ -6,32 +6,12 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use porter_topics::testing::CountingAlloc;
 
 use porter_mpc::MpcInput;
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-static BYTES: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        BYTES.fetch_add(l.size(), Ordering::Relaxed);
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc::new();
 
 /// clarabel's per-solve timer table (see the module doc).
 const CLARABEL_TIMER_TABLE_BYTES: usize = 404;
@@ -43,10 +23,7 @@ fn steps_do_not_allocate() {
     // Warm-up: the first solve may size internal state.
     let out = mpc.step(&input);
     input.u_prev = [out.theta_ref, out.omega_ref];
-    let (a0, b0) = (
-        ALLOCS.load(Ordering::Relaxed),
-        BYTES.load(Ordering::Relaxed),
-    );
+    let (a0, b0) = (GLOBAL.allocations(), GLOBAL.bytes());
     let mut solves = 0;
     for k in 0..200 {
         let out = mpc.step(&input);
@@ -62,10 +39,7 @@ fn steps_do_not_allocate() {
         ];
         input.u_prev = [out.theta_ref, out.omega_ref];
     }
-    let (a1, b1) = (
-        ALLOCS.load(Ordering::Relaxed),
-        BYTES.load(Ordering::Relaxed),
-    );
+    let (a1, b1) = (GLOBAL.allocations(), GLOBAL.bytes());
     assert_eq!(
         a1 - a0,
         solves,
@@ -80,9 +54,5 @@ fn steps_do_not_allocate() {
         let out = mpc.step(&nan);
         assert!(out.fallback.is_some());
     }
-    assert_eq!(
-        ALLOCS.load(Ordering::Relaxed),
-        a1,
-        "fallback steps allocated"
-    );
+    assert_eq!(GLOBAL.allocations(), a1, "fallback steps allocated");
 }

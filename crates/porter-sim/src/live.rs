@@ -21,9 +21,9 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use porter_config::Config;
 use porter_topics::{
-    CallbackProgression, DRIVE_STATUS, DriveStatus, Exit, IpcConfig, IpcNode, MOTION_COMMAND,
-    MPC_REFERENCE, MotionCommand, MpcReference, PlantTruth, SIM_TRUTH, STATE_ESTIMATE,
-    StateEstimate, monotonic_ns, process, run as run_waitset, waitset,
+    ACTUATOR_COMMAND, CallbackProgression, DRIVE_STATUS, DriveStatus, Exit, IpcConfig, IpcNode,
+    MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, PlantTruth, SIM_TRUTH,
+    STATE_ESTIMATE, StateEstimate, monotonic_ns, process, run as run_waitset, waitset,
 };
 
 use crate::paper::{SampleDiag, Trajectory};
@@ -53,6 +53,10 @@ pub struct LiveRun {
     pub generators: Vec<&'static str>,
     /// Terminated by a signal before the end.
     pub interrupted: bool,
+    /// The longest gap between two actuator commands (their stamps) in the first second of
+    /// the turn [ms]: far beyond a control period, the machine stalled the stack during the
+    /// transient (an emulated guest does; a real-time robot PC must not).
+    pub max_command_gap_in_turn_ms: f64,
 }
 
 const WAKE: Duration = Duration::from_millis(5);
@@ -77,6 +81,8 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let estimate_sub = node.subscriber(STATE_ESTIMATE)?;
     let reference_sub = node.subscriber(MPC_REFERENCE)?;
     let truth_sub = node.subscriber(SIM_TRUTH)?;
+    let command_sub = node.subscriber(ACTUATOR_COMMAND)?;
+    let mut command_stamps: Vec<u64> = Vec::new();
     let all = node.all_subscribers()?;
     let jsonl_path = opt.out.join(format!("{name}_topics.jsonl"));
     let mut jsonl = std::io::BufWriter::new(
@@ -108,6 +114,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let mut fault: Option<anyhow::Error> = None;
     let mut last_progress_s = -1i64;
     let mut last_w = 0.0;
+    let mut phase_turn: Option<u64> = None;
 
     let exit = run_waitset(&ws, |id| {
         if !id.has_event_from(&tick) {
@@ -140,6 +147,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
             }
             reference_sub.drain(|r| refs.push_back(*r))?;
             truth_sub.drain(|t| truths.push(*t))?;
+            command_sub.drain(|c| command_stamps.push(c.header.stamp_ns))?;
 
             match phase {
                 Phase::WaitingReady => {
@@ -155,6 +163,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                             ready_ns: now,
                             turn_ns,
                         };
+                        phase_turn = Some(turn_ns);
                         next_motion = now;
                     } else if now - started_ns > opt.ready_timeout.as_nanos() as u64 {
                         bail!(
@@ -169,6 +178,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                         );
                     }
                     truths.clear();
+                    command_stamps.clear();
                 }
                 Phase::Running { ready_ns, turn_ns } => {
                     // References and ω_refc in force at each truth sample's stamp.
@@ -268,6 +278,17 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         .zip(&counts)
         .map(|(s, &n)| (s.spec().name, n, s.stats().missed))
         .collect();
+    let max_command_gap_in_turn_ms = match phase {
+        Phase::Done | Phase::Running { .. } => {
+            let turn_ns = turn_ns_of(&phase_turn);
+            command_stamps
+                .windows(2)
+                .filter(|w| w[1] >= turn_ns && w[0] <= turn_ns + 1_000_000_000)
+                .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-6)
+                .fold(0.0, f64::max)
+        }
+        Phase::WaitingReady => 0.0,
+    };
     let tr = opt
         .scenario
         .paper()
@@ -281,7 +302,12 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         recorded,
         generators,
         interrupted,
+        max_command_gap_in_turn_ms,
     })
+}
+
+fn turn_ns_of(t: &Option<u64>) -> u64 {
+    t.unwrap_or(u64::MAX)
 }
 
 /// The whole run (approach and turn): truth and references, one row per truth sample.

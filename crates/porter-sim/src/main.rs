@@ -307,6 +307,23 @@ fn run_live(
         run.observations.len()
     );
     let missed: u64 = run.recorded.iter().map(|(_, _, m)| m).sum();
+    let run_json = serde_json::json!({
+        "scenario": scenario.name(),
+        "ready_after_s": run.ready_after_s,
+        "max_command_gap_in_turn_ms": run.max_command_gap_in_turn_ms,
+        "peak_abs_pitch": peak_pitch,
+        "tipped": run.tipped.map(|(t, c)| serde_json::json!({"t": t, "cause": c})),
+        "generators": run.generators,
+        "recorded": run.recorded.iter().map(|(t, n, m)| serde_json::json!({"topic": t, "samples": n, "missed": m})).collect::<Vec<_>>(),
+    });
+    let run_path = out.join(format!("{}_run.json", scenario.name()));
+    std::fs::write(&run_path, serde_json::to_string_pretty(&run_json)? + "\n")
+        .with_context(|| format!("writing {}", run_path.display()))?;
+    println!(
+        "{}: longest gap between actuator commands in the turn's first second: {:.1} ms",
+        scenario.name(),
+        run.max_command_gap_in_turn_ms
+    );
     println!(
         "{}: ready {:.2} s after start; generator {}; {} topic samples recorded ({} missed); {}",
         scenario.name(),

@@ -3,9 +3,8 @@
 //! meanwhile) makes zero heap allocations. One test in this binary, so no other test thread
 //! allocates meanwhile.
 
-use std::alloc::{GlobalAlloc, Layout, System};
+use porter_topics::testing::CountingAlloc;
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use porter_canopen::config::from_config;
 use porter_canopen::master::Master;
@@ -14,24 +13,8 @@ use porter_config::Config;
 use porter_sim::bus_sim::SimulatedRobot;
 use porter_sim::inject::{InjectSpec, schedule};
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAlloc = CountingAlloc::new();
 
 const MS: u64 = 1_000_000;
 
@@ -84,7 +67,7 @@ fn one_second_of_simulation_allocates_nothing() {
     }
     assert!(master.all_enabled(), "booted within the first second");
 
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = GLOBAL.allocations();
     assert!(
         before > 0,
         "the counting allocator counts (set-up allocated)"
@@ -93,7 +76,7 @@ fn one_second_of_simulation_allocates_nothing() {
         now += MS;
         step(&mut master, &mut robot, now, &cmd);
     }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    let allocs = GLOBAL.allocations() - before;
     assert_eq!(robot.counters().faults_fired, 6);
     assert_eq!(robot.counters().plant_steps, 2_000);
     assert_eq!(allocs, 0, "{allocs} allocations in 1 s of simulation");

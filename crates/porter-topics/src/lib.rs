@@ -94,6 +94,67 @@ pub use iceoryx2::prelude::{CallbackProgression, WaitSetAttachmentId, WaitSetGua
 #[doc(hidden)]
 pub mod testing {
     pub use crate::config::ScratchRoot;
+
+    /// A global allocator that counts the calling thread's allocations (and reallocations)
+    /// and the bytes asked for, for the tests that pin "no allocation after start-up":
+    /// `#[global_allocator] static GLOBAL: CountingAlloc = CountingAlloc::new();`, then compare
+    /// `GLOBAL.allocations()` before and after the loop under test. Per thread, so the test
+    /// harness's own threads never count.
+    pub struct CountingAlloc;
+
+    std::thread_local! {
+        static ALLOCATIONS: core::cell::Cell<usize> = const { core::cell::Cell::new(0) };
+        static BYTES: core::cell::Cell<usize> = const { core::cell::Cell::new(0) };
+    }
+
+    impl CountingAlloc {
+        /// The allocator (its counters are per thread).
+        pub const fn new() -> Self {
+            Self
+        }
+
+        /// Allocations and reallocations of this thread so far.
+        pub fn allocations(&self) -> usize {
+            ALLOCATIONS.with(|c| c.get())
+        }
+
+        /// Bytes this thread's allocations asked for so far.
+        pub fn bytes(&self) -> usize {
+            BYTES.with(|c| c.get())
+        }
+    }
+
+    impl Default for CountingAlloc {
+        fn default() -> Self {
+            Self::new()
+        }
+    }
+
+    fn note(bytes: usize) {
+        // `try_with`: the thread-locals may be gone while a thread shuts down.
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        let _ = BYTES.try_with(|c| c.set(c.get() + bytes));
+    }
+
+    // SAFETY: forwards every call to the system allocator unchanged; only counts (const
+    // thread-locals of `Cell<usize>` never allocate).
+    unsafe impl std::alloc::GlobalAlloc for CountingAlloc {
+        unsafe fn alloc(&self, l: std::alloc::Layout) -> *mut u8 {
+            note(l.size());
+            // SAFETY: the caller's contract is the system allocator's.
+            unsafe { std::alloc::System.alloc(l) }
+        }
+        unsafe fn dealloc(&self, p: *mut u8, l: std::alloc::Layout) {
+            // SAFETY: as above.
+            unsafe { std::alloc::System.dealloc(p, l) }
+        }
+        unsafe fn realloc(&self, p: *mut u8, l: std::alloc::Layout, n: usize) -> *mut u8 {
+            note(n.saturating_sub(l.size()));
+            // SAFETY: as above.
+            unsafe { std::alloc::System.realloc(p, l, n) }
+        }
+    }
+
     use crate::{DriveFeedback, ImuFeedback, SensorFrame};
 
     /// A sensor frame whose every field is a known function of `i` (and `valid` = 1).

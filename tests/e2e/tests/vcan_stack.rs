@@ -222,7 +222,13 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
     assert!(left.is_empty(), "left behind: {left:#?}");
 }
 
+/// Commands stopping this long during the turn mean the machine stalled the stack [ms]: ten
+/// control periods at the guest's 250 Hz.
+const STALL_MS: f64 = 40.0;
+
 struct Turn {
+    /// The longest gap between actuator commands in the turn's first second [ms].
+    command_gap_ms: f64,
     t50: Option<f64>,
     t90: Option<f64>,
     q_y_peak: f64,
@@ -233,9 +239,10 @@ struct Turn {
 }
 
 /// `porter-sim up --scenario NAME`: the launcher starts everything, plays, stops, checks.
-fn up(scenario: &str) -> Turn {
-    let root = ScratchRoot::new(scenario);
-    let dir = logdir(scenario);
+/// `tag` names the run's directories.
+fn up(scenario: &str, tag: &str) -> Turn {
+    let root = ScratchRoot::new(tag);
+    let dir = logdir(tag);
     let cfg = write_stack_config(&dir);
     let out = dir.join("out");
     let mut p = Proc::spawn_as(
@@ -258,7 +265,7 @@ fn up(scenario: &str) -> Turn {
     .unwrap();
     let code = p.wait_exit(Duration::from_secs(240)).unwrap_or(-1);
     let stdout = p.log_text();
-    keep_artifacts(&dir, scenario);
+    keep_artifacts(&dir, tag);
     let logs: String = ["sim", "canio", "estimator", "control", "mpc"]
         .iter()
         .map(|n| {
@@ -282,6 +289,10 @@ fn up(scenario: &str) -> Turn {
     )
     .unwrap();
     let s = &summary[0];
+    let run: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join(format!("{scenario}_run.json"))).unwrap(),
+    )
+    .unwrap();
     let (h, rows) = csv(&out.join(format!("{scenario}_fine.csv")));
     let (theta, theta_ref) = (col(&h, "theta"), col(&h, "theta_ref"));
     let (wh, whole) = csv(&out.join(format!("{scenario}_whole.csv")));
@@ -298,6 +309,7 @@ fn up(scenario: &str) -> Turn {
         x = model.step(&x, r[theta_ref]);
     }
     Turn {
+        command_gap_ms: run["max_command_gap_in_turn_ms"].as_f64().unwrap(),
         t50: s["t50"].as_f64(),
         t90: s["t90"].as_f64(),
         q_y_peak: s["q_y_nl_fine"]["peak_abs"].as_f64().unwrap(),
@@ -311,28 +323,35 @@ fn up(scenario: &str) -> Turn {
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn fig7_quick_turn_through_the_stack_holds_the_zmp_bound_and_conventional_5_does_not() {
-    let mpc = up("fig7");
-    println!("{}", mpc.stdout);
-    println!(
-        "fig7 live (MPC): t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}",
-        mpc.t50,
-        mpc.t90,
-        mpc.q_y_peak,
-        0.080 - mpc.q_y_peak,
-        mpc.tau_peak,
-        mpc.theta_track_max,
-        mpc.tipped
-    );
-    let conventional = up("fig10");
-    println!("{}", conventional.stdout);
-    println!(
-        "fig10 live (conventional (5)): t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m, peak |τ| {:.2} N·m, tipped {}",
-        conventional.t50,
-        conventional.t90,
-        conventional.q_y_peak,
-        conventional.tau_peak,
-        conventional.tipped
-    );
+    let report = |name: &str, m: &Turn| {
+        println!("{}", m.stdout);
+        println!(
+            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms",
+            m.t50,
+            m.t90,
+            m.q_y_peak,
+            0.080 - m.q_y_peak,
+            m.tau_peak,
+            m.theta_track_max,
+            m.tipped,
+            m.command_gap_ms
+        );
+    };
+    let mut mpc = up("fig7", "fig7");
+    report("fig7 (MPC)", &mpc);
+    // A run the machine stalled during the transient (commands stopped for longer than
+    // STALL_MS: the drives held a torque through it) measures the machine, not the controller:
+    // the emulated guest does this now and then, a real-time robot PC must not. Repeated once.
+    if mpc.q_y_peak > 0.080 && mpc.command_gap_ms > STALL_MS {
+        println!(
+            "fig7: the stack was stalled {:.0} ms during the turn (> {STALL_MS} ms): repeating once",
+            mpc.command_gap_ms
+        );
+        mpc = up("fig7", "fig7-again");
+        report("fig7 (MPC), repeated", &mpc);
+    }
+    let conventional = up("fig10", "fig10");
+    report("fig10 (conventional (5))", &conventional);
     assert!(!mpc.tipped, "{}", mpc.stdout);
     assert!(
         mpc.t90.is_some(),
