@@ -354,7 +354,7 @@ pub struct Estimator {
     /// Time constant of the complementary pitch filter (gyro integrated, accelerometer tilt
     /// trusted beyond it) [s].
     pub pitch_filter_tau: f64,
-    /// Cut-off of the roll-rate filter (encoder differentiation blended with the gyro) [Hz].
+    /// Crossover of the roll-rate blend: the posture encoder's velocity below, the gyro above [Hz].
     pub roll_rate_cutoff_hz: f64,
     /// Cut-off of the roll-acceleration filter (θ̈ from differentiated θ̇) [Hz].
     pub roll_accel_cutoff_hz: f64,

@@ -114,6 +114,15 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
             let t0 = monotonic_ns();
             let mut r = core.step(t0);
             r.step_time_ns = monotonic_ns().saturating_sub(t0);
+            // Published first, logs after: the roll loop waits for it.
+            if let Err(e) = reference.publish(r)
+                && let Some(n) = io_trouble.hit(t0)
+            {
+                tracing::error!(error = %e, suppressed = n, "publishing porter/mpc_reference");
+            }
+            // The model the MPC plans from keeps θ_ref[k−1] until the step ended and its
+            // reference went out (see on_published; the publish itself is microseconds).
+            core.on_published(t0 + r.step_time_ns);
             steps += 1;
             let status = r.status().expect("the core writes known codes");
             let fallback = r.fallback().expect("the core writes known codes");
@@ -137,11 +146,6 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
                     tracing::warn!(fallback = %fallback, before = %last_fallback, status = %status, "MPC fallback changed");
                 }
                 last_fallback = fallback;
-            }
-            if let Err(e) = reference.publish(r)
-                && let Some(n) = io_trouble.hit(t0)
-            {
-                tracing::error!(error = %e, suppressed = n, "publishing porter/mpc_reference");
             }
         } else if id.has_event_from(&estimate_guard) || id.has_event_from(&motion_guard) {
             take_latest(monotonic_ns(), &mut core);

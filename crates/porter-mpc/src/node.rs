@@ -100,9 +100,38 @@ pub struct ReferenceGenerator {
 
 struct RollModel {
     roll: porter_model::DiscreteRollLoop,
+    continuous: porter_model::RollLoopModel,
+    period_s: f64,
     x_r: nalgebra::Vector3<f64>,
     theta_ddot_prev: f64,
     synced: bool,
+    /// The last step's θ_ref change, propagated at the next step when its publish time is
+    /// known ([`ReferenceGenerator::on_published`]).
+    pending: Option<Pending>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    theta_before: f64,
+    theta_after: f64,
+    sample_ns: u64,
+    published_ns: u64,
+}
+
+impl RollModel {
+    /// x_r over one Ts from the sample of `p`: θ_ref[k−1] until it was published (the roll
+    /// loop cannot act on θ_ref[k] before it has it), θ_ref[k] after.
+    fn propagate(&mut self, p: &Pending) {
+        self.theta_ddot_prev = self.x_r[0];
+        let d = (p.published_ns.saturating_sub(p.sample_ns) as f64 * 1e-9).min(self.period_s);
+        self.x_r = if d <= 0.0 {
+            self.roll.step(&self.x_r, p.theta_after)
+        } else {
+            let before = self.continuous.discretize(d);
+            let after = self.continuous.discretize(self.period_s - d);
+            after.step(&before.step(&self.x_r, p.theta_before), p.theta_after)
+        };
+    }
 }
 
 struct Shadow {
@@ -155,9 +184,12 @@ impl ReferenceGenerator {
             shadow,
             model: RollModel {
                 roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts),
+                continuous: porter_model::RollLoopModel::new(&cfg.roll_loop),
+                period_s: cfg.mpc.ts,
                 x_r: nalgebra::Vector3::zeros(),
                 theta_ddot_prev: 0.0,
                 synced: false,
+                pending: None,
             },
             resync_theta: cfg.mpc.resync_theta,
             resyncs: 0,
@@ -182,6 +214,16 @@ impl ReferenceGenerator {
     /// A motion command older than this (by its arrival) is stale, ns.
     pub fn motion_stale_after_ns(&self) -> u64 {
         self.motion_stale_after_ns
+    }
+
+    /// The reference of the last [`step`](Self::step) was published at `published_ns` (the
+    /// shell: after the solve). The MPC's model of the roll loop then keeps θ_ref[k−1] until
+    /// then — what the roll loop really gets — instead of assuming θ_ref[k] from the sample
+    /// instant. (The solve takes 1–2 ms on the robot PC, tens of ms in an emulated guest.)
+    pub fn on_published(&mut self, published_ns: u64) {
+        if let Some(p) = &mut self.model.pending {
+            p.published_ns = published_ns.max(p.sample_ns);
+        }
     }
 
     /// Times the MPC's model state was re-synchronised to the estimate (the first sync
@@ -273,6 +315,10 @@ impl ReferenceGenerator {
             Generator::Mpc => {
                 let used = self.usable_estimate(now_ns).copied();
                 let m = &mut self.model;
+                // The model to this sample, with the last θ_ref from when it was published.
+                if let Some(p) = m.pending.take() {
+                    m.propagate(&p);
+                }
                 let x: [f64; NX] = match &used {
                     // (11): X[k] = [θ̈, θ̇, θ, θ̈[k−1], ω_ref[k−1]], the roll states from the
                     // model (6) the roll loop tracks, re-synchronised when θ departs from it.
@@ -315,8 +361,13 @@ impl ReferenceGenerator {
                 }
                 let m = &mut self.model;
                 if m.synced && out.theta_ref.is_finite() {
-                    m.theta_ddot_prev = m.x_r[0];
-                    m.x_r = m.roll.step(&m.x_r, out.theta_ref);
+                    // Published at once unless the shell says otherwise (on_published).
+                    m.pending = Some(Pending {
+                        theta_before: self.u_prev[0],
+                        theta_after: out.theta_ref,
+                        sample_ns: now_ns,
+                        published_ns: now_ns,
+                    });
                 }
                 r.theta_ref = out.theta_ref;
                 r.omega_ref = out.omega_ref;

@@ -521,6 +521,8 @@ fn the_binary_publishes_one_reference_per_ts_equal_to_the_core() {
             core.on_motion(now, &motion(V_REF, OMEGA_REFC));
         }
         let c = core.step(now);
+        // The shell tells its core when each reference went out: its step time after the sample.
+        core.on_published(now + r.step_time_ns);
         for (a, b) in [
             (r.theta_ref, c.theta_ref),
             (r.omega_ref, c.omega_ref),
@@ -620,4 +622,60 @@ fn the_conventional_flag_publishes_equation_5() {
     let w: Vec<f64> = answered.iter().map(|r| r.omega_ref).collect();
     assert!(w.last().unwrap() > &w[0] && w.iter().all(|&x| x <= OMEGA_REFC * 1.01));
     assert_eq!(code, Some(0), "{err}");
+}
+
+/// The model the MPC plans from keeps θ_ref[k−1] until the reference was published: with the
+/// publish 26 ms after the sample, the next sample's model state equals a 1 ms rollout of (6)
+/// whose θ_ref switches 26 ms late (and differs from one that switches at the sample).
+#[test]
+fn the_model_holds_the_previous_reference_until_it_was_published() {
+    let cfg = common::config();
+    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let fine = RollLoopModel::new(&cfg.roll_loop).discretize(0.001);
+    let run = |late_ms: u64| -> (MpcReference, MpcReference) {
+        let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+        node.on_motion(T0, &motion(1.667, 1.766));
+        node.on_estimate(&estimate(1, T0, 0.0, 0.0, 0.0));
+        let r0 = node.step(T0);
+        node.on_published(T0 + late_ms * MS);
+        let t1 = T0 + ts_ns;
+        node.on_motion(t1, &motion(1.667, 1.766));
+        // An estimate on the model's own trajectory (within resync_theta): no resync.
+        node.on_estimate(&estimate(2, t1, 0.0, 0.0, 0.0));
+        (r0, node.step(t1))
+    };
+    let (r0, at_once) = run(0);
+    let (_, late) = run(26);
+    // The explicit rollouts of the roll loop from rest.
+    let roll_from_rest = |late_ms: usize| {
+        let mut x = Vector3::<f64>::zeros();
+        for i in 0..80 {
+            x = fine.step(&x, if i < late_ms { 0.0 } else { r0.theta_ref });
+        }
+        x
+    };
+    let (x_once, x_late) = (roll_from_rest(0), roll_from_rest(26));
+    println!(
+        "θ at the next sample: θ_ref at once {:.6} rad, 26 ms late {:.6} rad; θ_ref[1] {:.6} vs {:.6}",
+        x_once[2], x_late[2], at_once.theta_ref, late.theta_ref
+    );
+    // The plans differ because the model differs; each equals a direct solve from its rollout.
+    let direct = |x: Vector3<f64>| {
+        let mut m = Mpc::new(MpcParams::from_config(&cfg)).unwrap();
+        m.step(&MpcInput {
+            x: [x[0], x[1], x[2], 0.0, r0.omega_ref],
+            u_prev: [r0.theta_ref, r0.omega_ref],
+            v_ref: 1.667,
+            omega_refc: 1.766,
+        })
+    };
+    let (d_once, d_late) = (direct(x_once), direct(x_late));
+    // (Solver tolerance: two solves of one QP agree to ~1e-7.)
+    assert!((at_once.theta_ref - d_once.theta_ref).abs() < 1e-6);
+    assert!((late.theta_ref - d_late.theta_ref).abs() < 1e-6);
+    assert!(
+        (at_once.theta_ref - late.theta_ref).abs() > 1e-4,
+        "and so do the plans"
+    );
+    assert!((x_once[2] - x_late[2]).abs() > 1e-4, "the delay matters");
 }

@@ -81,14 +81,11 @@ pub const SCHEDULING_SLACK_MS: f64 = 200.0;
 ///
 /// The MPC step (1.9 ms p50 on the host) takes ~100 ms in the guest, longer than Ts = 80 ms:
 /// there it runs without iterative refinement (0.58× the time on the host, the same references
-/// to 6e-9, `cargo bench -p porter-mpc`): 26 ms p50. Its references still reach the roll loop
-/// that much after the sample instant the plan starts from, which the plan does not model (on
-/// the host: ~2 ms); the guest's plan keeps q_y 15 mm inside the bounds instead of 8 mm.
-pub const GUEST_RATES: [(&str, &str); 4] = [
+/// to 6e-9, `cargo bench -p porter-mpc`): 26 ms p50.
+pub const GUEST_RATES: [(&str, &str); 3] = [
     ("control_rate_hz", "250.0"),
     ("rate_hz", "500.0"),
     ("iterative_refinement", "false"),
-    ("q_y_margin", "0.015"),
 ];
 
 /// True inside the vcan runner's VM.
