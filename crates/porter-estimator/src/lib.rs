@@ -304,6 +304,9 @@ pub struct Estimator {
     filters: Filters,
     /// Control periods each input has been missing (∞ = never received).
     outage_periods: [f64; input::COUNT],
+    /// Stamp of the frame that last brought θ [ns]: while it is missing (held), θ is carried on
+    /// with θ̇, so a consumer comparing θ with a trajectory in time sees no false error.
+    theta_stamp_ns: u64,
     last_stamp_ns: Option<u64>,
     /// A reset asked for before the next frame (the first frame: `Start`).
     pending_reset: Option<ResetReason>,
@@ -348,6 +351,7 @@ impl Estimator {
             held: Held::default(),
             filters: Filters::default(),
             outage_periods: [f64::INFINITY; input::COUNT],
+            theta_stamp_ns: 0,
             last_stamp_ns: None,
             pending_reset: Some(ResetReason::Start),
             since_reset: 0,
@@ -409,6 +413,9 @@ impl Estimator {
         self.last_stamp_ns = Some(stamp);
 
         self.fresh = self.read_inputs(frame);
+        if self.fresh & input::ROLL_POSITION != 0 {
+            self.theta_stamp_ns = stamp;
+        }
         for i in 0..input::COUNT {
             let bit = 1 << i;
             if self.fresh & bit != 0 {
@@ -590,7 +597,13 @@ impl Estimator {
     fn output(&mut self, frame: &SensorFrame) -> StateEstimate {
         let p = &self.params;
         let x = &self.filters;
-        let theta = self.held.theta;
+        // θ held over a missing posture PDO: carried on at the estimated θ̈-free rate θ̇.
+        let held_for_s = if self.fresh & input::ROLL_POSITION != 0 {
+            0.0
+        } else {
+            frame.header.stamp_ns.saturating_sub(self.theta_stamp_ns) as f64 * 1e-9
+        };
+        let theta = self.held.theta + x.theta_dot * held_for_s.min(p.hold_periods * p.period_s);
         let settled = self.since_reset > p.settle_frames;
         // Fresh this frame, or missing no longer than `hold_periods` (held value).
         let mut current = self.fresh;

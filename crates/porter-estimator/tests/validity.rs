@@ -456,3 +456,36 @@ fn a_short_outage_is_held_and_a_longer_one_clears() {
         "a 4-period outage is no reset (max_gap_periods 10)"
     );
 }
+
+/// While the posture PDO is missing, θ is carried on with θ̇ (not frozen): a consumer that
+/// compares θ with a trajectory in time (the roll loop's PD) sees no false tracking error.
+#[test]
+fn a_held_theta_is_carried_on_with_theta_dot() {
+    let cfg = common::shipped_config();
+    let mut synth = Synth::new(&cfg, 29);
+    let mut est = Estimator::new(&cfg);
+    // Leaning steadily at 0.3 rad/s.
+    let ramp = |t: f64| Truth {
+        theta: -0.1 + 0.3 * t,
+        theta_dot: 0.3,
+        ..Truth::at(t)
+    };
+    let mut k = 0u64;
+    while k < 300 {
+        est.update(&synth.frame(k, &ramp(k as f64 * 0.002)));
+        k += 1;
+    }
+    let mut worst: f64 = 0.0;
+    for _ in 0..3 {
+        let truth = ramp(k as f64 * 0.002);
+        let mut f = synth.frame(k, &truth);
+        spoil(&mut f, missing::POSTURE_TPDO2);
+        let e = est.update(&f);
+        assert!(e.has(ev::ROLL), "held within hold_periods");
+        worst = worst.max((e.theta - truth.theta).abs());
+        k += 1;
+    }
+    println!("θ over 3 missing posture PDOs: worst error {worst:.2e} rad (frozen: 1.8e-3)");
+    // Frozen, the error would grow 0.3 rad/s × 2 ms per frame: 0.6, 1.2, 1.8 mrad.
+    assert!(worst < 3e-4, "{worst}");
+}
