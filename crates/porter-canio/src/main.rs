@@ -10,31 +10,23 @@
 
 mod shell;
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
 use porter_canbus::{CanBus, OpenError};
 use porter_canio::CanioCore;
-use porter_topics::{
-    ACTUATOR_COMMAND, DRIVE_STATUS, IpcConfig, IpcNode, SAFETY_STATE, SENSOR_FRAME, process,
-};
+use porter_topics::{ACTUATOR_COMMAND, DRIVE_STATUS, IpcNode, SAFETY_STATE, SENSOR_FRAME, process};
 
 /// porter's CAN bus process (CANopen master, SYNC producer, sensor frames, drive status).
 #[derive(Debug, Parser)]
 #[command(name = "porter-canio", version)]
 struct Cli {
-    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
-    /// else the installed one).
-    #[arg(long, value_name = "PATH")]
-    config: Option<PathBuf>,
+    #[command(flatten)]
+    common: porter_proc::ProcessArgs,
     /// CAN interface to open, overriding `can.interface` (e.g. vcan0).
     #[arg(long, value_name = "IFACE")]
     iface: Option<String>,
-    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
-    #[arg(long, value_name = "DIR")]
-    iox2_root: Option<String>,
     /// Start even when the interface does not exist yet, and open it when it appears
     /// (default: exit 1 at once).
     #[arg(long)]
@@ -50,7 +42,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
+    let (cfg, path) = cli.common.load_config()?;
     let iface = cli.iface.unwrap_or_else(|| cfg.can.interface.clone());
     let core = CanioCore::from_config(&cfg, cli.require_safety_state)
         .with_context(|| format!("{}", path.display()))?;
@@ -59,10 +51,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Err(OpenError::NoSuchInterface { .. }) if cli.wait_for_iface => None,
         Err(e) => return Err(e.into()),
     };
-    let ipc = IpcNode::open(
-        process::CANIO,
-        &IpcConfig::resolve(cli.iox2_root.as_deref())?,
-    )?;
+    let ipc = IpcNode::open(process::CANIO, &cli.common.ipc()?)?;
     let ports = shell::Ports {
         sensor: ipc.publisher(SENSOR_FRAME)?,
         status: ipc.publisher(DRIVE_STATUS)?,

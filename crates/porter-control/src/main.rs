@@ -7,27 +7,20 @@
 
 mod shell;
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
 use porter_control::Controller;
 use porter_topics::{
-    ACTUATOR_COMMAND, IpcConfig, IpcNode, MOTION_COMMAND, MPC_REFERENCE, Rates, STATE_ESTIMATE,
-    process,
+    ACTUATOR_COMMAND, IpcNode, MOTION_COMMAND, MPC_REFERENCE, Rates, STATE_ESTIMATE, process,
 };
 
 /// porter's inner loops (one actuator command per state estimate).
 #[derive(Debug, Parser)]
 #[command(name = "porter-control", version)]
 struct Cli {
-    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
-    /// else the installed one).
-    #[arg(long, value_name = "PATH")]
-    config: Option<PathBuf>,
-    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
-    #[arg(long, value_name = "DIR")]
-    iox2_root: Option<String>,
+    #[command(flatten)]
+    common: porter_proc::ProcessArgs,
 }
 
 fn main() -> ExitCode {
@@ -36,12 +29,9 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
+    let (cfg, path) = cli.common.load_config()?;
     let core = Controller::new(&cfg);
-    let ipc = IpcNode::open(
-        process::CONTROL,
-        &IpcConfig::resolve(cli.iox2_root.as_deref())?,
-    )?;
+    let ipc = IpcNode::open(process::CONTROL, &cli.common.ipc()?)?;
     let ports = shell::Ports {
         estimate: ipc.subscriber(STATE_ESTIMATE)?,
         reference: ipc.subscriber(MPC_REFERENCE)?,

@@ -7,25 +7,19 @@
 
 mod shell;
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
 use porter_estimator::Estimator;
-use porter_topics::{IpcConfig, IpcNode, Rates, SENSOR_FRAME, STATE_ESTIMATE, process};
+use porter_topics::{IpcNode, Rates, SENSOR_FRAME, STATE_ESTIMATE, process};
 
 /// porter's state estimator (odometry, pitch, roll, measured ZMP; one estimate per frame).
 #[derive(Debug, Parser)]
 #[command(name = "porter-estimator", version)]
 struct Cli {
-    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
-    /// else the installed one).
-    #[arg(long, value_name = "PATH")]
-    config: Option<PathBuf>,
-    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
-    #[arg(long, value_name = "DIR")]
-    iox2_root: Option<String>,
+    #[command(flatten)]
+    common: porter_proc::ProcessArgs,
 }
 
 fn main() -> ExitCode {
@@ -34,17 +28,14 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
+    let (cfg, path) = cli.common.load_config()?;
     let estimator = Estimator::new(&cfg);
     let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
     let stale_after = SENSOR_FRAME
         .spec()
         .stale_after(&rates)
         .context("porter/sensor_frame has no stale-after deadline in the registry")?;
-    let ipc = IpcNode::open(
-        process::ESTIMATOR,
-        &IpcConfig::resolve(cli.iox2_root.as_deref())?,
-    )?;
+    let ipc = IpcNode::open(process::ESTIMATOR, &cli.common.ipc()?)?;
     let ports = shell::Ports {
         sensor: ipc.subscriber(SENSOR_FRAME)?,
         estimate: ipc.publisher(STATE_ESTIMATE)?,

@@ -7,7 +7,6 @@
 //!
 //! Exit codes: 0 after SIGTERM / SIGINT; 1 on a start-up or fatal error; 2 on a bad command line.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
@@ -15,21 +14,16 @@ use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use porter_mpc::node::{ReferenceGenerator, Throttle};
 use porter_topics::{
-    CallbackProgression, Exit, FallbackKind, Generator, IpcConfig, IpcNode, MOTION_COMMAND,
-    MPC_REFERENCE, STATE_ESTIMATE, TopicsError, monotonic_ns, process, run, waitset,
+    CallbackProgression, Exit, FallbackKind, Generator, IpcNode, MOTION_COMMAND, MPC_REFERENCE,
+    STATE_ESTIMATE, TopicsError, monotonic_ns, process, run, waitset,
 };
 
 /// porter's MPC reference generator (θ_ref, ω_ref once per Ts).
 #[derive(Debug, Parser)]
 #[command(name = "porter-mpc", version)]
 struct Cli {
-    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
-    /// else the installed one).
-    #[arg(long, value_name = "PATH")]
-    config: Option<PathBuf>,
-    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
-    #[arg(long, value_name = "DIR")]
-    iox2_root: Option<String>,
+    #[command(flatten)]
+    common: porter_proc::ProcessArgs,
     /// Which reference generator runs.
     #[arg(long, value_enum, default_value_t = GeneratorArg::Mpc)]
     generator: GeneratorArg,
@@ -49,14 +43,14 @@ fn main() -> ExitCode {
 }
 
 fn run_mpc(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
+    let (cfg, path) = cli.common.load_config()?;
     let generator = match cli.generator {
         GeneratorArg::Mpc => Generator::Mpc,
         GeneratorArg::Conventional => Generator::Conventional,
     };
     let mut core = ReferenceGenerator::new(&cfg, generator)
         .with_context(|| format!("building the MPC from {}", path.display()))?;
-    let ipc = IpcNode::open(process::MPC, &IpcConfig::resolve(cli.iox2_root.as_deref())?)?;
+    let ipc = IpcNode::open(process::MPC, &cli.common.ipc()?)?;
     let estimate = ipc.subscriber(STATE_ESTIMATE)?;
     let motion = ipc.subscriber(MOTION_COMMAND)?;
     let reference = ipc.publisher(MPC_REFERENCE)?;

@@ -4,7 +4,35 @@
 //! error with the whole context chain on stderr, 2 on a bad command line (clap's own).
 
 use std::io::IsTerminal;
+use std::path::PathBuf;
 use std::process::ExitCode;
+
+use porter_config::Config;
+use porter_topics::IpcConfig;
+
+/// The flags every porter process takes (`#[command(flatten)]` into its own `Cli`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ProcessArgs {
+    /// porter.toml to read (default: $PORTER_CONFIG, else the checkout's config/porter.toml,
+    /// else the installed one).
+    #[arg(long, value_name = "PATH")]
+    pub config: Option<PathBuf>,
+    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
+    #[arg(long, value_name = "DIR")]
+    pub iox2_root: Option<String>,
+}
+
+impl ProcessArgs {
+    /// The validated configuration and the file it came from (`porter_config::load`).
+    pub fn load_config(&self) -> anyhow::Result<(Config, PathBuf)> {
+        Ok(porter_config::load(self.config.as_deref())?)
+    }
+
+    /// The iceoryx2 root (`IpcConfig::resolve`).
+    pub fn ipc(&self) -> anyhow::Result<IpcConfig> {
+        Ok(IpcConfig::resolve(self.iox2_root.as_deref())?)
+    }
+}
 
 /// Sets up logging. Call once, first thing in `main`.
 pub fn init_logging() {

@@ -5,26 +5,20 @@
 //! Exit codes: 0 when it could read the root (whatever the stack's state), 1 on an error,
 //! 2 on a bad command line.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
 use porter_status::{Settings, Snapshot, format, gather};
-use porter_topics::{IpcConfig, Rates};
+use porter_topics::Rates;
 
 /// A one-shot view of the running porter stack.
 #[derive(Debug, Parser)]
 #[command(name = "porter-status", version)]
 struct Cli {
-    /// porter.toml to read the rates and bounds from (default: $PORTER_CONFIG, else the
-    /// checkout's config/porter.toml, else the installed one).
-    #[arg(long, value_name = "PATH")]
-    config: Option<PathBuf>,
-    /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
-    #[arg(long, value_name = "DIR")]
-    iox2_root: Option<String>,
+    #[command(flatten)]
+    common: porter_proc::ProcessArgs,
     /// How long to sample, s.
     #[arg(long, value_name = "SECONDS", default_value_t = 1.0)]
     window: f64,
@@ -44,8 +38,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         "--window must be in (0, 3600] s, got {}",
         cli.window
     );
-    let (cfg, path) = porter_config::load(cli.config.as_deref())?;
-    let ipc = IpcConfig::resolve(cli.iox2_root.as_deref())?;
+    let (cfg, path) = cli.common.load_config()?;
+    let ipc = cli.common.ipc()?;
     let settings = Settings {
         rates: Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts),
         q_y_max: cfg.mpc.bounds.q_y_max,
