@@ -41,19 +41,14 @@ fn main() {
     let c = cfg.to_str().unwrap();
     let sniffer = Sniffer::start(&iface).unwrap();
     let mut procs = Vec::new();
-    for (name, bin, extra) in [
-        (
-            "sim",
-            "porter-sim",
-            vec!["drives", "--iface", iface.as_str()],
-        ),
-        ("canio", "porter-canio", vec!["--iface", iface.as_str()]),
-        ("estimator", "porter-estimator", vec![]),
-        ("control", "porter-control", vec![]),
-    ] {
+    // The launcher's stack up to control: no MPC (nothing to turn; control runs on its own).
+    for spec in porter_sim::up::stack(&iface, "mpc")
+        .iter()
+        .filter(|p| p.name != "mpc")
+    {
         let mut args = vec!["--config", c];
-        args.extend(extra);
-        procs.push(Proc::spawn_as(name, bin, &args, &root, &dir).unwrap());
+        args.extend(spec.args.iter().map(String::as_str));
+        procs.push(Proc::spawn_as(spec.name, spec.binary, &args, &root, &dir).unwrap());
     }
     let node = IpcNode::open(process::STATUS, root.config()).unwrap();
     let sensor = node.subscriber(SENSOR_FRAME).unwrap();

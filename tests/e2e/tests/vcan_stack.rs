@@ -17,36 +17,21 @@ use porter_e2e::{
 };
 use porter_topics::{ACTUATOR_COMMAND, IpcNode, process};
 
-/// The stack's processes: (log name, binary, extra args).
-fn stack(iface: &str, generator: &str) -> Vec<(&'static str, &'static str, Vec<String>)> {
-    let s = |v: &[&str]| v.iter().map(|x| (*x).to_owned()).collect::<Vec<_>>();
-    vec![
-        ("sim", "porter-sim", s(&["drives", "--iface", iface])),
-        (
-            "canio",
-            "porter-canio",
-            s(&["--iface", iface, "--wait-for-iface"]),
-        ),
-        ("estimator", "porter-estimator", vec![]),
-        ("control", "porter-control", vec![]),
-        ("mpc", "porter-mpc", s(&["--generator", generator])),
-    ]
-}
-
 struct Started {
     procs: Vec<Proc>,
 }
 
 impl Started {
-    /// Starts the stack's processes in the order given by `order` (indices into [`stack`]).
+    /// Starts the stack's processes (the launcher's list, `porter_sim::up::stack`) in the order
+    /// given by `order` (indices into that list).
     fn start(root: &ScratchRoot, dir: &Path, cfg: &Path, order: &[usize]) -> Started {
-        let all = stack(&iface(), "mpc");
+        let all = porter_sim::up::stack(&iface(), "mpc");
         let mut procs = Vec::new();
         for &i in order {
-            let (name, binary, extra) = &all[i];
+            let spec = &all[i];
             let mut args: Vec<&str> = vec!["--config", cfg.to_str().unwrap()];
-            args.extend(extra.iter().map(String::as_str));
-            procs.push(Proc::spawn_as(name, binary, &args, root, dir).unwrap());
+            args.extend(spec.args.iter().map(String::as_str));
+            procs.push(Proc::spawn_as(spec.name, spec.binary, &args, root, dir).unwrap());
         }
         Started { procs }
     }
