@@ -85,8 +85,6 @@ pub struct ReferenceGenerator {
     omega_refc: f64,
     /// u[k−1] = [θ_ref[k−1], ω_ref[k−1]], this generator's previous output.
     u_prev: [f64; NU],
-    /// θ̈ of the estimate the previous solved step used (θ̈[k−1] of (11)).
-    theta_ddot_prev: f64,
     /// Conventional only: the ideal roll loop (6) at Ts the shadow MPC drives, its state
     /// x_r = [θ̈, θ̇, θ] and the shadow's previous output.
     shadow: Option<Shadow>,
@@ -180,7 +178,6 @@ impl ReferenceGenerator {
             v_ref: 0.0,
             omega_refc: 0.0,
             u_prev: [0.0; NU],
-            theta_ddot_prev: 0.0,
             shadow,
             model: RollModel {
                 roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts),
@@ -354,11 +351,6 @@ impl ReferenceGenerator {
                 };
                 let mpc = self.mpc.as_mut().expect("the MPC generator has an MPC");
                 let out = mpc.step(&input);
-                if let Some(e) = &used
-                    && e.theta_ddot.is_finite()
-                {
-                    self.theta_ddot_prev = e.theta_ddot;
-                }
                 let m = &mut self.model;
                 if m.synced && out.theta_ref.is_finite() {
                     // Published at once unless the shell says otherwise (on_published).

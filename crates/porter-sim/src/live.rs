@@ -114,7 +114,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let mut fault: Option<anyhow::Error> = None;
     let mut last_progress_s = -1i64;
     let mut last_w = 0.0;
-    let mut phase_turn: Option<u64> = None;
+    let mut turn_start_ns: Option<u64> = None;
 
     let exit = run_waitset(&ws, |id| {
         if !id.has_event_from(&tick) {
@@ -163,7 +163,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                             ready_ns: now,
                             turn_ns,
                         };
-                        phase_turn = Some(turn_ns);
+                        turn_start_ns = Some(turn_ns);
                         next_motion = now;
                     } else if now - started_ns > opt.ready_timeout.as_nanos() as u64 {
                         bail!(
@@ -278,17 +278,14 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         .zip(&counts)
         .map(|(s, &n)| (s.spec().name, n, s.stats().missed))
         .collect();
-    let max_command_gap_in_turn_ms = match phase {
-        Phase::Done | Phase::Running { .. } => {
-            let turn_ns = turn_ns_of(&phase_turn);
-            command_stamps
-                .windows(2)
-                .filter(|w| w[1] >= turn_ns && w[0] <= turn_ns + 1_000_000_000)
-                .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-6)
-                .fold(0.0, f64::max)
-        }
-        Phase::WaitingReady => 0.0,
-    };
+    // The turn's start is known once the stack was ready.
+    let max_command_gap_in_turn_ms = turn_start_ns.map_or(0.0, |turn_ns| {
+        command_stamps
+            .windows(2)
+            .filter(|w| w[1] >= turn_ns && w[0] <= turn_ns + 1_000_000_000)
+            .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-6)
+            .fold(0.0, f64::max)
+    });
     let tr = opt
         .scenario
         .paper()
@@ -304,10 +301,6 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         interrupted,
         max_command_gap_in_turn_ms,
     })
-}
-
-fn turn_ns_of(t: &Option<u64>) -> u64 {
-    t.unwrap_or(u64::MAX)
 }
 
 /// The whole run (approach and turn): truth and references, one row per truth sample.

@@ -402,7 +402,8 @@ fn run_up(
         .filter(|s| s.killed || s.code != Some(0))
         .map(|s| s.name)
         .collect();
-    let left = up::leftover_resources(ipc)?;
+    // Nodes, files under the root, /dev/shm segments: none after a clean stop.
+    let left = porter_topics::leftover_resources(ipc)?;
     if left.is_empty() {
         println!("no iceoryx2 resources left under {}", ipc.root());
     } else {

@@ -14,7 +14,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use porter_topics::{CallbackProgression, IpcConfig, ROOT_ENV, run as run_waitset, waitset};
+use porter_topics::{CallbackProgression, ROOT_ENV, run as run_waitset, waitset};
 
 /// One process of the stack.
 #[derive(Debug, Clone)]
@@ -150,12 +150,6 @@ pub fn stop_all(mut procs: Vec<Running>, grace: Duration) -> Vec<Stopped> {
         });
     }
     out
-}
-
-/// iceoryx2 resources left under the root after everything stopped (none after a clean
-/// shutdown): [`porter_topics::leftover_resources`].
-pub fn leftover_resources(ipc: &IpcConfig) -> anyhow::Result<Vec<String>> {
-    Ok(porter_topics::leftover_resources(ipc)?)
 }
 
 /// Waits for SIGTERM / SIGINT (no scenario: the stack runs until then), watching the children:
