@@ -475,19 +475,24 @@ impl SyncStats {
             .windows(2)
             .map(|w| (w[1] - w[0]) as f64 / 1e3)
             .collect();
-        let skipped_short = gaps
+        // The cycles swallowed by the long gaps; the rest of `skipped` fell in short ones. (Not
+        // a per-gap count of the short gaps: the receiver's own jitter bunches SYNCs, a 1.6-period
+        // gap followed by a 0.4-period one, and rounding each would count skips that the grid
+        // shows were not there.)
+        let skipped_long: usize = gaps
             .iter()
             .map(|g| (g * 1e3 / nominal_ns).round() as usize)
-            .filter(|&n| n < MACHINE_STALL_PERIODS)
-            .map(|n| n.saturating_sub(1))
+            .filter(|&n| n >= MACHINE_STALL_PERIODS)
+            .map(|n| n - 1)
             .sum();
+        let skipped = (k_last as usize + 1).saturating_sub(times_ns.len());
         gaps.sort_by(f64::total_cmp);
         SyncStats {
             count: times_ns.len(),
             mean_us: span / k_last / 1e3,
             raw_mean_us: span / (times_ns.len() - 1) as f64 / 1e3,
-            skipped: (k_last as usize + 1).saturating_sub(times_ns.len()),
-            skipped_short,
+            skipped,
+            skipped_short: skipped.saturating_sub(skipped_long),
             p50_us: percentile(&gaps, 0.5),
             p99_us: percentile(&gaps, 0.99),
             max_us: gaps[gaps.len() - 1],
@@ -509,5 +514,27 @@ impl std::fmt::Display for SyncStats {
             self.p99_us,
             self.max_us
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 2 ms SYNCs seen with the receiver's jitter (one pair bunched 1.6 / 0.4 periods), one
+    /// cycle truly missing in a short gap, and a 30-period freeze: 1 + 29 skipped, 1 of them
+    /// short.
+    #[test]
+    fn sync_skips_split_into_short_gaps_and_machine_freezes() {
+        let t = 2_000_000u64;
+        let mut times: Vec<u64> = (0..100).map(|k| k * t).collect();
+        times[10] += 1_200_000; // seen 0.6 period late: gaps 1.6 and 0.4
+        times.remove(50); // one cycle lost: a 2-period gap
+        let last = *times.last().unwrap();
+        times.extend((1..=20).map(|k| last + 30 * t + (k - 1) * t)); // after a 30-period freeze
+        let s = SyncStats::of(&times, t as f64);
+        assert_eq!(s.skipped, 1 + 29, "{s}");
+        assert_eq!(s.skipped_short, 1, "{s}");
+        assert!((s.mean_us - 2000.0).abs() < 1e-9, "{s}");
     }
 }
