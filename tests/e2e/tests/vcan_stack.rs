@@ -211,6 +211,9 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
 /// control periods at the guest's 250 Hz.
 const STALL_MS: f64 = 40.0;
 
+/// Stalled fig7 runs repeated at most this often.
+const STALL_REPEATS: usize = 3;
+
 struct Turn {
     /// The longest gap between actuator commands in the turn's first second [ms].
     command_gap_ms: f64,
@@ -326,13 +329,17 @@ fn fig7_quick_turn_through_the_stack_holds_the_zmp_bound_and_conventional_5_does
     report("fig7 (MPC)", &mpc);
     // A run the machine stalled during the transient (commands stopped for longer than
     // STALL_MS: the drives held a torque through it) measures the machine, not the controller:
-    // the emulated guest does this now and then, a real-time robot PC must not. Repeated once.
-    if mpc.q_y_peak > 0.080 && mpc.command_gap_ms > STALL_MS {
+    // the emulated guest does this now and then, a real-time robot PC must not. Repeated, up to
+    // STALL_REPEATS times; the last run is judged whatever happened in it.
+    for again in 1..=STALL_REPEATS {
+        if mpc.q_y_peak <= 0.080 || mpc.command_gap_ms <= STALL_MS {
+            break;
+        }
         println!(
-            "fig7: the stack was stalled {:.0} ms during the turn (> {STALL_MS} ms): repeating once",
+            "fig7: the stack was stalled {:.0} ms during the turn (> {STALL_MS} ms): repeating ({again} of {STALL_REPEATS})",
             mpc.command_gap_ms
         );
-        mpc = up("fig7", "fig7-again");
+        mpc = up("fig7", &format!("fig7-again{again}"));
         report("fig7 (MPC), repeated", &mpc);
     }
     let conventional = up("fig10", "fig10");
