@@ -5,6 +5,7 @@
 //! on [`BusIoError::Down`] (`ip link set can0 down` makes every read and write fail with
 //! ENETDOWN until the interface is up again). No allocation after [`CanBus::open`].
 
+use std::cell::Cell;
 use std::io;
 use std::os::fd::{AsFd, AsRawFd, BorrowedFd, RawFd};
 
@@ -94,6 +95,9 @@ pub enum Sent {
 pub struct CanBus {
     sock: CanSocket,
     iface: String,
+    /// The kernel's count of frames dropped for this socket (receive queue full), as the last
+    /// received frame's `SO_RXQ_OVFL` ancillary data reported it.
+    rx_dropped: Cell<u32>,
 }
 
 impl CanBus {
@@ -108,23 +112,83 @@ impl CanBus {
         sock.set_nonblocking(true).map_err(io)?;
         sock.set_error_filter_accept_all().map_err(io)?;
         sock.set_recv_own_msgs(false).map_err(io)?;
+        // Every received frame carries the socket's drop counter: frames the kernel discarded
+        // because the receive queue was full are counted, not silently lost.
+        let one: libc::c_int = 1;
+        // SAFETY: a valid fd and a c_int option value of the right size.
+        let rc = unsafe {
+            libc::setsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_RXQ_OVFL,
+                (&one as *const libc::c_int).cast(),
+                core::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if rc != 0 {
+            return Err(io(io::Error::last_os_error()));
+        }
         Ok(CanBus {
             sock,
             iface: iface.to_owned(),
+            rx_dropped: Cell::new(0),
         })
+    }
+
+    /// Frames the kernel dropped for this socket since it was opened (its receive queue was
+    /// full), as of the last frame read. Monotonic (wraps at 2³²).
+    pub fn rx_dropped(&self) -> u32 {
+        self.rx_dropped.get()
     }
 
     pub fn iface(&self) -> &str {
         &self.iface
     }
 
-    /// Reads one frame; `Ok(None)` when nothing is waiting.
+    /// Reads one frame; `Ok(None)` when nothing is waiting. Allocation-free: `recvmsg` into a
+    /// `can_frame` and a fixed control buffer (the `SO_RXQ_OVFL` drop counter).
     pub fn recv(&self) -> Result<Option<Rx>, BusIoError> {
-        match self.sock.read_raw_frame() {
-            Ok(raw) => Ok(Some(classify_frame(raw.can_id, raw.can_dlc, &raw.data))),
-            Err(e) if e.kind() == io::ErrorKind::WouldBlock => Ok(None),
-            Err(e) => Err(self.io_error(e)),
+        let mut frame = [0u8; 16]; // struct can_frame
+        let mut control = [0u64; 8]; // cmsg space, 8-byte aligned
+        let mut iov = libc::iovec {
+            iov_base: frame.as_mut_ptr().cast(),
+            iov_len: frame.len(),
+        };
+        // SAFETY: a zeroed msghdr is valid; the pointers below outlive the call.
+        let mut msg: libc::msghdr = unsafe { core::mem::zeroed() };
+        msg.msg_iov = &mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = control.as_mut_ptr().cast();
+        msg.msg_controllen = core::mem::size_of_val(&control);
+        // SAFETY: a valid fd and msghdr; the kernel writes at most the given lengths.
+        let n = unsafe { libc::recvmsg(self.sock.as_raw_fd(), &mut msg, libc::MSG_DONTWAIT) };
+        if n < 0 {
+            let e = io::Error::last_os_error();
+            return if e.kind() == io::ErrorKind::WouldBlock {
+                Ok(None)
+            } else {
+                Err(self.io_error(e))
+            };
         }
+        // SAFETY: CMSG_* walk the control buffer the kernel filled, within msg_controllen.
+        unsafe {
+            let mut c = libc::CMSG_FIRSTHDR(&msg);
+            while !c.is_null() {
+                if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SO_RXQ_OVFL {
+                    let data = libc::CMSG_DATA(c).cast::<u32>();
+                    self.rx_dropped.set(data.read_unaligned());
+                }
+                c = libc::CMSG_NXTHDR(&msg, c);
+            }
+        }
+        if (n as usize) < frame.len() {
+            // A short read is not a classic CAN frame: never happens on a raw CAN socket.
+            return Ok(Some(Rx::Foreign { raw_id: 0 }));
+        }
+        let can_id = u32::from_ne_bytes([frame[0], frame[1], frame[2], frame[3]]);
+        let mut data = [0u8; 8];
+        data.copy_from_slice(&frame[8..16]);
+        Ok(Some(classify_frame(can_id, frame[4], &data)))
     }
 
     /// Sends one frame without blocking.

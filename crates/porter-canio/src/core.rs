@@ -32,9 +32,11 @@ pub struct CoreConfig {
     /// Publish a `DriveStatus` every this many SYNC cycles (and at once on a change of phase,
     /// quick-stop reason or bus state). `can.control_rate_hz / can.drive_status_rate_hz`.
     pub status_every_cycles: u32,
-    /// `Some(d)`: quick-stop (reason `safety-state-stale`) while no `SafetyState` arrived for
-    /// `d`, from start-up on. `None`: obey a safety state when one arrives (EMERGENCY →
-    /// quick stop), but run without one.
+    /// `Some(d)`: the safety state is required. Until the first one arrives the drives get
+    /// zero torque whatever the commands say (the stack is still coming up: no latch); once
+    /// one arrived, none for `d` quick-stops (reason `safety-state-stale`, latched).
+    /// `None`: obey a safety state when one arrives (EMERGENCY → quick stop), but run without
+    /// one.
     pub safety_stale_ns: Option<u64>,
 }
 
@@ -75,6 +77,9 @@ pub struct SocketCounters {
     pub restarts: u64,
     /// Frames written to the socket.
     pub tx_ok: u64,
+    /// Frames the kernel dropped because the socket's receive queue was full (`SO_RXQ_OVFL`),
+    /// over every socket canio opened.
+    pub rx_dropped: u64,
     /// Sends refused with a full transmit queue (ENOBUFS).
     pub tx_queue_full: u64,
     /// Frames not sent because the interface was down.
@@ -170,6 +175,9 @@ pub enum CanioEvent {
 
 const EVENTS: usize = 32;
 
+/// How long a reset refused by canio's own ending demand is retried [ns].
+const RESET_RETRY_NS: u64 = 500_000_000;
+
 /// Fixed ring of canio's own events (no allocation).
 #[derive(Debug, Clone)]
 struct Events {
@@ -241,12 +249,16 @@ pub struct CanioCore {
     /// Which of `causes` was first when the master latched `Requested`.
     requested_cause: Option<QuickStopReason>,
     reset_counter: Option<u32>,
+    /// A reset refused because canio's own quick-stop demand stood: retried until then.
+    reset_deferred_until_ns: Option<u64>,
     rejecting: bool,
     last_safety_ns: Option<u64>,
     started_ns: Option<u64>,
     cycles_since_status: u32,
     reported: Option<Summary>,
     emcy_stamp_ns: [u64; NODE_COUNT],
+    /// The current socket's drop counter as last reported (a reopened socket starts at 0).
+    rx_dropped_socket: u32,
     /// Master `BusOff` events that canio caused by reporting a link-down (not logged twice).
     own_bus_off: u32,
     /// SYNCs sent since [`CanioCore::begin_shutdown`].
@@ -271,12 +283,14 @@ impl CanioCore {
             causes: Causes::default(),
             requested_cause: None,
             reset_counter: None,
+            reset_deferred_until_ns: None,
             rejecting: false,
             last_safety_ns: None,
             started_ns: None,
             cycles_since_status: 0,
             reported: None,
             emcy_stamp_ns: [0; NODE_COUNT],
+            rx_dropped_socket: 0,
             own_bus_off: 0,
             shutdown_syncs: 0,
             events: Events {
@@ -300,10 +314,13 @@ impl CanioCore {
             CoreConfig::from_rates(cfg.can.control_rate_hz, cfg.can.drive_status_rate_hz);
         if require_safety_state {
             let rates = porter_topics::Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+            // The registry's deadline, at least `watchdog.deadline_floor` (the one the watchdog
+            // applies to every other topic).
+            let floor = (cfg.watchdog.deadline_floor * 1e9).round() as u64;
             core_cfg.safety_stale_ns = porter_topics::SAFETY_STATE
                 .spec()
                 .stale_after(&rates)
-                .map(|d| d.as_nanos().min(u128::from(u64::MAX)) as u64);
+                .map(|d| (d.as_nanos().min(u128::from(u64::MAX)) as u64).max(floor));
         }
         Ok(Self::new(params, master_cfg, core_cfg)?)
     }
@@ -409,9 +426,10 @@ impl CanioCore {
     /// latch then needs a reset. A change of `fault_reset_request` (against the previous
     /// command; the first command seen only sets the baseline) asks the master for a reset,
     /// after the torques are taken (so a fresh command does not count as stale).
-    pub fn on_command(&mut self, _now_ns: u64, cmd: &ActuatorCommand) {
+    pub fn on_command(&mut self, now_ns: u64, cmd: &ActuatorCommand) {
         let enabled = map::command_enabled(cmd);
-        let torque = if enabled {
+        let awaiting_safety = self.cfg.safety_stale_ns.is_some() && self.last_safety_ns.is_none();
+        let torque = if enabled && !awaiting_safety {
             map::torque_command(cmd)
         } else {
             porter_canopen::TorqueCommand::default()
@@ -436,12 +454,33 @@ impl CanioCore {
             .replace(counter)
             .is_some_and(|c| c != counter)
         {
-            let r = self.master.request_reset();
-            self.sock.resets_requested += 1;
-            if r.is_err() {
-                self.sock.resets_refused += 1;
+            self.request_reset(now_ns);
+        }
+    }
+
+    fn request_reset(&mut self, now_ns: u64) {
+        let r = self.master.request_reset();
+        self.sock.resets_requested += 1;
+        if r.is_err() {
+            self.sock.resets_refused += 1;
+        }
+        // The watchdog's reset reaches canio twice: its safety state (no longer EMERGENCY) and
+        // control's command (a new reset counter). When the command comes first, canio's own
+        // demand from the old safety state still stands: retry once that demand ends.
+        self.reset_deferred_until_ns = (r == Err(ResetRefused::QuickStopRequested))
+            .then_some(now_ns.saturating_add(RESET_RETRY_NS));
+        self.events.push(CanioEvent::ResetRequested(r));
+    }
+
+    /// A deferred reset whose blocking demand just ended.
+    fn retry_deferred_reset(&mut self, now_ns: u64) {
+        if let Some(until) = self.reset_deferred_until_ns
+            && self.causes.first().is_none()
+        {
+            self.reset_deferred_until_ns = None;
+            if now_ns <= until {
+                self.request_reset(now_ns);
             }
-            self.events.push(CanioEvent::ResetRequested(r));
         }
     }
 
@@ -456,6 +495,7 @@ impl CanioCore {
         }
         self.update_safety_stale(now_ns);
         self.apply_causes();
+        self.retry_deferred_reset(now_ns);
     }
 
     /// The interface went down or disappeared (a read or send said so). The master is told
@@ -475,10 +515,19 @@ impl CanioCore {
         self.events.push(CanioEvent::LinkDown);
     }
 
+    /// The socket's drop counter (`CanBus::rx_dropped`): frames the kernel discarded because
+    /// canio did not read them in time. Counted into `rx_dropped`.
+    pub fn on_rx_dropped(&mut self, socket_total: u32) {
+        let delta = socket_total.wrapping_sub(self.rx_dropped_socket);
+        self.rx_dropped_socket = socket_total;
+        self.sock.rx_dropped += u64::from(delta);
+    }
+
     /// The interface is open and up again: the master re-boots every node (NMT reset
     /// communication to all). The quick-stop latch stays until a reset.
     pub fn on_reopened(&mut self, now_ns: u64) {
         self.link_up = true;
+        self.rx_dropped_socket = 0;
         self.bus = BusState::ErrorActive;
         self.sock.reopens += 1;
         self.master.on_bus_event(now_ns, BusEvent::Restarted);
@@ -691,6 +740,7 @@ impl CanioCore {
             sdo_aborts: w(c.sdo_aborts),
             emcys: w(c.emcy),
             tx_dropped: s.tx_queue_full + s.tx_lost_down + s.tx_errors + w(c.tx_overflow),
+            rx_dropped: s.rx_dropped,
             reopens: s.reopens + s.restarts,
             incomplete_cycles: w(c.incomplete_cycles),
         }
@@ -721,9 +771,10 @@ impl CanioCore {
         let Some(limit) = self.cfg.safety_stale_ns else {
             return;
         };
+        // Before the first safety state the commands are held at zero instead (on_command).
         let stale = self
             .last_safety_ns
-            .is_none_or(|t| now_ns.saturating_sub(t) > limit);
+            .is_some_and(|t| now_ns.saturating_sub(t) > limit);
         if stale != self.causes.safety_stale {
             self.causes.safety_stale = stale;
             self.events.push(CanioEvent::SafetyStale(stale));

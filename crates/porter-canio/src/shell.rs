@@ -236,6 +236,7 @@ fn on_readable(
             },
             Ok(None) => break,
             Err(BusIoError::Down { .. }) => {
+                core.on_rx_dropped(bus.rx_dropped());
                 core.on_link_down(now);
                 return Flushed::Down;
             }
@@ -247,6 +248,7 @@ fn on_readable(
             }
         }
     }
+    core.on_rx_dropped(bus.rx_dropped());
     Flushed::Ok
 }
 

@@ -681,30 +681,55 @@ fn the_safety_state_is_obeyed() {
 }
 
 #[test]
-fn a_required_safety_state_that_is_missing_or_stale_quick_stops() {
+fn a_required_safety_state_holds_zero_torque_until_it_arrives_and_quick_stops_when_stale() {
     let mut cfg = CoreConfig::from_rates(500.0, 50.0);
     cfg.safety_stale_ns = Some(50 * MS);
     let mut r = Rig::with(cfg);
     r.power_on();
-    r.run_for(300 * MS);
-    assert!(!r.core.master().all_enabled(), "no safety state yet");
-    assert_eq!(reason(&r), QuickStopReason::SafetyStateStale);
-    let mut n = 0u32;
+    // No safety state yet: the stack is coming up. The drives enable, but the commands'
+    // torques are held at zero, with no latch to reset later.
+    r.command = Some(command([1.5, -2.0, 3.0], 0));
+    r.run_for(400 * MS);
+    assert!(r.core.master().all_enabled());
+    assert_eq!(reason(&r), QuickStopReason::None);
+    for d in &r.drives {
+        assert_eq!(d.status().target_torque, 0, "held at zero");
+    }
+    // The first safety state (OK): the torques pass.
     let ok = safety(SafetyLevel::Ok);
+    for _ in 0..50 {
+        r.core.on_safety_state(r.now, &ok);
+        r.command = Some(command([1.5, -2.0, 3.0], 0));
+        r.step();
+    }
+    assert!(r.drives[0].status().target_torque > 0, "torque passes");
+    assert_eq!(reason(&r), QuickStopReason::None);
+    // It goes stale: latched quick stop.
+    r.run_for(60 * MS);
+    assert_eq!(reason(&r), QuickStopReason::SafetyStateStale);
+    assert!(!r.core.master().all_enabled());
+}
+
+#[test]
+fn a_reset_sent_before_the_safety_state_leaves_emergency_is_retried() {
+    // The watchdog's reset reaches canio twice: control's command with a new reset counter
+    // and the safety state leaving EMERGENCY. The command first: refused (canio's own demand
+    // still stands), then retried when the safety state arrives.
+    let mut r = Rig::new();
+    r.boot();
+    r.core
+        .on_safety_state(r.now, &safety(SafetyLevel::Emergency));
+    r.run_for(40 * MS);
+    assert_eq!(reason(&r), QuickStopReason::SafetyState);
     r.command = Some(command([0.0; 3], 1));
+    r.step();
+    assert_eq!(r.core.socket_counters().resets_refused, 1);
+    r.core.on_safety_state(r.now, &safety(SafetyLevel::Ok));
+    assert_eq!(r.core.socket_counters().resets_requested, 2, "retried");
     let t = r.run_until(500 * MS, |r| {
         r.core.master().all_enabled() && r.status_now().quick_stop() == Some(QuickStopReason::None)
     });
-    assert!(t.is_none(), "still stale: nothing sent it");
-    for _ in 0..200 {
-        n += 1;
-        r.core.on_safety_state(r.now, &ok);
-        r.command = Some(command([0.0; 3], 1 + n / 50));
-        r.step();
-    }
-    assert!(r.core.master().all_enabled(), "fresh safety state + reset");
-    r.run_for(60 * MS);
-    assert_eq!(reason(&r), QuickStopReason::SafetyStateStale);
+    assert!(t.is_some(), "enabled again after the retried reset");
 }
 
 #[test]

@@ -23,7 +23,7 @@ pub const CHECKOUT_CONFIG: &str = "config/porter.toml";
 /// Why a configuration could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config file {path}: {source}")]
+    #[error("cannot read config file {path}")]
     Read {
         path: PathBuf,
         #[source]
@@ -66,6 +66,7 @@ pub struct Config {
     pub plant: Plant,
     pub estimator: Estimator,
     pub control: Control,
+    pub watchdog: Watchdog,
 }
 
 /// Table I of the paper: the upper body on the roll axis (Fig. 5).
@@ -401,6 +402,39 @@ pub struct Control {
     pub motion_stale: f64,
 }
 
+/// The safety policy of DESIGN section 5 (`porter-watchdog`, docs/safety.md): how long each
+/// cause must last before the watchdog acts on it, and the state it calls unrecoverable.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Watchdog {
+    /// A topic counts as dead after max(its registry deadline, this) without a (valid) sample
+    /// [s]. 0 on a real-time robot PC; a machine that stalls processes needs more.
+    pub deadline_floor: f64,
+    /// Each topic's rate is measured over windows of this length [s].
+    pub rate_window: f64,
+    /// A window whose rate is outside nominal × (1 ± this) → SAFE_STOP (reason rate) [share].
+    pub rate_tolerance: f64,
+    /// This many MPC references in a row that fell back or are not valid → DEGRADED.
+    pub mpc_failing_samples: u32,
+    /// Sensor frames without the IMU's data for this long → EMERGENCY (imu-lost) [s].
+    pub imu_lost_after: f64,
+    /// |pitch| beyond this is unrecoverable → EMERGENCY [rad].
+    pub pitch_unrecoverable: f64,
+    /// |θ| (roll) beyond this is unrecoverable → EMERGENCY [rad].
+    pub roll_unrecoverable: f64,
+    /// |q_y| (the estimated ZMP) beyond this is unrecoverable (the support's edge) [m].
+    pub zmp_unrecoverable: f64,
+    /// The state must stay beyond those limits this long [s].
+    pub unrecoverable_after: f64,
+    /// A DEGRADED / SAFE_STOP level drops only after its cause was gone this long [s].
+    pub recover_after: f64,
+    /// After an accepted reset a drive still in its Fault state is given this long to leave
+    /// it (the reset is what clears it) before it counts as a fault again [s].
+    pub reset_grace: f64,
+    /// Period of the iceoryx2 node scan (process deaths, stale-resource cleanup) [s].
+    pub node_scan_period: f64,
+}
+
 impl Config {
     /// Reads, parses and validates a file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
@@ -655,6 +689,26 @@ impl Config {
             || format!("must be >= 1, got {}", c.reference_stale_samples),
         );
         v.positive("control.motion_stale", c.motion_stale);
+        let w = &self.watchdog;
+        v.non_negative("watchdog.deadline_floor", w.deadline_floor);
+        v.positive("watchdog.rate_window", w.rate_window);
+        v.positive("watchdog.rate_tolerance", w.rate_tolerance);
+        v.check("watchdog.rate_tolerance", w.rate_tolerance < 1.0, || {
+            format!("must be < 1, got {}", w.rate_tolerance)
+        });
+        v.check(
+            "watchdog.mpc_failing_samples",
+            w.mpc_failing_samples >= 1,
+            || "must be >= 1, got 0".to_owned(),
+        );
+        v.positive("watchdog.imu_lost_after", w.imu_lost_after);
+        v.positive("watchdog.pitch_unrecoverable", w.pitch_unrecoverable);
+        v.positive("watchdog.roll_unrecoverable", w.roll_unrecoverable);
+        v.positive("watchdog.zmp_unrecoverable", w.zmp_unrecoverable);
+        v.non_negative("watchdog.unrecoverable_after", w.unrecoverable_after);
+        v.non_negative("watchdog.recover_after", w.recover_after);
+        v.non_negative("watchdog.reset_grace", w.reset_grace);
+        v.positive("watchdog.node_scan_period", w.node_scan_period);
         v.finish()
     }
 

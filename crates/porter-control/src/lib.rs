@@ -17,6 +17,12 @@
 //! rate-limited ω_ref (DEGRADED); a stale motion command ramps v_ref and ω_ref to zero while
 //! balancing (SAFE_STOP). A stale, invalid or non-finite estimate disables the drives.
 //!
+//! The watchdog's safety state ([`Controller::on_safety`]) narrows that choice while it is fresh:
+//! DEGRADED → the conventional reference even with a fresh MPC reference, SAFE_STOP → stopping,
+//! EMERGENCY → drives disabled. A stale or missing safety state adds nothing (canio quick-stops
+//! on it). Each reset the watchdog accepts (its `reset_count` grows) bumps the commands'
+//! `fault_reset_request`, which makes canio clear its quick-stop latch.
+//!
 //! Time is an input (`now_ns`, CLOCK_MONOTONIC); nothing here allocates after [`Controller::new`].
 
 pub mod tuning;
@@ -24,7 +30,10 @@ pub mod tuning;
 use nalgebra::Vector3;
 use porter_config::{Bounds, Config, Robot};
 use porter_model::{DiscreteRollLoop, RollLoopModel, tau_nonlinear, theta_ref_conventional};
-use porter_topics::{ActuatorCommand, MotionCommand, MpcReference, StateEstimate, estimate_valid};
+use porter_topics::{
+    ActuatorCommand, MotionCommand, MpcReference, Rates, SAFETY_STATE, SafetyLevel, SafetyState,
+    StateEstimate, estimate_valid,
+};
 
 /// The error dynamics of the roll feedback: ω_e = this × ω_r (the (6) bandwidth).
 /// `[control]` has no roll-gain keys; the gains follow from `[roll_loop]` and `[robot]`.
@@ -307,6 +316,12 @@ pub struct Controller {
 
     motion: Option<Stamped<(f64, f64)>>,
     reference: Option<Stamped<(f64, f64)>>,
+    /// The watchdog's level, stamped with its arrival.
+    safety: Option<Stamped<SafetyLevel>>,
+    safety_stale_ns: u64,
+    /// The watchdog's reset count last seen, and the counter the commands carry.
+    safety_reset_count: Option<u32>,
+    fault_reset_request: u32,
     reference_valid: bool,
     /// ω_ref of the last valid MPC reference: the yaw loop tracks it over the next Ts (10).
     omega_ref_prev_sample: Option<f64>,
@@ -355,6 +370,17 @@ impl Controller {
             fallback,
             motion: None,
             reference: None,
+            safety: None,
+            safety_stale_ns: {
+                let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+                let registry = SAFETY_STATE
+                    .spec()
+                    .stale_after(&rates)
+                    .map_or(0, |d| d.as_nanos() as u64);
+                registry.max(secs_to_ns(cfg.watchdog.deadline_floor))
+            },
+            safety_reset_count: None,
+            fault_reset_request: 0,
             reference_valid: false,
             omega_ref_prev_sample: None,
             source: ReferenceSource::Disabled,
@@ -432,6 +458,35 @@ impl Controller {
         });
     }
 
+    /// The watchdog's safety state. Its level applies while fresh (see the crate doc); a grown
+    /// `reset_count` bumps `fault_reset_request` (the first state seen only sets the baseline).
+    pub fn on_safety(&mut self, now_ns: u64, s: &SafetyState) {
+        self.safety = Some(Stamped {
+            stamp_ns: now_ns,
+            value: s.effective_level(),
+        });
+        if s.header.is_valid()
+            && self
+                .safety_reset_count
+                .replace(s.reset_count)
+                .is_some_and(|c| c != s.reset_count)
+        {
+            self.fault_reset_request = self.fault_reset_request.wrapping_add(1);
+        }
+    }
+
+    /// The fresh safety level, if any.
+    fn safety_level(&self, now_ns: u64) -> Option<SafetyLevel> {
+        self.safety
+            .filter(|s| now_ns.saturating_sub(s.stamp_ns) <= self.safety_stale_ns)
+            .map(|s| s.value)
+    }
+
+    /// The `fault_reset_request` counter the commands carry.
+    pub fn fault_reset_request(&self) -> u32 {
+        self.fault_reset_request
+    }
+
     fn disabled(&mut self, e: &StateEstimate, reason: &'static str) -> ActuatorCommand {
         self.source = ReferenceSource::Disabled;
         self.reason = reason;
@@ -443,6 +498,7 @@ impl Controller {
             sensor_seq: e.sensor_seq,
             sensor_stamp_ns: e.sensor_stamp_ns,
             enable: 0,
+            fault_reset_request: self.fault_reset_request,
             ..ActuatorCommand::default()
         };
         // Valid: control vouches for "disable, zero torque".
@@ -479,6 +535,10 @@ impl Controller {
         }
         if e.header.age_ns(now_ns) > self.estimate_stale_ns {
             return self.disabled(e, "estimate stale");
+        }
+        let safety = self.safety_level(now_ns);
+        if safety == Some(SafetyLevel::Emergency) {
+            return self.disabled(e, "safety state EMERGENCY");
         }
 
         // Steps of the control grid since the last estimate (a missed one still advances the
@@ -522,6 +582,16 @@ impl Controller {
             }
             (Some(_), None) => (ReferenceSource::Conventional, "MPC reference stale"),
         };
+        let (source, reason) = match (safety, source) {
+            (Some(SafetyLevel::SafeStop), _) => {
+                (ReferenceSource::Stopping, "safety state SAFE_STOP")
+            }
+            (Some(SafetyLevel::Degraded), ReferenceSource::Mpc) => {
+                (ReferenceSource::Conventional, "safety state DEGRADED")
+            }
+            _ => (source, reason),
+        };
+        let motion = motion.filter(|_| source != ReferenceSource::Stopping);
         self.source = source;
         self.reason = reason;
         let (v_target, omega_target) = motion.map_or((0.0, 0.0), |m| m.value);
@@ -602,6 +672,7 @@ impl Controller {
             sensor_seq: e.sensor_seq,
             sensor_stamp_ns: e.sensor_stamp_ns,
             enable: 1,
+            fault_reset_request: self.fault_reset_request,
             ..ActuatorCommand::default()
         };
         if cmd.torques_finite() {

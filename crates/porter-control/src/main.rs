@@ -12,7 +12,8 @@ use std::process::ExitCode;
 use clap::Parser;
 use porter_control::Controller;
 use porter_topics::{
-    ACTUATOR_COMMAND, IpcNode, MOTION_COMMAND, MPC_REFERENCE, Rates, STATE_ESTIMATE, process,
+    ACTUATOR_COMMAND, IpcNode, MOTION_COMMAND, MPC_REFERENCE, Rates, SAFETY_STATE, STATE_ESTIMATE,
+    process,
 };
 
 /// porter's inner loops (one actuator command per state estimate).
@@ -36,6 +37,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         estimate: ipc.subscriber(STATE_ESTIMATE)?,
         reference: ipc.subscriber(MPC_REFERENCE)?,
         motion: ipc.subscriber(MOTION_COMMAND)?,
+        safety: ipc.subscriber(SAFETY_STATE)?,
         command: ipc.publisher(ACTUATOR_COMMAND)?,
     };
     let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);

@@ -8,14 +8,15 @@ use anyhow::Context;
 use porter_control::{Controller, ReferenceSource};
 use porter_topics::{
     ActuatorCommand, CallbackProgression, Exit, MotionCommand, MpcReference, Publisher, Rates,
-    STATE_ESTIMATE, StateEstimate, Subscriber, TopicsError, monotonic_ns, run as run_waitset,
-    waitset,
+    STATE_ESTIMATE, SafetyState, StateEstimate, Subscriber, TopicsError, monotonic_ns,
+    run as run_waitset, waitset,
 };
 
 pub struct Ports {
     pub estimate: Subscriber<StateEstimate>,
     pub reference: Subscriber<MpcReference>,
     pub motion: Subscriber<MotionCommand>,
+    pub safety: Subscriber<SafetyState>,
     pub command: Publisher<ActuatorCommand>,
 }
 
@@ -54,6 +55,9 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
     let motion_guard = ws
         .attach_notification(&ports.motion)
         .map_err(attach!("porter/motion_command"))?;
+    let safety_guard = ws
+        .attach_notification(&ports.safety)
+        .map_err(attach!("porter/safety_state"))?;
 
     let mut source = core.source();
     let mut estimate_missing = false;
@@ -70,6 +74,21 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                 && receive_trouble.hit()
             {
                 tracing::warn!(error = %e, "reading porter/motion_command");
+            }
+        }
+        if id.has_event_from(&safety_guard) {
+            let resets = core.fault_reset_request();
+            let r = ports.safety.drain(|s| core.on_safety(monotonic_ns(), s));
+            if let Err(e) = r
+                && receive_trouble.hit()
+            {
+                tracing::warn!(error = %e, "reading porter/safety_state");
+            }
+            if core.fault_reset_request() != resets {
+                tracing::warn!(
+                    fault_reset_request = core.fault_reset_request(),
+                    "the watchdog accepted a reset: asking canio to clear its quick stop"
+                );
             }
         }
         if id.has_event_from(&reference_guard) {

@@ -346,3 +346,61 @@ fn torques_never_exceed_the_limits() {
     assert_eq!(max.0, wl, "the sweep reaches the wheel limit");
     assert_eq!(max.1, pl, "and the posture limit");
 }
+
+fn safety(level: porter_topics::SafetyLevel, reset_count: u32) -> porter_topics::SafetyState {
+    let mut s = porter_topics::SafetyState {
+        reset_count,
+        ..Default::default()
+    };
+    s.set_level(level);
+    s.header.set_valid(true);
+    s
+}
+
+/// The watchdog's level narrows the source while fresh; a stale one adds nothing; an accepted
+/// reset bumps `fault_reset_request` once.
+#[test]
+fn the_safety_state_narrows_the_source_and_a_reset_bumps_the_counter() {
+    use porter_topics::SafetyLevel as L;
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let mut k = 0u64;
+    let mut step = |c: &mut Controller, level: Option<L>, resets: u32| {
+        k += 1;
+        let now = T0 + 2 * MS * k;
+        c.on_motion(now, &motion_command(now, 1.0, 0.5));
+        c.on_reference(now, &mpc_reference(now, -0.05, 0.5));
+        if let Some(l) = level {
+            c.on_safety(now, &safety(l, resets));
+        }
+        c.on_estimate(now, &estimate(now, k))
+    };
+    let cmd = step(&mut c, Some(L::Ok), 0);
+    assert_eq!(c.source(), ReferenceSource::Mpc);
+    assert_eq!(cmd.fault_reset_request, 0);
+    step(&mut c, Some(L::Degraded), 0);
+    assert_eq!(c.source(), ReferenceSource::Conventional);
+    assert_eq!(c.reason(), "safety state DEGRADED");
+    step(&mut c, Some(L::SafeStop), 0);
+    assert_eq!(c.source(), ReferenceSource::Stopping);
+    let cmd = step(&mut c, Some(L::Emergency), 0);
+    assert_eq!(c.source(), ReferenceSource::Disabled);
+    assert_eq!(c.reason(), "safety state EMERGENCY");
+    assert!(!cmd.is_enabled());
+    assert_eq!(cmd.wheel_left_torque, 0.0);
+    // The reset: the count grows by one, the commands carry a new request counter.
+    let cmd = step(&mut c, Some(L::Ok), 1);
+    assert_eq!(c.source(), ReferenceSource::Mpc);
+    assert!(cmd.is_enabled());
+    assert_eq!(cmd.fault_reset_request, 1);
+    let cmd = step(&mut c, Some(L::Ok), 1);
+    assert_eq!(cmd.fault_reset_request, 1, "once per accepted reset");
+    // EMERGENCY, then no safety state for longer than its deadline (50 ms): control keeps
+    // its own choice (canio quick-stops on a stale safety state by itself).
+    step(&mut c, Some(L::Emergency), 1);
+    assert_eq!(c.source(), ReferenceSource::Disabled);
+    for _ in 0..30 {
+        step(&mut c, None, 1);
+    }
+    assert_eq!(c.source(), ReferenceSource::Mpc);
+}

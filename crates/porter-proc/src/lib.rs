@@ -46,8 +46,12 @@ pub fn init_logging() {
         .init();
 }
 
-/// Logging set up, then `run`; its error becomes exit code 1 with `name: error: <chain>`.
+/// The termination handler and logging set up, then `run`; its error becomes exit code 1 with `name: error: <chain>`.
 pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
+    // Before anything else: a SIGTERM that arrives while the process is still starting (a
+    // launcher stopping the stack at once) is kept and ends the main loop at its first turn,
+    // with a clean exit, instead of killing the process half-way (exit 143).
+    porter_topics::install_termination_handler();
     init_logging();
     match run() {
         Ok(()) => ExitCode::SUCCESS,

@@ -8,11 +8,19 @@
 //! clocks) are left out, so a difference between this and the live stack on vcan is the
 //! shells' (latency, scheduling), not the control's. Same configuration (same sensor-noise
 //! seed) → the same output, bit for bit.
+//!
+//! [`run_degraded`]: the safety policy's DEGRADED level on the same robot — the MPC node dies
+//! at the turn start (its references stop; control holds the last one for
+//! `control.reference_stale_samples` × Ts, then falls back to the conventional (5) with the
+//! rate-limited ω_ref of [`porter_control::FallbackLimits`]) under fig7's motion command.
 
+use std::path::Path;
+
+use anyhow::Context;
 use porter_canbus::Rx;
 use porter_canio::{CanioCore, TxOutcome};
 use porter_config::Config;
-use porter_control::Controller;
+use porter_control::{Controller, ReferenceSource};
 use porter_estimator::Estimator;
 use porter_mpc::node::ReferenceGenerator;
 use porter_topics::{
@@ -68,6 +76,27 @@ pub struct FullRun {
     pub tipped: Option<(f64, &'static str)>,
     /// Reference sources control used, with the time it switched to each [s since the turn].
     pub sources: Vec<(f64, &'static str)>,
+    /// What control did, one entry per observation (same index).
+    pub control: Vec<ControlSample>,
+}
+
+/// Control's side of one observation: the source and the references it used, and the posture
+/// torque it asked for before its clamp to `control.posture_torque_limit`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlSample {
+    pub source: ReferenceSource,
+    pub omega_ref: f64,
+    pub theta_ref: f64,
+    /// τ_ff + τ_fb of the roll 2-DOF loop [N·m], unclamped.
+    pub posture_demand: f64,
+}
+
+/// What differs from the scenario's normal run.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Options {
+    /// The MPC node dies at this time [s since the turn start]: from then on it gets nothing
+    /// and publishes nothing (None: it runs throughout).
+    pub mpc_dies_at: Option<f64>,
 }
 
 /// True when every drive is in Operation enabled under an operational master, and the
@@ -107,6 +136,7 @@ struct Stack {
     frames: Vec<porter_canopen::CanFrame>,
     frame_seq: u64,
     armed: bool,
+    mpc_alive: bool,
 }
 
 impl Stack {
@@ -120,7 +150,9 @@ impl Stack {
         let mut e = self.estimator.update(&frame);
         e.header.stamp_ns = now;
         e.header.seq = self.frame_seq;
-        self.mpc.on_estimate(&e);
+        if self.mpc_alive {
+            self.mpc.on_estimate(&e);
+        }
         let mut c = self.control.on_estimate(now, &e);
         c.header.stamp_ns = now;
         c.header.seq = self.frame_seq;
@@ -171,6 +203,11 @@ impl Stack {
 
 /// Runs `scenario` on the whole robot.
 pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
+    run_with(cfg, scenario, &Options::default())
+}
+
+/// Runs `scenario` on the whole robot, with `opts`' differences.
+pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<FullRun, FullError> {
     let profile = MotionProfile::new(cfg, scenario).map_err(FullError::Scenario)?;
     let mut st = Stack {
         robot: SimulatedRobot::from_config(cfg, Vec::new())?,
@@ -186,6 +223,7 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
         frames: Vec::with_capacity(64),
         frame_seq: 0,
         armed: false,
+        mpc_alive: true,
     };
     let mut out = porter_canopen::TxBuf::new();
     st.robot.power_on(T0_NS, &mut out);
@@ -212,6 +250,9 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
     let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
     let turn_ns = ready_ns + (profile.turn_start() * 1e9).round() as u64;
     let end_ns = ready_ns + (profile.end() * 1e9).round() as u64;
+    let death_ns = opts
+        .mpc_dies_at
+        .map(|t| (turn_ns as f64 + t * 1e9).round().max(ready_ns as f64) as u64);
     let t_of = |ns: u64| (ns as f64 - turn_ns as f64) * 1e-9;
     let mut next_mpc = ready_ns;
     let mut next_motion = ready_ns;
@@ -222,9 +263,13 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
     let mut observations = Vec::new();
     let mut diag = Vec::new();
     let mut sources: Vec<(f64, &'static str)> = Vec::new();
+    let mut control = Vec::new();
 
     while now < end_ns {
         now += MS;
+        if death_ns.is_some_and(|d| now >= d) {
+            st.mpc_alive = false;
+        }
         let (v_ref, w) = profile.command((now - ready_ns) as f64 * 1e-9);
         // At the motion rate, and at once when ω_refc steps (the upper layer's new request).
         if now >= next_motion || w != omega_refc {
@@ -238,11 +283,13 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
             m.header.seq = motion_seq;
             m.header.set_valid(true);
             motion_seq += 1;
-            st.mpc.on_motion(now, &m);
+            if st.mpc_alive {
+                st.mpc.on_motion(now, &m);
+            }
             st.control.on_motion(now, &m);
             next_motion = now + MOTION_PERIOD_NS;
         }
-        if now >= next_mpc {
+        if st.mpc_alive && now >= next_mpc {
             let mut r = st.mpc.step(now);
             r.header.stamp_ns = now;
             r.header.seq = mpc_seq;
@@ -265,12 +312,25 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
         }
         if st.estimate.sensor_seq != last_frame_seq {
             last_frame_seq = st.estimate.sensor_seq;
+            let t = st.control.terms();
+            // The MPC's latest reference; once it is dead, the references control uses.
+            let (omega_ref, theta_ref) = if st.mpc_alive {
+                (st.reference.omega_ref, st.reference.theta_ref)
+            } else {
+                (t.omega_ref, t.theta_ref)
+            };
             observations.push(Observation {
                 t: t_of(now),
                 omega_refc,
-                omega_ref: st.reference.omega_ref,
-                theta_ref: st.reference.theta_ref,
+                omega_ref,
+                theta_ref,
                 truth: st.robot.truth(),
+            });
+            control.push(ControlSample {
+                source: st.control.source(),
+                omega_ref: t.omega_ref,
+                theta_ref: t.theta_ref,
+                posture_demand: t.tau_ff + t.tau_fb,
             });
         }
     }
@@ -281,5 +341,251 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
         observations,
         ready_after_s: (ready_ns - T0_NS) as f64 * 1e-9,
         sources,
+        control,
     })
+}
+
+/// The DEGRADED run: fig7's motion command, the MPC node dead from the turn start.
+pub const DEGRADED_NAME: &str = "degraded";
+pub const DEGRADED_TITLE: &str =
+    "DEGRADED: the MPC dies at t = 0; conventional (5), rate-limited ω_ref (fig7's command)";
+
+/// What [`run_degraded`] measured. Times in seconds since the turn start (the ω_refc step).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct DegradedReport {
+    pub mpc_dies_at: f64,
+    pub v_ref: f64,
+    pub omega_refc: f64,
+    /// The fallback's largest |ω_ref| at v_ref and its rate limit α [rad/s, rad/s²].
+    pub fallback_omega_max: f64,
+    pub fallback_omega_rate: f64,
+    /// What control's ω_ref heads for: min(ω_refc, fallback_omega_max).
+    pub omega_target: f64,
+    /// When control first used the conventional (5) after the MPC died.
+    pub conventional_from: Option<f64>,
+    /// Conventional from `conventional_from` to the end of the run, without a break.
+    pub conventional_to_end: bool,
+    /// Control's sources in the turn (t ≥ 0), with the time it switched to each.
+    pub sources_in_turn: Vec<(f64, &'static str)>,
+    /// Peak |q_y| by (3) of the plant's truth, over the whole run (ready to end) and the turn [m].
+    pub peak_q_y: f64,
+    pub peak_q_y_turn: f64,
+    /// Peak |τ| the posture drive applied, whole run and turn [N·m].
+    pub peak_tau: f64,
+    pub peak_tau_turn: f64,
+    /// Peak |τ| control asked for before its clamp (posture_torque_limit), whole run [N·m].
+    pub peak_tau_demand: f64,
+    /// First time the true ω ≥ 50 % / 90 % of ω_refc (every control period) [s].
+    pub t50: Option<f64>,
+    pub t90: Option<f64>,
+    /// First time the true ω ≥ 90 % of `omega_target`.
+    pub t90_target: Option<f64>,
+    /// At the end of the run: true ω, θ and control's θ_ref.
+    pub omega_end: f64,
+    pub theta_end: f64,
+    pub theta_ref_end: f64,
+    /// Peak |pitch| of the truth, whole run [rad].
+    pub peak_pitch: f64,
+    pub tipped: Option<(f64, &'static str)>,
+    pub ready_after_s: f64,
+}
+
+/// The DEGRADED run and what it measured.
+#[derive(Debug, Clone)]
+pub struct DegradedRun {
+    pub run: FullRun,
+    pub report: DegradedReport,
+}
+
+/// Fig7's motion command on the whole robot with the MPC node dying at the turn start.
+pub fn run_degraded(cfg: &Config) -> Result<DegradedRun, FullError> {
+    run_degraded_at(cfg, 0.0)
+}
+
+/// [`run_degraded`] with the MPC dying `mpc_dies_at` seconds after the turn start (later: the
+/// robot already leans as the MPC planned when control falls back).
+pub fn run_degraded_at(cfg: &Config, mpc_dies_at: f64) -> Result<DegradedRun, FullError> {
+    let run = run_with(
+        cfg,
+        Scenario::Fig7,
+        &Options {
+            mpc_dies_at: Some(mpc_dies_at),
+        },
+    )?;
+    let v_ref = cfg.scenario.v_ref;
+    let omega_refc = cfg.scenario.omega_refc_fig7;
+    let mut control = Controller::new(cfg);
+    let fallback = control.fallback();
+    let fallback_omega_max = fallback.omega_max(v_ref);
+    let fallback_omega_rate = fallback.omega_rate(v_ref);
+    let omega_target = omega_refc.min(fallback_omega_max);
+
+    let obs = &run.observations;
+    let in_turn = |i: &usize| obs[*i].t >= 0.0;
+    let peak = |f: &dyn Fn(usize) -> f64, turn_only: bool| {
+        (0..obs.len())
+            .filter(|i| !turn_only || in_turn(i))
+            .map(|i| f(i).abs())
+            .fold(0.0, f64::max)
+    };
+    let after_death: Vec<usize> = (0..obs.len())
+        .filter(|&i| obs[i].t >= mpc_dies_at)
+        .collect();
+    let first_conv = after_death
+        .iter()
+        .copied()
+        .find(|&i| run.control[i].source == ReferenceSource::Conventional);
+    let conventional_to_end = first_conv.is_some_and(|k| {
+        run.control[k..]
+            .iter()
+            .all(|c| c.source == ReferenceSource::Conventional)
+    });
+    let mut sources_in_turn: Vec<(f64, &'static str)> = Vec::new();
+    for i in (0..obs.len()).filter(in_turn) {
+        let name = run.control[i].source.name();
+        if sources_in_turn.last().is_none_or(|(_, s)| *s != name) {
+            sources_in_turn.push((obs[i].t, name));
+        }
+    }
+    let reach = |w: f64| {
+        obs.iter()
+            .find(|o| o.t >= 0.0 && o.truth.omega >= w)
+            .map(|o| o.t)
+    };
+    let last = obs.last();
+    let report = DegradedReport {
+        mpc_dies_at,
+        v_ref,
+        omega_refc,
+        fallback_omega_max,
+        fallback_omega_rate,
+        omega_target,
+        conventional_from: first_conv.map(|i| obs[i].t),
+        conventional_to_end,
+        sources_in_turn,
+        peak_q_y: peak(&|i| obs[i].truth.q_y, false),
+        peak_q_y_turn: peak(&|i| obs[i].truth.q_y, true),
+        peak_tau: peak(&|i| obs[i].truth.tau, false),
+        peak_tau_turn: peak(&|i| obs[i].truth.tau, true),
+        peak_tau_demand: peak(&|i| run.control[i].posture_demand, false),
+        t50: reach(0.5 * omega_refc),
+        t90: reach(0.9 * omega_refc),
+        t90_target: reach(0.9 * omega_target),
+        omega_end: last.map_or(0.0, |o| o.truth.omega),
+        theta_end: last.map_or(0.0, |o| o.truth.theta),
+        theta_ref_end: run.control.last().map_or(0.0, |c| c.theta_ref),
+        peak_pitch: peak(&|i| obs[i].truth.pitch, false),
+        tipped: run.tipped,
+        ready_after_s: run.ready_after_s,
+    };
+    Ok(DegradedRun { run, report })
+}
+
+fn opt_s(t: Option<f64>) -> String {
+    t.map_or_else(|| "never".to_owned(), |t| format!("{t:.3} s"))
+}
+
+impl DegradedReport {
+    /// The printed block (like the figures' tables).
+    pub fn table(&self, cfg: &Config) -> String {
+        let b = &cfg.mpc.bounds;
+        let held = |x: f64, bound: f64| if x <= bound { "held" } else { "EXCEEDED" };
+        let q_bound = b.q_y_max.min(-b.q_y_min);
+        let t_bound = b.tau_max.min(-b.tau_min);
+        let sources: Vec<String> = self
+            .sources_in_turn
+            .iter()
+            .map(|(t, s)| format!("{s} from {t:+.3} s"))
+            .collect();
+        let mut o = String::new();
+        o += &format!(
+            "== {DEGRADED_NAME} (MPC dies at t = {:+.2} s; v_ref = {} m/s, ω_refc = {} rad/s) ==\n",
+            self.mpc_dies_at, self.v_ref, self.omega_refc
+        );
+        o += &format!(
+            "  fallback: |ω_ref| ≤ {:.3} rad/s, α = {:.3} rad/s² at v_ref\n",
+            self.fallback_omega_max, self.fallback_omega_rate
+        );
+        o += &format!(
+            "  control's source in the turn: {}; conventional to the end: {}\n",
+            sources.join(", "),
+            if self.conventional_to_end {
+                "yes"
+            } else {
+                "NO"
+            }
+        );
+        o += &format!(
+            "  t50 {}   t90 {}   ω(end) {:.3} rad/s   θ(end) {:.4} rad (θ_ref {:.4})\n",
+            opt_s(self.t50),
+            opt_s(self.t90),
+            self.omega_end,
+            self.theta_end,
+            self.theta_ref_end
+        );
+        o += &format!(
+            "  peak |q_y| true (3)      {:.4} m {} (turn {:.4})   bound {q_bound}\n",
+            self.peak_q_y,
+            held(self.peak_q_y, q_bound),
+            self.peak_q_y_turn
+        );
+        o += &format!(
+            "  peak |τ| applied         {:.2} N·m {} (turn {:.2})   bound {t_bound}\n",
+            self.peak_tau,
+            held(self.peak_tau, t_bound),
+            self.peak_tau_turn
+        );
+        o += &format!(
+            "  peak |τ| asked (unclamped) {:.2} N·m {}\n",
+            self.peak_tau_demand,
+            held(self.peak_tau_demand, t_bound)
+        );
+        o += &format!(
+            "  peak |pitch| {:.4} rad; {}\n",
+            self.peak_pitch,
+            match self.tipped {
+                Some((t, cause)) => format!("TIPPED OVER at {t:+.2} s ({cause})"),
+                None => "no tip-over".to_owned(),
+            }
+        );
+        o
+    }
+}
+
+/// Writes `degraded_samples.csv`, `degraded_fine.csv`, `degraded.png` (the figures' columns and
+/// panels; ω_ref, θ_ref are control's), `degraded_whole.csv` (the whole run),
+/// `degraded_control.csv` (control's source and references every period) and `degraded.json`.
+pub fn write_degraded(cfg: &Config, d: &DegradedRun, dir: &Path) -> anyhow::Result<()> {
+    let tr = &d.run.trajectory;
+    let name = DEGRADED_NAME;
+    crate::report::write_csv(&tr.samples, &dir.join(format!("{name}_samples.csv")))?;
+    crate::report::write_csv(&tr.fine, &dir.join(format!("{name}_fine.csv")))?;
+    crate::plot::write_png(
+        tr,
+        &cfg.mpc.bounds,
+        DEGRADED_TITLE,
+        &dir.join(format!("{name}.png")),
+    )?;
+    crate::live::write_whole(&d.run.observations, &dir.join(format!("{name}_whole.csv")))?;
+    let path = dir.join(format!("{name}_control.csv"));
+    let mut text =
+        String::from("t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl\n");
+    for (o, c) in d.run.observations.iter().zip(&d.run.control) {
+        text += &format!(
+            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            o.t,
+            c.source.name(),
+            c.omega_ref,
+            c.theta_ref,
+            c.posture_demand,
+            o.truth.omega,
+            o.truth.q_y,
+            o.truth.tau
+        );
+    }
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    let path = dir.join(format!("{name}.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&d.report)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
 }

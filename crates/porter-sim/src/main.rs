@@ -53,6 +53,11 @@ enum Command {
         /// Plant model.
         #[arg(long, value_enum, default_value = "ideal")]
         plant: Plant,
+        /// With --plant full: also the DEGRADED run (fig7's command, the MPC dies at the turn
+        /// start, control falls back to the conventional (5)); on by default when no
+        /// --scenario is given.
+        #[arg(long)]
+        degraded: bool,
     },
     /// Emulate the three CiA 402 drives and the IMU on a CAN interface, with the plant
     /// (wheels + roll axis) integrated at plant.rate_hz behind them. Runs until SIGTERM /
@@ -147,7 +152,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             scenarios,
             plant,
+            degraded,
         } => {
+            if degraded && plant != Plant::Full {
+                return Err(UsageError("--degraded runs on --plant full only".to_owned()).into());
+            }
+            let degraded = plant == Plant::Full && (degraded || scenarios.is_empty());
             let wanted = if scenarios.is_empty() {
                 match plant {
                     Plant::Ideal => Scenario::ALL.to_vec(),
@@ -169,9 +179,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 summaries.push(s);
             }
             report::write_summary(&summaries, &out.join("summary.json"))?;
+            if degraded {
+                eprintln!(
+                    "porter-sim: degraded (the MPC dies at the turn start) on the whole robot ..."
+                );
+                let d = porter_sim::full::run_degraded(&cfg)?;
+                porter_sim::full::write_degraded(&cfg, &d, &out)?;
+                print!("{}", d.report.table(&cfg));
+            }
             println!(
                 "wrote {} scenario(s) to {}",
-                trajectories.len(),
+                trajectories.len() + usize::from(degraded),
                 out.display()
             );
             Ok(())

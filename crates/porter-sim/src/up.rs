@@ -38,7 +38,12 @@ pub fn stack(iface: &str, generator: &str) -> Vec<ProcSpec> {
         ProcSpec {
             name: "canio",
             binary: "porter-canio",
-            args: s(&["--iface", iface, "--wait-for-iface"]),
+            args: s(&[
+                "--iface",
+                iface,
+                "--wait-for-iface",
+                "--require-safety-state",
+            ]),
         },
         ProcSpec {
             name: "estimator",
@@ -54,6 +59,11 @@ pub fn stack(iface: &str, generator: &str) -> Vec<ProcSpec> {
             name: "mpc",
             binary: "porter-mpc",
             args: s(&["--generator", generator]),
+        },
+        ProcSpec {
+            name: "watchdog",
+            binary: "porter-watchdog",
+            args: vec![],
         },
     ]
 }

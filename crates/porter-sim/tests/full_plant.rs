@@ -70,3 +70,113 @@ fn the_whole_robot_is_deterministic_and_turns_inside_the_bounds() {
     );
     assert!(tr.diag.iter().all(|d| !d.fallback));
 }
+
+/// The DEGRADED level on the whole robot: fig7's command (v_ref, ω_refc = 1.766 rad/s), the MPC
+/// node dying at the turn start. Control holds its last reference for
+/// reference_stale_samples × Ts, then turns on the conventional (5) with the rate-limited ω_ref
+/// — and the true ZMP (3) and the posture torque stay inside the MPC's bounds.
+#[test]
+fn the_mpc_dying_at_the_turn_start_falls_back_inside_the_bounds() {
+    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
+        .unwrap();
+    let started = std::time::Instant::now();
+    let d = full::run_degraded(&cfg).unwrap();
+    let r = &d.report;
+    eprintln!(
+        "degraded on the whole robot ({:.2} s wall): {r:#?}",
+        started.elapsed().as_secs_f64()
+    );
+    eprint!("{}", r.table(&cfg));
+    let b = &cfg.mpc.bounds;
+
+    assert!(r.tipped.is_none(), "{:?}", r.tipped);
+    assert!(r.peak_pitch < 0.2, "peak |pitch| {}", r.peak_pitch);
+    // The bounds over the whole run (ready → end), the plant's truth.
+    assert!(r.peak_q_y <= b.q_y_max, "true |q_y| {} m", r.peak_q_y);
+    assert!(r.peak_tau <= b.tau_max, "|τ| {} N·m", r.peak_tau);
+    // ... and not by the posture drive's clamp: what control asked for is inside too.
+    assert!(
+        r.peak_tau_demand <= b.tau_max,
+        "asked |τ| {} N·m",
+        r.peak_tau_demand
+    );
+
+    // The source: the last MPC reference (held, stale-limited), then the conventional (5) to
+    // the end. The MPC's last sample came less than one Ts before its death.
+    let hold = cfg.control.reference_stale_samples * cfg.mpc.ts;
+    let t_conv = r.conventional_from.expect("never conventional");
+    assert!(
+        t_conv > hold - cfg.mpc.ts && t_conv <= hold + 0.004,
+        "conventional from {t_conv} s"
+    );
+    assert!(r.conventional_to_end, "{:?}", r.sources_in_turn);
+    assert_eq!(
+        r.sources_in_turn
+            .iter()
+            .map(|(_, s)| *s)
+            .collect::<Vec<_>>(),
+        ["mpc", "conventional"],
+        "{:?}",
+        r.sources_in_turn
+    );
+    assert!(
+        d.run.trajectory.diag.is_empty(),
+        "no MPC sample in the turn"
+    );
+
+    // The turn: ω_refc is inside the fallback's |ω_ref| limit, so ω gets there, at the
+    // rate limit α (not faster) after the hold. Measured t90 2.12 s (t50 1.27 s).
+    assert!(
+        r.fallback_omega_max >= r.omega_refc,
+        "{}",
+        r.fallback_omega_max
+    );
+    assert_eq!(r.omega_target, r.omega_refc);
+    let t90 = r.t90.expect("ω never reached 90 % of ω_refc");
+    let t50 = r.t50.unwrap();
+    let ramp90 = 0.9 * r.omega_target / r.fallback_omega_rate;
+    assert!(
+        t90 >= ramp90,
+        "t90 {t90} s: faster than α allows ({ramp90} s)"
+    );
+    assert!(t90 <= 2.3, "t90 {t90} s");
+    assert!(t50 <= 1.4, "t50 {t50} s");
+    assert!(
+        (r.omega_end - r.omega_refc).abs() <= 0.02 * r.omega_refc,
+        "ω(end) {}",
+        r.omega_end
+    );
+    // (5) at 1.766 rad/s is past θ_ref's bound (20): clamped there, and θ followed.
+    assert_eq!(r.theta_ref_end, b.theta_ref_min);
+    assert!(
+        (r.theta_end - b.theta_ref_min).abs() < 0.01,
+        "θ(end) {}",
+        r.theta_end
+    );
+}
+
+/// The MPC dying in the middle of the turn, with the robot already leaning as it planned:
+/// the switch to the conventional fallback keeps the bounds too.
+#[test]
+fn the_mpc_dying_mid_turn_falls_back_inside_the_bounds() {
+    let cfg = porter_config::Config::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/porter.toml"
+    )))
+    .unwrap();
+    for at in [0.1, 0.3, 1.0] {
+        let d = full::run_degraded_at(&cfg, at).unwrap();
+        let r = &d.report;
+        eprintln!(
+            "MPC dies {at} s into the turn: peak |q_y| {:.4} m, peak |τ| {:.2} N m",
+            r.peak_q_y, r.peak_tau
+        );
+        assert!(r.peak_q_y <= cfg.mpc.bounds.q_y_max, "{at}: {}", r.peak_q_y);
+        assert!(
+            r.peak_tau <= cfg.mpc.bounds.tau_max + 1e-9,
+            "{at}: {}",
+            r.peak_tau
+        );
+        assert!(r.tipped.is_none(), "{at}: tipped {:?}", r.tipped);
+    }
+}

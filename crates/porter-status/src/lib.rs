@@ -8,9 +8,11 @@
 //!   age, valid flag and staleness, and the safety-relevant values (q_y margins, MPC step time,
 //!   solver status and fallback, safety level, drive states, canio's phase).
 //! - [`format`]: the table and the JSON object.
+//! - [`reset`]: `porter-status reset`, the explicit reset out of EMERGENCY.
 
 pub mod format;
 pub mod gather;
+pub mod reset;
 pub mod snapshot;
 
 pub use gather::{Settings, StatusError, gather};

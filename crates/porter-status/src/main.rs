@@ -25,6 +25,19 @@ struct Cli {
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Debug, clap::Subcommand)]
+enum Command {
+    /// Ask the watchdog to leave EMERGENCY (accepted only once every cause is gone); exit 0
+    /// when accepted or not needed, 1 when refused.
+    Reset {
+        /// How long to wait for the watchdog's answer, s.
+        #[arg(long, value_name = "SECONDS", default_value_t = 2.0)]
+        timeout: f64,
+    },
 }
 
 fn main() -> ExitCode {
@@ -33,6 +46,11 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Some(Command::Reset { timeout }) = cli.command {
+        // Refuse a broken config like every other porter command, though reset reads none.
+        cli.common.load_config()?;
+        return reset(&cli.common, timeout);
+    }
     anyhow::ensure!(
         cli.window.is_finite() && cli.window > 0.0 && cli.window <= 3600.0,
         "--window must be in (0, 3600] s, got {}",
@@ -52,6 +70,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         println!("{}", format::json(&snapshot));
     } else {
         print!("{}", format::table(&snapshot));
+    }
+    Ok(())
+}
+
+fn reset(common: &porter_proc::ProcessArgs, timeout: f64) -> anyhow::Result<()> {
+    use porter_status::reset::ResetReport;
+    anyhow::ensure!(
+        timeout.is_finite() && timeout > 0.0 && timeout <= 60.0,
+        "--timeout must be in (0, 60] s, got {timeout}"
+    );
+    let ipc = common.ipc()?;
+    let line = |s: &porter_topics::SafetyState| {
+        format!(
+            "{} ({}: {}), resets {}",
+            s.level(),
+            s.reason().map_or("?", |r| r.name()),
+            s.reason_text(),
+            s.reset_count
+        )
+    };
+    match porter_status::reset::reset(&ipc, Duration::from_secs_f64(timeout))? {
+        ResetReport::Accepted(s) => println!("reset accepted: now {}", line(&s)),
+        ResetReport::NotNeeded(s) => println!("not in EMERGENCY, nothing to reset: {}", line(&s)),
+        ResetReport::Refused(s) => anyhow::bail!("reset refused: still {}", line(&s)),
     }
     Ok(())
 }

@@ -53,7 +53,7 @@ pub fn config_path() -> PathBuf {
 /// a process for up to ~80 ms on the host and ~180 ms in the emulated guest about once a second
 /// (a plain 1 ms sleep loop shows it; docs/vcan.md). The shipped 20 ms RPDO timeout would trip
 /// on every stall. Each test asserts its reaction against these configured values.
-pub const TEST_TIMEOUTS: [(&str, &str); 11] = [
+pub const TEST_TIMEOUTS: [(&str, &str); 14] = [
     ("drive_rpdo_timeout_ms", "300"),
     ("drive_heartbeat_consumer_ms", "400"),
     ("node_heartbeat_timeout_ms", "500"),
@@ -67,6 +67,12 @@ pub const TEST_TIMEOUTS: [(&str, &str); 11] = [
     ("reference_stale_samples", "4.0"),
     ("motion_stale", "1.0"),
     ("estimate_max_age", "0.2"),
+    // The watchdog: a stalled process is not dead (docs/safety.md gives the reaction times
+    // measured with these).
+    ("deadline_floor", "0.5"),
+    ("imu_lost_after", "0.5"),
+    // A loaded host starves the guest's processes to under half their rate for seconds.
+    ("rate_tolerance", "0.9"),
 ];
 
 /// How late a process may act on a deadline here because of those stalls [ms].
@@ -514,6 +520,95 @@ impl std::fmt::Display for SyncStats {
             self.p99_us,
             self.max_us
         )
+    }
+}
+
+/// The stack's processes (the launcher's list, `porter_sim::up::stack`), each a [`Proc`].
+pub struct Stack {
+    pub procs: Vec<Proc>,
+}
+
+impl Stack {
+    /// Starts the processes in the order given by `order` (indices into the launcher's list),
+    /// each with `--config cfg` and the launcher's arguments.
+    pub fn start(root: &ScratchRoot, dir: &Path, cfg: &Path, order: &[usize]) -> Stack {
+        let all = porter_sim::up::stack(&iface(), "mpc");
+        let mut procs = Vec::new();
+        for &i in order {
+            procs.push(Self::spawn(&all[i], root, dir, cfg, all[i].name));
+        }
+        Stack { procs }
+    }
+
+    /// Every process, in the launcher's order.
+    pub fn start_all(root: &ScratchRoot, dir: &Path, cfg: &Path) -> Stack {
+        let n = porter_sim::up::stack(&iface(), "mpc").len();
+        Self::start(root, dir, cfg, &(0..n).collect::<Vec<_>>())
+    }
+
+    fn spawn(
+        spec: &porter_sim::up::ProcSpec,
+        root: &ScratchRoot,
+        dir: &Path,
+        cfg: &Path,
+        log_name: &str,
+    ) -> Proc {
+        let mut args: Vec<&str> = vec!["--config", cfg.to_str().unwrap()];
+        args.extend(spec.args.iter().map(String::as_str));
+        Proc::spawn_as(log_name, spec.binary, &args, root, dir).unwrap()
+    }
+
+    /// The process of that launcher name (`mpc`, `canio`, ...).
+    pub fn get(&mut self, name: &str) -> &mut Proc {
+        self.procs
+            .iter_mut()
+            .rev()
+            .find(|p| p.name == name || p.name.starts_with(&format!("{name}-")))
+            .unwrap_or_else(|| panic!("no process {name}"))
+    }
+
+    /// Starts the launcher's process `name` again (its log `<name>-again.log`).
+    pub fn restart(&mut self, root: &ScratchRoot, dir: &Path, cfg: &Path, name: &str) {
+        let all = porter_sim::up::stack(&iface(), "mpc");
+        let spec = all
+            .iter()
+            .find(|s| s.name == name)
+            .expect("a stack process");
+        let p = Self::spawn(spec, root, dir, cfg, &format!("{name}-again"));
+        self.procs.push(p);
+    }
+
+    /// SIGTERM each in `order`; returns the exit codes.
+    pub fn stop_in(&mut self, order: &[usize]) -> Vec<(String, Option<i32>)> {
+        let mut codes = Vec::new();
+        for &i in order {
+            let p = &mut self.procs[i];
+            codes.push((p.name.clone(), p.stop()));
+        }
+        codes
+    }
+
+    /// SIGTERM every process still running, last started first.
+    pub fn stop_all(&mut self) -> Vec<(String, Option<i32>)> {
+        let order: Vec<usize> = (0..self.procs.len()).rev().collect();
+        self.stop_in(&order)
+    }
+
+    /// The last lines of every log.
+    pub fn logs(&self) -> String {
+        self.procs
+            .iter()
+            .map(|p| {
+                let t = p.log_text();
+                let tail: Vec<&str> = t.lines().rev().take(15).collect();
+                format!(
+                    "--- {} ---\n{}",
+                    p.log.display(),
+                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
     }
 }
 

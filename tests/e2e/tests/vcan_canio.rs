@@ -551,6 +551,7 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
         .expect("DriveStatus after the flood");
         let d_unknown = after.bus.unknown_id - before.bus.unknown_id;
         let d_malformed = after.bus.malformed - before.bus.malformed;
+        let d_dropped = after.bus.rx_dropped - before.bus.rx_dropped;
         // SYNC kept its cycle during the flood; the RPDOs kept the command.
         let flood_syncs: Vec<u64> = st
             .sniffer
@@ -579,10 +580,19 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
             }
         }
         println!(
-            "flood: 10000 frames in {flood_s:.2} s ({n_unknown} unknown-id, {n_malformed} malformed); canio counted {d_unknown} unknown, {d_malformed} malformed; {checked} RPDOs checked, {wrong} wrong; SYNC during the flood: {sync}"
+            "flood: 10000 frames in {flood_s:.2} s ({n_unknown} unknown-id, {n_malformed} malformed); canio counted {d_unknown} unknown, {d_malformed} malformed, {d_dropped} dropped by the kernel; {checked} RPDOs checked, {wrong} wrong; SYNC during the flood: {sync}"
         );
-        assert_eq!(d_unknown, n_unknown, "unknown ids counted");
-        assert_eq!(d_malformed, n_malformed, "malformed frames counted");
+        // Every frame read and counted, or dropped by the kernel (receive queue full while the
+        // machine starved canio) and counted as such.
+        if d_dropped == 0 {
+            assert_eq!(d_unknown, n_unknown, "unknown ids counted");
+            assert_eq!(d_malformed, n_malformed, "malformed frames counted");
+        } else {
+            assert!(
+                d_unknown + d_malformed + d_dropped >= n_unknown + n_malformed,
+                "{d_unknown} + {d_malformed} + {d_dropped} dropped < {n_unknown} + {n_malformed}"
+            );
+        }
         assert!(
             checked > 100 && wrong == 0,
             "{wrong} of {checked} RPDOs lost the command"

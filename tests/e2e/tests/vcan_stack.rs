@@ -13,55 +13,10 @@ use std::path::Path;
 use std::time::Duration;
 
 use porter_e2e::{
-    Proc, ScratchRoot, iface, keep_artifacts, logdir, poll_until, write_stack_config,
+    Proc, ScratchRoot, Stack as Started, iface, keep_artifacts, logdir, poll_until,
+    write_stack_config,
 };
 use porter_topics::{ACTUATOR_COMMAND, IpcNode, process};
-
-struct Started {
-    procs: Vec<Proc>,
-}
-
-impl Started {
-    /// Starts the stack's processes (the launcher's list, `porter_sim::up::stack`) in the order
-    /// given by `order` (indices into that list).
-    fn start(root: &ScratchRoot, dir: &Path, cfg: &Path, order: &[usize]) -> Started {
-        let all = porter_sim::up::stack(&iface(), "mpc");
-        let mut procs = Vec::new();
-        for &i in order {
-            let spec = &all[i];
-            let mut args: Vec<&str> = vec!["--config", cfg.to_str().unwrap()];
-            args.extend(spec.args.iter().map(String::as_str));
-            procs.push(Proc::spawn_as(spec.name, spec.binary, &args, root, dir).unwrap());
-        }
-        Started { procs }
-    }
-
-    /// SIGTERM each in `order`; every one must exit 0.
-    fn stop_in(&mut self, order: &[usize]) -> Vec<(String, Option<i32>)> {
-        let mut codes = Vec::new();
-        for &i in order {
-            let p = &mut self.procs[i];
-            codes.push((p.name.clone(), p.stop()));
-        }
-        codes
-    }
-
-    fn logs(&self) -> String {
-        self.procs
-            .iter()
-            .map(|p| {
-                let t = p.log_text();
-                let tail: Vec<&str> = t.lines().rev().take(15).collect();
-                format!(
-                    "--- {} ---\n{}",
-                    p.log.display(),
-                    tail.into_iter().rev().collect::<Vec<_>>().join("\n")
-                )
-            })
-            .collect::<Vec<_>>()
-            .join("\n")
-    }
-}
 
 /// Runs `porter-sim scenario NAME` against the root; returns its exit code and stdout+stderr.
 fn play(root: &ScratchRoot, dir: &Path, cfg: &Path, scenario: &str, out: &Path) -> (i32, String) {
@@ -120,9 +75,9 @@ fn the_robot_balances_standing_still_for_5_s_and_sigterm_leaves_nothing() {
     let root = ScratchRoot::new("stand");
     let dir = logdir("stand");
     let cfg = write_stack_config(&dir);
-    // Started downstream first (mpc, control, estimator, canio, then the robot): every process
-    // waits for its inputs, so the order does not matter.
-    let order = [4, 3, 2, 1, 0];
+    // Started downstream first (watchdog, mpc, control, estimator, canio, then the robot):
+    // every process waits for its inputs, so the order does not matter.
+    let order = [5, 4, 3, 2, 1, 0];
     let mut st = Started::start(&root, &dir, &cfg, &order);
     let out = dir.join("out");
     let (code, log) = play(&root, &dir, &cfg, "stand", &out);
@@ -150,7 +105,7 @@ fn the_robot_balances_standing_still_for_5_s_and_sigterm_leaves_nothing() {
     assert!(peak_v < 0.2, "peak |v| {peak_v} m/s");
 
     // SIGTERM in yet another order (the robot first, then canio, ...): each exits 0.
-    let codes = st.stop_in(&[4, 3, 0, 1, 2]);
+    let codes = st.stop_in(&[4, 3, 0, 5, 1, 2]);
     println!("stopped: {codes:?}");
     for (name, c) in &codes {
         assert_eq!(
@@ -170,7 +125,7 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
     let root = ScratchRoot::new("order");
     let dir = logdir("order");
     let cfg = write_stack_config(&dir);
-    let order = [2, 0, 4, 1, 3]; // estimator, sim, mpc, canio, control
+    let order = [2, 0, 4, 1, 3, 5]; // estimator, sim, mpc, canio, control, watchdog
     let mut st = Started::start(&root, &dir, &cfg, &order);
     let node = IpcNode::open(process::STATUS, root.config()).unwrap();
     let sub = node.subscriber(ACTUATOR_COMMAND).unwrap();
@@ -194,7 +149,7 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
     );
     drop(sub);
     drop(node);
-    let codes = st.stop_in(&[1, 3, 0, 4, 2]);
+    let codes = st.stop_in(&[5, 1, 3, 0, 4, 2]);
     for (name, c) in &codes {
         assert_eq!(
             *c,

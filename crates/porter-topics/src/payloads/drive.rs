@@ -188,10 +188,10 @@ impl NodeStatus {
 
 /// Bus-wide counters since canio started (monotonic; they survive interface re-opens).
 ///
-/// Layout: 88 bytes, align 8.
+/// Layout: 96 bytes, align 8.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
-#[type_name("porter::BusCounters::v1")]
+#[type_name("porter::BusCounters::v2")]
 pub struct BusCounters {
     /// Frames received.
     pub frames_rx: u64,
@@ -215,15 +215,17 @@ pub struct BusCounters {
     pub reopens: u64,
     /// SYNC cycles that closed with at least one expected PDO missing.
     pub incomplete_cycles: u64,
+    /// Frames the kernel dropped before canio read them (its socket's receive queue was full).
+    pub rx_dropped: u64,
 }
 
 /// canio's view of the CANopen network. Published at a fixed low rate (and on change of
 /// phase or quick-stop reason).
 ///
-/// Layout: 248 bytes, align 8.
+/// Layout: 256 bytes, align 8.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
-#[type_name("porter::DriveStatus::v1")]
+#[type_name("porter::DriveStatus::v2")]
 pub struct DriveStatus {
     /// Header.
     pub header: Header,
@@ -241,7 +243,7 @@ pub struct DriveStatus {
     #[serde(skip)]
     pub _reserved: [u8; 5],
 }
-impl_payload!(DriveStatus, "porter::DriveStatus::v1");
+impl_payload!(DriveStatus, "porter::DriveStatus::v2");
 
 impl DriveStatus {
     /// Status of one node.

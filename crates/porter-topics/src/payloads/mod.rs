@@ -65,9 +65,9 @@ mod tests {
         assert_eq!(size_of::<DriveFeedback>(), 32);
         assert_eq!(size_of::<ImuFeedback>(), 48);
         assert_eq!(size_of::<NodeStatus>(), 32);
-        assert_eq!(size_of::<BusCounters>(), 88);
+        assert_eq!(size_of::<BusCounters>(), 96);
         check::<SensorFrame>(192);
-        check::<DriveStatus>(248);
+        check::<DriveStatus>(256);
         check::<ActuatorCommand>(72);
         check::<StateEstimate>(136);
         check::<MpcReference>(88);

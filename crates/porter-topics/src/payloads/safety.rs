@@ -66,6 +66,10 @@ code_enum! {
         StateUnrecoverable = 13 => "state-unrecoverable",
         /// An iceoryx2 node of a porter process died.
         ProcessDied = 14 => "process-died",
+        /// A topic's measured rate left the bounds around its nominal rate.
+        RateOutOfBounds = 15 => "rate-out-of-bounds",
+        /// The CAN controller is error-passive: the bus still works, but unreliably.
+        BusErrors = 16 => "bus-errors",
     }
 }
 
