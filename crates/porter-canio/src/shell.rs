@@ -14,6 +14,7 @@ use iceoryx2::waitset::WaitSetAttachmentError;
 use porter_canbus::{BusIoError, CanBus, Sent};
 use porter_canio::sys::{SyncTimer, iface_is_up};
 use porter_canio::{CanioCore, Flushed, TxOutcome, log_event};
+use porter_proc::Throttle;
 use porter_topics::{
     ActuatorCommand, CallbackProgression, DriveStatus, Exit, Fd, Payload, Publisher, SafetyState,
     SensorFrame, Subscriber, TopicsError, monotonic_ns, run as run_waitset, waitset,
@@ -29,17 +30,6 @@ pub struct Ports {
     pub status: Publisher<DriveStatus>,
     pub command: Subscriber<ActuatorCommand>,
     pub safety: Subscriber<SafetyState>,
-}
-
-/// Logs the first of a kind of recurring error, then every 1000th (no log flood at 500 Hz).
-#[derive(Default)]
-struct Throttle(u64);
-
-impl Throttle {
-    fn hit(&mut self) -> bool {
-        self.0 += 1;
-        self.0 % 1000 == 1
-    }
 }
 
 #[derive(Default)]

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use porter_control::{Controller, ReferenceSource};
+use porter_proc::Throttle;
 use porter_topics::{
     ActuatorCommand, CallbackProgression, Exit, MotionCommand, MpcReference, Publisher, Rates,
     STATE_ESTIMATE, SafetyState, StateEstimate, Subscriber, TopicsError, monotonic_ns,
@@ -27,17 +28,6 @@ macro_rules! attach {
             source,
         }
     };
-}
-
-/// Logs the first of a run of recurring errors, then every 1000th (no flood at 500 Hz).
-#[derive(Default)]
-struct Throttle(u64);
-
-impl Throttle {
-    fn hit(&mut self) -> bool {
-        self.0 += 1;
-        self.0 % 1000 == 1
-    }
 }
 
 pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result<()> {

@@ -4,6 +4,7 @@
 use std::time::Duration;
 
 use porter_estimator::Estimator;
+use porter_proc::Throttle;
 use porter_topics::{
     CallbackProgression, Exit, Publisher, SensorFrame, StateEstimate, Subscriber, TopicsError,
     estimate_valid, run as run_waitset, waitset,
@@ -12,17 +13,6 @@ use porter_topics::{
 pub struct Ports {
     pub sensor: Subscriber<SensorFrame>,
     pub estimate: Publisher<StateEstimate>,
-}
-
-/// Logs the first of a kind of recurring error, then every 1000th (no flood at 500 Hz).
-#[derive(Default)]
-struct Throttle(u64);
-
-impl Throttle {
-    fn hit(&mut self) -> bool {
-        self.0 += 1;
-        self.0 % 1000 == 1
-    }
 }
 
 /// What the loop logs on transitions only.

@@ -34,6 +34,24 @@ impl ProcessArgs {
     }
 }
 
+/// Logs the first of a run of recurring errors, then every 1000th: a main loop at 500 Hz that
+/// fails each turn must not flood the log. `if throttle.hit() { tracing::warn!(...) }`.
+#[derive(Debug, Default)]
+pub struct Throttle(u64);
+
+impl Throttle {
+    /// Counts one occurrence; true when this one should be logged.
+    pub fn hit(&mut self) -> bool {
+        self.0 += 1;
+        self.0 % 1000 == 1
+    }
+
+    /// Occurrences so far.
+    pub fn count(&self) -> u64 {
+        self.0
+    }
+}
+
 /// Sets up logging. Call once, first thing in `main`.
 pub fn init_logging() {
     tracing_subscriber::fmt()

@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
+use porter_proc::Throttle;
 use porter_topics::{
     ActuatorCommand, CallbackProgression, DriveStatus, Exit, IpcConfig, MotionCommand,
     MpcReference, NodeLiveness, Publisher, SafetyResetRequest, SafetyState, SensorFrame,
@@ -83,17 +84,6 @@ fn spawn_scanner(
                 std::thread::sleep(period);
             }
         })
-}
-
-/// Logs the first of a run of recurring errors, then every 1000th.
-#[derive(Default)]
-struct Throttle(u64);
-
-impl Throttle {
-    fn hit(&mut self) -> bool {
-        self.0 += 1;
-        self.0 % 1000 == 1
-    }
 }
 
 fn warn_read(t: &mut Throttle, what: &str, r: Result<porter_topics::Wake, TopicsError>) {

@@ -53,7 +53,16 @@ mod tests {
             T::TYPE_NAME,
             "#[type_name] vs impl_payload!"
         );
-        assert!(T::TYPE_NAME.starts_with("porter::") && T::TYPE_NAME.ends_with("::v1"));
+        // porter::<Type>::v<N>: bumped on every layout change (docs/topics.md).
+        let version = T::TYPE_NAME.rsplit("::v").next().unwrap_or("");
+        assert!(
+            T::TYPE_NAME.starts_with("porter::")
+                && T::TYPE_NAME.contains("::v")
+                && !version.is_empty()
+                && version.bytes().all(|b| b.is_ascii_digit()),
+            "{}",
+            T::TYPE_NAME
+        );
         let d = T::default();
         assert_eq!(*d.header(), Header::default());
         assert!(!d.header().is_valid(), "a default sample must not be valid");
@@ -97,7 +106,7 @@ mod tests {
         assert_eq!(offset_of!(SensorFrame, imu), 136);
         assert_eq!(offset_of!(SensorFrame, missing), 184);
         assert_eq!(offset_of!(DriveStatus, bus), 152);
-        assert_eq!(offset_of!(DriveStatus, master_phase), 240);
+        assert_eq!(offset_of!(DriveStatus, master_phase), 248);
         assert_eq!(offset_of!(SafetyState, reason_text), 40);
     }
 
