@@ -254,9 +254,15 @@ impl ReferenceGenerator {
     }
 
     /// The estimate to use at `now_ns`: valid and not stale.
+    /// The estimate to plan from: valid, fresh, carrying the roll group, and finite in what
+    /// the MPC reads (a NaN θ would otherwise slip past the resync test, NaN > x being false).
     fn usable_estimate(&self, now_ns: u64) -> Option<&StateEstimate> {
         self.estimate.as_ref().filter(|e| {
-            e.header.is_valid() && e.header.age_ns(now_ns) <= self.estimate_stale_after_ns
+            e.header.is_valid()
+                && e.header.age_ns(now_ns) <= self.estimate_stale_after_ns
+                && [e.theta, e.theta_dot, e.theta_ddot, e.v, e.omega]
+                    .iter()
+                    .all(|x| x.is_finite())
         })
     }
 
@@ -303,8 +309,10 @@ impl ReferenceGenerator {
                 // ... and (5), the steady-turn lean for it, in place of the MPC's θ_ref.
                 r.omega_ref = out.omega_ref;
                 r.theta_ref = theta_ref_conventional(&self.robot, v_ref, out.omega_ref);
-                r.q_y_peak = f64::NAN;
-                r.tau_peak = f64::NAN;
+                // (5) predicts nothing.
+                r.predicted = 0;
+                r.q_y_peak = 0.0;
+                r.tau_peak = 0.0;
                 r.iterations = out.iterations;
                 r.set_status(solver_status(out.status));
                 r.set_fallback(fallback_kind(out.fallback));
@@ -363,18 +371,21 @@ impl ReferenceGenerator {
                 }
                 r.theta_ref = out.theta_ref;
                 r.omega_ref = out.omega_ref;
-                // A fallback predicts nothing: NaN, not the library's 0, so a reader never
-                // mistakes it for a plan with zero ZMP.
-                let predicted = out.fallback.is_none();
+                // A fallback predicts nothing: `predicted` = 0 says so (the peaks are 0, never
+                // NaN), so a reader never mistakes it for a plan with zero ZMP.
+                let predicted = out.fallback.is_none()
+                    && out.predicted_peak_q_y.is_finite()
+                    && out.predicted_peak_tau.is_finite();
+                r.predicted = u8::from(predicted);
                 r.q_y_peak = if predicted {
                     out.predicted_peak_q_y
                 } else {
-                    f64::NAN
+                    0.0
                 };
                 r.tau_peak = if predicted {
                     out.predicted_peak_tau
                 } else {
-                    f64::NAN
+                    0.0
                 };
                 r.iterations = out.iterations;
                 r.estimate_seq = used.map_or(0, |e| e.header.seq);

@@ -242,9 +242,10 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
         assert_eq!(r.iterations, 0);
         assert_eq!(r.estimate_seq, 0, "no estimate used");
         assert!(
-            r.q_y_peak.is_nan() && r.tau_peak.is_nan(),
-            "nothing predicted"
+            r.predicted == 0 && r.q_y_peak == 0.0 && r.tau_peak == 0.0,
+            "nothing predicted, and no NaN published"
         );
+        assert!(r.theta_ref.is_finite() && r.omega_ref.is_finite());
         assert!(r.header.is_valid(), "a fallback is a usable reference");
         u = [d.theta_ref, d.omega_ref];
     }
@@ -369,7 +370,7 @@ fn conventional_generator_is_5_on_fig7s_omega_ref() {
         assert_eq!(r.status(), Some(SolverStatus::Solved), "k = {k}");
         assert_eq!(r.fallback(), Some(FallbackKind::None));
         assert_eq!(r.estimate_seq, 0, "no estimate used");
-        assert!(r.q_y_peak.is_nan() && r.tau_peak.is_nan());
+        assert!(r.predicted == 0 && r.q_y_peak == 0.0 && r.tau_peak == 0.0);
         assert!(r.header.is_valid());
         last = r;
     }
@@ -605,7 +606,7 @@ fn the_conventional_flag_publishes_equation_5() {
     );
     for r in &all {
         assert_eq!(r.generator(), Some(Generator::Conventional));
-        assert!(r.q_y_peak.is_nan());
+        assert!(r.predicted == 0 && r.q_y_peak == 0.0);
         assert_eq!(r.estimate_seq, 0);
     }
     let h = 0.31;
@@ -678,4 +679,34 @@ fn the_model_holds_the_previous_reference_until_it_was_published() {
         "and so do the plans"
     );
     assert!((x_once[2] - x_late[2]).abs() > 1e-4, "the delay matters");
+}
+
+/// A valid, fresh estimate with a NaN in what the MPC reads is refused like a stale one
+/// (InvalidInput, the fallback), not planned from: NaN > resync_theta is false, so the resync
+/// test alone would let it through.
+#[test]
+fn a_non_finite_estimate_is_invalid_input() {
+    let cfg = common::config();
+    let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
+    let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+    node.on_estimate(&estimate(1, T0, 0.0, 0.0, 0.0));
+    node.on_motion(T0, &motion(v, w_c));
+    assert_eq!(node.step(T0).status(), Some(SolverStatus::Solved));
+    for (k, bad) in [
+        (f64::NAN, 0.0, 0.0),
+        (0.0, f64::INFINITY, 0.0),
+        (0.0, 0.0, f64::NAN),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let now = T0 + (k as u64 + 1) * 80 * MS;
+        node.on_estimate(&estimate(k as u64 + 2, now, bad.0, bad.1, bad.2));
+        node.on_motion(now, &motion(v, w_c));
+        let r = node.step(now);
+        assert_eq!(r.status(), Some(SolverStatus::InvalidInput), "{bad:?}");
+        assert!(r.fallback_used());
+        assert!(r.theta_ref.is_finite() && r.omega_ref.is_finite());
+        assert_eq!(r.estimate_seq, 0, "not used");
+    }
 }

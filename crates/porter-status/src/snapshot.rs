@@ -421,8 +421,8 @@ fn values(obs: &Observations) -> SafetyValues {
         theta_ref: r.theta_ref,
         omega_ref: r.omega_ref,
         omega_refc: r.omega_refc,
-        predicted_q_y_peak: finite(r.q_y_peak),
-        predicted_tau_peak: finite(r.tau_peak),
+        predicted_q_y_peak: (r.predicted != 0).then_some(r.q_y_peak).and_then(finite),
+        predicted_tau_peak: (r.predicted != 0).then_some(r.tau_peak).and_then(finite),
         estimate_seq: r.estimate_seq,
         valid: r.header.is_valid(),
     });

@@ -87,6 +87,7 @@ fn observations() -> Observations {
             omega_refc: 1.766,
             q_y_peak: 0.0712,
             tau_peak: 9.5,
+            predicted: 1,
             iterations: 11,
             estimate_seq: 480,
             ..MpcReference::default()
@@ -244,9 +245,11 @@ fn snapshot_numbers() {
 #[test]
 fn json_and_table_carry_the_same_numbers() {
     let mut obs = observations();
-    // A fallback reference last: peaks not predicted (NaN) → null, no predicted margin.
+    // A fallback reference last: peaks not predicted (`predicted` = 0) → null, no predicted
+    // margin.
     let mut r = obs.mpc.last.unwrap();
-    r.q_y_peak = f64::NAN;
+    r.predicted = 0;
+    r.q_y_peak = 0.0;
     r.header.seq = 5;
     obs.note(index_of(MPC_REFERENCE.name()), &r);
     let s = Snapshot::build(&obs);

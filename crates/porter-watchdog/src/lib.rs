@@ -395,6 +395,8 @@ pub struct Watchdog {
     last_tick_ns: Option<u64>,
     /// Deadlines count from here after the watchdog's own stall.
     resumed_ns: u64,
+    /// The last tick before that stall.
+    stalled_at_ns: u64,
     topics: [TopicState; RULES.len()],
     rate_bad: [bool; RULES.len()],
     drive: Option<(u64, DriveStatus)>,
@@ -427,6 +429,7 @@ impl Watchdog {
             started_ns: None,
             last_tick_ns: None,
             resumed_ns: 0,
+            stalled_at_ns: 0,
             topics: [TopicState::default(); RULES.len()],
             rate_bad: [false; RULES.len()],
             drive: None,
@@ -562,8 +565,17 @@ impl Watchdog {
         self.reset_pending = true;
     }
 
-    fn deadline_age(&self, now_ns: u64, t: u64) -> u64 {
-        now_ns.saturating_sub(t.max(self.resumed_ns))
+    /// Age of a topic's last sample for its deadline `deadline_ns`. After the watchdog's own
+    /// stall the age counts from the resumption, but only for a topic that was still alive
+    /// when the stall began: one already dead stays dead.
+    fn deadline_age(&self, now_ns: u64, t: u64, deadline_ns: u64) -> u64 {
+        let alive_at_stall = t.saturating_add(deadline_ns) >= self.stalled_at_ns;
+        let from = if alive_at_stall {
+            t.max(self.resumed_ns)
+        } else {
+            t
+        };
+        now_ns.saturating_sub(from)
     }
 
     fn demand(&self, now_ns: u64) -> Demand {
@@ -591,7 +603,7 @@ impl Watchdog {
                     );
                 }
                 Some(last) => {
-                    let age = self.deadline_age(now_ns, last);
+                    let age = self.deadline_age(now_ns, last, self.s.deadline_ns[i]);
                     if age > self.s.deadline_ns[i] {
                         let what = if rule.judge_valid && t.last_seen_ns.is_some_and(|s| s > last) {
                             "no valid sample"
@@ -768,6 +780,7 @@ impl Watchdog {
             .last_tick_ns
             .is_some_and(|t| now_ns.saturating_sub(t) > self.s.self_stall_ns)
         {
+            self.stalled_at_ns = self.last_tick_ns.unwrap_or(now_ns);
             self.resumed_ns = now_ns;
         }
         self.last_tick_ns = Some(now_ns);

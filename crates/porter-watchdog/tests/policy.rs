@@ -372,6 +372,24 @@ fn the_watchdogs_own_stall_is_not_held_against_the_others() {
 }
 
 #[test]
+fn a_stall_gives_no_grace_to_a_topic_already_dead() {
+    let mut f = Feed::started();
+    f.stop("porter/motion_command", true);
+    f.until(SafetyLevel::SafeStop, 1000).unwrap();
+    // The watchdog stalls for 200 ms; the motion command was dead before: still SAFE_STOP,
+    // and it stays there (no 0.5 s of apparent life that would let the level recover).
+    let stall_end = f.now + 200 * MS;
+    let (s, _) = f.wd.tick(stall_end);
+    assert_eq!(s.level(), SafetyLevel::SafeStop);
+    f.now = stall_end;
+    f.next_tick = stall_end + f.wd.settings().tick_ns;
+    f.next_ns = [stall_end; RULES.len()];
+    f.stop("porter/motion_command", true);
+    f.run(1500);
+    assert_eq!(f.level(), SafetyLevel::SafeStop, "{:?}", f.log);
+}
+
+#[test]
 fn drive_faults_heartbeats_bus_and_imu() {
     // EMCY: EMERGENCY; refused while the EMCY code is active; the error reset (code 0)
     // with the drive still in Fault: accepted, the Fault state given reset_grace to clear.

@@ -26,11 +26,19 @@ pub fn iface() -> String {
     std::env::var("PORTER_TEST_IFACE").unwrap_or_else(|_| "vcan0".into())
 }
 
-/// Where the binaries under test are: `PORTER_BIN_DIR`, else the workspace's target/release,
-/// else target/debug.
+/// Where the binaries under test are: `PORTER_BIN_DIR`, else the profile directory this test
+/// binary was built into (`target/<profile>/deps/<test>` → `target/<profile>/`: a debug test
+/// never runs stale release binaries, whose payload types may be older), else the workspace's
+/// target/release, else target/debug.
 pub fn bin(name: &str) -> PathBuf {
     if let Some(dir) = std::env::var_os("PORTER_BIN_DIR") {
         return Path::new(&dir).join(name);
+    }
+    if let Ok(exe) = std::env::current_exe()
+        && let Some(profile_dir) = exe.parent().and_then(Path::parent)
+        && profile_dir.join(name).is_file()
+    {
+        return profile_dir.join(name);
     }
     let target = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target");
     for profile in ["release", "debug"] {

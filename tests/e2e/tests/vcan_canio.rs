@@ -595,7 +595,9 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
         }
         assert!(
             checked > 100 && wrong == 0,
-            "{wrong} of {checked} RPDOs lost the command"
+            "{wrong} of {checked} RPDOs lost the command (quick stop after the flood: {:?})\n{}",
+            after.quick_stop(),
+            st.logs()
         );
         let nominal_us = 1e6 / st.cfg.can.control_rate_hz;
         assert!(

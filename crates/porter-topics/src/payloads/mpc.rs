@@ -68,7 +68,7 @@ code_enum! {
 /// Layout: 88 bytes, align 8.
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
 #[repr(C)]
-#[type_name("porter::MpcReference::v1")]
+#[type_name("porter::MpcReference::v2")]
 pub struct MpcReference {
     /// Header. `valid` = 0 when neither the solve nor a fallback gave a usable reference.
     pub header: Header,
@@ -78,9 +78,9 @@ pub struct MpcReference {
     pub omega_ref: f64,
     /// The target ω_refc this step answered, rad/s.
     pub omega_refc: f64,
-    /// Predicted peak |q_y| over the horizon, m.
+    /// Predicted peak |q_y| over the horizon, m (0 when `predicted` = 0).
     pub q_y_peak: f64,
-    /// Predicted peak |τ| over the horizon, N·m.
+    /// Predicted peak |τ| over the horizon, N·m (0 when `predicted` = 0).
     pub tau_peak: f64,
     /// Wall time of the whole MPC step (build + solve), ns.
     pub step_time_ns: u64,
@@ -94,11 +94,12 @@ pub struct MpcReference {
     pub fallback_kind: u8,
     /// [`Generator`] code: which reference generator the process runs.
     pub generator: u8,
-    /// Zero.
-    #[serde(skip)]
-    pub _reserved: [u8; 1],
+    /// 1 = `q_y_peak` and `tau_peak` are the solved plan's predictions; 0 = nothing was
+    /// predicted (a fallback, or the conventional generator): both are 0. The MPC never
+    /// publishes NaN.
+    pub predicted: u8,
 }
-impl_payload!(MpcReference, "porter::MpcReference::v1");
+impl_payload!(MpcReference, "porter::MpcReference::v2");
 
 impl MpcReference {
     /// Solver status (`None` for an unknown code).
