@@ -663,11 +663,8 @@ impl Config {
                 )
             });
         }
-        v.check(
-            "estimator.max_gap_periods",
-            e.max_gap_periods >= 1.0,
-            || format!("must be >= 1, got {}", e.max_gap_periods),
-        );
+        v.at_least_one("estimator.max_gap_periods", e.max_gap_periods);
+        v.non_negative("estimator.hold_periods", e.hold_periods);
         let c = &self.control;
         v.positive("control.pitch_kp", c.pitch_kp);
         v.non_negative("control.pitch_kd", c.pitch_kd);
@@ -678,16 +675,8 @@ impl Config {
         v.non_negative("control.yaw_ki", c.yaw_ki);
         v.positive("control.wheel_torque_limit", c.wheel_torque_limit);
         v.positive("control.posture_torque_limit", c.posture_torque_limit);
-        v.check(
-            "control.estimate_stale_periods",
-            c.estimate_stale_periods >= 1.0,
-            || format!("must be >= 1, got {}", c.estimate_stale_periods),
-        );
-        v.check(
-            "control.reference_stale_samples",
-            c.reference_stale_samples >= 1.0,
-            || format!("must be >= 1, got {}", c.reference_stale_samples),
-        );
+        v.at_least_one("control.estimate_stale_periods", c.estimate_stale_periods);
+        v.at_least_one("control.reference_stale_samples", c.reference_stale_samples);
         v.positive("control.motion_stale", c.motion_stale);
         let w = &self.watchdog;
         v.non_negative("watchdog.deadline_floor", w.deadline_floor);
@@ -887,6 +876,11 @@ impl Validator {
     fn positive(&mut self, key: &str, x: f64) {
         self.finite(key, x);
         self.check(key, x > 0.0, || format!("must be > 0, got {x}"));
+    }
+    /// Finite and >= 1 (a count of periods or samples).
+    fn at_least_one(&mut self, key: &str, x: f64) {
+        self.finite(key, x);
+        self.check(key, x >= 1.0, || format!("must be >= 1, got {x}"));
     }
     fn non_negative(&mut self, key: &str, x: f64) {
         self.finite(key, x);

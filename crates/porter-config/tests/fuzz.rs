@@ -147,23 +147,9 @@ const CROSS_CHECKS: &[(&str, &str)] = &[
     ("can.control_rate_hz", "can.drive_rpdo_timeout_ms"),
 ];
 
-/// Float keys whose validation lets a non-finite value through today (reported; shorten this
-/// list when `Config::validate` checks them): `hold_periods` is not checked at all, the
-/// others only `>= 1`, which +inf passes.
-const NON_FINITE_ACCEPTED: &[(&str, &str)] = &[
-    ("estimator.hold_periods", "nan"),
-    ("estimator.hold_periods", "+nan"),
-    ("estimator.hold_periods", "-nan"),
-    ("estimator.hold_periods", "inf"),
-    ("estimator.hold_periods", "+inf"),
-    ("estimator.hold_periods", "-inf"),
-    ("estimator.max_gap_periods", "inf"),
-    ("estimator.max_gap_periods", "+inf"),
-    ("control.estimate_stale_periods", "inf"),
-    ("control.estimate_stale_periods", "+inf"),
-    ("control.reference_stale_samples", "inf"),
-    ("control.reference_stale_samples", "+inf"),
-];
+/// Float keys whose validation lets a non-finite value through (empty: `hold_periods` and the
+/// `>= 1` counts, found by the fuzzer, are checked now). Add a key here only with a reason.
+const NON_FINITE_ACCEPTED: &[(&str, &str)] = &[];
 
 /// Does the error point at `path` (the key itself, an element of it, or the other key of a
 /// comparison, whose message names `path` or which is listed in [`CROSS_CHECKS`])?
