@@ -81,7 +81,15 @@ fn spawn_scanner(
                         failing = true;
                     }
                 }
-                std::thread::sleep(period);
+                // In slices: SIGTERM must not wait a whole period for this thread.
+                let until = std::time::Instant::now() + period;
+                while !stop.load(Ordering::Relaxed) {
+                    let left = until.saturating_duration_since(std::time::Instant::now());
+                    if left.is_zero() {
+                        break;
+                    }
+                    std::thread::sleep(left.min(Duration::from_millis(20)));
+                }
             }
         })
 }
