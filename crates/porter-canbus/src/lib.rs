@@ -95,6 +95,8 @@ pub enum Sent {
 pub struct CanBus {
     sock: CanSocket,
     iface: String,
+    /// Reads with `recvmsg` and the `SO_RXQ_OVFL` counter ([`CanBus::open_counting_drops`]).
+    count_drops: bool,
     /// The kernel's count of frames dropped for this socket (receive queue full), as the last
     /// received frame's `SO_RXQ_OVFL` ancillary data reported it.
     rx_dropped: Cell<u32>,
@@ -102,8 +104,21 @@ pub struct CanBus {
 
 impl CanBus {
     /// Opens `iface` non-blocking, with every error class reported as error frames and without
-    /// receiving its own transmissions.
+    /// receiving its own transmissions. Reads are plain `read(2)`s; the kernel's receive-queue
+    /// drops are not counted ([`CanBus::open_counting_drops`] does).
     pub fn open(iface: &str) -> Result<CanBus, OpenError> {
+        Self::open_with(iface, false)
+    }
+
+    /// [`CanBus::open`], and every received frame carries the socket's drop counter
+    /// (`SO_RXQ_OVFL`, read with `recvmsg`): frames the kernel discarded because the receive
+    /// queue was full are counted ([`CanBus::rx_dropped`]), not silently lost. The process that
+    /// owns the bus (canio) opens it so; a `recvmsg` costs more than a `read` per frame.
+    pub fn open_counting_drops(iface: &str) -> Result<CanBus, OpenError> {
+        Self::open_with(iface, true)
+    }
+
+    fn open_with(iface: &str, count_drops: bool) -> Result<CanBus, OpenError> {
         let sock = CanSocket::open(iface).map_err(|e| classify_open(iface, e))?;
         let io = |source| OpenError::Io {
             iface: iface.to_owned(),
@@ -112,31 +127,33 @@ impl CanBus {
         sock.set_nonblocking(true).map_err(io)?;
         sock.set_error_filter_accept_all().map_err(io)?;
         sock.set_recv_own_msgs(false).map_err(io)?;
-        // Every received frame carries the socket's drop counter: frames the kernel discarded
-        // because the receive queue was full are counted, not silently lost.
-        let one: libc::c_int = 1;
-        // SAFETY: a valid fd and a c_int option value of the right size.
-        let rc = unsafe {
-            libc::setsockopt(
-                sock.as_raw_fd(),
-                libc::SOL_SOCKET,
-                libc::SO_RXQ_OVFL,
-                (&one as *const libc::c_int).cast(),
-                core::mem::size_of::<libc::c_int>() as libc::socklen_t,
-            )
-        };
-        if rc != 0 {
-            return Err(io(io::Error::last_os_error()));
+        if count_drops {
+            let one: libc::c_int = 1;
+            // SAFETY: a valid fd and a c_int option value of the right size.
+            let rc = unsafe {
+                libc::setsockopt(
+                    sock.as_raw_fd(),
+                    libc::SOL_SOCKET,
+                    libc::SO_RXQ_OVFL,
+                    (&one as *const libc::c_int).cast(),
+                    core::mem::size_of::<libc::c_int>() as libc::socklen_t,
+                )
+            };
+            if rc != 0 {
+                return Err(io(io::Error::last_os_error()));
+            }
         }
         Ok(CanBus {
             sock,
             iface: iface.to_owned(),
+            count_drops,
             rx_dropped: Cell::new(0),
         })
     }
 
     /// Frames the kernel dropped for this socket since it was opened (its receive queue was
-    /// full), as of the last frame read. Monotonic (wraps at 2³²).
+    /// full), as of the last frame read. Monotonic (wraps at 2³²). Always 0 unless opened with
+    /// [`CanBus::open_counting_drops`].
     pub fn rx_dropped(&self) -> u32 {
         self.rx_dropped.get()
     }
@@ -148,6 +165,13 @@ impl CanBus {
     /// Reads one frame; `Ok(None)` when nothing is waiting. Allocation-free: `recvmsg` into a
     /// `can_frame` and a fixed control buffer (the `SO_RXQ_OVFL` drop counter).
     pub fn recv(&self) -> Result<Option<Rx>, BusIoError> {
+        if !self.count_drops {
+            return match self.sock.read_raw_frame() {
+                Ok(raw) => Ok(Some(classify_frame(raw.can_id, raw.can_dlc, &raw.data))),
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => Ok(None),
+                Err(e) => Err(self.io_error(e)),
+            };
+        }
         let mut frame = [0u8; 16]; // struct can_frame
         let mut control = [0u64; 8]; // cmsg space, 8-byte aligned
         let mut iov = libc::iovec {

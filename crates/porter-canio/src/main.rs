@@ -46,7 +46,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let iface = cli.iface.unwrap_or_else(|| cfg.can.interface.clone());
     let core = CanioCore::from_config(&cfg, cli.require_safety_state)
         .with_context(|| format!("{}", path.display()))?;
-    let bus = match CanBus::open(&iface) {
+    let bus = match CanBus::open_counting_drops(&iface) {
         Ok(bus) => Some(bus),
         Err(OpenError::NoSuchInterface { .. }) if cli.wait_for_iface => None,
         Err(e) => return Err(e.into()),

@@ -244,7 +244,7 @@ fn on_readable(
 
 /// One reopen attempt: the interface exists and is up.
 fn try_open(iface: &str) -> Option<CanBus> {
-    match CanBus::open(iface) {
+    match CanBus::open_counting_drops(iface) {
         Ok(b) if iface_is_up(b.as_fd(), iface).unwrap_or(false) => Some(b),
         Ok(_) => None,
         Err(e) => {
