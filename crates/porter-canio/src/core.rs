@@ -316,11 +316,11 @@ impl CanioCore {
             let rates = porter_topics::Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
             // The registry's deadline, at least `watchdog.deadline_floor` (the one the watchdog
             // applies to every other topic).
-            let floor = (cfg.watchdog.deadline_floor * 1e9).round() as u64;
+            let floor = core::time::Duration::from_secs_f64(cfg.watchdog.deadline_floor);
             core_cfg.safety_stale_ns = porter_topics::SAFETY_STATE
                 .spec()
-                .stale_after(&rates)
-                .map(|d| (d.as_nanos().min(u128::from(u64::MAX)) as u64).max(floor));
+                .stale_after_at_least(&rates, floor)
+                .map(|d| d.as_nanos().min(u128::from(u64::MAX)) as u64);
         }
         Ok(Self::new(params, master_cfg, core_cfg)?)
     }

@@ -27,6 +27,8 @@
 
 pub mod tuning;
 
+use core::time::Duration;
+
 use nalgebra::Vector3;
 use porter_config::{Bounds, Config, Robot};
 use porter_model::{DiscreteRollLoop, RollLoopModel, tau_nonlinear, theta_ref_conventional};
@@ -371,14 +373,13 @@ impl Controller {
             motion: None,
             reference: None,
             safety: None,
-            safety_stale_ns: {
-                let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
-                let registry = SAFETY_STATE
-                    .spec()
-                    .stale_after(&rates)
-                    .map_or(0, |d| d.as_nanos() as u64);
-                registry.max(secs_to_ns(cfg.watchdog.deadline_floor))
-            },
+            safety_stale_ns: SAFETY_STATE
+                .spec()
+                .stale_after_at_least(
+                    &Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts),
+                    Duration::from_secs_f64(cfg.watchdog.deadline_floor),
+                )
+                .map_or(0, |d| d.as_nanos() as u64),
             safety_reset_count: None,
             fault_reset_request: 0,
             reference_valid: false,

@@ -173,6 +173,12 @@ impl TopicSpec {
         let periods = self.stale_after_periods?;
         self.period(rates).map(|p| p * periods)
     }
+
+    /// [`TopicSpec::stale_after`], but never shorter than `floor` (`watchdog.deadline_floor`):
+    /// the deadline the watchdog judges a topic by, and canio and control the safety state.
+    pub fn stale_after_at_least(&self, rates: &Rates, floor: Duration) -> Option<Duration> {
+        self.stale_after(rates).map(|d| d.max(floor))
+    }
 }
 
 /// A registry entry with its payload type: what the port helpers take.

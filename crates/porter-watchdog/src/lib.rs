@@ -189,13 +189,12 @@ impl Settings {
             .spec()
             .period(&rates)
             .map_or(10_000_000, |d| d.as_nanos() as u64);
-        let floor = ns(w.deadline_floor);
+        let floor = core::time::Duration::from_secs_f64(w.deadline_floor);
         let deadline_ns = RULES.map(|r| {
-            let registry = r
-                .spec
-                .stale_after(&rates)
-                .map_or(u64::MAX / 4, |d| d.as_nanos() as u64);
-            registry.max(floor) + tick
+            r.spec
+                .stale_after_at_least(&rates, floor)
+                .map_or(u64::MAX / 4, |d| d.as_nanos() as u64)
+                + tick
         });
         Settings {
             tick_ns: tick,
