@@ -284,7 +284,7 @@ impl Drop for Proc {
     }
 }
 
-/// One frame seen on the bus, with our monotonic receive time.
+/// One frame seen on the bus, with the kernel's receive time on the monotonic clock.
 #[derive(Debug, Clone, Copy)]
 pub struct Seen {
     pub t_ns: u64,
@@ -316,7 +316,7 @@ impl Sniffer {
                 loop {
                     match bus.recv() {
                         Ok(Some(Rx::Frame(frame))) => f.lock().unwrap().push(Seen {
-                            t_ns: monotonic_ns(),
+                            t_ns: kernel_rx_ns(pfd.fd).unwrap_or_else(monotonic_ns),
                             frame,
                         }),
                         Ok(Some(_)) => {}
@@ -380,6 +380,36 @@ impl Sniffer {
         }
         None
     }
+}
+
+/// The kernel's receive time of the frame just read from `fd` (`SIOCGSTAMPNS`), moved from
+/// CLOCK_REALTIME onto the monotonic clock the tests compare with. A stamp taken when the
+/// sniffer thread gets to read is late by however long the (emulated) machine stalled it: a
+/// 15 ms stall made a drive's 300 ms RPDO timeout look like 285 ms.
+fn kernel_rx_ns(fd: i32) -> Option<u64> {
+    const SIOCGSTAMPNS: libc::c_ulong = 0x8907;
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: SIOCGSTAMPNS writes one timespec; fd is the sniffer's open CAN socket.
+    if unsafe { libc::ioctl(fd, SIOCGSTAMPNS as _, &mut ts) } != 0 {
+        return None;
+    }
+    let rx_real = ts.tv_sec as i128 * 1_000_000_000 + ts.tv_nsec as i128;
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_REALTIME, &mut now) };
+    let now_real = now.tv_sec as i128 * 1_000_000_000 + now.tv_nsec as i128;
+    let age = now_real - rx_real;
+    // A stamp in the future or older than 10 s is not this frame's (clock stepped): unusable.
+    if !(0..10_000_000_000).contains(&age) {
+        return None;
+    }
+    Some(monotonic_ns().saturating_sub(age as u64))
 }
 
 impl Drop for Sniffer {
