@@ -1,7 +1,7 @@
 # shellcheck shell=bash
 # tests/vm/lib.sh: reusable parts of porter's throwaway-VM test runners.
 #
-# Sourced by tests/vcan/with-vcan (and later by a runner that boots systemd as PID 1).
+# Sourced by tests/vcan/with-vcan and tests/vm/with-systemd (systemd as PID 1).
 # It boots Debian's stock kernel under qemu with the host's filesystem shared by virtiofs;
 # see docs/vcan.md and /work/shared/notes/vcan-vm.md for the why.
 #
@@ -11,7 +11,7 @@
 #   vm_guest_prelude > FILE      guest-side helper functions; append a runner's own /init body
 #   vm_initramfs_build FILE      build (or reuse) an initramfs with busybox, modules, FILE as /init
 #   vm_job_create                per-run job dir ($VM_JOB), removed by vm_cleanup
-#   vm_add_share TAG DIR [CACHE] one virtiofsd per share (tag TAG in the guest)
+#   vm_add_share TAG DIR [CACHE] [OPTS]  one virtiofsd per share (tag TAG in the guest)
 #   vm_add_port NAME [FD]        a virtio-serial port named NAME whose output goes to FD
 #   vm_run [KERNEL-ARGS...]      start virtiofsd(s), run qemu under a hard timeout, wait
 #   vm_cleanup                   kill what was started (by PID), remove the job dir
@@ -47,7 +47,7 @@ VM_PIDS=()          # processes started by us, killed by vm_cleanup
 VM_READER_PIDS=()   # cat processes draining the output FIFOs
 VM_FIFOS=()
 VM_TMPS=()          # half-built cache entries, removed by vm_cleanup
-VM_SHARES=()        # "tag|dir|cache"
+VM_SHARES=()        # "tag|dir|cache|opts"
 VM_PORTS=()         # "name|fifo"
 if [[ -z ${VM_QEMU_EXTRA+x} ]]; then VM_QEMU_EXTRA=(); fi # more qemu arguments, for a runner
 VM_JOB=
@@ -404,9 +404,14 @@ vm_job_create() {
     VM_JOB=$(mktemp -d /tmp/porter-vm.XXXXXX)
 }
 
-# vm_add_share TAG DIR [CACHE]: export DIR to the guest as virtiofs tag TAG.
+# vm_add_share TAG DIR [CACHE] [OPTS]: export DIR to the guest as virtiofs tag TAG.
+# CACHE: virtiofsd's cache mode (auto). OPTS, comma-separated:
+#   nosubmounts  do not announce the host's submounts (an overlayfs lower layer needs this:
+#                overlayfs fails a lookup of an automount point with EREMOTE)
+#   ro           make virtiofsd itself read-only where it can (the Rust virtiofsd); the guest
+#                should mount the share with -o ro in any case
 vm_add_share() {
-    VM_SHARES+=("$1|$2|${3:-auto}")
+    VM_SHARES+=("$1|$2|${3:-auto}|${4:-}")
 }
 
 # vm_add_port NAME [FD]: a virtio-serial port NAME; what the guest writes to it goes to FD
@@ -423,13 +428,18 @@ vm_add_port() {
 }
 
 vm_start_virtiofsd() {
-    local tag=$1 dir=$2 cache=$3 sock=$VM_JOB/vfs-$1.sock log=$VM_JOB/virtiofsd-$1.log i
+    local tag=$1 dir=$2 cache=$3 opts=${4:-} sock=$VM_JOB/vfs-$1.sock log=$VM_JOB/virtiofsd-$1.log i
+    local extra=()
     if [[ $VM_VIRTIOFSD_FLAVOR == rust ]]; then
+        [[ ,$opts, == *,nosubmounts,* ]] || extra+=(--announce-submounts)
+        [[ ,$opts, != *,ro,* ]] || extra+=(--readonly)
         "$VM_VIRTIOFSD" --socket-path="$sock" --shared-dir="$dir" --cache="$cache" \
-            --sandbox=chroot --announce-submounts >"$log" 2>&1 </dev/null &
+            --sandbox=chroot "${extra[@]}" >"$log" 2>&1 </dev/null &
     else
+        # (the C virtiofsd of qemu 7.2 has no read-only switch)
+        [[ ,$opts, == *,nosubmounts,* ]] || extra+=(-o announce_submounts)
         "$VM_VIRTIOFSD" --socket-path="$sock" -o source="$dir" -o cache="$cache" \
-            -o sandbox=chroot -o announce_submounts >"$log" 2>&1 </dev/null &
+            -o sandbox=chroot "${extra[@]}" >"$log" 2>&1 </dev/null &
     fi
     VM_PIDS+=("$!")
     for ((i = 0; i < 500; i++)); do
@@ -444,10 +454,10 @@ vm_start_virtiofsd() {
 # vm_run [KERNEL-ARGS...]: boot the guest; returns qemu's exit status (124: timed out).
 # The kernel console goes to $VM_JOB/console.log.
 vm_run() {
-    local kernel accel_args=() args=() s tag dir cache n=0 p name fifo rc=0
+    local kernel accel_args=() args=() s tag dir cache opts n=0 p name fifo rc=0
     for s in "${VM_SHARES[@]}"; do
-        IFS='|' read -r tag dir cache <<<"$s"
-        vm_start_virtiofsd "$tag" "$dir" "$cache"
+        IFS='|' read -r tag dir cache opts <<<"$s"
+        vm_start_virtiofsd "$tag" "$dir" "$cache" "$opts"
         args+=(-chardev "socket,id=vfs$n,path=$VM_JOB/vfs-$tag.sock"
             -device "vhost-user-fs-pci,queue-size=1024,chardev=vfs$n,tag=$tag")
         n=$((n + 1))

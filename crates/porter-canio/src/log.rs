@@ -28,19 +28,23 @@ pub fn log_event(ev: &CanioEvent, params: &ProtocolParams) {
         CanioEvent::LinkDown => {
             tracing::warn!(
                 "CAN interface down: drives quick-stopped by their own timeouts, reopening"
-            )
+            );
+            porter_proc::sd::status(format_args!("CAN interface down: reopening"));
         }
         CanioEvent::LinkUp { reopens } => {
             tracing::info!(reopens, "CAN interface reopened: rebooting every node")
         }
         CanioEvent::PhaseChanged { from, to } => {
-            tracing::info!(from = from.name(), to = to.name(), "phase changed")
+            tracing::info!(from = from.name(), to = to.name(), "phase changed");
+            porter_proc::sd::status(format_args!("bus phase {}", to.name()));
         }
         CanioEvent::QuickStopChanged { from, to } => {
             if to == porter_topics::QuickStopReason::None {
-                tracing::info!(from = from.name(), "quick stop cleared")
+                tracing::info!(from = from.name(), "quick stop cleared");
+                porter_proc::sd::status(format_args!("drives released (quick stop cleared)"));
             } else {
-                tracing::warn!(reason = to.name(), "drives held in quick stop")
+                tracing::warn!(reason = to.name(), "drives held in quick stop");
+                porter_proc::sd::status(format_args!("drives in quick stop: {}", to.name()));
             }
         }
         CanioEvent::BusStateChanged { from, to } => {

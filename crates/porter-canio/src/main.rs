@@ -35,6 +35,11 @@ struct Cli {
     /// safety state is obeyed when present (EMERGENCY → quick stop) but not required.
     #[arg(long)]
     require_safety_state: bool,
+    /// Print the interface it would open (`--iface`, else `can.interface`) and `can.bitrate`
+    /// after validating the configuration, and exit 0: the CAN bring-up unit asks this, so the
+    /// link is configured in one place.
+    #[arg(long)]
+    print_link: bool,
 }
 
 fn main() -> ExitCode {
@@ -42,7 +47,13 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.load_config()?;
+    if cli.print_link {
+        let (cfg, _) = cli.common.load_config()?;
+        let iface = cli.iface.unwrap_or(cfg.can.interface);
+        println!("{iface} {}", cfg.can.bitrate);
+        return Ok(());
+    }
+    let (cfg, path) = cli.common.start(process::CANIO)?;
     let iface = cli.iface.unwrap_or_else(|| cfg.can.interface.clone());
     let core = CanioCore::from_config(&cfg, cli.require_safety_state)
         .with_context(|| format!("{}", path.display()))?;

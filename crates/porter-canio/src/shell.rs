@@ -197,6 +197,7 @@ fn on_timer(
     };
     if let Some(partial) = tick.partial {
         publish(&ports.sensor, partial, &mut trouble.publish);
+        sensor_frames_flow();
     }
     if tick.status_due {
         publish(&ports.status, core.drive_status(now), &mut trouble.publish);
@@ -220,7 +221,10 @@ fn on_readable(
     for _ in 0..MAX_FRAMES_PER_WAKE {
         match bus.recv() {
             Ok(Some(rx)) => match core.on_rx(now, &rx) {
-                Ok(Some(frame)) => publish(&ports.sensor, frame, &mut trouble.publish),
+                Ok(Some(frame)) => {
+                    publish(&ports.sensor, frame, &mut trouble.publish);
+                    sensor_frames_flow();
+                }
                 Ok(None) => {}
                 Err(e) => tracing::debug!(error = %e, "dropped a frame (counted)"),
             },
@@ -240,6 +244,13 @@ fn on_readable(
     }
     core.on_rx_dropped(bus.rx_dropped());
     Flushed::Ok
+}
+
+/// The bus is open and the drives answer: ready (systemd; only the first call sends).
+fn sensor_frames_flow() {
+    porter_proc::sd::ready(format_args!(
+        "bus up, drives answering: sensor frames published"
+    ));
 }
 
 /// One reopen attempt: the interface exists and is up.

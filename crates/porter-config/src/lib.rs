@@ -67,6 +67,18 @@ pub struct Config {
     pub estimator: Estimator,
     pub control: Control,
     pub watchdog: Watchdog,
+    pub ipc: Ipc,
+    pub realtime: Realtime,
+}
+
+/// The iceoryx2 configuration every porter process shares (porter_topics::IpcConfig).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Ipc {
+    /// iceoryx2 root directory (absolute); `$PORTER_IOX2_ROOT` or `--iox2-root` override it.
+    /// The shared-memory name prefix is derived from it, so the root alone decides which
+    /// processes see each other.
+    pub root: String,
 }
 
 /// Table I of the paper: the upper body on the roll axis (Fig. 5).
@@ -435,6 +447,68 @@ pub struct Watchdog {
     pub node_scan_period: f64,
 }
 
+/// Real-time scheduling of each porter process (`porter_proc::realtime`), applied by the
+/// process itself at start: what the kernel or the missing privilege refuses is a warning in
+/// its log, never a crash.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Realtime {
+    pub canio: ProcessRealtime,
+    pub estimator: ProcessRealtime,
+    pub mpc: ProcessRealtime,
+    pub control: ProcessRealtime,
+    pub watchdog: ProcessRealtime,
+}
+
+impl Realtime {
+    /// The settings of a process by its name (`porter_topics::process`), if it has any.
+    pub fn of(&self, process: &str) -> Option<&ProcessRealtime> {
+        match process {
+            "canio" => Some(&self.canio),
+            "estimator" => Some(&self.estimator),
+            "mpc" => Some(&self.mpc),
+            "control" => Some(&self.control),
+            "watchdog" => Some(&self.watchdog),
+            _ => None,
+        }
+    }
+
+    fn each(&self) -> [(&'static str, &ProcessRealtime); 5] {
+        [
+            ("canio", &self.canio),
+            ("estimator", &self.estimator),
+            ("mpc", &self.mpc),
+            ("control", &self.control),
+            ("watchdog", &self.watchdog),
+        ]
+    }
+}
+
+/// sched(7) policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SchedPolicy {
+    /// SCHED_OTHER: the normal time-sharing scheduler.
+    Other,
+    /// SCHED_FIFO: real-time, runs until it blocks or a higher priority preempts it.
+    Fifo,
+    /// SCHED_RR: real-time, round-robin among equal priorities.
+    Rr,
+}
+
+/// One process's scheduling.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessRealtime {
+    pub policy: SchedPolicy,
+    /// 1 … 99 for fifo / rr (higher preempts lower); 0 for other.
+    pub priority: u32,
+    /// CPUs the process may run on (sched_setaffinity); empty = any.
+    pub cpus: Vec<u32>,
+    /// mlockall(MCL_CURRENT | MCL_FUTURE): no page fault in the loop after start-up.
+    pub lock_memory: bool,
+}
+
 impl Config {
     /// Reads, parses and validates a file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
@@ -698,6 +772,37 @@ impl Config {
         v.non_negative("watchdog.recover_after", w.recover_after);
         v.non_negative("watchdog.reset_grace", w.reset_grace);
         v.positive("watchdog.node_scan_period", w.node_scan_period);
+        let root = &self.ipc.root;
+        v.check(
+            "ipc.root",
+            root.starts_with('/') && !root.chars().any(|c| c.is_whitespace() || c.is_control()),
+            || format!("must be an absolute path without whitespace, got {root:?}"),
+        );
+        for (name, rt) in self.realtime.each() {
+            let key = format!("realtime.{name}.priority");
+            match rt.policy {
+                SchedPolicy::Other => v.check(&key, rt.priority == 0, || {
+                    format!("must be 0 with policy \"other\", got {}", rt.priority)
+                }),
+                SchedPolicy::Fifo | SchedPolicy::Rr => {
+                    v.check(&key, (1..=99).contains(&rt.priority), || {
+                        format!(
+                            "must be in 1 ..= 99 for a real-time policy, got {}",
+                            rt.priority
+                        )
+                    })
+                }
+            }
+            let key = format!("realtime.{name}.cpus");
+            for (i, &cpu) in rt.cpus.iter().enumerate() {
+                v.check(&key, cpu < 1024, || {
+                    format!("CPU numbers must be < 1024 (CPU_SETSIZE), got {cpu}")
+                });
+                v.check(&key, !rt.cpus[..i].contains(&cpu), || {
+                    format!("CPU {cpu} is listed twice")
+                });
+            }
+        }
         v.finish()
     }
 

@@ -28,6 +28,8 @@ enum Kind {
     Bool,
     Str,
     FloatArray,
+    /// A list of CPU numbers (`realtime.*.cpus`; shipped empty).
+    IntArray,
 }
 
 /// One `key = value` line of the shipped file.
@@ -45,6 +47,8 @@ struct Leaf {
 fn kind_of(v: &str) -> Kind {
     if v.starts_with('"') {
         Kind::Str
+    } else if v == "[]" || (v.starts_with('[') && !v.contains('.')) {
+        Kind::IntArray
     } else if v.starts_with('[') {
         Kind::FloatArray
     } else if v == "true" || v == "false" {
@@ -179,6 +183,7 @@ fn wrong_types(kind: Kind) -> &'static [&'static str] {
         // Not `[1.0, 2.0, 3.0, 4.0]`: a longer array loads today, its extra elements dropped
         // (the `[f64; 3]` of serde via toml; reported, not fixed here).
         Kind::FloatArray => &["1.0", "[1.0, 2.0]", "[\"a\", 1.0, 2.0]", "[]"],
+        Kind::IntArray => &["1", "[1.5]", "[\"a\"]", "[-1]", "true"],
     }
 }
 
@@ -313,6 +318,7 @@ fn shipped_file_loads_and_has_every_kind() {
         Kind::Bool,
         Kind::Str,
         Kind::FloatArray,
+        Kind::IntArray,
     ] {
         assert!(leaves().iter().any(|l| l.kind == kind), "{kind:?}");
     }

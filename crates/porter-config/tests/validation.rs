@@ -184,3 +184,44 @@ fn the_mpc_margin_and_substeps_are_checked() {
     assert_eq!(e.key(), "plant.support_half_width");
     assert!(e.to_string().contains("plant.track_width / 2 = 0.2"), "{e}");
 }
+
+#[test]
+fn realtime_settings_are_checked() {
+    let cfg = Config::load(&shipped_path()).unwrap();
+    let canio = cfg.realtime.of("canio").unwrap();
+    assert_eq!(
+        (canio.policy, canio.priority, canio.lock_memory),
+        (porter_config::SchedPolicy::Fifo, 80, true)
+    );
+    assert!(cfg.realtime.of("status").is_none());
+    // The real-time section is the last one: replace its first table's lines.
+    let table = |policy: &str, priority: &str, cpus: &str| {
+        let text = shipped_text();
+        let start = text.find("[realtime.canio]").unwrap();
+        let end = start + text[start..].find("lock_memory").unwrap();
+        format!(
+            "{}[realtime.canio]\npolicy = {policy}\npriority = {priority}\ncpus = {cpus}\n{}",
+            &text[..start],
+            &text[end..]
+        )
+    };
+    let e = err_of(&table("\"fifo\"", "0", "[]"));
+    assert_eq!(e.key(), "realtime.canio.priority");
+    assert!(e.to_string().contains("1 ..= 99"), "{e}");
+    let e = err_of(&table("\"fifo\"", "100", "[]"));
+    assert_eq!(e.key(), "realtime.canio.priority");
+    let e = err_of(&table("\"other\"", "5", "[]"));
+    assert!(
+        e.to_string().contains("must be 0 with policy \"other\""),
+        "{e}"
+    );
+    let e = err_of(&table("\"deadline\"", "5", "[]"));
+    assert_eq!(e.key(), "realtime.canio.policy");
+    let e = err_of(&table("\"rr\"", "10", "[1, 1]"));
+    assert_eq!(e.key(), "realtime.canio.cpus");
+    assert!(e.to_string().contains("listed twice"), "{e}");
+    let e = err_of(&table("\"rr\"", "10", "[4096]"));
+    assert!(e.to_string().contains("< 1024"), "{e}");
+    let ok = Config::from_toml_str(&table("\"rr\"", "10", "[0, 1]"), Path::new("t.toml")).unwrap();
+    assert_eq!(ok.realtime.canio.cpus, vec![0, 1]);
+}

@@ -30,7 +30,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.load_config()?;
+    let (cfg, path) = cli.common.start(process::CONTROL)?;
     let core = Controller::new(&cfg);
     let ipc = IpcNode::open(process::CONTROL, &cli.common.ipc()?)?;
     let ports = shell::Ports {

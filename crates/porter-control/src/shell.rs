@@ -51,6 +51,10 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
 
     let mut source = core.source();
     let mut estimate_missing = false;
+    // Missed estimate deadlines, logged at most once a second (a stalling machine misses one
+    // every few frames; the journal must not flood).
+    let mut estimate_gaps = 0u64;
+    let mut gap_logged_ns: Option<u64> = None;
     // Silent until the first enabled command: canio gives enabled drives 0 N·m until a first
     // command arrives, but latches a quick stop on a disabled one (which then needs a reset).
     // Control starts before the estimate settles, so its first commands would be disabled.
@@ -94,6 +98,11 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         if id.has_event_from(&estimate_guard) {
             let r = ports.estimate.drain(|e| {
                 let cmd = core.on_estimate(monotonic_ns(), e);
+                // Ports open and the first input in: ready (systemd), armed or not.
+                porter_proc::sd::ready(format_args!(
+                    "estimates arriving; reference source {}",
+                    core.source().name()
+                ));
                 if !armed && cmd.is_enabled() {
                     armed = true;
                     tracing::info!("first valid estimate: commanding the drives");
@@ -111,6 +120,11 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                         reason = core.reason(),
                         "reference source changed"
                     );
+                    porter_proc::sd::status(format_args!(
+                        "reference source {} ({})",
+                        core.source().name(),
+                        core.reason()
+                    ));
                     source = core.source();
                 }
             });
@@ -123,10 +137,17 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         } else if id.has_missed_deadline(&estimate_guard) && !estimate_missing {
             // canio quick-stops on its own when the commands stop (can.command_stale_cycles).
             estimate_missing = true;
-            tracing::warn!(
-                after_ms = stale.as_secs_f64() * 1e3,
-                "no state estimate: no commands until it returns"
-            );
+            estimate_gaps += 1;
+            let now = monotonic_ns();
+            if gap_logged_ns.is_none_or(|t| now.saturating_sub(t) >= 1_000_000_000) {
+                gap_logged_ns = Some(now);
+                tracing::warn!(
+                    after_ms = stale.as_secs_f64() * 1e3,
+                    gaps = estimate_gaps,
+                    "no state estimate: no commands until it returns (logged at most once a second)"
+                );
+                porter_proc::sd::status(format_args!("no state estimate: no commands"));
+            }
         }
         CallbackProgression::Continue
     })?;

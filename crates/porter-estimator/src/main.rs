@@ -28,7 +28,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.load_config()?;
+    let (cfg, path) = cli.common.start(process::ESTIMATOR)?;
     let estimator = Estimator::new(&cfg);
     let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
     let stale_after = SENSOR_FRAME

@@ -25,7 +25,16 @@ struct Watch {
     valid: bool,
     publish: Throttle,
     receive: Throttle,
+    /// Missed deadlines, and when one was last logged [ns]: a bus that stalls every few frames
+    /// (a loaded machine) must not flood the journal with a stopped / resumed pair each time.
+    gaps: u64,
+    gap_logged_ns: Option<u64>,
+    /// The last stop was logged, so its resumption is.
+    stop_logged: bool,
 }
+
+/// At most one "sensor frames stopped" line per this long [ns].
+const GAP_LOG_EVERY_NS: u64 = 1_000_000_000;
 
 impl Watch {
     fn on_estimate(&mut self, est: &Estimator, e: &StateEstimate) {
@@ -114,17 +123,31 @@ pub fn run(
                 watch.flowing = true;
                 if before == 0 {
                     tracing::info!("first sensor frame");
-                } else {
+                    porter_proc::sd::ready(format_args!("estimating from the sensor frames"));
+                } else if watch.stop_logged {
+                    watch.stop_logged = false;
                     tracing::info!(frames = watch.frames, "sensor frames resumed");
+                    porter_proc::sd::status(format_args!("estimating (sensor frames resumed)"));
                 }
             }
         } else if id.has_missed_deadline(&guard) && watch.flowing {
             watch.flowing = false;
-            tracing::warn!(
-                stale_after_ms = stale_after.as_secs_f64() * 1e3,
-                frames = watch.frames,
-                "sensor frames stopped"
-            );
+            watch.gaps += 1;
+            let now = porter_topics::monotonic_ns();
+            if watch
+                .gap_logged_ns
+                .is_none_or(|t| now.saturating_sub(t) >= GAP_LOG_EVERY_NS)
+            {
+                watch.gap_logged_ns = Some(now);
+                watch.stop_logged = true;
+                tracing::warn!(
+                    stale_after_ms = stale_after.as_secs_f64() * 1e3,
+                    frames = watch.frames,
+                    gaps = watch.gaps,
+                    "sensor frames stopped (gaps: all so far; logged at most once a second)"
+                );
+                porter_proc::sd::status(format_args!("waiting: sensor frames stopped"));
+            }
         }
         CallbackProgression::Continue
     })?;

@@ -193,9 +193,13 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
         count(&all, "sensor frames stopped"),
         count(&all, "sensor frames resumed"),
     );
-    // Every stop but the last one is followed by one resume (bursts may also be slow enough
-    // for a deadline to pass between them on a busy machine).
-    assert!(stops >= 2 && resumes == stops - 1, "{all:?}");
+    // A stop is logged at most once a second (the shell's GAP_LOG_EVERY_NS: a stalling bus
+    // must not flood the journal), and each logged stop but possibly the last is followed by
+    // one resume; the gaps counter still counts every missed deadline.
+    assert!(
+        stops >= 1 && (resumes == stops || resumes + 1 == stops),
+        "{all:?}"
+    );
     assert_eq!(count(&all, "estimator stopped"), 1, "{all:?}");
 }
 

@@ -241,6 +241,7 @@ pub struct DenseQp {
 
 /// The condensed QP of one step, rebuilt in place from each input: the cost (33) and the
 /// constraints (39), (40), (43) as clarabel's P, q, A, b. Owns every work buffer.
+#[derive(Clone)]
 pub struct QpBuilder {
     params: MpcParams,
     prediction: Prediction,
@@ -632,6 +633,29 @@ impl Mpc {
 
     pub fn params(&self) -> &MpcParams {
         self.qp.params()
+    }
+
+    /// An independent copy (allocates; not for the real-time loop): a solver built as
+    /// [`Mpc::new`] builds it (the same equilibration, from the same at-rest data) with this
+    /// one's plan. Every solve starts afresh (clarabel's default start, no warm start, the QP
+    /// rebuilt from the input), so the copy's steps equal this one's for the same inputs
+    /// (tested). porter-record's replay tries several hypotheses about a step's inputs on
+    /// copies.
+    pub fn try_clone(&self) -> Result<Self, MpcError> {
+        // The builder's matrices are copied, its QP rebuilt on the data `new` builds the
+        // solver from.
+        let mut qp = self.qp.clone();
+        qp.build(&MpcInput::at_rest(0.0, 1.0));
+        let solver = new_solver(&qp, &self.cones, &self.settings)?;
+        Ok(Mpc {
+            qp,
+            settings: self.settings.clone(),
+            cones: self.cones.clone(),
+            solver,
+            plan: self.plan.clone(),
+            plan_age: self.plan_age,
+            have_plan: self.have_plan,
+        })
     }
 
     /// The QP builder (its buffers hold the last step's QP).

@@ -43,7 +43,7 @@ fn main() -> ExitCode {
 }
 
 fn run_mpc(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.load_config()?;
+    let (cfg, path) = cli.common.start(process::MPC)?;
     let generator = match cli.generator {
         GeneratorArg::Mpc => Generator::Mpc,
         GeneratorArg::Conventional => Generator::Conventional,
@@ -80,10 +80,14 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
     let mut io_trouble = Throttle::new(1_000_000_000);
     let mut last_fallback = FallbackKind::None;
     let mut steps = 0u64;
+    let mut have_estimate = false;
     let exit = run(&ws, |id| {
         let mut take_latest = |now: u64, core: &mut ReferenceGenerator| {
             match estimate.latest() {
-                Ok(Some(e)) => core.on_estimate(&e),
+                Ok(Some(e)) => {
+                    have_estimate = true;
+                    core.on_estimate(&e);
+                }
                 Ok(None) => {}
                 Err(e) => {
                     if let Some(n) = io_trouble.hit(now) {
@@ -118,6 +122,9 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
             // reference went out (see on_published; the publish itself is microseconds).
             core.on_published(t0 + r.step_time_ns);
             steps += 1;
+            if have_estimate {
+                porter_proc::sd::ready(format_args!("{generator}: planning from the estimates"));
+            }
             let status = r.status().expect("the core writes known codes");
             let fallback = r.fallback().expect("the core writes known codes");
             if generator == Generator::Mpc
@@ -136,8 +143,12 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
             if fallback != last_fallback {
                 if fallback == FallbackKind::None {
                     tracing::info!(after = %last_fallback, "MPC back on the QP solution");
+                    porter_proc::sd::status(format_args!("{generator}: on the QP solution"));
                 } else {
                     tracing::warn!(fallback = %fallback, before = %last_fallback, status = %status, "MPC fallback changed");
+                    porter_proc::sd::status(format_args!(
+                        "{generator}: fallback {fallback} (solver {status})"
+                    ));
                 }
                 last_fallback = fallback;
             }

@@ -96,6 +96,7 @@ pub struct ReferenceGenerator {
     resyncs: u64,
 }
 
+#[derive(Clone)]
 struct RollModel {
     roll: porter_model::DiscreteRollLoop,
     continuous: porter_model::RollLoopModel,
@@ -132,6 +133,7 @@ impl RollModel {
     }
 }
 
+#[derive(Clone)]
 struct Shadow {
     roll: porter_model::DiscreteRollLoop,
     x_r: nalgebra::Vector3<f64>,
@@ -190,6 +192,32 @@ impl ReferenceGenerator {
             },
             resync_theta: cfg.mpc.resync_theta,
             resyncs: 0,
+        })
+    }
+
+    /// An independent copy with a solver of its own ([`Mpc::try_clone`]; allocates, not for
+    /// the real-time loop): what the two do with the same inputs from here is the same.
+    pub fn try_clone(&self) -> Result<Self, MpcError> {
+        let mpc = match &self.mpc {
+            Some(m) => Some(Box::new(m.try_clone()?)),
+            None => None,
+        };
+        Ok(Self {
+            generator: self.generator,
+            mpc,
+            robot: self.robot,
+            estimate_stale_after_ns: self.estimate_stale_after_ns,
+            motion_stale_after_ns: self.motion_stale_after_ns,
+            period_ns: self.period_ns,
+            estimate: self.estimate,
+            motion_at_ns: self.motion_at_ns,
+            v_ref: self.v_ref,
+            omega_refc: self.omega_refc,
+            u_prev: self.u_prev,
+            shadow: self.shadow.clone(),
+            model: self.model.clone(),
+            resync_theta: self.resync_theta,
+            resyncs: self.resyncs,
         })
     }
 
@@ -437,6 +465,63 @@ impl Throttle {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A copy made mid-run steps exactly as the original from there (bit for bit): every
+    /// solve starts afresh, so the copy's new solver gives what the old one gives.
+    #[test]
+    fn a_copy_steps_exactly_as_the_original() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+        let cfg = Config::load(std::path::Path::new(path)).unwrap();
+        let feed = |g: &mut ReferenceGenerator, k: u64| {
+            let t = 1_000_000_000 + k * g.period_ns();
+            let x = k as f64 * 0.3;
+            let mut e = StateEstimate {
+                theta: 0.01 * x.sin(),
+                theta_dot: 0.003 * x.cos(),
+                theta_ddot: -0.001 * x.sin(),
+                v: 1.0,
+                validity: porter_topics::estimate_valid::REQUIRED,
+                ..StateEstimate::default()
+            };
+            e.header.seq = k + 1;
+            e.header.stamp_ns = t - 1_000_000;
+            e.header.set_valid(true);
+            let mut m = MotionCommand {
+                v_ref: 1.0,
+                omega_refc: if k >= 10 { 1.5 } else { 0.0 },
+                ..MotionCommand::default()
+            };
+            m.header.set_valid(true);
+            g.on_motion(t - 2_000_000, &m);
+            g.on_estimate(&e);
+            let r = g.step(t);
+            g.on_published(t + 1_500_000);
+            r
+        };
+        let mut a = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+        for k in 0..8 {
+            feed(&mut a, k);
+        }
+        let mut b = a.try_clone().unwrap();
+        let bits =
+            |r: &MpcReference| [r.theta_ref, r.omega_ref, r.q_y_peak, r.tau_peak].map(f64::to_bits);
+        let mut solved = 0;
+        for k in 8..30 {
+            let (ra, rb) = (feed(&mut a, k), feed(&mut b, k));
+            assert_eq!(bits(&ra), bits(&rb), "step {k}");
+            assert_eq!(
+                (ra.iterations, ra.solver_status, ra.fallback_kind),
+                (rb.iterations, rb.solver_status, rb.fallback_kind)
+            );
+            solved += usize::from(ra.status() == Some(SolverStatus::Solved));
+        }
+        assert!(solved >= 15, "{solved} of 22 steps solved");
+        assert!(
+            a.u_prev()[1] > 0.5,
+            "the turn was planned: ω_ref {}",
+            a.u_prev()[1]
+        );
+    }
 
     #[test]
     fn throttle_lets_one_line_per_interval_through() {

@@ -1,7 +1,13 @@
-//! The edge every porter binary shares: logs to stderr through `tracing` (level from
-//! `RUST_LOG`, default `info`; colour only on a terminal, so journald and test logs stay plain),
-//! and the exit-code convention: 0 on a clean stop (SIGTERM / SIGINT), 1 on a start-up or fatal
-//! error with the whole context chain on stderr, 2 on a bad command line (clap's own).
+//! The edge every porter binary shares: logging through `tracing` (level from `RUST_LOG`,
+//! default `info`) to journald when systemd connected stderr to the journal, else to stderr
+//! (colour only on a terminal); systemd's notification protocol ([`sd`]); real-time scheduling
+//! from the config ([`realtime`]); and the exit-code convention: 0 on a clean stop (SIGTERM /
+//! SIGINT), 1 on a start-up or fatal error with the whole context chain on stderr, 2 on a bad
+//! command line (clap's own).
+
+pub mod privileges;
+pub mod realtime;
+pub mod sd;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -9,6 +15,9 @@ use std::process::ExitCode;
 
 use porter_config::Config;
 use porter_topics::IpcConfig;
+
+/// `ipc.root` of the configuration [`ProcessArgs::load_config`] read (one per process).
+static CONFIGURED_ROOT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
 
 /// The flags every porter process takes (`#[command(flatten)]` into its own `Cli`).
 #[derive(Debug, Clone, clap::Args)]
@@ -25,12 +34,47 @@ pub struct ProcessArgs {
 impl ProcessArgs {
     /// The validated configuration and the file it came from (`porter_config::load`).
     pub fn load_config(&self) -> anyhow::Result<(Config, PathBuf)> {
-        Ok(porter_config::load(self.config.as_deref())?)
+        let (cfg, path) = porter_config::load(self.config.as_deref())?;
+        let _ = CONFIGURED_ROOT.set(cfg.ipc.root.clone());
+        Ok((cfg, path))
     }
 
-    /// The iceoryx2 root (`IpcConfig::resolve`).
+    /// [`load_config`](Self::load_config), then the real-time scheduling of `process`
+    /// (`[realtime.<process>]`, [`realtime::apply`]) — what a porter process does first.
+    pub fn start(&self, process: &str) -> anyhow::Result<(Config, PathBuf)> {
+        let (cfg, path) = self.load_config()?;
+        if let Some(rt) = cfg.realtime.of(process) {
+            realtime::apply(process, rt);
+        }
+        Ok((cfg, path))
+    }
+
+    /// The iceoryx2 root: `--iox2-root`, else `$PORTER_IOX2_ROOT`, else `ipc.root` of the
+    /// configuration loaded before (`IpcConfig::resolve_or`).
+    ///
+    /// Run as root against a root directory another user owns (an operator's `sudo
+    /// porter-status` on the robot PC), the process first becomes that user
+    /// ([`privileges::adopt_owner_of`]): files it would create as root there could not be
+    /// opened or cleaned up by the services.
     pub fn ipc(&self) -> anyhow::Result<IpcConfig> {
-        Ok(IpcConfig::resolve(self.iox2_root.as_deref())?)
+        let ipc = IpcConfig::resolve_or(
+            self.iox2_root.as_deref(),
+            CONFIGURED_ROOT.get().map(String::as_str),
+        )?;
+        match privileges::adopt_owner_of(ipc.root()) {
+            Ok(None) => {}
+            Ok(Some(b)) => tracing::info!(
+                uid = b.uid,
+                gid = b.gid,
+                root = ipc.root(),
+                "running as root: switched to the owner of the iceoryx2 root"
+            ),
+            Err(e) => anyhow::bail!(
+                "running as root, cannot become the owner of the iceoryx2 root {}: {e}",
+                ipc.root()
+            ),
+        }
+        Ok(ipc)
     }
 }
 
@@ -53,15 +97,58 @@ impl Throttle {
 }
 
 /// Sets up logging. Call once, first thing in `main`.
+///
+/// To journald (structured fields, priorities) when `JOURNAL_STREAM` names our stderr — what
+/// systemd sets for a unit whose output goes to the journal (systemd.exec(5)) — else plain
+/// text on stderr.
 pub fn init_logging() {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let filter = || {
+        tracing_subscriber::EnvFilter::try_from_default_env()
+            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"))
+    };
+    let mut journal_error = None;
+    if stderr_is_journal() {
+        match tracing_journald::layer() {
+            Ok(layer) => {
+                tracing_subscriber::registry()
+                    .with(filter())
+                    .with(layer)
+                    .init();
+                return;
+            }
+            Err(e) => journal_error = Some(e),
+        }
+    }
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
+        .with_env_filter(filter())
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         .init();
+    if let Some(e) = journal_error {
+        tracing::warn!(error = %e, "stderr is the journal but its socket is not usable; logging as text");
+    }
+}
+
+/// `JOURNAL_STREAM` is `<dev>:<inode>` of the journal stream; it applies only while stderr is
+/// still that stream (a child whose stderr was redirected inherits the variable).
+fn stderr_is_journal() -> bool {
+    let Ok(v) = std::env::var("JOURNAL_STREAM") else {
+        return false;
+    };
+    let Some((dev, ino)) = v.split_once(':') else {
+        return false;
+    };
+    let (Ok(dev), Ok(ino)) = (dev.parse::<u64>(), ino.parse::<u64>()) else {
+        return false;
+    };
+    // SAFETY: fstat on fd 2 into a zeroed struct.
+    let mut st: libc::stat = unsafe { std::mem::zeroed() };
+    if unsafe { libc::fstat(2, &mut st) } != 0 {
+        return false;
+    }
+    st.st_dev == dev && st.st_ino == ino
 }
 
 /// The termination handler and logging set up, then `run`; its error becomes exit code 1 with `name: error: <chain>`.
@@ -71,7 +158,18 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     // with a clean exit, instead of killing the process half-way (exit 143).
     porter_topics::install_termination_handler();
     init_logging();
-    match run() {
+    match sd::init() {
+        Ok(sd::Supervision::None) => {}
+        Ok(sd::Supervision::Systemd { ping_every }) => {
+            tracing::info!(watchdog_ping_every = ?ping_every, "started by systemd (Type=notify)");
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "NOTIFY_SOCKET set but unusable; systemd will not see READY")
+        }
+    }
+    let result = run();
+    sd::stopping();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("{name}: error: {e:#}");

@@ -76,6 +76,20 @@ enum Command {
         #[arg(long, value_name = "SECONDS")]
         duration: Option<f64>,
     },
+    /// Stand in for the "follow the human" layer: publish a constant motion command (v_ref,
+    /// ω_refc) at its registry rate until SIGTERM / SIGINT. `porter-sim motion` holds the
+    /// robot still: what the simulated robot PC runs as its motion source.
+    Motion {
+        /// Travel velocity reference v_ref [m/s].
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        v_ref: f64,
+        /// Turning angular velocity target ω_refc [rad/s].
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+        omega_refc: f64,
+        /// iceoryx2 root path, overriding $PORTER_IOX2_ROOT.
+        #[arg(long, value_name = "DIR")]
+        iox2_root: Option<String>,
+    },
     /// Play a scenario through a running stack (as the motion-command source) and record every
     /// topic of the run; writes the paper's CSVs and plot from the plant's truth.
     Scenario {
@@ -200,9 +214,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             iox2_root,
             ready_timeout,
         } => {
-            let ipc = porter_topics::IpcConfig::resolve(iox2_root.as_deref())?;
+            let ipc =
+                porter_topics::IpcConfig::resolve_or(iox2_root.as_deref(), Some(&cfg.ipc.root))?;
             let timeout = positive_seconds("--ready-timeout", ready_timeout)?;
             run_live(&cfg, &ipc, scenario, &out, timeout)
+        }
+        Command::Motion {
+            v_ref,
+            omega_refc,
+            iox2_root,
+        } => {
+            if !(v_ref.is_finite() && omega_refc.is_finite()) {
+                return Err(UsageError(format!(
+                    "--v-ref {v_ref} --omega-refc {omega_refc}: must be finite"
+                ))
+                .into());
+            }
+            let ipc =
+                porter_topics::IpcConfig::resolve_or(iox2_root.as_deref(), Some(&cfg.ipc.root))?;
+            run_motion(&ipc, v_ref, omega_refc)
         }
         Command::Up {
             iface,
@@ -211,12 +241,50 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             iox2_root,
             ready_timeout,
         } => {
-            let ipc = porter_topics::IpcConfig::resolve(iox2_root.as_deref())?;
+            let ipc =
+                porter_topics::IpcConfig::resolve_or(iox2_root.as_deref(), Some(&cfg.ipc.root))?;
             let timeout = positive_seconds("--ready-timeout", ready_timeout)?;
             let iface = iface.unwrap_or_else(|| cfg.can.interface.clone());
             run_up(&cfg, &path, &ipc, &iface, scenario, &out, timeout)
         }
     }
+}
+
+/// `porter-sim motion`: a constant, valid MotionCommand at the topic's nominal rate.
+fn run_motion(ipc: &porter_topics::IpcConfig, v_ref: f64, omega_refc: f64) -> anyhow::Result<()> {
+    use porter_topics::{CallbackProgression, MOTION_COMMAND, MotionCommand, Rate, TopicsError};
+    let node = porter_topics::IpcNode::open(porter_topics::process::MOTION, ipc)?;
+    let out = node.publisher(MOTION_COMMAND)?;
+    let Rate::Fixed(hz) = MOTION_COMMAND.spec().rate else {
+        anyhow::bail!("porter/motion_command has no fixed rate in the registry");
+    };
+    let ws = porter_topics::waitset()?;
+    let tick = ws
+        .attach_interval(Duration::from_secs_f64(1.0 / hz))
+        .map_err(|source| TopicsError::Attach {
+            what: "the motion interval",
+            source,
+        })?;
+    tracing::info!(v_ref, omega_refc, rate_hz = hz, root = %ipc.root(), "publishing porter/motion_command");
+    let mut m = MotionCommand {
+        v_ref,
+        omega_refc,
+        ..Default::default()
+    };
+    m.header.set_valid(true);
+    let mut trouble = porter_proc::Throttle::default();
+    porter_topics::run(&ws, |id| {
+        if id.has_event_from(&tick)
+            && let Err(e) = out.publish(m)
+            && trouble.hit()
+        {
+            tracing::error!(error = %e, "publishing porter/motion_command");
+        }
+        CallbackProgression::Continue
+    })?;
+    drop(tick);
+    tracing::info!("motion source stopped");
+    Ok(())
 }
 
 fn positive_seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
@@ -475,7 +543,9 @@ fn run_drives(
     let schedule = inject::schedule(specs, &params).map_err(|e| UsageError(e.to_string()))?;
     let iface = iface.unwrap_or_else(|| cfg.can.interface.clone());
     let robot = SimulatedRobot::new(params, cfg.robot, cfg.plant, schedule);
-    let summary = drives::run(robot, &iface, duration)?;
+    // $PORTER_IOX2_ROOT, else ipc.root of the configuration (the installed robot PC's).
+    let ipc = porter_topics::IpcConfig::resolve_or(None, Some(&cfg.ipc.root))?;
+    let summary = drives::run_with_ipc(robot, &iface, duration, &ipc)?;
     tracing::info!(%summary, "porter-sim drives: done");
     println!("porter-sim drives: {summary}");
     Ok(())

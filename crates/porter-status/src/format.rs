@@ -9,7 +9,7 @@ pub fn json(s: &Snapshot) -> String {
     serde_json::to_string_pretty(s).expect("a snapshot always serialises")
 }
 
-fn opt<T>(v: Option<T>, f: impl FnOnce(T) -> String) -> String {
+pub(crate) fn opt<T>(v: Option<T>, f: impl FnOnce(T) -> String) -> String {
     v.map_or_else(|| "-".to_owned(), f)
 }
 
@@ -17,7 +17,7 @@ fn yes_no(b: bool) -> &'static str {
     if b { "yes" } else { "no" }
 }
 
-fn ms(s: f64) -> String {
+pub(crate) fn ms(s: f64) -> String {
     if s < 10.0 {
         format!("{:.1} ms", s * 1e3)
     } else {
@@ -25,7 +25,7 @@ fn ms(s: f64) -> String {
     }
 }
 
-fn us(ns: u64) -> String {
+pub(crate) fn us(ns: u64) -> String {
     format!("{:.0} µs", ns as f64 / 1e3)
 }
 

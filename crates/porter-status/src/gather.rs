@@ -1,5 +1,6 @@
-//! The I/O part: a node named `status`, a subscriber per registry topic, one window of samples
-//! taken while sleeping in a WaitSet, then the node list. Everything it sees goes into
+//! The I/O part: a node named `status` with a subscriber per registry topic ([`Probe`]), the
+//! samples of a window (taken while sleeping in a WaitSet for the one-shot [`gather`], or drained
+//! at the caller's pace for `--watch`), then the node list. Everything it sees goes into
 //! [`Observations`]; the numbers are made by [`Snapshot::build`](crate::Snapshot::build).
 //!
 //! The node is created directly, **without** the dead-node cleanup `IpcNode::open` runs, and
@@ -42,7 +43,8 @@ pub struct Settings {
 /// A registry topic's subscriber with its payload type erased, feeding [`Observations`].
 trait Sampler {
     fn attachable(&self) -> &dyn AnySubscriber;
-    fn drain_into(&self, obs: &mut Observations) -> Result<(), TopicsError>;
+    /// Every pending sample, noted into each of `obs` (the overlapping windows of `--watch`).
+    fn drain_into(&self, obs: &mut [Observations]) -> Result<(), TopicsError>;
 }
 
 struct Typed<T: Payload> {
@@ -55,8 +57,14 @@ impl<T: Payload> Sampler for Typed<T> {
         &self.sub
     }
 
-    fn drain_into(&self, obs: &mut Observations) -> Result<(), TopicsError> {
-        self.sub.drain(|p| obs.note(self.index, p)).map(|_| ())
+    fn drain_into(&self, obs: &mut [Observations]) -> Result<(), TopicsError> {
+        self.sub
+            .drain(|p| {
+                for o in obs.iter_mut() {
+                    o.note(self.index, p);
+                }
+            })
+            .map(|_| ())
     }
 }
 
@@ -79,80 +87,140 @@ impl TopicVisitor for Open<'_> {
     }
 }
 
+/// The status tool's read-only node under a root with one subscriber per registry topic, kept
+/// open for as long as it lives (`--watch` keeps one across refreshes).
+pub struct Probe {
+    // Dropped in this order: the ports before their node.
+    samplers: Vec<Box<dyn Sampler>>,
+    node: Node<Service>,
+    config: IpcConfig,
+}
+
+impl core::fmt::Debug for Probe {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Probe")
+            .field("root", &self.config.root())
+            .field("node", &self.node.id())
+            .field("subscribers", &self.samplers.len())
+            .finish()
+    }
+}
+
+impl Probe {
+    /// Creates the node `status` under `config`'s root (iceoryx2's automatic cleanups off, see
+    /// the module docs) and a subscriber per registry topic.
+    pub fn open(config: &IpcConfig) -> Result<Self, StatusError> {
+        let mut iox = config.iceoryx2()?;
+        // Read-only: iceoryx2 0.10 would otherwise remove dead nodes when this node is created
+        // or dropped and when a service is opened, and the dead process would vanish from the
+        // list.
+        iox.global.node.cleanup_dead_nodes_on_creation = false;
+        iox.global.node.cleanup_dead_nodes_on_destruction = false;
+        iox.global.service.cleanup_dead_nodes_on_open = false;
+        let node_error = |reason: String| StatusError::Node {
+            root: config.root().to_owned(),
+            reason,
+        };
+        let name = NodeName::new(process::STATUS).map_err(|e| node_error(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&iox)
+            .create::<Service>()
+            .map_err(|e| node_error(e.to_string()))?;
+        let mut open = Open {
+            node: &node,
+            out: Ok(Vec::new()),
+        };
+        visit_topics(&mut open);
+        let samplers = open.out?;
+        Ok(Self {
+            samplers,
+            node,
+            config: config.clone(),
+        })
+    }
+
+    /// Empty observations starting at `window_start_ns`, naming this probe's node as the tool's
+    /// own.
+    pub fn observations(&self, settings: &Settings, window_start_ns: u64) -> Observations {
+        let mut obs = Observations::new(
+            self.config.root(),
+            settings.rates,
+            settings.q_y_max,
+            window_start_ns,
+        );
+        obs.own_node_id = Some(self.node.id().to_string());
+        obs
+    }
+
+    /// Sleeps in a WaitSet on every topic's notifications for up to `timeout`, noting each
+    /// sample into every one of `obs`. SIGTERM / SIGINT end the wait early (`Some(Terminated)`).
+    pub fn wait(
+        &self,
+        obs: &mut [Observations],
+        timeout: Duration,
+    ) -> Result<Option<Exit>, StatusError> {
+        let ws = waitset()?;
+        let guards = self
+            .samplers
+            .iter()
+            .map(|s| {
+                ws.attach_notification(s.attachable())
+                    .map_err(|source| TopicsError::Attach {
+                        what: s.attachable().spec().name,
+                        source,
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut failure = None;
+        let exit = run_for(&ws, timeout, |id| {
+            for (guard, sampler) in guards.iter().zip(&self.samplers) {
+                if id.has_event_from(guard)
+                    && let Err(e) = sampler.drain_into(obs)
+                {
+                    failure = Some(e);
+                    return CallbackProgression::Stop;
+                }
+            }
+            CallbackProgression::Continue
+        })?;
+        match failure {
+            Some(e) => Err(e.into()),
+            None => Ok(exit),
+        }
+    }
+
+    /// Notes every pending sample of every topic into each of `obs`, without waiting.
+    pub fn drain(&self, obs: &mut [Observations]) -> Result<(), StatusError> {
+        for s in &self.samplers {
+            s.drain_into(obs)?;
+        }
+        Ok(())
+    }
+
+    /// Closes a window: the publishers connected to each topic now, and the node list (which
+    /// only reads). The caller sets `obs.now_ns`.
+    pub fn conclude(&self, obs: &mut Observations) -> Result<(), StatusError> {
+        for (log, s) in obs.topics.iter_mut().zip(&self.samplers) {
+            log.publishers = s.attachable().publisher_count();
+        }
+        obs.nodes = list_nodes(&self.config)?;
+        Ok(())
+    }
+}
+
 /// Samples every registry topic under `config`'s root for `settings.window`, then lists the
 /// nodes. SIGTERM / SIGINT end the window early (what was seen is still returned).
 pub fn gather(config: &IpcConfig, settings: &Settings) -> Result<Observations, StatusError> {
-    let mut iox = config.iceoryx2()?;
-    // Read-only: iceoryx2 0.10 would otherwise remove dead nodes when this node is created or
-    // dropped and when a service is opened, and the dead process would vanish from the list.
-    iox.global.node.cleanup_dead_nodes_on_creation = false;
-    iox.global.node.cleanup_dead_nodes_on_destruction = false;
-    iox.global.service.cleanup_dead_nodes_on_open = false;
-    let node_error = |reason: String| StatusError::Node {
-        root: config.root().to_owned(),
-        reason,
-    };
-    let name = NodeName::new(process::STATUS).map_err(|e| node_error(format!("{e:?}")))?;
-    let node = NodeBuilder::new()
-        .name(&name)
-        .config(&iox)
-        .create::<Service>()
-        .map_err(|e| node_error(e.to_string()))?;
-    let mut open = Open {
-        node: &node,
-        out: Ok(Vec::new()),
-    };
-    visit_topics(&mut open);
-    let samplers = open.out?;
-
-    let ws = waitset()?;
-    let guards = samplers
-        .iter()
-        .map(|s| {
-            ws.attach_notification(s.attachable())
-                .map_err(|source| TopicsError::Attach {
-                    what: s.attachable().spec().name,
-                    source,
-                })
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-
-    let mut obs = Observations::new(
-        config.root(),
-        settings.rates,
-        settings.q_y_max,
-        monotonic_ns(),
-    );
-    obs.own_node_id = Some(node.id().to_string());
-    let mut failure = None;
-    let exit = run_for(&ws, settings.window, |id| {
-        for (guard, sampler) in guards.iter().zip(&samplers) {
-            if id.has_event_from(guard)
-                && let Err(e) = sampler.drain_into(&mut obs)
-            {
-                failure = Some(e);
-                return CallbackProgression::Stop;
-            }
-        }
-        CallbackProgression::Continue
-    })?;
-    if let Some(e) = failure {
-        return Err(e.into());
-    }
+    let probe = Probe::open(config)?;
+    let mut obs = probe.observations(settings, monotonic_ns());
+    let exit = probe.wait(core::slice::from_mut(&mut obs), settings.window)?;
     // Whatever arrived with the last wake-up.
-    for s in &samplers {
-        s.drain_into(&mut obs)?;
-    }
+    probe.drain(core::slice::from_mut(&mut obs))?;
     obs.now_ns = monotonic_ns();
-    for (log, s) in obs.topics.iter_mut().zip(&samplers) {
-        log.publishers = s.attachable().publisher_count();
-    }
+    probe.conclude(&mut obs)?;
     if let Some(Exit::Terminated { signal }) = exit {
         tracing::warn!(signal, "interrupted: showing the shortened window");
     }
-    obs.nodes = list_nodes(config)?; // list_nodes only reads
-    drop(guards);
-    drop(samplers);
-    drop(node);
     Ok(obs)
 }

@@ -1,4 +1,4 @@
-//! porter-status: a one-shot view of a running porter stack (docs/status.md).
+//! porter-status: a one-shot or live view of a running porter stack (docs/status.md).
 //!
 //! - [`gather`]: the I/O — a node named `status`, a subscriber per registry topic (opened
 //!   generically with [`porter_topics::visit_topics`]), one window of samples while sleeping in
@@ -9,11 +9,16 @@
 //!   solver status and fallback, safety level, drive states, canio's phase).
 //! - [`format`]: the table and the JSON object.
 //! - [`reset`]: `porter-status reset`, the explicit reset out of EMERGENCY.
+//! - [`windows`]: the overlapping sampling windows of `--watch` (pure).
+//! - [`view`]: the live screen of `--watch`, a snapshot drawn into a ratatui buffer (pure; the
+//!   terminal is the binary's `watch` module).
 
 pub mod format;
 pub mod gather;
 pub mod reset;
 pub mod snapshot;
+pub mod view;
+pub mod windows;
 
-pub use gather::{Settings, StatusError, gather};
+pub use gather::{Probe, Settings, StatusError, gather};
 pub use snapshot::{Observations, Snapshot};

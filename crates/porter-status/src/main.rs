@@ -1,6 +1,7 @@
 //! porter-status: samples every porter topic for a window and prints the state of the stack:
 //! processes (alive / dead / absent), topics (rate, age, valid, stale) and the safety-relevant
-//! values. docs/status.md describes the table and the JSON fields.
+//! values; or, with `--watch`, keeps a live view of the same open. docs/status.md describes the
+//! table, the JSON fields and the live view.
 //!
 //! Exit codes: 0 when it could read the root (whatever the stack's state), 1 on an error,
 //! 2 on a bad command line.
@@ -10,21 +11,37 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
+use porter_status::windows::intervals_per_window;
 use porter_status::{Settings, Snapshot, format, gather};
 use porter_topics::Rates;
 
-/// A one-shot view of the running porter stack.
+mod watch;
+
+/// A one-shot (or, with --watch, live) view of the running porter stack.
 #[derive(Debug, Parser)]
 #[command(name = "porter-status", version)]
 struct Cli {
     #[command(flatten)]
     common: porter_proc::ProcessArgs,
-    /// How long to sample, s.
+    /// How long to sample, s (with --watch: the window the rates are measured over, rounded up
+    /// to whole refresh intervals).
     #[arg(long, value_name = "SECONDS", default_value_t = 1.0)]
     window: f64,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     json: bool,
+    /// Keep a live view open on the terminal, refreshed every --interval (q / Esc / Ctrl-C
+    /// quit).
+    #[arg(long, conflicts_with = "json")]
+    watch: bool,
+    /// Refresh period of --watch, s.
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 0.5,
+        requires = "watch"
+    )]
+    interval: f64,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -47,6 +64,10 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     if let Some(Command::Reset { timeout }) = cli.command {
+        anyhow::ensure!(
+            !cli.watch,
+            "--watch does not apply to `porter-status reset`"
+        );
         // Refuse a broken config like every other porter command, though reset reads none.
         cli.common.load_config()?;
         return reset(&cli.common, timeout);
@@ -56,6 +77,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         "--window must be in (0, 3600] s, got {}",
         cli.window
     );
+    if cli.watch {
+        anyhow::ensure!(
+            cli.interval.is_finite() && (0.1..=60.0).contains(&cli.interval),
+            "--interval must be in [0.1, 60] s, got {}",
+            cli.interval
+        );
+        let per_view = intervals_per_window(cli.window, cli.interval);
+        anyhow::ensure!(
+            per_view <= watch::MAX_INTERVALS_PER_WINDOW,
+            "--window {} s spans {per_view} refresh intervals of {} s; with --watch at most {}",
+            cli.window,
+            cli.interval,
+            watch::MAX_INTERVALS_PER_WINDOW
+        );
+    }
     let (cfg, path) = cli.common.load_config()?;
     let ipc = cli.common.ipc()?;
     let settings = Settings {
@@ -63,6 +99,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         q_y_max: cfg.mpc.bounds.q_y_max,
         window: Duration::from_secs_f64(cli.window),
     };
+    if cli.watch {
+        return watch::run(&ipc, &settings, Duration::from_secs_f64(cli.interval))
+            .with_context(|| format!("watching {} (config {})", ipc.root(), path.display()));
+    }
     let obs = gather(&ipc, &settings)
         .with_context(|| format!("reading {} (config {})", ipc.root(), path.display()))?;
     let snapshot = Snapshot::build(&obs);

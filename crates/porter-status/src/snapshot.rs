@@ -8,8 +8,8 @@
 use std::any::Any;
 
 use porter_topics::{
-    DriveStatus, Header, MpcReference, NodeInfo, NodeLiveness, NodeRole, Payload, Rates,
-    SafetyState, StateEstimate, TOPICS, TopicSpec, process,
+    BusCounters, DriveStatus, Header, MpcReference, NodeInfo, NodeLiveness, NodeRole, Payload,
+    Rates, SafetyState, StateEstimate, TOPICS, TopicSpec, process,
 };
 use serde::Serialize;
 
@@ -46,6 +46,15 @@ impl TopicLog {
             prev_seq: None,
             last: None,
             publishers: 0,
+        }
+    }
+
+    /// The same topic observed from `window_start_ns` on, keeping only the newest sample's
+    /// header (what a subscriber's history sample gives a fresh window).
+    pub fn next_window(&self, window_start_ns: u64) -> Self {
+        Self {
+            last: self.last,
+            ..Self::new(self.spec, window_start_ns)
         }
     }
 
@@ -130,6 +139,34 @@ impl Observations {
             mpc: MpcLog::default(),
             drive: None,
             safety: None,
+        }
+    }
+
+    /// The next window, from `window_start_ns` on: the counts start again at zero, the newest
+    /// sample of every topic (its header, and the typed samples the safety values read) and the
+    /// node list carry over, so ages keep growing while a topic is silent. `--watch` opens one
+    /// at each refresh.
+    pub fn next_window(&self, window_start_ns: u64) -> Self {
+        Self {
+            root: self.root.clone(),
+            rates: self.rates,
+            q_y_max: self.q_y_max,
+            window_start_ns,
+            now_ns: window_start_ns,
+            nodes: self.nodes.clone(),
+            own_node_id: self.own_node_id.clone(),
+            topics: self
+                .topics
+                .iter()
+                .map(|t| t.next_window(window_start_ns))
+                .collect(),
+            estimate: self.estimate,
+            mpc: MpcLog {
+                last: self.mpc.last,
+                ..MpcLog::default()
+            },
+            drive: self.drive,
+            safety: self.safety,
         }
     }
 
@@ -253,6 +290,11 @@ pub struct SafetyView {
     pub level: String,
     /// Unknown or not-valid read as emergency.
     pub effective_level: String,
+    /// The level before the last transition.
+    pub previous_level: String,
+    /// Time in the current level at the end of the window, s (None: `since_ns` not set, or
+    /// ahead of this tool's clock).
+    pub in_level_s: Option<f64>,
     pub reason: String,
     pub reason_text: String,
     pub reset_count: u32,
@@ -270,6 +312,8 @@ pub struct DriveView {
     pub last_emcy_code: u16,
     pub last_emcy_error_register: u8,
     pub emcy_count: u32,
+    /// Time since the node's last heartbeat as canio reported it, s (None: never seen).
+    pub heartbeat_age_s: Option<f64>,
     pub heartbeat_lost: bool,
 }
 
@@ -279,6 +323,8 @@ pub struct CanioView {
     pub phase: String,
     pub quick_stop_reason: String,
     pub bus_state: String,
+    /// canio's bus-wide counters since it started.
+    pub bus_counters: BusCounters,
     pub drives: Vec<DriveView>,
     pub valid: bool,
 }
@@ -429,6 +475,9 @@ fn values(obs: &Observations) -> SafetyValues {
     let safety = obs.safety.map(|s| SafetyView {
         level: s.level().to_string(),
         effective_level: s.effective_level().to_string(),
+        previous_level: s.previous_level().to_string(),
+        in_level_s: (s.since_ns != 0 && s.since_ns <= obs.now_ns)
+            .then(|| (obs.now_ns - s.since_ns) as f64 / NS_PER_S),
         reason: code_name(s.reason(), s.reason),
         reason_text: s.reason_text().to_owned(),
         reset_count: s.reset_count,
@@ -438,6 +487,7 @@ fn values(obs: &Observations) -> SafetyValues {
         phase: code_name(d.phase(), d.master_phase),
         quick_stop_reason: code_name(d.quick_stop(), d.quick_stop_reason),
         bus_state: code_name(d.bus(), d.bus_state),
+        bus_counters: d.bus,
         drives: NodeRole::ALL
             .iter()
             .map(|&role| {
@@ -451,6 +501,8 @@ fn values(obs: &Observations) -> SafetyValues {
                     last_emcy_code: n.last_emcy_code,
                     last_emcy_error_register: n.emcy_error_register,
                     emcy_count: n.emcy_count,
+                    heartbeat_age_s: (n.heartbeat_age_ns != u64::MAX)
+                        .then(|| n.heartbeat_age_ns as f64 / NS_PER_S),
                     heartbeat_lost: n.is_lost(),
                 }
             })

@@ -293,3 +293,45 @@ fn json_and_table_carry_the_same_numbers() {
         assert!(t.contains(needle), "missing {needle:?} in\n{t}");
     }
 }
+
+#[test]
+fn next_window_keeps_the_newest_samples_and_restarts_the_counts() {
+    let obs = observations();
+    let next = obs.next_window(obs.now_ns);
+    let s = Snapshot::build(&Observations {
+        now_ns: obs.now_ns + 500 * MS,
+        ..next
+    });
+    assert_eq!(s.window_s, 0.5);
+    let est = s
+        .topics
+        .iter()
+        .find(|t| t.name == "porter/state_estimate")
+        .unwrap();
+    // Nothing new in the half second: no samples, the newest (stamped START + 990 ms) now
+    // 510 ms old and stale.
+    assert_eq!((est.samples, est.measured_hz, est.missed), (0, 0.0, 0));
+    assert!((est.age_s.unwrap() - 0.510).abs() < 1e-12 && est.stale);
+    let v = &s.values;
+    assert!(
+        (v.q_y_margin.unwrap() - 0.03).abs() < 1e-12,
+        "the estimate carries over"
+    );
+    let m = v.mpc.as_ref().unwrap();
+    assert_eq!(
+        m.step_time_last_ns, 300_000,
+        "the newest reference carries over"
+    );
+    assert_eq!(
+        (m.step_time_max_ns, m.unusable_in_window),
+        (None, 0),
+        "window statistics restart"
+    );
+    assert_eq!(v.safety.as_ref().unwrap().level, "degraded");
+    assert_eq!(v.canio.as_ref().unwrap().drives.len(), 4);
+    assert_eq!(
+        s.processes,
+        Snapshot::build(&obs).processes,
+        "the node list carries over"
+    );
+}

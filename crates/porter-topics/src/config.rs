@@ -80,10 +80,21 @@ impl IpcConfig {
     /// `explicit` (a command-line or config value), else `$PORTER_IOX2_ROOT`, else
     /// [`DEFAULT_ROOT`]. Empty values count as absent.
     pub fn resolve(explicit: Option<&str>) -> Result<Self, TopicsError> {
+        Self::resolve_or(explicit, None)
+    }
+
+    /// Like [`resolve`](Self::resolve), with the configuration file's `ipc.root` between the
+    /// environment and [`DEFAULT_ROOT`]: an installed robot PC names its root once, in
+    /// /etc/porter/porter.toml, and every service and an operator's `porter-status` find it.
+    pub fn resolve_or(
+        explicit: Option<&str>,
+        configured: Option<&str>,
+    ) -> Result<Self, TopicsError> {
         let env = std::env::var(ROOT_ENV).ok();
         let root = explicit
             .filter(|s| !s.is_empty())
             .or(env.as_deref().filter(|s| !s.is_empty()))
+            .or(configured.filter(|s| !s.is_empty()))
             .unwrap_or(DEFAULT_ROOT);
         Self::with_root(root)
     }

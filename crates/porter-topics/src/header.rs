@@ -18,7 +18,9 @@ use iceoryx2::prelude::ZeroCopySend;
 ///   PDO, a failed solve...). Consumers must check it; a `Default` header is not valid.
 ///
 /// Layout: 24 bytes, align 8, no implicit padding.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::Header::v1")]
 pub struct Header {
@@ -68,12 +70,20 @@ pub fn monotonic_ns() -> u64 {
 }
 
 /// A type that travels on a porter topic: plain `#[repr(C)]` data, `ZeroCopySend` with a stable
-/// type name, a [`Header`] as its first field.
+/// type name, a [`Header`] as its first field; serialisable to JSON and back (the recorders
+/// write it, porter-record's replay reads it).
 ///
 /// Implemented with [`impl_payload!`](crate::impl_payload) next to each payload type; the layout
 /// tests check that `TYPE_NAME` equals the `#[type_name]` iceoryx2 sees.
 pub trait Payload:
-    ZeroCopySend + Copy + Default + Debug + Send + serde::Serialize + 'static
+    ZeroCopySend
+    + Copy
+    + Default
+    + Debug
+    + Send
+    + serde::Serialize
+    + serde::de::DeserializeOwned
+    + 'static
 {
     /// The stable, versioned type name (`porter::SensorFrame::v1`). iceoryx2 refuses to connect
     /// ports whose type names, sizes or alignments differ, so a layout change must bump `vN`.
@@ -192,6 +202,17 @@ pub fn serialize_fixed_str<S: serde::Serializer, const N: usize>(
     s: S,
 ) -> Result<S::Ok, S::Error> {
     s.serialize_str(read_fixed_str(buf))
+}
+
+/// Reads what [`serialize_fixed_str`] wrote back into the fixed buffer (a recording's replay);
+/// a longer text is truncated at a character boundary as [`write_fixed_str`] does.
+pub fn deserialize_fixed_str<'de, D: serde::Deserializer<'de>, const N: usize>(
+    d: D,
+) -> Result<[u8; N], D::Error> {
+    let text = <std::borrow::Cow<'de, str> as serde::Deserialize>::deserialize(d)?;
+    let mut buf = [0u8; N];
+    write_fixed_str(&mut buf, &text);
+    Ok(buf)
 }
 
 #[cfg(test)]

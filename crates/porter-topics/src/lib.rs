@@ -83,7 +83,8 @@ pub use registry::{
     TopicSpec, TopicVisitor, find_topic, process, visit_topics,
 };
 pub use wait::{
-    Exit, Fd, WaitSet, install_termination_handler, run, run_for, termination_requested, waitset,
+    Exit, Fd, LoopHook, WaitSet, install_termination_handler, run, run_for, set_loop_hook,
+    termination_requested, waitset,
 };
 
 /// iceoryx2 items a process shell needs next to this crate's (so it need not depend on

@@ -72,6 +72,25 @@ pub enum Exit {
     Stopped,
 }
 
+/// What every porter main loop does once per turn, besides its own work: installed once per
+/// process by its edge (porter_proc pings systemd's watchdog here). `every` bounds the time
+/// between turns: [`run`] attaches an interval of that period, so a loop whose inputs stopped
+/// still turns, and only a loop that hangs (or a stopped process) stops calling `on_turn`.
+#[derive(Debug, Clone, Copy)]
+pub struct LoopHook {
+    /// [`run`] waits at most this long between turns.
+    pub every: Duration,
+    /// Called after each turn; must be cheap and allocation-free (the loops run at 500 Hz).
+    pub on_turn: fn(),
+}
+
+static LOOP_HOOK: OnceLock<LoopHook> = OnceLock::new();
+
+/// Installs the process's [`LoopHook`]; the first call wins (false for any later one).
+pub fn set_loop_hook(hook: LoopHook) -> bool {
+    LOOP_HOOK.set(hook).is_ok()
+}
+
 /// A WaitSet for a porter main loop. iceoryx2's own signal check is disabled on it: [`run`]
 /// handles termination (see the module docs).
 pub fn waitset() -> Result<WaitSet, TopicsError> {
@@ -100,14 +119,34 @@ where
             what: "the termination eventfd",
             source,
         })?;
+    let hook = LOOP_HOOK.get().copied();
+    let hook_tick = match hook {
+        Some(h) => {
+            Some(
+                waitset
+                    .attach_interval(h.every)
+                    .map_err(|source| TopicsError::Attach {
+                        what: "the loop hook's interval",
+                        source,
+                    })?,
+            )
+        }
+        None => None,
+    };
     loop {
         if let Some(signal) = termination_requested() {
             return Ok(Exit::Terminated { signal });
+        }
+        if let Some(h) = hook {
+            (h.on_turn)();
         }
         let mut stopped = false;
         let result = waitset.wait_and_process_once(|id| {
             if id.has_event_from(&term_guard) {
                 return CallbackProgression::Stop;
+            }
+            if hook_tick.as_ref().is_some_and(|t| id.has_event_from(t)) {
+                return CallbackProgression::Continue;
             }
             let progression = on_event(id);
             if progression == CallbackProgression::Stop {

@@ -30,7 +30,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.load_config()?;
+    let (cfg, path) = cli.common.start(process::WATCHDOG)?;
     let settings = Settings::from_config(&cfg);
     let ipc_cfg = cli.common.ipc()?;
     let ipc = IpcNode::open(process::WATCHDOG, &ipc_cfg)?;

@@ -192,6 +192,7 @@ pub fn run(
         }
         if let Some(t) = transition {
             let text = state.reason_text();
+            porter_proc::sd::status(format_args!("{} ({}: {text})", t.to, t.reason));
             match t.to {
                 porter_topics::SafetyLevel::Ok => {
                     tracing::info!(from = %t.from, to = %t.to, reason = %t.reason, text, "safety level")
@@ -209,6 +210,14 @@ pub fn run(
         {
             tracing::error!(error = %e, "publishing porter/safety_state");
         }
+        // Its input is the whole stack, which may not run yet: ready once the first state is
+        // out (the start-up rule keeps it at SAFE_STOP or worse until everything is seen).
+        porter_proc::sd::ready(format_args!(
+            "{} ({}: {})",
+            state.level(),
+            state.reason().map_or("?", |r| r.name()),
+            state.reason_text()
+        ));
         CallbackProgression::Continue
     });
     stop.store(true, Ordering::Relaxed);

@@ -135,12 +135,14 @@ pub fn write_stack_config(dir: &Path) -> PathBuf {
     }
 }
 
-fn write_config_with(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
-    let mut text = std::fs::read_to_string(config_path()).expect("shipped config");
+/// `text` (a porter.toml) with [`TEST_TIMEOUTS`] and then `extra` (key, value) applied: the
+/// first line `key = ...` of each key is replaced.
+pub fn with_overrides(text: &str, extra: &[(&str, &str)]) -> String {
+    let mut text = text.to_owned();
     for &(key, value) in TEST_TIMEOUTS.iter().chain(extra) {
         let start = text
             .find(&format!("\n{key} = "))
-            .unwrap_or_else(|| panic!("{key} in the shipped config"))
+            .unwrap_or_else(|| panic!("{key} in the config"))
             + 1;
         let end = start + text[start..].find('\n').unwrap();
         text.replace_range(
@@ -148,8 +150,38 @@ fn write_config_with(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
             &format!("{key} = {value}   # widened for the vcan suite"),
         );
     }
+    text
+}
+
+/// The `[realtime.*]` tables set to the normal scheduler: the suites' timing figures were
+/// measured that way, and real-time priorities for every process of a test (as root in the
+/// guest) would starve the test's own threads. The systemd guest test runs the shipped ones.
+pub fn without_realtime(text: &str) -> String {
+    let start = text
+        .find("\n[realtime.")
+        .expect("[realtime.*] in the shipped config");
+    let (head, tables) = text.split_at(start);
+    let tables: String = tables
+        .lines()
+        .map(|l| {
+            let key = l.split('=').next().unwrap_or("").trim();
+            match key {
+                "policy" => "policy = \"other\"".to_owned(),
+                "priority" => "priority = 0".to_owned(),
+                "lock_memory" => "lock_memory = false".to_owned(),
+                _ => l.to_owned(),
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    format!("{head}{tables}\n")
+}
+
+fn write_config_with(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
+    let shipped = std::fs::read_to_string(config_path()).expect("shipped config");
+    let text = with_overrides(&shipped, extra);
     let path = dir.join("porter.toml");
-    std::fs::write(&path, text).unwrap();
+    std::fs::write(&path, without_realtime(&text)).unwrap();
     porter_config::Config::load(&path).expect("the test config is valid");
     path
 }

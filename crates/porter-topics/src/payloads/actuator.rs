@@ -10,7 +10,9 @@ use crate::{Header, impl_payload};
 /// `header.valid` = 0 or `enable` = 0, canio quick-stops the drives on its own.
 ///
 /// Layout: 72 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::ActuatorCommand::v1")]
 pub struct ActuatorCommand {

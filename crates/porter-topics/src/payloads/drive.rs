@@ -130,7 +130,9 @@ pub const NODE_COUNT: usize = 4;
 /// Status of one CANopen node.
 ///
 /// Layout: 32 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::NodeStatus::v1")]
 pub struct NodeStatus {
@@ -189,7 +191,9 @@ impl NodeStatus {
 /// Bus-wide counters since canio started (monotonic; they survive interface re-opens).
 ///
 /// Layout: 96 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::BusCounters::v2")]
 pub struct BusCounters {
@@ -223,7 +227,9 @@ pub struct BusCounters {
 /// phase or quick-stop reason).
 ///
 /// Layout: 256 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::DriveStatus::v2")]
 pub struct DriveStatus {

@@ -38,7 +38,9 @@ pub mod estimate_valid {
 /// The robot's state as the estimator sees it, symbols as in the paper, SI units.
 ///
 /// Layout: 136 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::StateEstimate::v1")]
 pub struct StateEstimate {

@@ -7,7 +7,9 @@ use crate::{Header, impl_payload};
 /// Travel speed and turn-rate target from the upper layer (or its stand-in).
 ///
 /// Layout: 40 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::MotionCommand::v1")]
 pub struct MotionCommand {

@@ -66,7 +66,9 @@ code_enum! {
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
 /// Layout: 88 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::MpcReference::v2")]
 pub struct MpcReference {

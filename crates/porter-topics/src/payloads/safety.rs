@@ -79,7 +79,7 @@ pub const REASON_TEXT_LEN: usize = 64;
 /// The watchdog's decision, which control and canio obey.
 ///
 /// Layout: 104 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[repr(C)]
 #[type_name("porter::SafetyState::v1")]
 pub struct SafetyState {
@@ -100,7 +100,10 @@ pub struct SafetyState {
     pub _reserved: u8,
     /// Human-readable detail, NUL-padded UTF-8 (e.g. "porter/state_estimate stale 12 ms").
     /// Use [`SafetyState::set_reason_text`] / [`SafetyState::reason_text`].
-    #[serde(serialize_with = "crate::header::serialize_fixed_str")]
+    #[serde(
+        serialize_with = "crate::header::serialize_fixed_str",
+        deserialize_with = "crate::header::deserialize_fixed_str"
+    )]
     pub reason_text: [u8; REASON_TEXT_LEN],
 }
 impl_payload!(SafetyState, "porter::SafetyState::v1");
@@ -179,7 +182,9 @@ impl SafetyState {
 /// watchdog also ignores requests stamped before it started.
 ///
 /// Layout: 32 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::SafetyResetRequest::v1")]
 pub struct SafetyResetRequest {

@@ -8,7 +8,9 @@ use crate::{Header, impl_payload};
 /// ratio and the encoder scaling configured for the drive).
 ///
 /// Layout: 32 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::DriveFeedback::v1")]
 pub struct DriveFeedback {
@@ -28,7 +30,9 @@ pub struct DriveFeedback {
 /// IMU reading of one SYNC cycle, in the IMU's body frame (x forward, y left, z up).
 ///
 /// Layout: 48 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::ImuFeedback::v1")]
 pub struct ImuFeedback {
@@ -126,7 +130,9 @@ pub mod missing {
 /// with `valid` = 0 the fields whose bits are clear in `missing` are still fresh.
 ///
 /// Layout: 192 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::SensorFrame::v1")]
 pub struct SensorFrame {

@@ -10,7 +10,9 @@ use crate::{Header, impl_payload};
 /// `CLOCK_MONOTONIC` axis), SI units, symbols as in the paper.
 ///
 /// Layout: 152 bytes, align 8.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
 #[repr(C)]
 #[type_name("porter::PlantTruth::v1")]
 pub struct PlantTruth {

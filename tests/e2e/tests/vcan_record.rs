@@ -1,0 +1,412 @@
+//! A live run recorded with `porter-record record` and replayed with `porter-record replay`:
+//! the whole stack on vcan (the simulated robot, canio, estimator, mpc, control, watchdog),
+//! Fig. 8's gentle turn played by `porter-sim scenario fig8` (accelerate to v_ref, travel
+//! straight, turn for 3 s), the recorder started before everything else and stopped (SIGTERM)
+//! before the stack, so every process's first output is in the file.
+//!
+//! Asserted with numbers (whether or not the stack managed the scenario: the recorder and the
+//! replay are under test here, the stack in vcan_stack.rs): every registry topic is a channel
+//! with a message count fitting its rate, the timestamps are monotonic per channel, the
+//! recorder's missed counts agree with the sequence numbers, every message matches its schema,
+//! the estimator's replay is bit-identical, the MPC's and control's are identical but for the
+//! stated sources of non-determinism within the stated bounds. Prints the recording's size per
+//! minute.
+//!
+//! Run through `tests/vcan/run-tests vcan_record` (the host's vcan or a throwaway VM, ~4.5×
+//! slower and stalling processes for up to ~180 ms: every wait here is a bounded poll).
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use porter_e2e::{
+    Proc, ScratchRoot, Stack, bin, in_guest, keep_artifacts, logdir, write_stack_config,
+};
+use porter_topics::{Rates, TOPICS};
+
+/// The scenario played: Fig. 8's turn (0.1 g), about 8.3 s after the stack is ready.
+const SCENARIO: &str = "fig8";
+
+/// Share of a topic's nominal rate the file must hold over the channel's span, on a host with
+/// vcan: canio keeps SYNC on its grid and skips the cycles a stall swallows (up to ~15 %).
+const SENSOR_SHARE: f64 = 0.8;
+/// The same for the other periodic topics, whose publishers stall too.
+const OTHER_SHARE: f64 = 0.6;
+/// In the emulated guest, whatever the topic. The rates are the stack's, not the recorder's
+/// (which the sequence numbers judge): with other VMs on the 2-core host the whole stack ran
+/// at 57 % of its rates in one run (sensor frames 141.6 of 250 Hz, drive status 28 of 50 Hz,
+/// the MPC 8.4 of 12.5 Hz with steps of 60–240 ms) and at 38–43 % in another (the plant's
+/// truth 93.8 of 250 Hz: the simulator skipped 21.6 s of its 97 s), every topic consistent
+/// with the others.
+const GUEST_SHARE: f64 = 0.25;
+
+/// Outputs of the MPC and control that must be reproduced bit for bit (in stamp order or
+/// after reordering their inputs): the rest is the stated non-determinism the reordering does
+/// not cover (an arrival time at a staleness limit, a hypothesis dropped by the cap). The runs
+/// in the loaded guest reproduced all of them (MPC 109 + 1 of 110 and 759 of 759, control
+/// 1935 + 17 of 1952 and 10138 of 10138).
+const REPRODUCED_SHARE: f64 = 0.9;
+/// Largest difference allowed where a replayed MPC or control output does differ: a
+/// different interleaving moves θ_ref by one MPC step at most (|Δθ_ref| ≤ the bound's range
+/// 0.48 rad is the absolute worst; a motion command one 50 ms period apart moves v_ref by
+/// approach_accel × 50 ms = 0.025 m/s, whose effect on the plan is ~1e-2 rad).
+const MPC_THETA_REF_BOUND: f64 = 0.05;
+const MPC_OMEGA_REF_BOUND: f64 = 0.2;
+/// Control's torques: one step with another reference or motion target moves a wheel torque
+/// by the PI's proportional gains × the difference; bounded here by half the wheel limit.
+const CONTROL_TORQUE_SHARE_OF_LIMIT: f64 = 0.5;
+
+fn play(root: &ScratchRoot, dir: &Path, cfg: &Path) -> (i32, String) {
+    let out = dir.join("scenario");
+    let mut p = Proc::spawn_as(
+        "scenario",
+        "porter-sim",
+        &[
+            "--config",
+            cfg.to_str().unwrap(),
+            "scenario",
+            SCENARIO,
+            "--out",
+            out.to_str().unwrap(),
+            "--ready-timeout",
+            "90",
+        ],
+        root,
+        dir,
+    )
+    .unwrap();
+    let code = p.wait_exit(Duration::from_secs(240)).unwrap_or(-1);
+    (code, p.log_text())
+}
+
+/// `porter-record replay FILE [--json]`, stdout to `out`; bounded in time.
+fn replay(file: &Path, json: bool, out: &Path, dir: &Path) -> (i32, String) {
+    let mut args = vec!["replay", file.to_str().unwrap()];
+    if json {
+        args.push("--json");
+    }
+    let mut child = Command::new(bin("porter-record"))
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(out).unwrap())
+        .stderr(std::fs::File::create(dir.join("replay.log")).unwrap())
+        .spawn()
+        .expect("starting porter-record replay");
+    let t0 = Instant::now();
+    let code = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st.code().unwrap_or(-1);
+        }
+        if t0.elapsed() > Duration::from_secs(600) {
+            let _ = child.kill();
+            let _ = child.wait();
+            break -1;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let log = std::fs::read_to_string(dir.join("replay.log")).unwrap_or_default();
+    (code, log)
+}
+
+fn f(v: &serde_json::Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
+    let root = ScratchRoot::new("record");
+    let dir = logdir("record");
+    let cfg_path = write_stack_config(&dir);
+    let cfg = porter_config::Config::load(&cfg_path).unwrap();
+    let file = dir.join("run.mcap");
+
+    // The recorder first: subscribed before any publisher exists, it gets every first sample.
+    let mut recorder = Proc::spawn(
+        "porter-record",
+        &[
+            "record",
+            file.to_str().unwrap(),
+            "--config",
+            cfg_path.to_str().unwrap(),
+            // A bound, should the test die before its SIGTERM.
+            "--duration",
+            "600",
+        ],
+        &root,
+        &dir,
+    )
+    .unwrap();
+    recorder
+        .wait_log("recording", Duration::from_secs(60))
+        .unwrap();
+    let mut stack = Stack::start_all(&root, &dir, &cfg_path);
+    let (code, log) = play(&root, &dir, &cfg_path);
+    // The recorder stops first: the file ends with the stack still running (no shutdown).
+    let rec_code = recorder.stop();
+    let stopped = stack.stop_all();
+    keep_artifacts(&dir, "record");
+    // The recorder and the replay are judged whatever the stack did: a guest starved by other
+    // VMs on the host has had the robot tip over before the scenario could start (the stack is
+    // judged in vcan_stack.rs; the recording of such a run replays just the same).
+    if code != 0 {
+        println!(
+            "porter-sim scenario {SCENARIO} did not complete (exit {code}): judging the recording of what the stack did\n{}\n{}",
+            log.lines().rev().take(3).collect::<Vec<_>>().join("\n"),
+            stack.logs()
+        );
+    }
+    let rec_log = recorder.log_text();
+    assert_eq!(rec_code, Some(0), "porter-record record:\n{rec_log}");
+    assert!(
+        rec_log.contains("(SIGTERM)"),
+        "the recorder says why it stopped:\n{rec_log}"
+    );
+    assert!(
+        rec_log
+            .lines()
+            .filter(|l| l.contains(" bytes written, missed "))
+            .count()
+            >= 5,
+        "a progress line each second:\n{rec_log}"
+    );
+    println!("stack stopped: {stopped:?}");
+
+    // The file itself, read with the library.
+    let rec = porter_record::Recording::read(&file).expect("the recording reads back");
+    let summary = rec.summary.clone().expect("the summary metadata");
+    assert_eq!(summary.stop_reason, "SIGTERM");
+    assert_eq!(rec.info["porter_version"], porter_record::PORTER_VERSION);
+    assert_eq!(
+        rec.info["config_toml"],
+        std::fs::read_to_string(&cfg_path).unwrap()
+    );
+    assert_eq!(rec.channels.len(), TOPICS.len());
+    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+    for spec in TOPICS {
+        let ch = rec
+            .channel(spec.name)
+            .unwrap_or_else(|| panic!("{}", spec.name));
+        let c = &rec.channels[ch];
+        assert_eq!(c.message_encoding, "json");
+        assert_eq!(c.schema_encoding, "jsonschema");
+        assert_eq!(c.schema_name, spec.payload_type);
+    }
+
+    // The replay, through the binary.
+    let json_out = dir.join("replay.json");
+    let (rc, rlog) = replay(&file, true, &json_out, &dir);
+    assert_eq!(rc, 0, "porter-record replay --json:\n{rlog}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json_out).unwrap()).unwrap();
+    let text_out = dir.join("replay.txt");
+    let (rc, rlog) = replay(&file, false, &text_out, &dir);
+    assert_eq!(rc, 0, "porter-record replay:\n{rlog}");
+    let text = std::fs::read_to_string(&text_out).unwrap();
+    println!("{text}");
+    keep_artifacts(&dir, "record");
+
+    // The recording: size per minute (the lead reports it), counts, stamps, schemas.
+    let r = &report["recording"];
+    let duration_s = f(&r["duration_s"]);
+    let bytes = r["file_bytes"].as_u64().unwrap();
+    let json_bytes = r["json_bytes"].as_u64().unwrap();
+    let sensor_span = r["channels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["topic"] == "porter/sensor_frame")
+        .map_or(0.0, |c| f(&c["span_s"]));
+    println!(
+        "recording size: {bytes} bytes over {duration_s:.1} s = {:.0} bytes/min ({:.0} bytes/min of JSON, compressed {:.1}x by zstd); {} messages; control rate {} Hz{}",
+        f(&r["bytes_per_minute"]),
+        json_bytes as f64 * 60.0 / duration_s,
+        json_bytes as f64 / bytes as f64,
+        r["messages"],
+        cfg.can.control_rate_hz,
+        if in_guest() {
+            " (the guest's GUEST_RATES: the shipped 500 Hz doubles the stream topics)"
+        } else {
+            ""
+        }
+    );
+    // The scenario ran ≥ 8.3 s (or waited 90 s for the stack) with SYNC going: the sensor
+    // frames span it.
+    assert!(sensor_span >= 8.0, "sensor frames over {sensor_span} s");
+    let missed_total = r["missed"].as_u64().unwrap();
+    let messages = r["messages"].as_u64().unwrap();
+    println!("recorder missed {missed_total} of {messages} samples");
+    assert!(
+        missed_total * 100 <= messages,
+        "the recorder missed {missed_total} of {messages} samples"
+    );
+    for c in r["channels"].as_array().unwrap() {
+        let topic = c["topic"].as_str().unwrap();
+        let n = c["messages"].as_u64().unwrap();
+        let span = f(&c["span_s"]);
+        let spec = porter_topics::find_topic(topic).unwrap();
+        assert_eq!(c["log_time_reversals"], 0, "{topic}: stamps not monotonic");
+        assert_eq!(c["publish_time_mismatches"], 0, "{topic}");
+        assert_eq!(
+            c["schema_mismatches"], 0,
+            "{topic}: {}",
+            c["first_schema_mismatch"]
+        );
+        // The recorder's own count of what it missed is what the sequence numbers show.
+        assert_eq!(c["missed"], c["sequence_gaps"], "{topic}");
+        match spec.rate_hz(&rates) {
+            Some(hz) => {
+                let share = if in_guest() {
+                    GUEST_SHARE
+                } else if topic == "porter/sensor_frame" {
+                    SENSOR_SHARE
+                } else {
+                    OTHER_SHARE
+                };
+                let expected = hz * span;
+                println!(
+                    "{topic}: {n} messages over {span:.2} s, {:.1} Hz of {hz:.1} nominal ({:.0} %)",
+                    f(&c["rate_hz"]),
+                    100.0 * n as f64 / expected.max(1.0)
+                );
+                assert!(span >= 5.0, "{topic}: only {span} s");
+                assert!(
+                    n as f64 >= share * expected,
+                    "{topic}: {n} messages over {span:.2} s, {share} × {hz} Hz expected"
+                );
+                assert!(
+                    n as f64 <= 1.1 * expected + 5.0,
+                    "{topic}: {n} messages over {span:.2} s at {hz} Hz: duplicates?"
+                );
+            }
+            // The operator's reset: nobody asked for one.
+            None => assert_eq!(n, 0, "{topic}"),
+        }
+    }
+
+    let channel = |topic: &str| -> &serde_json::Value {
+        r["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["topic"] == topic)
+            .unwrap()
+    };
+    let process = |name: &str| -> &serde_json::Value {
+        report["processes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["process"] == name)
+            .unwrap()
+    };
+    let count = |p: &serde_json::Value, k: &str| p[k].as_u64().unwrap();
+    let max_diff = |p: &serde_json::Value, field: &str| -> f64 {
+        p["fields"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["field"] == field)
+            .map_or(f64::NAN, |x| {
+                x["max_abs_diff"].as_f64().unwrap_or(f64::INFINITY)
+            })
+    };
+
+    // The estimator: one run from its first estimate, bit-identical, an estimate per frame.
+    let est = process("estimator");
+    let runs = est["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 1, "{est:#}");
+    assert_eq!(
+        runs[0]["first_seq"], 1,
+        "the recorder started before the estimator"
+    );
+    let frames = channel("porter/sensor_frame")["messages"].as_u64().unwrap();
+    assert!(
+        count(est, "recorded") + 5 >= frames && count(est, "recorded") <= frames,
+        "{} estimates for {frames} sensor frames",
+        count(est, "recorded")
+    );
+    let frames_missed = channel("porter/sensor_frame")["missed"].as_u64().unwrap()
+        + channel("porter/state_estimate")["missed"].as_u64().unwrap();
+    if frames_missed == 0 {
+        assert_eq!(count(est, "not_replayed"), 0, "{est:#}");
+        assert_eq!(count(est, "compared"), count(est, "recorded"));
+        assert_eq!(
+            count(est, "identical"),
+            count(est, "compared"),
+            "the estimator replay is not bit-identical: {:#}",
+            est["first_difference"]
+        );
+    } else {
+        // The stated reason: frames the recorder missed. Up to the first one it is identical.
+        assert!(
+            count(est, "not_replayed") > 0 || count(est, "differing") == 0,
+            "{est:#}"
+        );
+    }
+
+    // The MPC: one run from its first step; reproduced but for the stated non-determinism.
+    let mpc = process("mpc");
+    assert_eq!(mpc["runs"].as_array().unwrap().len(), 1, "{mpc:#}");
+    assert_eq!(mpc["runs"][0]["first_seq"], 1);
+    let compared = count(mpc, "compared");
+    let identical = count(mpc, "identical") + count(mpc, "identical_after_reordering");
+    assert_eq!(compared, count(mpc, "recorded"));
+    assert_eq!(
+        compared,
+        channel("porter/mpc_reference")["messages"]
+            .as_u64()
+            .unwrap()
+    );
+    assert!(
+        identical as f64 >= REPRODUCED_SHARE * compared as f64,
+        "MPC: {identical} of {compared} reproduced: {:#}",
+        mpc["first_difference"]
+    );
+    for (field, bound) in [
+        ("theta_ref", MPC_THETA_REF_BOUND),
+        ("omega_ref", MPC_OMEGA_REF_BOUND),
+    ] {
+        let d = max_diff(mpc, field);
+        assert!(d <= bound, "MPC {field}: max |diff| {d} > {bound}");
+    }
+
+    // Control: reproduced (in stamp order or after reordering its inputs).
+    let ctl = process("control");
+    let compared = count(ctl, "compared");
+    let reproduced = count(ctl, "identical") + count(ctl, "identical_after_reordering");
+    assert!(
+        compared as f64 >= 0.5 * count(est, "recorded") as f64,
+        "{ctl:#}"
+    );
+    assert!(
+        reproduced as f64 >= REPRODUCED_SHARE * compared as f64,
+        "control: {reproduced} of {compared} reproduced: {:#}",
+        ctl["first_difference"]
+    );
+    let torque_bound = CONTROL_TORQUE_SHARE_OF_LIMIT * cfg.control.wheel_torque_limit;
+    for field in ["wheel_left_torque", "wheel_right_torque"] {
+        let d = max_diff(ctl, field);
+        assert!(
+            d <= torque_bound,
+            "control {field}: max |diff| {d} > {torque_bound}"
+        );
+    }
+    let d = max_diff(ctl, "posture_torque");
+    let posture_bound = CONTROL_TORQUE_SHARE_OF_LIMIT * cfg.control.posture_torque_limit;
+    assert!(
+        d <= posture_bound,
+        "control posture_torque: max |diff| {d} > {posture_bound}"
+    );
+    println!(
+        "replay: estimator {}/{} identical; mpc {}/{} identical + {} after reordering; control {}/{} identical + {} after reordering",
+        count(est, "identical"),
+        count(est, "compared"),
+        count(mpc, "identical"),
+        count(mpc, "compared"),
+        count(mpc, "identical_after_reordering"),
+        count(ctl, "identical"),
+        count(ctl, "compared"),
+        count(ctl, "identical_after_reordering"),
+    );
+}
