@@ -50,15 +50,7 @@ pub fn table(s: &Snapshot) -> String {
         if p.state == ProcessState::Dead {
             note.push_str("  (killed; resources not cleaned yet)");
         }
-        let pids = if p.pids.is_empty() {
-            "-".to_owned()
-        } else {
-            p.pids
-                .iter()
-                .map(i32::to_string)
-                .collect::<Vec<_>>()
-                .join(",")
-        };
+        let pids = pids(p);
         let nodes = if p.dead_nodes > 0 && p.alive_nodes > 0 {
             format!("{}+{}d", p.alive_nodes, p.dead_nodes)
         } else {
@@ -201,4 +193,17 @@ pub fn table(s: &Snapshot) -> String {
     }
     // The padded last column leaves trailing blanks.
     o.lines().map(|l| format!("{}\n", l.trim_end())).collect()
+}
+
+/// A process row's PIDs, comma-separated, or `-` (the table and the live view).
+pub(crate) fn pids(p: &crate::snapshot::ProcessRow) -> String {
+    if p.pids.is_empty() {
+        "-".to_owned()
+    } else {
+        p.pids
+            .iter()
+            .map(i32::to_string)
+            .collect::<Vec<_>>()
+            .join(",")
+    }
 }

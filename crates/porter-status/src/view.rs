@@ -294,17 +294,7 @@ fn state_style(state: ProcessState) -> Style {
     }
 }
 
-fn pids(p: &crate::snapshot::ProcessRow) -> String {
-    if p.pids.is_empty() {
-        "-".to_owned()
-    } else {
-        p.pids
-            .iter()
-            .map(i32::to_string)
-            .collect::<Vec<_>>()
-            .join(",")
-    }
-}
+use crate::format::pids;
 
 fn processes_table(s: &Snapshot) -> Table<'static> {
     let rows = s.processes.iter().map(|p| {
