@@ -80,6 +80,8 @@ pub struct ReferenceGenerator {
     estimate: Option<StateEstimate>,
     /// Arrival time of the last accepted motion command, ns.
     motion_at_ns: Option<u64>,
+    /// `header.seq` of the last accepted motion command (0: none).
+    motion_seq: u64,
     /// Last commanded v_ref and ω_refc.
     v_ref: f64,
     omega_refc: f64,
@@ -177,6 +179,7 @@ impl ReferenceGenerator {
             period_ns: (cfg.mpc.ts * 1e9).round() as u64,
             estimate: None,
             motion_at_ns: None,
+            motion_seq: 0,
             v_ref: 0.0,
             omega_refc: 0.0,
             u_prev: [0.0; NU],
@@ -211,6 +214,7 @@ impl ReferenceGenerator {
             period_ns: self.period_ns,
             estimate: self.estimate,
             motion_at_ns: self.motion_at_ns,
+            motion_seq: self.motion_seq,
             v_ref: self.v_ref,
             omega_refc: self.omega_refc,
             u_prev: self.u_prev,
@@ -278,6 +282,7 @@ impl ReferenceGenerator {
             self.v_ref = m.v_ref;
             self.omega_refc = m.omega_refc;
             self.motion_at_ns = Some(now_ns);
+            self.motion_seq = m.header.seq;
         }
     }
 
@@ -306,8 +311,12 @@ impl ReferenceGenerator {
     pub fn step(&mut self, now_ns: u64) -> MpcReference {
         let omega_refc = self.omega_refc_at(now_ns);
         let v_ref = self.v_ref;
+        // What the step had, so a recording names every input (porter-record's replay).
         let mut r = MpcReference {
             omega_refc,
+            sample_ns: now_ns,
+            motion_seq: self.motion_seq,
+            motion_rx_ns: self.motion_at_ns.unwrap_or(0),
             ..MpcReference::default()
         };
         r.set_generator(self.generator);

@@ -536,6 +536,22 @@ fn the_binary_publishes_one_reference_per_ts_equal_to_the_core() {
             }
         }
         assert_eq!(r.omega_refc, c.omega_refc);
+        // The inputs it names: sampled before the solve and the publish; a motion command in
+        // force received before the sample, within its staleness limit when answered.
+        assert!(
+            r.sample_ns + r.step_time_ns <= r.header.stamp_ns,
+            "reference {}",
+            i + 1
+        );
+        if r.omega_refc != 0.0 {
+            assert!(r.motion_seq != 0, "reference {}", i + 1);
+            assert!(r.motion_rx_ns <= r.sample_ns, "reference {}", i + 1);
+            assert!(
+                r.sample_ns - r.motion_rx_ns <= 250 * MS,
+                "reference {}",
+                i + 1
+            );
+        }
         assert_eq!(
             (r.status(), r.fallback(), r.iterations),
             (c.status(), c.fallback(), c.iterations)

@@ -9,18 +9,19 @@
 //!   its first frame initialises the filters (the `Start` reset), so from there the replay is a
 //!   pure function of the frame sequence and must be bit-identical. A run whose first recorded
 //!   estimate has seq > 1 began before the recording: the filter state is unknown.
-//! - **mpc** ([`porter_mpc::node::ReferenceGenerator`]): for each recorded reference, the step's
-//!   sample time t0 = stamp − `step_time_ns` (the shell stamps the step with t0, measures the
-//!   step, publishes right after), the motion commands stamped up to t0, the estimate the step
-//!   used (`estimate_seq`; when 0, the latest stamped up to t0), then `step(t0)` and
-//!   `on_published(t0 + step_time_ns)`.
+//! - **mpc** ([`porter_mpc::node::ReferenceGenerator`]): each recorded reference names every
+//!   input of its step: the motion command in force (`motion_seq`) and when the MPC received it
+//!   (`motion_rx_ns`), the estimate it planned from (`estimate_seq`; 0 = none usable), the
+//!   sample time (`sample_ns`) and the step's duration (`step_time_ns`). The replay hands
+//!   exactly those over, then `step(sample_ns)` and `on_published(sample_ns + step_time_ns)`:
+//!   bit-identical, or a bug.
 //! - **control** ([`porter_control::Controller`]): for each recorded command, the estimate it
 //!   answers (`sensor_seq`, `sensor_stamp_ns`) at the command's stamp, after the references,
 //!   motion commands and safety states stamped before it. The order in which the live
 //!   WaitSet handed those over is not recorded: besides the stamp order, the replay tries
 //!   holding back each input topic's pending samples (all of them, or all but the last) on
 //!   copies of the controller and keeps every hypothesis that reproduces the commands bit for
-//!   bit (a small beam search; the MPC's motion commands likewise, on copies of the generator).
+//!   bit (a small beam search).
 //!
 //! The recording's messages stay in memory (their JSON, ~50 MB per minute at the shipped
 //! rates); the typed inputs are decoded once, the recorded outputs parsed one at a time.
@@ -437,19 +438,6 @@ fn last_at_or_before<T>(xs: &[T], t: u64, stamp: impl Fn(&T) -> u64) -> Option<u
 /// Hypotheses about the inputs kept at once (each a copy of the library's state).
 const MAX_BRANCHES: usize = 32;
 
-/// Motion commands the MPC may not have had yet at a step although they are stamped before
-/// it: the motion layer stamps a command before it publishes it (porter-sim's scenario stamps
-/// at the start of its 5 ms turn), and a stalled publisher sends it late.
-const MPC_MOTION_HELD_BACK: usize = 2;
-
-/// One hypothesis of the MPC replay: the generator and the next motion command to hand it.
-struct MpcBranch {
-    generator: ReferenceGenerator,
-    next_motion: usize,
-    /// Steps at which it held back motion commands stamped before the step.
-    deferrals: u32,
-}
-
 fn replay_mpc(
     cfg: &Config,
     estimates: &[StateEstimate],
@@ -463,20 +451,10 @@ fn replay_mpc(
         "step_time_ns (the step's wall time: an input of the replay, taken from the recording)",
     ];
     rep.nondeterminism = vec![
-        "which motion commands the step had: one stamped before the step's sample time may \
-         not have been delivered yet (the motion layer stamps before it publishes; a stalled \
-         publisher sends late). The replay hands over all of those; where that does not \
-         reproduce the recorded reference bit for bit it tries all but the last one or two on \
-         copies of the generator (identical_after_reordering when one of those does)",
-        "when each motion command arrived is not recorded: its stamp is used (it matters at \
-         the motion command's 250 ms staleness limit only)",
-        "the step's sample time is reconstructed as stamp - step_time_ns, no later than the \
-         used estimate's stamp + estimate_max_age (the live step found it fresh): it matters \
-         for the motion command's staleness only. A step that used no estimate \
-         (estimate_seq 0) gets none usable (the latest, marked not valid): why the live one had \
-         none does not change the step",
-        "the solver itself is deterministic (clarabel, no time limit, no warm start): a slow \
-         solve changes only step_time_ns",
+        "none known: each reference names every input of its step (estimate_seq, motion_seq \
+         and motion_rx_ns, sample_ns, step_time_ns), and the solver is deterministic \
+         (clarabel, no time limit, no warm start: a slow solve changes only step_time_ns). A \
+         difference is a bug, or an input the recorder missed (not_replayed)",
     ];
     rep.recorded = refs.typed.len() as u64;
     let mut exclude: Vec<&str> = PUBLISHER_FIELDS.to_vec();
@@ -485,20 +463,31 @@ fn replay_mpc(
         path: "the recorded configuration".into(),
         reason: format!("building the MPC: {e}"),
     };
+    // The sample with `seq` among those stamped up to `t` (seq restarts with a publisher: the
+    // latest such one is it).
+    fn find<T>(
+        xs: &[T],
+        t: u64,
+        seq: u64,
+        header: impl Fn(&T) -> &porter_topics::Header,
+    ) -> Option<usize> {
+        let last = last_at_or_before(xs, t, |x| header(x).stamp_ns)?;
+        (0..=last)
+            .rev()
+            .take(4096)
+            .find(|&k| header(&xs[k]).seq == seq)
+    }
     let mut cmp = Comparison::default();
-    let mut branches: Vec<MpcBranch> = Vec::new();
+    let mut generator: Option<ReferenceGenerator> = None;
+    // The motion command (seq, arrival) handed to the generator last.
+    let mut motion_applied = (0u64, 0u64);
     let mut prev_seq = 0;
-    let mut missing_estimate = 0u64;
+    let (mut missing_estimate, mut missing_motion) = (0u64, 0u64);
     for (i, r) in refs.typed.iter().enumerate() {
-        let recorded = &refs.json(i);
         if is_run_start(i, r.header.seq, prev_seq) {
             let kind = r.generator().unwrap_or(Generator::Mpc);
-            let next_motion = branches.first().map_or(0, |b| b.next_motion);
-            branches = vec![MpcBranch {
-                generator: ReferenceGenerator::new(cfg, kind).map_err(build_err)?,
-                next_motion,
-                deferrals: 0,
-            }];
+            generator = Some(ReferenceGenerator::new(cfg, kind).map_err(build_err)?);
+            motion_applied = (0, 0);
             rep.runs.push(RunReport {
                 first_seq: r.header.seq,
                 outputs: 0,
@@ -509,106 +498,52 @@ fn replay_mpc(
         if let Some(run) = rep.runs.last_mut() {
             run.outputs += 1;
         }
-        let mut t0 = r.header.stamp_ns.saturating_sub(r.step_time_ns);
-        // The estimate the step planned from, or (estimate_seq 0) none it found usable: then
-        // it gets the latest marked not valid, which it refuses as the live one refused its
-        // own, whatever the reason was (stale, not valid, not delivered yet).
-        let estimate = match r.estimate_seq {
-            0 => last_at_or_before(estimates, t0, |e| e.header.stamp_ns).map(|k| {
-                let mut e = estimates[k];
-                e.header.set_valid(false);
-                e
-            }),
-            seq => {
-                let found = last_at_or_before(estimates, t0, |e| e.header.stamp_ns).and_then(|l| {
-                    (0..=l)
-                        .rev()
-                        .take(4096)
-                        .find(|&k| estimates[k].header.seq == seq)
-                });
-                if found.is_none() {
-                    missing_estimate += 1;
+        let g = generator.as_mut().expect("a run has begun");
+        let mut complete = true;
+        if r.motion_seq != 0 && (r.motion_seq, r.motion_rx_ns) != motion_applied {
+            match find(motions, r.motion_rx_ns, r.motion_seq, |m| &m.header) {
+                Some(k) => g.on_motion(r.motion_rx_ns, &motions[k]),
+                None => {
+                    missing_motion += 1;
+                    complete = false;
                 }
-                found.map(|k| estimates[k])
             }
-        };
-        // The live step found that estimate fresh, so its time was at most the estimate's stamp
-        // + its age limit: a stall between the step and the publish makes stamp − step_time
-        // later than that.
-        if let (Some(e), Some(b)) = (estimate.filter(|_| r.estimate_seq != 0), branches.first()) {
-            t0 = t0.min(
-                e.header
-                    .stamp_ns
-                    .saturating_add(b.generator.estimate_stale_after_ns()),
-            );
+            motion_applied = (r.motion_seq, r.motion_rx_ns);
         }
-        let mut next: Vec<MpcBranch> = Vec::new();
-        let mut in_order = false;
-        let mut fallback: Option<(MpcBranch, Value)> = None;
-        for (bi, b) in branches.iter().enumerate() {
-            let end = b.next_motion
-                + motions[b.next_motion..].partition_point(|m| m.header.stamp_ns <= t0);
-            let pending = end - b.next_motion;
-            for held in 0..=pending.min(MPC_MOTION_HELD_BACK) {
-                let mut g = b.generator.try_clone().map_err(build_err)?;
-                for m in &motions[b.next_motion..end - held] {
-                    g.on_motion(m.header.stamp_ns, m);
+        // The estimate the step planned from, or (estimate_seq 0) one it cannot use: why the
+        // live step had none (stale, not valid, not delivered yet) does not change the step.
+        match r.estimate_seq {
+            0 => g.on_estimate(&StateEstimate::default()),
+            seq => match find(estimates, r.sample_ns, seq, |e| &e.header) {
+                Some(k) => g.on_estimate(&estimates[k]),
+                None => {
+                    missing_estimate += 1;
+                    complete = false;
+                    g.on_estimate(&StateEstimate::default());
                 }
-                if let Some(e) = &estimate {
-                    g.on_estimate(e);
-                }
-                let mut out = g.step(t0);
-                out.step_time_ns = r.step_time_ns;
-                g.on_published(t0 + r.step_time_ns);
-                let out = to_value(&out);
-                let same = identical(&out, recorded, &exclude);
-                let branch = MpcBranch {
-                    generator: g,
-                    next_motion: end - held,
-                    deferrals: b.deferrals + u32::from(held > 0),
-                };
-                if same {
-                    in_order |= held == 0;
-                    let dup = next.iter().any(|n| {
-                        n.next_motion == branch.next_motion
-                            && n.generator.u_prev().map(f64::to_bits)
-                                == branch.generator.u_prev().map(f64::to_bits)
-                    });
-                    if !dup {
-                        next.push(branch);
-                    }
-                    // The first that fits: the MPC keeps only the latest command, so a
-                    // held-back one that would fit too is applied at the next step anyway.
-                    break;
-                } else if bi == 0 && held == 0 {
-                    fallback = Some((branch, out));
-                }
-            }
+            },
+        }
+        let mut out = g.step(r.sample_ns);
+        out.step_time_ns = r.step_time_ns;
+        g.on_published(r.sample_ns + r.step_time_ns);
+        if !complete {
+            rep.not_replayed += 1;
+            continue;
         }
         rep.compared += 1;
-        if next.is_empty() {
-            // No hypothesis reproduces it: go on from the stamp order of the likeliest one.
-            let Some((b, out)) = fallback else { continue };
-            let diff = cmp.add(&out, recorded, &exclude);
+        let diff = cmp.add(&to_value(&out), &refs.json(i), &exclude);
+        if diff.is_empty() {
+            rep.identical += 1;
+        } else {
             rep.differing += 1;
             rep.note_difference(i, r.header.stamp_ns, diff);
-            branches = vec![b];
-        } else {
-            next.sort_by_key(|b| b.deferrals);
-            next.truncate(MAX_BRANCHES);
-            cmp.add(recorded, recorded, &exclude);
-            if in_order {
-                rep.identical += 1;
-            } else {
-                rep.identical_after_reordering += 1;
-            }
-            branches = next;
         }
     }
-    if missing_estimate > 0 {
+    if missing_estimate + missing_motion > 0 {
         rep.notes.push(format!(
-            "{missing_estimate} steps used an estimate that is not in the recording (stepped \
-             without it)"
+            "{missing_estimate} steps used an estimate and {missing_motion} a motion command \
+             that is not in the recording (stepped without it, not compared; the generator's \
+             state may differ after them)"
         ));
     }
     for r in rep.runs.iter().filter(|r| r.started_before_recording) {

@@ -38,6 +38,8 @@ struct Twist {
     tamper_command: Option<usize>,
     /// The MPC is stalled 50 ms between measuring this step (index) and publishing it.
     mpc_publish_stall: Option<usize>,
+    /// The motion layer publishes nothing from this many seconds into the run on.
+    motion_stops_s: Option<f64>,
 }
 
 struct Publisher {
@@ -80,6 +82,8 @@ struct Run {
     commands: usize,
     enabled: usize,
     references: usize,
+    /// The references as published.
+    refs: Vec<MpcReference>,
     upright: bool,
 }
 
@@ -251,12 +255,13 @@ fn live_run(twist: Twist) -> Run {
                 }
             }
             Event::MpcTick(_) => {
-                // The shell: the latest estimate and motion command at the tick, t0 a few µs
-                // later, the step's wall time measured, the reference published right after.
-                while mpc_motion < motions.len() && motions[mpc_motion].header.stamp_ns <= now {
-                    let m = motions[mpc_motion];
-                    mpc.on_motion(m.header.stamp_ns + 10_000, &m);
-                    mpc_motion += 1;
+                // The shell: the latest estimate and motion command at the tick (received at
+                // the tick: up to Ts after its stamp), t0 a few µs later, the step's wall time
+                // measured, the reference published right after.
+                let latest = motions.partition_point(|m| m.header.stamp_ns <= now);
+                if latest > mpc_motion {
+                    mpc.on_motion(now, &motions[latest - 1]);
+                    mpc_motion = latest;
                 }
                 if let Some(e) = estimates.last() {
                     mpc.on_estimate(e);
@@ -282,6 +287,9 @@ fn live_run(twist: Twist) -> Run {
             }
             Event::Motion(m) => {
                 let t = (now - BASE_NS) as f64 * 1e-9;
+                if twist.motion_stops_s.is_some_and(|s| t >= s) {
+                    continue;
+                }
                 let mut c = MotionCommand {
                     v_ref: (0.5 * (t - 0.3).max(0.0)).min(0.5),
                     omega_refc: if t >= 1.5 { 0.5 } else { 0.0 },
@@ -319,6 +327,7 @@ fn live_run(twist: Twist) -> Run {
         commands,
         enabled,
         references: references.len(),
+        refs: references,
         upright: plant.tipped().is_none(),
     }
 }
@@ -407,6 +416,32 @@ fn an_mpc_step_published_late_replays_all_the_same() {
     assert_eq!(mpc.identical, mpc.recorded, "{:#?}", mpc.first_difference);
     let ctl = r.process("control").unwrap();
     assert_eq!(ctl.identical + ctl.identical_after_reordering, ctl.recorded);
+}
+
+#[test]
+fn motion_commands_that_stop_go_stale_by_their_arrival_and_replay_all_the_same() {
+    // The last motion command is stamped at 1.950 s and reaches the MPC at its next tick
+    // (2.0005 s). The tick at 2.2405 s finds it 240 ms old by its arrival — fresh (the limit is
+    // 250 ms) — but 290 ms old by its stamp: only the recorded arrival replays that step.
+    let run = live_run(Twist {
+        motion_stops_s: Some(2.0),
+        ..Twist::default()
+    });
+    let r = replayed(&run);
+    let mpc = r.process("mpc").unwrap();
+    assert_eq!(
+        (mpc.compared, mpc.identical),
+        (mpc.recorded, mpc.recorded),
+        "{:#?}",
+        mpc.first_difference
+    );
+    let refs = &run.refs;
+    let answered = |k: usize| refs[k].omega_refc;
+    // Tick j is at 0.5 ms + 80 ms·j: j = 28 still answers ω_refc, j = 29 finds it stale.
+    assert_eq!((answered(27), answered(28), answered(29)), (0.5, 0.5, 0.0));
+    assert_eq!(refs[28].motion_rx_ns, BASE_NS + 2_000_500_000);
+    assert_eq!(refs[28].sample_ns, BASE_NS + 2_240_500_000 + 5_000);
+    assert_eq!(refs[29].motion_seq, refs[28].motion_seq);
 }
 
 #[test]

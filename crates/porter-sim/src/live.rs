@@ -22,8 +22,9 @@ use anyhow::{Context, bail};
 use porter_config::Config;
 use porter_topics::{
     ACTUATOR_COMMAND, CallbackProgression, DRIVE_STATUS, DriveStatus, Exit, IpcConfig, IpcNode,
-    MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, PlantTruth, SIM_TRUTH,
-    STATE_ESTIMATE, StateEstimate, monotonic_ns, process, run as run_waitset, waitset,
+    MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, PlantTruth, SAFETY_STATE,
+    SIM_TRUTH, STATE_ESTIMATE, SafetyLevel, StateEstimate, monotonic_ns, process,
+    run as run_waitset, waitset,
 };
 
 use crate::paper::{SampleDiag, Trajectory};
@@ -57,6 +58,21 @@ pub struct LiveRun {
     /// the turn [ms]: far beyond a control period, the machine stalled the stack during the
     /// transient (an emulated guest does; a real-time robot PC must not).
     pub max_command_gap_in_turn_ms: f64,
+    /// Safety states other than OK the watchdog published during the turn (its stamps from
+    /// the turn's start to its end), one entry per level and reason: why control may have left
+    /// the MPC's reference (DEGRADED means the conventional fallback).
+    pub safety_in_turn: Vec<SafetyEpisode>,
+}
+
+/// A stretch of safety states of one level and reason during the turn.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SafetyEpisode {
+    pub level: &'static str,
+    pub reason: String,
+    /// The first and the last such state's stamp, from the turn's start [s].
+    pub first_t: f64,
+    pub last_t: f64,
+    pub samples: u64,
 }
 
 const WAKE: Duration = Duration::from_millis(5);
@@ -82,6 +98,8 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let reference_sub = node.subscriber(MPC_REFERENCE)?;
     let truth_sub = node.subscriber(SIM_TRUTH)?;
     let command_sub = node.subscriber(ACTUATOR_COMMAND)?;
+    let safety_sub = node.subscriber(SAFETY_STATE)?;
+    let mut safety_in_turn: Vec<SafetyEpisode> = Vec::new();
     let mut command_stamps: Vec<u64> = Vec::new();
     let all = node.all_subscribers()?;
     let jsonl_path = opt.out.join(format!("{name}_topics.jsonl"));
@@ -148,6 +166,36 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
             reference_sub.drain(|r| refs.push_back(*r))?;
             truth_sub.drain(|t| truths.push(*t))?;
             command_sub.drain(|c| command_stamps.push(c.header.stamp_ns))?;
+            if let Phase::Running { turn_ns, .. } = phase {
+                let end_ns = turn_ns + (profile.duration * 1e9) as u64;
+                safety_sub.drain(|st| {
+                    let stamp = st.header.stamp_ns;
+                    let level = st.effective_level();
+                    if stamp < turn_ns || stamp > end_ns || level == SafetyLevel::Ok {
+                        return;
+                    }
+                    let t = (stamp - turn_ns) as f64 * 1e-9;
+                    let reason = st.reason().map_or("?", |r| r.name());
+                    match safety_in_turn
+                        .iter_mut()
+                        .find(|e| e.level == level.name() && e.reason == reason)
+                    {
+                        Some(e) => {
+                            e.last_t = t;
+                            e.samples += 1;
+                        }
+                        None => safety_in_turn.push(SafetyEpisode {
+                            level: level.name(),
+                            reason: reason.to_owned(),
+                            first_t: t,
+                            last_t: t,
+                            samples: 1,
+                        }),
+                    }
+                })?;
+            } else {
+                safety_sub.drain(|_| {})?;
+            }
 
             match phase {
                 Phase::WaitingReady => {
@@ -300,6 +348,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         generators,
         interrupted,
         max_command_gap_in_turn_ms,
+        safety_in_turn,
     })
 }
 

@@ -400,6 +400,7 @@ fn run_live(
         "peak_abs_pitch": peak_pitch,
         "tipped": run.tipped.map(|(t, c)| serde_json::json!({"t": t, "cause": c})),
         "generators": run.generators,
+        "safety_in_turn": run.safety_in_turn,
         "recorded": run.recorded.iter().map(|(t, n, m)| serde_json::json!({"topic": t, "samples": n, "missed": m})).collect::<Vec<_>>(),
     });
     let run_path = out.join(format!("{}_run.json", scenario.name()));
@@ -410,6 +411,20 @@ fn run_live(
         scenario.name(),
         run.max_command_gap_in_turn_ms
     );
+    if run.safety_in_turn.is_empty() {
+        println!("{}: safety OK throughout the turn", scenario.name());
+    }
+    for e in &run.safety_in_turn {
+        println!(
+            "{}: safety {} ({}) during the turn, {} states from {:+.2} s to {:+.2} s",
+            scenario.name(),
+            e.level,
+            e.reason,
+            e.samples,
+            e.first_t,
+            e.last_t
+        );
+    }
     println!(
         "{}: ready {:.2} s after start; generator {}; {} topic samples recorded ({} missed); {}",
         scenario.name(),

@@ -40,22 +40,18 @@ const OTHER_SHARE: f64 = 0.6;
 /// with the others.
 const GUEST_SHARE: f64 = 0.25;
 
-/// Outputs of the MPC and control that must be reproduced bit for bit (in stamp order or
-/// after reordering their inputs): the rest is the stated non-determinism the reordering does
-/// not cover (an arrival time at a staleness limit, a hypothesis dropped by the cap). The runs
-/// in the loaded guest reproduced all of them (MPC 109 + 1 of 110 and 759 of 759, control
-/// 1935 + 17 of 1952 and 10138 of 10138).
+/// Control's outputs that must be reproduced bit for bit (in stamp order or after reordering
+/// its inputs), and the MPC's when the recorder missed one of its inputs: the rest is the
+/// stated non-determinism of control's replay (an arrival time at a staleness limit, a
+/// hypothesis dropped by the cap). The runs in the loaded guest reproduced control's 1935 + 17
+/// of 1952 and 10138 of 10138. The MPC's references name all their inputs: without a missed
+/// input they are all reproduced (asserted). Before they did, one CI run reproduced only 99 of
+/// 113: a motion command the MPC received a tick after its stamp, at the 250 ms staleness limit.
 const REPRODUCED_SHARE: f64 = 0.9;
-/// Largest difference allowed where a replayed MPC or control output does differ: a
-/// different interleaving moves θ_ref by one MPC step at most (|Δθ_ref| ≤ the bound's range
-/// 0.48 rad is the absolute worst; a motion command one 50 ms period apart moves v_ref by
-/// approach_accel × 50 ms = 0.025 m/s, whose effect on the plan is ~1e-2 rad).
-///
-/// Not so in CI (clean clone, 2 cores): one run differed by 0.145 rad, a different QP solution
-/// from a different input (the MPC is discontinuous in its inputs where the active set
-/// changes). What holds always is that a replayed reference stays inside the MPC's bounds, so
-/// the difference is bounded by their range, θ_ref ∈ [−0.24, 0.24] rad; the reproduced share
-/// above is the real check, and the differences are printed.
+/// Largest difference allowed where a replayed MPC output differs (an input missed): the MPC
+/// is discontinuous in its inputs where the QP's active set changes (one CI run differed by
+/// 0.145 rad), but a replayed reference stays inside the MPC's bounds, θ_ref ∈ [−0.24, 0.24]
+/// rad, so the difference is bounded by their range.
 const MPC_THETA_REF_BOUND: f64 = 0.48;
 const MPC_OMEGA_REF_BOUND: f64 = 2.0 * 1.766;
 /// Control's torques: one step with another reference or motion target moves a wheel torque
@@ -351,30 +347,48 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         );
     }
 
-    // The MPC: one run from its first step; reproduced but for the stated non-determinism.
+    // The MPC: one run from its first step. Each reference names every input of its step, so
+    // every step whose inputs were recorded is reproduced bit for bit.
     let mpc = process("mpc");
     assert_eq!(mpc["runs"].as_array().unwrap().len(), 1, "{mpc:#}");
     assert_eq!(mpc["runs"][0]["first_seq"], 1);
     let compared = count(mpc, "compared");
-    let identical = count(mpc, "identical") + count(mpc, "identical_after_reordering");
-    assert_eq!(compared, count(mpc, "recorded"));
     assert_eq!(
-        compared,
+        compared + count(mpc, "not_replayed"),
+        count(mpc, "recorded")
+    );
+    assert_eq!(
+        count(mpc, "recorded"),
         channel("porter/mpc_reference")["messages"]
             .as_u64()
             .unwrap()
     );
-    assert!(
-        identical as f64 >= REPRODUCED_SHARE * compared as f64,
-        "MPC: {identical} of {compared} reproduced: {:#}",
-        mpc["first_difference"]
-    );
-    for (field, bound) in [
-        ("theta_ref", MPC_THETA_REF_BOUND),
-        ("omega_ref", MPC_OMEGA_REF_BOUND),
-    ] {
-        let d = max_diff(mpc, field);
-        assert!(d <= bound, "MPC {field}: max |diff| {d} > {bound}");
+    if count(mpc, "not_replayed") == 0 {
+        assert_eq!(
+            count(mpc, "identical"),
+            compared,
+            "the MPC replay is not bit-identical: {:#}",
+            mpc["first_difference"]
+        );
+    } else {
+        // The stated reason: an input the recorder missed. Up to the first one it is identical.
+        println!(
+            "MPC: {} steps had an input the recorder missed",
+            count(mpc, "not_replayed")
+        );
+        let identical = count(mpc, "identical");
+        assert!(
+            identical as f64 >= REPRODUCED_SHARE * compared as f64,
+            "MPC: {identical} of {compared} reproduced: {:#}",
+            mpc["first_difference"]
+        );
+        for (field, bound) in [
+            ("theta_ref", MPC_THETA_REF_BOUND),
+            ("omega_ref", MPC_OMEGA_REF_BOUND),
+        ] {
+            let d = max_diff(mpc, field);
+            assert!(d <= bound, "MPC {field}: max |diff| {d} > {bound}");
+        }
     }
 
     // Control: reproduced (in stamp order or after reordering its inputs).

@@ -191,6 +191,8 @@ struct Turn {
     tau_peak: f64,
     theta_track_max: f64,
     tipped: bool,
+    /// Safety states other than OK during the turn: "LEVEL (reason) from t to t".
+    safety_in_turn: Vec<String>,
     stdout: String,
 }
 
@@ -272,6 +274,20 @@ fn up(scenario: &str, tag: &str) -> Turn {
         tau_peak: s["tau_nl_fine"]["peak_abs"].as_f64().unwrap(),
         theta_track_max: worst,
         tipped,
+        safety_in_turn: run["safety_in_turn"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| {
+                format!(
+                    "{} ({}) from {:+.2} s to {:+.2} s",
+                    e["level"].as_str().unwrap(),
+                    e["reason"].as_str().unwrap(),
+                    e["first_t"].as_f64().unwrap(),
+                    e["last_t"].as_f64().unwrap()
+                )
+            })
+            .collect(),
         stdout,
     }
 }
@@ -282,7 +298,7 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
     let report = |name: &str, m: &Turn| {
         println!("{}", m.stdout);
         println!(
-            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms",
+            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms, safety in the turn: {}",
             m.t50,
             m.t90,
             m.q_y_peak,
@@ -290,32 +306,50 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
             m.tau_peak,
             m.theta_track_max,
             m.tipped,
-            m.command_gap_ms
+            m.command_gap_ms,
+            if m.safety_in_turn.is_empty() {
+                "OK throughout".to_owned()
+            } else {
+                m.safety_in_turn.join(", ")
+            }
         );
     };
-    let judged_ok = |m: &Turn| m.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN && m.theta_track_max < 0.03;
+    // Everything asserted of the MPC's run below.
+    let judged_ok = |m: &Turn| {
+        !m.tipped
+            && m.t90.is_some_and(|t| t <= 1.0)
+            && m.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN
+            && m.theta_track_max < 0.03
+    };
     let mut runs = vec![up("fig7", "fig7")];
     report("fig7 (MPC)", &runs[0]);
     // A run the machine stalled during the transient (commands stopped for longer than
-    // STALL_MS: the drives held a torque through it) measures the machine, not the controller:
-    // the emulated guest does this now and then, a real-time robot PC must not. A stalled run
-    // that fails is repeated, up to STALL_REPEATS times; the least stalled run is judged
-    // (chosen by the stall, not by the result).
+    // STALL_MS: the drives held a torque through it; or a process so late that the watchdog
+    // found its topic stale, and control fell back to the conventional reference) measures the
+    // machine, not the controller: the emulated guest does this now and then, a real-time
+    // robot PC must not. A stalled run that fails is repeated, up to STALL_REPEATS times; the
+    // least stalled run is judged (chosen by the stall, not by the result).
+    let stale_in_turn = |m: &Turn| m.safety_in_turn.iter().any(|e| e.contains("-stale)"));
+    let stalled = |m: &Turn| m.command_gap_ms > STALL_MS || stale_in_turn(m);
     for again in 1..=STALL_REPEATS {
         let last = runs.last().unwrap();
-        if judged_ok(last) || last.command_gap_ms <= STALL_MS {
+        if judged_ok(last) || !stalled(last) {
             break;
         }
         println!(
-            "fig7: the stack was stalled {:.0} ms during the turn (> {STALL_MS} ms): repeating ({again} of {STALL_REPEATS})",
-            last.command_gap_ms
+            "fig7: the stack was stalled during the turn (commands stopped {:.0} ms, > {STALL_MS} ms; safety: {:?}): repeating ({again} of {STALL_REPEATS})",
+            last.command_gap_ms, last.safety_in_turn
         );
         runs.push(up("fig7", &format!("fig7-again{again}")));
         report("fig7 (MPC), repeated", runs.last().unwrap());
     }
     let mpc = runs
         .into_iter()
-        .min_by(|a, b| a.command_gap_ms.total_cmp(&b.command_gap_ms))
+        .min_by(|a, b| {
+            stale_in_turn(a)
+                .cmp(&stale_in_turn(b))
+                .then(a.command_gap_ms.total_cmp(&b.command_gap_ms))
+        })
         .unwrap();
     println!(
         "fig7 judged: the least stalled run ({:.1} ms): peak |q_y| {:.4} m (bound 0.080 m, guest limit {:.3} m)",
@@ -331,7 +365,12 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
         "ω never reached 90 % of ω_refc\n{}",
         mpc.stdout
     );
-    assert!(mpc.t90.unwrap() <= 1.0, "t90 {:?}", mpc.t90);
+    assert!(
+        mpc.t90.unwrap() <= 1.0,
+        "t90 {:?} (safety in the turn: {:?})",
+        mpc.t90,
+        mpc.safety_in_turn
+    );
     assert!(
         mpc.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN,
         "MPC: peak |q_y| {} m > 0.080 m + the guest's {GUEST_Q_Y_MARGIN} m",

@@ -65,12 +65,12 @@ code_enum! {
 
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
-/// Layout: 88 bytes, align 8.
+/// Layout: 112 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::MpcReference::v2")]
+#[type_name("porter::MpcReference::v3")]
 pub struct MpcReference {
     /// Header. `valid` = 0 when neither the solve nor a fallback gave a usable reference.
     pub header: Header,
@@ -86,8 +86,18 @@ pub struct MpcReference {
     pub tau_peak: f64,
     /// Wall time of the whole MPC step (build + solve), ns.
     pub step_time_ns: u64,
-    /// `header.seq` of the state estimate the step used.
+    /// `header.seq` of the state estimate the step used (0: none was usable).
     pub estimate_seq: u64,
+    /// The step's sample time (`CLOCK_MONOTONIC`, ns): the instant the inputs' ages were
+    /// judged at. `header.stamp_ns` is later by the solve and the publish.
+    pub sample_ns: u64,
+    /// `header.seq` of the motion command in force at the step (the last valid one received;
+    /// 0: none yet). Its v_ref is used; its ω_refc unless it was stale at `sample_ns`.
+    pub motion_seq: u64,
+    /// When the MPC received that motion command (`CLOCK_MONOTONIC`, ns; 0: none): its
+    /// staleness is measured from here. With `estimate_seq` and `sample_ns` this names every
+    /// input of the step, so a recording replays the MPC exactly (porter-record).
+    pub motion_rx_ns: u64,
     /// Solver iterations.
     pub iterations: u32,
     /// [`SolverStatus`] code.
@@ -101,7 +111,7 @@ pub struct MpcReference {
     /// publishes NaN.
     pub predicted: u8,
 }
-impl_payload!(MpcReference, "porter::MpcReference::v2");
+impl_payload!(MpcReference, "porter::MpcReference::v3");
 
 impl MpcReference {
     /// Solver status (`None` for an unknown code).
