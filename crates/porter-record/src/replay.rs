@@ -525,7 +525,7 @@ fn replay_mpc(
         }
         let mut out = g.step(r.sample_ns);
         out.step_time_ns = r.step_time_ns;
-        g.on_published(r.sample_ns + r.step_time_ns);
+        g.on_published(r.sample_ns.saturating_add(r.step_time_ns));
         if !complete {
             rep.not_replayed += 1;
             continue;

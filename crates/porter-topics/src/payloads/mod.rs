@@ -79,7 +79,7 @@ mod tests {
         check::<DriveStatus>(256);
         check::<ActuatorCommand>(72);
         check::<StateEstimate>(136);
-        check::<MpcReference>(88);
+        check::<MpcReference>(112);
         check::<MotionCommand>(40);
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);
