@@ -62,6 +62,10 @@ pub struct LiveRun {
     /// the turn's start to its end), one entry per level and reason: why control may have left
     /// the MPC's reference (DEGRADED means the conventional fallback).
     pub safety_in_turn: Vec<SafetyEpisode>,
+    /// The mean and the longest interval between MPC references (their stamps) in the first
+    /// second of the turn [ms]: above Ts the MPC did not keep its period (its steps took longer
+    /// than Ts), and the plan, made in steps of Ts, stretched out in time.
+    pub mpc_period_in_turn_ms: (f64, f64),
 }
 
 /// A stretch of safety states of one level and reason during the turn.
@@ -101,6 +105,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let safety_sub = node.subscriber(SAFETY_STATE)?;
     let mut safety_in_turn: Vec<SafetyEpisode> = Vec::new();
     let mut command_stamps: Vec<u64> = Vec::new();
+    let mut reference_stamps: Vec<u64> = Vec::new();
     let all = node.all_subscribers()?;
     let jsonl_path = opt.out.join(format!("{name}_topics.jsonl"));
     let mut jsonl = std::io::BufWriter::new(
@@ -163,7 +168,10 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
             if let Some(e) = estimate_sub.latest()? {
                 estimate = e;
             }
-            reference_sub.drain(|r| refs.push_back(*r))?;
+            reference_sub.drain(|r| {
+                reference_stamps.push(r.header.stamp_ns);
+                refs.push_back(*r);
+            })?;
             truth_sub.drain(|t| truths.push(*t))?;
             command_sub.drain(|c| command_stamps.push(c.header.stamp_ns))?;
             if let Phase::Running { turn_ns, .. } = phase {
@@ -227,6 +235,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                     }
                     truths.clear();
                     command_stamps.clear();
+                    reference_stamps.clear();
                 }
                 Phase::Running { ready_ns, turn_ns } => {
                     // References and ω_refc in force at each truth sample's stamp.
@@ -334,6 +343,21 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
             .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-6)
             .fold(0.0, f64::max)
     });
+    let mpc_period_in_turn_ms = turn_start_ns.map_or((0.0, 0.0), |turn_ns| {
+        let gaps: Vec<f64> = reference_stamps
+            .windows(2)
+            .filter(|w| w[0] >= turn_ns && w[1] <= turn_ns + 1_000_000_000)
+            .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-6)
+            .collect();
+        if gaps.is_empty() {
+            (0.0, 0.0)
+        } else {
+            (
+                gaps.iter().sum::<f64>() / gaps.len() as f64,
+                gaps.iter().copied().fold(0.0, f64::max),
+            )
+        }
+    });
     let tr = opt
         .scenario
         .paper()
@@ -349,6 +373,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         interrupted,
         max_command_gap_in_turn_ms,
         safety_in_turn,
+        mpc_period_in_turn_ms,
     })
 }
 

@@ -401,6 +401,7 @@ fn run_live(
         "tipped": run.tipped.map(|(t, c)| serde_json::json!({"t": t, "cause": c})),
         "generators": run.generators,
         "safety_in_turn": run.safety_in_turn,
+        "mpc_period_in_turn_ms": {"mean": run.mpc_period_in_turn_ms.0, "max": run.mpc_period_in_turn_ms.1},
         "recorded": run.recorded.iter().map(|(t, n, m)| serde_json::json!({"topic": t, "samples": n, "missed": m})).collect::<Vec<_>>(),
     });
     let run_path = out.join(format!("{}_run.json", scenario.name()));
@@ -410,6 +411,13 @@ fn run_live(
         "{}: longest gap between actuator commands in the turn's first second: {:.1} ms",
         scenario.name(),
         run.max_command_gap_in_turn_ms
+    );
+    println!(
+        "{}: MPC references in the turn's first second every {:.1} ms on average, {:.1} ms at most (Ts {:.0} ms)",
+        scenario.name(),
+        run.mpc_period_in_turn_ms.0,
+        run.mpc_period_in_turn_ms.1,
+        cfg.mpc.ts * 1e3
     );
     if run.safety_in_turn.is_empty() {
         println!("{}: safety OK throughout the turn", scenario.name());

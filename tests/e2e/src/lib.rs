@@ -95,11 +95,18 @@ pub const SCHEDULING_SLACK_MS: f64 = 200.0;
 ///
 /// The MPC step (1.9 ms p50 on the host) takes ~100 ms in the guest, longer than Ts = 80 ms:
 /// there it runs without iterative refinement (0.58× the time on the host, the same references
-/// to 6e-9, `cargo bench -p porter-mpc`): 26 ms p50.
-pub const GUEST_RATES: [(&str, &str); 3] = [
+/// to 6e-9, `cargo bench -p porter-mpc`), and holds its q_y and τ bounds at 2 points per Ts
+/// instead of 4 (`mpc.constraint_substeps`; the QP's constraint rows halve, the step takes
+/// ~0.55× the time). Without that, on 2026-12-12 the loaded guest's MPC stepped every 124–128
+/// ms in the turn (66 ms p50 at 8 iterations), its plan of steps of Ts stretched out and ω
+/// reached 90 % of ω_refc after 1.5–1.8 s, not 0.8 s. Offline the 2 sub-steps still hold the
+/// bound: fig7 on the full plant peaks at 0.0753 m on the 1 ms grid (0.0735 m with 4, bound
+/// 0.080 m; `porter-sim paper --plant full` with the config edited).
+pub const GUEST_RATES: [(&str, &str); 4] = [
     ("control_rate_hz", "250.0"),
     ("rate_hz", "500.0"),
     ("iterative_refinement", "false"),
+    ("constraint_substeps", "2"),
 ];
 
 /// True inside the vcan runner's VM.

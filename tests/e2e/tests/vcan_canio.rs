@@ -626,36 +626,64 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
     }
 }
 
+/// Quick-stop reasons a stalled guest latches on its own (an IMU PDO or the command stream
+/// late): with one of them latched first, a run cannot show the EMCY's own reaction.
+const STALL_REASONS: [porter_topics::QuickStopReason; 2] = [
+    porter_topics::QuickStopReason::ImuLost,
+    porter_topics::QuickStopReason::CommandStale,
+];
+
+/// Runs of the EMCY test at most: a run in which a stall latched its own reason first is
+/// repeated.
+const EMCY_ATTEMPTS: usize = 3;
+
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn an_emcy_from_a_drive_reaches_drive_status() {
-    let st = Stack::start("emcy", &["--inject", "4:posture:emcy=0x2310"]);
-    st.wait_enabled(Duration::from_secs(10));
-    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
-    let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
-        s.nodes[2].last_emcy_code == 0x2310
-    })
-    .unwrap_or_else(|| panic!("EMCY never reached DriveStatus; {}", st.logs()));
-    let emcy = st
-        .sniffer
-        .snapshot()
-        .into_iter()
-        .find(|s| s.frame.id() == 0x083 && s.frame.data().starts_with(&[0x10, 0x23]))
-        .expect("the EMCY on the bus");
-    println!(
-        "EMCY 0x2310 from the posture drive in DriveStatus {:.1} ms after it was on the bus (emcy_count {})",
-        ms(seen_ns - emcy.t_ns),
-        status.nodes[2].emcy_count
-    );
-    assert!(status.nodes[2].emcy_count >= 1);
-    assert_eq!(status.nodes[2].node_id, 3);
-    // A faulted drive quick-stops everyone: canio latches the reason at its next cycle.
-    let (_, later) = wait_status(&node, Duration::from_secs(2), |s| s.quick_stop_reason != 0)
-        .unwrap_or_else(|| panic!("no quick-stop reason after the fault; {}", st.logs()));
-    assert_eq!(
-        porter_topics::QuickStopReason::from_code(later.quick_stop_reason),
-        Some(porter_topics::QuickStopReason::DriveFault)
-    );
+    use porter_topics::QuickStopReason;
+    for attempt in 1..=EMCY_ATTEMPTS {
+        let st = Stack::start(
+            &format!("emcy-{attempt}"),
+            &["--inject", "4:posture:emcy=0x2310"],
+        );
+        st.wait_enabled(Duration::from_secs(10));
+        let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+        let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
+            s.nodes[2].last_emcy_code == 0x2310
+        })
+        .unwrap_or_else(|| panic!("EMCY never reached DriveStatus; {}", st.logs()));
+        let emcy = st
+            .sniffer
+            .snapshot()
+            .into_iter()
+            .find(|s| s.frame.id() == 0x083 && s.frame.data().starts_with(&[0x10, 0x23]))
+            .expect("the EMCY on the bus");
+        println!(
+            "EMCY 0x2310 from the posture drive in DriveStatus {:.1} ms after it was on the bus (emcy_count {})",
+            ms(seen_ns - emcy.t_ns),
+            status.nodes[2].emcy_count
+        );
+        assert!(status.nodes[2].emcy_count >= 1);
+        assert_eq!(status.nodes[2].node_id, 3);
+        // A faulted drive quick-stops everyone: canio latches the reason at its next cycle.
+        let (_, later) = wait_status(&node, Duration::from_secs(2), |s| s.quick_stop_reason != 0)
+            .unwrap_or_else(|| panic!("no quick-stop reason after the fault; {}", st.logs()));
+        let reason = QuickStopReason::from_code(later.quick_stop_reason);
+        if reason == Some(QuickStopReason::DriveFault) {
+            return;
+        }
+        let stalled = reason.is_some_and(|r| STALL_REASONS.contains(&r));
+        assert!(
+            stalled && attempt < EMCY_ATTEMPTS,
+            "quick-stop reason {reason:?}, not drive-fault (attempt {attempt} of \
+             {EMCY_ATTEMPTS}); {}",
+            st.logs()
+        );
+        println!(
+            "attempt {attempt}: the guest stalled the stack, which latched {reason:?} before the \
+             EMCY's drive-fault: repeating"
+        );
+    }
 }
 
 fn ip_link(iface: &str, state: &str) {

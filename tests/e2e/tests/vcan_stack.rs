@@ -168,6 +168,10 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
 /// control periods at the guest's 250 Hz.
 const STALL_MS: f64 = 40.0;
 
+/// The MPC references coming this much slower than Ts on average in the turn's first second
+/// mean the machine stalled the MPC: its plan, made in steps of Ts, stretches out in time.
+const MPC_PERIOD_STALL: f64 = 1.25;
+
 /// Stalled fig7 runs repeated at most this often.
 const STALL_REPEATS: usize = 3;
 
@@ -193,6 +197,8 @@ struct Turn {
     tipped: bool,
     /// Safety states other than OK during the turn: "LEVEL (reason) from t to t".
     safety_in_turn: Vec<String>,
+    /// The mean interval between MPC references in the turn's first second, over Ts.
+    mpc_period_over_ts: f64,
     stdout: String,
 }
 
@@ -288,6 +294,8 @@ fn up(scenario: &str, tag: &str) -> Turn {
                 )
             })
             .collect(),
+        mpc_period_over_ts: run["mpc_period_in_turn_ms"]["mean"].as_f64().unwrap()
+            / (c.mpc.ts * 1e3),
         stdout,
     }
 }
@@ -298,7 +306,7 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
     let report = |name: &str, m: &Turn| {
         println!("{}", m.stdout);
         println!(
-            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms, safety in the turn: {}",
+            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms, MPC period {:.2} Ts, safety in the turn: {}",
             m.t50,
             m.t90,
             m.q_y_peak,
@@ -307,6 +315,7 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
             m.theta_track_max,
             m.tipped,
             m.command_gap_ms,
+            m.mpc_period_over_ts,
             if m.safety_in_turn.is_empty() {
                 "OK throughout".to_owned()
             } else {
@@ -323,22 +332,26 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
     };
     let mut runs = vec![up("fig7", "fig7")];
     report("fig7 (MPC)", &runs[0]);
-    // A run the machine stalled during the transient (commands stopped for longer than
-    // STALL_MS: the drives held a torque through it; or a process so late that the watchdog
-    // found its topic stale, and control fell back to the conventional reference) measures the
-    // machine, not the controller: the emulated guest does this now and then, a real-time
-    // robot PC must not. A stalled run that fails is repeated, up to STALL_REPEATS times; the
-    // least stalled run is judged (chosen by the stall, not by the result).
+    // A run the machine stalled during the transient measures the machine, not the
+    // controller: commands stopped for longer than STALL_MS (the drives held a torque through
+    // it), MPC references slower than MPC_PERIOD_STALL × Ts (its plan stretched out), or a
+    // process so late that the watchdog found its topic stale (control may fall back to the
+    // conventional reference). The emulated guest does this now and then, a real-time robot
+    // PC must not. A stalled run that fails is repeated, up to STALL_REPEATS times; the least
+    // stalled run is judged (chosen by the stall, not by the result).
     let stale_in_turn = |m: &Turn| m.safety_in_turn.iter().any(|e| e.contains("-stale)"));
-    let stalled = |m: &Turn| m.command_gap_ms > STALL_MS || stale_in_turn(m);
+    // 1 at a stall threshold.
+    let stall =
+        |m: &Turn| (m.command_gap_ms / STALL_MS).max(m.mpc_period_over_ts / MPC_PERIOD_STALL);
+    let stalled = |m: &Turn| stall(m) > 1.0 || stale_in_turn(m);
     for again in 1..=STALL_REPEATS {
         let last = runs.last().unwrap();
         if judged_ok(last) || !stalled(last) {
             break;
         }
         println!(
-            "fig7: the stack was stalled during the turn (commands stopped {:.0} ms, > {STALL_MS} ms; safety: {:?}): repeating ({again} of {STALL_REPEATS})",
-            last.command_gap_ms, last.safety_in_turn
+            "fig7: the stack was stalled during the turn (commands stopped {:.0} ms, limit {STALL_MS} ms; MPC period {:.2} Ts, limit {MPC_PERIOD_STALL}; safety: {:?}): repeating ({again} of {STALL_REPEATS})",
+            last.command_gap_ms, last.mpc_period_over_ts, last.safety_in_turn
         );
         runs.push(up("fig7", &format!("fig7-again{again}")));
         report("fig7 (MPC), repeated", runs.last().unwrap());
@@ -348,12 +361,13 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
         .min_by(|a, b| {
             stale_in_turn(a)
                 .cmp(&stale_in_turn(b))
-                .then(a.command_gap_ms.total_cmp(&b.command_gap_ms))
+                .then(stall(a).total_cmp(&stall(b)))
         })
         .unwrap();
     println!(
-        "fig7 judged: the least stalled run ({:.1} ms): peak |q_y| {:.4} m (bound 0.080 m, guest limit {:.3} m)",
+        "fig7 judged: the least stalled run (commands stopped {:.1} ms, MPC period {:.2} Ts): peak |q_y| {:.4} m (bound 0.080 m, guest limit {:.3} m)",
         mpc.command_gap_ms,
+        mpc.mpc_period_over_ts,
         mpc.q_y_peak,
         0.080 + GUEST_Q_Y_MARGIN
     );
