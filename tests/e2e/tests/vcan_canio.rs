@@ -418,13 +418,34 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
             s.nodes[1].heartbeat_lost != 0
         })
         .unwrap_or_else(|| panic!("heartbeat loss never reported; {}", st.logs()));
-        let frames = st.sniffer.snapshot();
-        let last_hb = frames
+        let last_hb = st
+            .sniffer
+            .snapshot()
             .iter()
             .filter(|s| s.frame.id() == 0x702 && s.t_ns < seen_ns)
             .map(|s| s.t_ns)
             .max()
             .unwrap();
+        // DriveStatus may report the loss before the quick-stop RPDOs of the next SYNC reach
+        // the sniffer: wait for them (or 2 s) before looking.
+        let quick_stop_after = |frames: &[porter_e2e::Seen], node_id: u16| {
+            frames.iter().any(|s| {
+                s.t_ns > last_hb
+                    && s.frame.id() == 0x200 + node_id
+                    && decode_drive_rpdo1(&s.frame)
+                        .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
+            })
+        };
+        let waited = std::time::Instant::now();
+        let frames = loop {
+            let frames = st.sniffer.snapshot();
+            if [1u16, 3].iter().all(|&n| quick_stop_after(&frames, n))
+                || waited.elapsed() > Duration::from_secs(2)
+            {
+                break frames;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        };
         // canio's own reaction on the bus: quick-stop controlwords to the other drives, which must
         // have been running normally until then. When they were not, the machine had stalled the
         // stack past even the widened timeouts before the fault (the drives stopped on their own):
