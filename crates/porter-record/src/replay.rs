@@ -501,7 +501,10 @@ fn replay_mpc(
         let g = generator.as_mut().expect("a run has begun");
         let mut complete = true;
         if r.motion_seq != 0 && (r.motion_seq, r.motion_rx_ns) != motion_applied {
-            match find(motions, r.motion_rx_ns, r.motion_seq, |m| &m.header) {
+            // Among those stamped up to the sample time, not the arrival: the shell reads the
+            // clock for the arrival just before it takes the command, which may be stamped a
+            // few µs after that (published in between); the sample time is read after.
+            match find(motions, r.sample_ns, r.motion_seq, |m| &m.header) {
                 Some(k) => g.on_motion(r.motion_rx_ns, &motions[k]),
                 None => {
                     missing_motion += 1;

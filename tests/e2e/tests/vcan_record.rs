@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use porter_e2e::{
     Proc, ScratchRoot, Stack, bin, in_guest, keep_artifacts, logdir, write_stack_config,
 };
-use porter_topics::{Rates, TOPICS};
+use porter_topics::{Rates, SENSOR_FRAME, STATE_ESTIMATE, TOPICS};
 
 /// The scenario played: Fig. 8's turn (0.1 g), about 8.3 s after the stack is ready.
 const SCENARIO: &str = "fig8";
@@ -322,14 +322,34 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         runs[0]["first_seq"], 1,
         "the recorder started before the estimator"
     );
-    let frames = channel("porter/sensor_frame")["messages"].as_u64().unwrap();
-    assert!(
-        count(est, "recorded") + 5 >= frames && count(est, "recorded") <= frames,
-        "{} estimates for {frames} sensor frames",
-        count(est, "recorded")
+    // An estimate per frame while the estimator ran: canio publishes frames before the
+    // estimator starts and after it stops (the stop order), for as long as the guest takes.
+    let frames = rec.decode(SENSOR_FRAME).expect("the sensor frames decode");
+    let estimates = rec.decode(STATE_ESTIMATE).expect("the estimates decode");
+    let (first, last) = (
+        estimates.first().expect("estimates").sensor_seq,
+        estimates.last().expect("estimates").sensor_seq,
     );
+    let while_running = frames
+        .iter()
+        .filter(|f| (first..=last).contains(&f.header.seq))
+        .count();
+    println!(
+        "{} estimates for {while_running} sensor frames while the estimator ran ({} before, {} after)",
+        estimates.len(),
+        frames.iter().filter(|f| f.header.seq < first).count(),
+        frames.iter().filter(|f| f.header.seq > last).count()
+    );
+    assert_eq!(count(est, "recorded"), estimates.len() as u64);
     let frames_missed = channel("porter/sensor_frame")["missed"].as_u64().unwrap()
         + channel("porter/state_estimate")["missed"].as_u64().unwrap();
+    if frames_missed == 0 {
+        assert_eq!(
+            estimates.len(),
+            while_running,
+            "an estimate for every frame from the estimator's first to its last"
+        );
+    }
     if frames_missed == 0 {
         assert_eq!(count(est, "not_replayed"), 0, "{est:#}");
         assert_eq!(count(est, "compared"), count(est, "recorded"));
