@@ -428,18 +428,24 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
             .unwrap();
         // DriveStatus may report the loss before the quick-stop RPDOs of the next SYNC reach
         // the sniffer: wait for them (or 2 s) before looking.
+        // The first quick-stop controlword to `node_id` after the last heartbeat.
         let quick_stop_after = |frames: &[porter_e2e::Seen], node_id: u16| {
-            frames.iter().any(|s| {
-                s.t_ns > last_hb
-                    && s.frame.id() == 0x200 + node_id
-                    && decode_drive_rpdo1(&s.frame)
-                        .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
-            })
+            frames
+                .iter()
+                .find(|s| {
+                    s.t_ns > last_hb
+                        && s.frame.id() == 0x200 + node_id
+                        && decode_drive_rpdo1(&s.frame)
+                            .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
+                })
+                .cloned()
         };
         let waited = std::time::Instant::now();
         let frames = loop {
             let frames = st.sniffer.snapshot();
-            if [1u16, 3].iter().all(|&n| quick_stop_after(&frames, n))
+            if [1u16, 3]
+                .iter()
+                .all(|&n| quick_stop_after(&frames, n).is_some())
                 || waited.elapsed() > Duration::from_secs(2)
             {
                 break frames;
@@ -475,14 +481,7 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
             continue;
         }
         for node_id in [1u16, 3] {
-            let qs = frames
-                .iter()
-                .find(|s| {
-                    s.t_ns > last_hb
-                        && s.frame.id() == 0x200 + node_id
-                        && decode_drive_rpdo1(&s.frame)
-                            .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
-                })
+            let qs = quick_stop_after(&frames, node_id)
                 .unwrap_or_else(|| panic!("no quick stop to drive {node_id}; {}", st.logs()));
             let react_ms = ms(qs.t_ns - last_hb);
             println!(
