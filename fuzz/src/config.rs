@@ -24,7 +24,7 @@ pub const SHIPPED: &str = include_str!("../../config/porter.toml");
 /// A `key = value` line of a TOML text (in its top-level tables, as porter.toml is written).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Leaf {
-    /// Dotted key path as porter-config names it (`mpc.Ts`, `mpc.bounds.q_y_min`).
+    /// Dotted key path as porter-config names it (`mpc.presets.paper.Ts`, `mpc.bounds.q_y_min`).
     pub path: String,
     /// The table it is in (`mpc.bounds`) and its key (`q_y_min`).
     pub table: String,
@@ -75,9 +75,10 @@ pub fn leaves(text: &str) -> Vec<Leaf> {
 /// Checks that compare two keys and are reported at the other key without naming the first
 /// (porter-config's `Config::validate`): `(changed key, key the error names)`.
 pub const CROSS_CHECKS: &[(&str, &str)] = &[
-    // "mpc.q_y_margin: must leave room between the q_y bounds"
-    ("mpc.bounds.q_y_min", "mpc.q_y_margin"),
-    ("mpc.bounds.q_y_max", "mpc.q_y_margin"),
+    // "mpc.presets.<name>.q_y_margin: must leave room between the q_y bounds" (the largest
+    // margin, fast-10ms's, fails first)
+    ("mpc.bounds.q_y_min", "mpc.presets.fast-10ms.q_y_margin"),
+    ("mpc.bounds.q_y_max", "mpc.presets.fast-10ms.q_y_margin"),
     // "mpc.bounds.q_y_min: the q_y bounds must contain 0" (and tau, theta_ref)
     ("mpc.bounds.q_y_max", "mpc.bounds.q_y_min"),
     ("mpc.bounds.tau_max", "mpc.bounds.tau_min"),
@@ -146,7 +147,7 @@ fn floats(prefix: &str, t: &toml::Table, out: &mut Vec<(String, f64)>) {
 /// What must hold of a text that loaded.
 fn check_loaded(cfg: &Config, text: &str) {
     assert_eq!(cfg.validate(), Ok(()));
-    let _ = cfg.mpc.active_weights();
+    let _ = cfg.mpc.active();
     assert!(cfg.sync_period_us() >= 1);
     assert!(cfg.plant_steps_per_sample() >= 1);
     if !gap_from_config(cfg)

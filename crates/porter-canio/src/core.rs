@@ -313,7 +313,7 @@ impl CanioCore {
         let mut core_cfg =
             CoreConfig::from_rates(cfg.can.control_rate_hz, cfg.can.drive_status_rate_hz);
         if require_safety_state {
-            let rates = porter_topics::Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+            let rates = porter_topics::Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
             // The registry's deadline, at least `watchdog.deadline_floor` (the one the watchdog
             // applies to every other topic).
             let floor = core::time::Duration::from_secs_f64(cfg.watchdog.deadline_floor);

@@ -109,27 +109,14 @@ pub struct RollLoop {
     pub zeta_r: f64,
 }
 
-/// The MPC reference generator, Section III and IV-A.
+/// The MPC reference generator, Section III and IV-A. The design (Ts, horizon, moves, the
+/// constraint points and the weights) is a named preset; what every design shares (the bounds,
+/// the soft-constraint penalties, the solver, the input checks) is here.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Mpc {
-    /// T_s [s], sampling period.
-    #[serde(rename = "Ts")]
-    pub ts: f64,
-    /// N_p, prediction steps.
-    #[serde(rename = "Np")]
-    pub np: usize,
-    /// N_u, control moves.
-    #[serde(rename = "Nu")]
-    pub nu: usize,
-    /// The q_y and τ bounds are held at this many points per sampling interval: 1 = at the
-    /// samples only, as the paper; S > 1 adds the points k·Ts + j·Ts/S, j = 1 … S−1, predicted
-    /// exactly (the roll loop (6) under the held θ_ref, ω at its held value (10)).
-    pub constraint_substeps: usize,
-    /// The MPC plans q_y inside the bounds tightened by this much on each side: the inner
-    /// loops' tracking error on the whole robot (sensor noise through the roll loop, the yaw
-    /// loop's overshoot) stays inside it, so the true ZMP holds the bound itself [m].
-    pub q_y_margin: f64,
+    /// Name of the active entry of `presets`: the MPC the robot runs.
+    pub preset: String,
     /// The MPC solves from a state estimate no older than this; an older one (or none) is
     /// invalid input and the step falls back [s].
     pub estimate_max_age: f64,
@@ -137,24 +124,86 @@ pub struct Mpc {
     /// model the inner roll loop tracks — and re-synchronises that state to the estimate when
     /// the estimated θ departs from it by more than this [rad]. 0: always the estimate.
     pub resync_theta: f64,
-    /// Name of the active entry of `weight_presets`.
-    pub weights: String,
+    /// A step's reference reaches the roll loop only when it is published, a computation
+    /// delay after the sample: the MPC plans from its model's state predicted that far ahead
+    /// (the largest recent delay, at most this much) [s]. 0: plan from the sample instant.
+    pub max_plan_delay: f64,
     pub bounds: Bounds,
+    /// Exact penalties that make the q_y and τ bounds soft (θ_ref stays hard).
+    pub soft: Soft,
     pub solver: Solver,
-    /// Named weight sets; `weights` picks one.
-    pub weight_presets: BTreeMap<String, Weights>,
+    /// Named designs; `preset` picks the one the robot runs.
+    pub presets: BTreeMap<String, Preset>,
 }
 
 impl Mpc {
-    /// The weight set named by `weights` (validated to exist).
-    pub fn active_weights(&self) -> &Weights {
-        &self.weight_presets[&self.weights]
+    /// The design named by `preset` (validated to exist).
+    pub fn active(&self) -> &Preset {
+        &self.presets[&self.preset]
     }
 
-    /// A preset by name.
-    pub fn preset(&self, name: &str) -> Option<&Weights> {
-        self.weight_presets.get(name)
+    /// T_s of the active design [s].
+    pub fn ts(&self) -> f64 {
+        self.active().ts
     }
+
+    /// A design by name.
+    pub fn preset(&self, name: &str) -> Option<&Preset> {
+        self.presets.get(name)
+    }
+}
+
+/// One MPC design: sampling, horizon, move blocking, constraint points, weights.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Preset {
+    /// T_s [s], sampling period.
+    #[serde(rename = "Ts")]
+    pub ts: f64,
+    /// N_p, prediction steps (the horizon is N_p·T_s; the paper: 30 × 80 ms = 2.4 s).
+    #[serde(rename = "Np")]
+    pub np: usize,
+    /// Move blocking: the samples (from the current one, 0) at which the plan may change its
+    /// input, strictly increasing, starting at 0, below N_p. `[0, 1, …, N_u−1]` is the paper's
+    /// N_u moves; `[0, 1, 4, 8]` changes the input at 0, Ts, 4·Ts and 8·Ts only.
+    pub moves: Vec<usize>,
+    /// The q_y and τ bounds are held at this many points per sampling interval on the first
+    /// `constraint_intervals` intervals of the horizon: 1 = at the samples only, as the paper;
+    /// S > 1 adds the points k·Ts + j·Ts/S, j = 1 … S−1, predicted exactly (the roll loop (6)
+    /// under the held θ_ref, ω at its held value (10)). At the samples they hold everywhere.
+    pub constraint_substeps: usize,
+    /// How many leading intervals get the points between samples (0 … N_p).
+    pub constraint_intervals: usize,
+    /// The plan keeps q_y this far inside its bounds on each side [m]: the inner loops'
+    /// tracking error on the whole robot (sensor noise through the roll loop, the yaw loop's
+    /// overshoot) and the linearisation (26) of (3) stay inside it. 0: the paper.
+    pub q_y_margin: f64,
+    pub weights: Weights,
+}
+
+impl Preset {
+    /// N_u: the number of moves.
+    pub fn n_moves(&self) -> usize {
+        self.moves.len()
+    }
+
+    /// Constraint rows of the QP for q_y and τ: 4 per constraint point.
+    pub fn n_points(&self) -> usize {
+        self.np + self.constraint_intervals * (self.constraint_substeps - 1)
+    }
+}
+
+/// The exact penalties of the soft q_y and τ bounds: the QP pays this per unit of the largest
+/// planned violation. Larger than the constraints' multipliers can ever be, they leave the
+/// solution unchanged whenever the bounds can hold, and give the least-violating plan when
+/// they cannot (a disturbed or late state), never "infeasible".
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Soft {
+    /// Cost per metre of q_y beyond its (tightened) bound.
+    pub q_y: f64,
+    /// Cost per N·m of τ beyond its bound.
+    pub tau: f64,
 }
 
 /// Inequality bounds (18)–(20), Table I.
@@ -173,32 +222,44 @@ pub struct Bounds {
     pub theta_ref_min: f64,
     /// θ_max [rad]
     pub theta_ref_max: f64,
+    /// |ω_ref| at most [rad/s]: the turn rates the robot can have (not in the paper, whose
+    /// hard q_y bound kept ω_ref in range; with the soft bounds a hopeless state would
+    /// otherwise ask for any turn rate that eases its ZMP).
+    pub omega_ref_max: f64,
 }
 
-/// The weights of (17) named per output of (13) `[q_y, τ, ω, j_x]`, in SI units, and of W.
+/// The weights of (17) named per output of (13) `[q_y, τ, ω, j_x]` and of W, given **per
+/// second** so that a design means the same at any T_s: the QP weighs prediction step i by
+/// `q_y`·T_s (likewise τ and ω: Σ w·T_s·z² ≈ ∫ w z² dt), the jerk by `jerk`/T_s (j_x = θ̈[k] −
+/// θ̈[k−1] is a per-step difference, ≈ T_s·dθ̈/dt), a move by `delta_*`/(its spacing·T_s)
+/// (a rate: Δu²/Δt), the spacing being the samples since the previous move (1 for the
+/// first). The terminal weights are point penalties on step N_p, not scaled. The paper's
+/// (25) at T_s = 0.08 s, W = I: q_y 10/0.08 = 125, jerk 30·0.08 = 2.4, delta 1·0.08 = 0.08.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Weights {
-    /// Q_opt weight on q_y [1/m²]
+    /// Q_opt weight on q_y [1/(m²·s)]
     pub q_y: f64,
-    /// Q_opt weight on τ [1/(N·m)²]
+    /// Q_opt weight on τ [1/((N·m)²·s)]
     pub tau: f64,
-    /// Q_opt weight on ω − ω_refc [1/(rad/s)²]
+    /// Q_opt weight on ω − ω_refc [1/((rad/s)²·s)]
     pub omega: f64,
-    /// Q_opt weight on j_x = θ̈[k] − θ̈[k−1] [1/(rad/s²)²]
+    /// Q_opt weight on the roll jerk, applied to j_x = θ̈[k] − θ̈[k−1] as `jerk`/T_s
+    /// [s/(rad/s²)²]
     pub jerk: f64,
-    /// Q_optf (prediction step N_p only), same outputs.
+    /// Q_optf (prediction step N_p only, point penalties), same outputs.
     pub q_y_terminal: f64,
     pub tau_terminal: f64,
     pub omega_terminal: f64,
     pub jerk_terminal: f64,
-    /// W diagonal on Δθ_ref [1/rad²]
+    /// W diagonal on Δθ_ref, as a rate [s/rad²]
     pub delta_theta_ref: f64,
-    /// W diagonal on Δω_ref [1/(rad/s)²]
+    /// W diagonal on Δω_ref, as a rate [s/(rad/s)²]
     pub delta_omega_ref: f64,
 }
 
-/// clarabel settings the MPC uses (presolve is always off: the solver is updated in place).
+/// clarabel settings the MPC uses (presolve is always off: the solver is updated in place),
+/// and the working-set ("lazy rows") path in front of it.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Solver {
@@ -206,8 +267,17 @@ pub struct Solver {
     pub tol_gap_abs: f64,
     pub tol_gap_rel: f64,
     pub tol_feas: f64,
+    /// clarabel's equilibration of the complete QP (the working-set QPs are scaled by porter:
+    /// every row normalised).
     pub equilibrate: bool,
     pub iterative_refinement: bool,
+    /// Solve on a working set of the constraint rows, adding the violated ones until none is
+    /// (the answer is the complete QP's); false: always the complete QP.
+    pub working_set: bool,
+    /// Working-set solves per step at most; past it the complete QP is solved.
+    pub max_rounds: u32,
+    /// Rows a working set may hold; a step that needs more solves the complete QP.
+    pub working_set_rows: usize,
 }
 
 /// The paper's experiments (Section IV), used by `porter-sim paper`.
@@ -428,6 +498,12 @@ pub struct Watchdog {
     pub rate_tolerance: f64,
     /// This many MPC references in a row that fell back or are not valid → DEGRADED.
     pub mpc_failing_samples: u32,
+    /// A plan beyond the (tightened) q_y bound by more than this counts as a failing MPC
+    /// step, like a fallback [m]: the soft bounds let the MPC plan from any state, and a plan
+    /// this far out says the state is one it cannot bring back.
+    pub mpc_excess_q_y: f64,
+    /// ... beyond the τ bound by more than this [N·m].
+    pub mpc_excess_tau: f64,
     /// Sensor frames without the IMU's data for this long → EMERGENCY (imu-lost) [s].
     pub imu_lost_after: f64,
     /// |pitch| beyond this is unrecoverable → EMERGENCY [rad].
@@ -559,39 +635,9 @@ impl Config {
         v.positive("roll_loop.zeta_r", self.roll_loop.zeta_r);
 
         let m = &self.mpc;
-        v.positive("mpc.Ts", m.ts);
-        v.non_negative("mpc.q_y_margin", m.q_y_margin);
         v.positive("mpc.estimate_max_age", m.estimate_max_age);
         v.non_negative("mpc.resync_theta", m.resync_theta);
-        v.check(
-            "mpc.q_y_margin",
-            // (Unordered bounds are reported as such below.)
-            m.bounds.q_y_min >= m.bounds.q_y_max
-                || m.q_y_margin < (m.bounds.q_y_max - m.bounds.q_y_min) / 2.0,
-            || {
-                format!(
-                    "must leave room between the q_y bounds, got {}",
-                    m.q_y_margin
-                )
-            },
-        );
-        v.check(
-            "mpc.constraint_substeps",
-            (1..=20).contains(&m.constraint_substeps),
-            || format!("must be 1 … 20, got {}", m.constraint_substeps),
-        );
-        v.check("mpc.Nu", m.nu >= 1, || {
-            format!("must be >= 1, got {}", m.nu)
-        });
-        v.check("mpc.Np", m.np >= m.nu, || {
-            format!("must be >= mpc.Nu = {}, got {}", m.nu, m.np)
-        });
-        v.check("mpc.Np", m.np <= 1000, || {
-            format!(
-                "must be <= 1000 (a dense QP of that size will not run in real time), got {}",
-                m.np
-            )
-        });
+        v.non_negative("mpc.max_plan_delay", m.max_plan_delay);
         let b = &m.bounds;
         v.ordered("mpc.bounds", "q_y_min", b.q_y_min, "q_y_max", b.q_y_max);
         v.ordered("mpc.bounds", "tau_min", b.tau_min, "tau_max", b.tau_max);
@@ -618,35 +664,20 @@ impl Config {
             b.theta_ref_min < 0.0 && b.theta_ref_max > 0.0,
             || "the theta_ref bounds must contain 0 (upright)".into(),
         );
-        v.check(
-            "mpc.weights",
-            m.weight_presets.contains_key(&m.weights),
-            || {
-                let names: Vec<&str> = m.weight_presets.keys().map(String::as_str).collect();
+        v.positive("mpc.bounds.omega_ref_max", b.omega_ref_max);
+        for (key, w) in [
+            ("scenario.omega_refc_fig7", self.scenario.omega_refc_fig7),
+            ("scenario.omega_refc_fig8", self.scenario.omega_refc_fig8),
+        ] {
+            v.check(key, w.abs() <= b.omega_ref_max, || {
                 format!(
-                    "no preset named {:?} in mpc.weight_presets (have: {names:?})",
-                    m.weights
+                    "must be within mpc.bounds.omega_ref_max = {}, got {w}",
+                    b.omega_ref_max
                 )
-            },
-        );
-        for (name, w) in &m.weight_presets {
-            let p = format!("mpc.weight_presets.{name}");
-            for (key, value) in [
-                ("q_y", w.q_y),
-                ("tau", w.tau),
-                ("omega", w.omega),
-                ("jerk", w.jerk),
-                ("q_y_terminal", w.q_y_terminal),
-                ("tau_terminal", w.tau_terminal),
-                ("omega_terminal", w.omega_terminal),
-                ("jerk_terminal", w.jerk_terminal),
-            ] {
-                v.non_negative(&format!("{p}.{key}"), value);
-            }
-            // W must be positive definite for the QP's Hessian to be.
-            v.positive(&format!("{p}.delta_theta_ref"), w.delta_theta_ref);
-            v.positive(&format!("{p}.delta_omega_ref"), w.delta_omega_ref);
+            });
         }
+        v.positive("mpc.soft.q_y", m.soft.q_y);
+        v.positive("mpc.soft.tau", m.soft.tau);
         let s = &m.solver;
         v.check("mpc.solver.max_iter", s.max_iter >= 1, || {
             "must be >= 1".into()
@@ -654,6 +685,32 @@ impl Config {
         v.positive("mpc.solver.tol_gap_abs", s.tol_gap_abs);
         v.positive("mpc.solver.tol_gap_rel", s.tol_gap_rel);
         v.positive("mpc.solver.tol_feas", s.tol_feas);
+        v.check("mpc.solver.max_rounds", s.max_rounds >= 1, || {
+            "must be >= 1".into()
+        });
+        v.check(
+            "mpc.solver.working_set_rows",
+            (1..=1024).contains(&s.working_set_rows),
+            || format!("must be 1 … 1024, got {}", s.working_set_rows),
+        );
+        v.check("mpc.preset", m.presets.contains_key(&m.preset), || {
+            let names: Vec<&str> = m.presets.keys().map(String::as_str).collect();
+            format!(
+                "no preset named {:?} in mpc.presets (have: {names:?})",
+                m.preset
+            )
+        });
+        for (name, p) in &m.presets {
+            self.validate_preset(&mut v, &format!("mpc.presets.{name}"), p);
+        }
+        if let Some(p) = m.presets.get(&m.preset) {
+            v.check("mpc.max_plan_delay", m.max_plan_delay < p.ts, || {
+                format!(
+                    "must be < the active preset's mpc.presets.{}.Ts = {} s, got {}",
+                    m.preset, p.ts, m.max_plan_delay
+                )
+            });
+        }
 
         let sc = &self.scenario;
         v.finite("scenario.v_ref", sc.v_ref);
@@ -663,20 +720,25 @@ impl Config {
         v.positive("scenario.plant_dt", sc.plant_dt);
         v.positive("scenario.approach_accel", sc.approach_accel);
         v.non_negative("scenario.approach_settle", sc.approach_settle);
-        v.check("scenario.plant_dt", sc.plant_dt <= m.ts, || {
-            format!("must be <= mpc.Ts = {}, got {}", m.ts, sc.plant_dt)
-        });
-        let ratio = m.ts / sc.plant_dt;
-        v.check(
-            "scenario.plant_dt",
-            (ratio - ratio.round()).abs() < 1e-9 * ratio,
-            || {
+        for (name, p) in &m.presets {
+            v.check("scenario.plant_dt", sc.plant_dt <= p.ts, || {
                 format!(
-                    "mpc.Ts = {} must be a whole multiple of it, got {}",
-                    m.ts, sc.plant_dt
+                    "must be <= mpc.presets.{name}.Ts = {}, got {}",
+                    p.ts, sc.plant_dt
                 )
-            },
-        );
+            });
+            let ratio = p.ts / sc.plant_dt;
+            v.check(
+                "scenario.plant_dt",
+                (ratio - ratio.round()).abs() < 1e-9 * ratio,
+                || {
+                    format!(
+                        "mpc.presets.{name}.Ts = {} must be a whole multiple of it, got {}",
+                        p.ts, sc.plant_dt
+                    )
+                },
+            );
+        }
         self.validate_can(&mut v);
         let pl = &self.plant;
         v.positive("plant.rate_hz", pl.rate_hz);
@@ -764,6 +826,8 @@ impl Config {
             w.mpc_failing_samples >= 1,
             || "must be >= 1, got 0".to_owned(),
         );
+        v.non_negative("watchdog.mpc_excess_q_y", w.mpc_excess_q_y);
+        v.non_negative("watchdog.mpc_excess_tau", w.mpc_excess_tau);
         v.positive("watchdog.imu_lost_after", w.imu_lost_after);
         v.positive("watchdog.pitch_unrecoverable", w.pitch_unrecoverable);
         v.positive("watchdog.roll_unrecoverable", w.roll_unrecoverable);
@@ -804,6 +868,89 @@ impl Config {
             }
         }
         v.finish()
+    }
+
+    fn validate_preset(&self, v: &mut Validator, key: &str, p: &Preset) {
+        let b = &self.mpc.bounds;
+        v.positive(&format!("{key}.Ts"), p.ts);
+        v.check(&format!("{key}.Ts"), p.ts <= 10.0, || {
+            format!("must be <= 10 s, got {}", p.ts)
+        });
+        v.check(&format!("{key}.Np"), (1..=2000).contains(&p.np), || {
+            format!(
+                "must be 1 … 2000 (a dense QP beyond that will not run in real time), got {}",
+                p.np
+            )
+        });
+        let mk = format!("{key}.moves");
+        v.check(&mk, !p.moves.is_empty(), || {
+            "must list at least one move".into()
+        });
+        v.check(&mk, p.moves.len() <= 32, || {
+            format!("at most 32 moves, got {}", p.moves.len())
+        });
+        v.check(&mk, p.moves.first().is_none_or(|&m| m == 0), || {
+            format!("the first move is at sample 0, got {:?}", p.moves)
+        });
+        v.check(&mk, p.moves.windows(2).all(|w| w[0] < w[1]), || {
+            format!("must be strictly increasing, got {:?}", p.moves)
+        });
+        v.check(&mk, p.moves.last().is_none_or(|&m| m < p.np), || {
+            format!(
+                "every move must be below {key}.Np = {}, got {:?}",
+                p.np, p.moves
+            )
+        });
+        v.check(
+            &format!("{key}.constraint_substeps"),
+            (1..=200).contains(&p.constraint_substeps),
+            || format!("must be 1 … 200, got {}", p.constraint_substeps),
+        );
+        v.check(
+            &format!("{key}.constraint_intervals"),
+            p.constraint_intervals <= p.np,
+            || {
+                format!(
+                    "must be <= {key}.Np = {}, got {}",
+                    p.np, p.constraint_intervals
+                )
+            },
+        );
+        v.check(
+            &format!("{key}.constraint_intervals"),
+            p.np + p.constraint_intervals * p.constraint_substeps.saturating_sub(1) <= 5000,
+            || "more than 5000 constraint points per output".into(),
+        );
+        let mkey = format!("{key}.q_y_margin");
+        v.non_negative(&mkey, p.q_y_margin);
+        v.check(
+            &mkey,
+            // (Unordered bounds are reported as such.)
+            b.q_y_min >= b.q_y_max || p.q_y_margin < (b.q_y_max - b.q_y_min) / 2.0,
+            || {
+                format!(
+                    "must leave room between the q_y bounds, got {}",
+                    p.q_y_margin
+                )
+            },
+        );
+        let w = &p.weights;
+        let wk = format!("{key}.weights");
+        for (k, value) in [
+            ("q_y", w.q_y),
+            ("tau", w.tau),
+            ("omega", w.omega),
+            ("jerk", w.jerk),
+            ("q_y_terminal", w.q_y_terminal),
+            ("tau_terminal", w.tau_terminal),
+            ("omega_terminal", w.omega_terminal),
+            ("jerk_terminal", w.jerk_terminal),
+        ] {
+            v.non_negative(&format!("{wk}.{k}"), value);
+        }
+        // W must be positive definite for the QP's Hessian to be.
+        v.positive(&format!("{wk}.delta_theta_ref"), w.delta_theta_ref);
+        v.positive(&format!("{wk}.delta_omega_ref"), w.delta_omega_ref);
     }
 
     fn validate_can(&self, v: &mut Validator) {
@@ -951,9 +1098,10 @@ impl Config {
         (1e6 / self.can.control_rate_hz).round() as u32
     }
 
-    /// Samples of plant integration per MPC period (validated to be whole).
+    /// Samples of plant integration per MPC period of the active preset (validated to be
+    /// whole).
     pub fn plant_steps_per_sample(&self) -> usize {
-        (self.mpc.ts / self.scenario.plant_dt).round() as usize
+        (self.mpc.ts() / self.scenario.plant_dt).round() as usize
     }
 }
 

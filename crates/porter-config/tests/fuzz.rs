@@ -141,8 +141,8 @@ fn check_any(r: &Result<Config, ConfigError>) -> Result<(), TestCaseError> {
 /// (`Config::validate`): `(changed key, key the error is reported at)`. A NaN bound fails
 /// the q_y margin check before its own finiteness check, hence the first two.
 const CROSS_CHECKS: &[(&str, &str)] = &[
-    ("mpc.bounds.q_y_min", "mpc.q_y_margin"),
-    ("mpc.bounds.q_y_max", "mpc.q_y_margin"),
+    ("mpc.bounds.q_y_min", "mpc.presets.fast-10ms.q_y_margin"),
+    ("mpc.bounds.q_y_max", "mpc.presets.fast-10ms.q_y_margin"),
     ("mpc.bounds.q_y_max", "mpc.bounds.q_y_min"),
     ("mpc.bounds.tau_max", "mpc.bounds.tau_min"),
     ("mpc.bounds.theta_ref_max", "mpc.bounds.theta_ref_min"),

@@ -43,16 +43,32 @@ fn shipped_config_loads_with_table_one() {
     assert_eq!(cfg.robot.j, 1.12);
     assert_eq!(cfg.robot.h, 0.31);
     assert_eq!(cfg.robot.r, 0.10);
-    assert_eq!((cfg.mpc.np, cfg.mpc.nu), (30, 5));
-    assert_eq!(cfg.mpc.ts, 0.08);
+    let paper = cfg.mpc.preset("paper").unwrap();
+    assert_eq!((paper.np, paper.moves.clone()), (30, vec![0, 1, 2, 3, 4]));
+    assert_eq!(paper.ts, 0.08);
+    assert_eq!((paper.constraint_substeps, paper.q_y_margin), (1, 0.0));
+    // The robot runs the paper's MPC with its bounds held between the samples.
+    assert_eq!(cfg.mpc.preset, "robot-80ms");
+    assert_eq!(cfg.mpc.ts(), 0.08);
+    assert_eq!(cfg.mpc.active().constraint_substeps, 4);
     assert!((cfg.roll_loop.omega_r - 2.0 * std::f64::consts::PI * 2.0).abs() < 1e-12);
     assert_eq!(cfg.mpc.bounds.theta_ref_min, -0.24);
     assert_eq!(cfg.plant_steps_per_sample(), 80);
-    // The default reproduces the paper; the printed set is kept beside it.
-    let w = cfg.mpc.active_weights();
-    assert_eq!((w.tau, w.omega), (0.01, 20.0));
-    let p = cfg.mpc.preset("printed").unwrap();
-    assert_eq!((p.q_y, p.tau, p.omega, p.jerk), (10.0, 20.0, 0.01, 30.0));
+    // Weights per second: × Ts (÷ Ts for the jerk) they are the paper's per-step (25), with the
+    // τ and ω weights swapped in `paper`; the printed set is kept beside it.
+    let w = paper.weights;
+    let ts = paper.ts;
+    let per_step = |x: f64| (x * ts * 1e9).round() / 1e9;
+    assert_eq!(
+        (per_step(w.q_y), per_step(w.tau), per_step(w.omega)),
+        (10.0, 0.01, 20.0)
+    );
+    assert!((w.jerk / ts - 30.0).abs() < 1e-12);
+    let p = cfg.mpc.preset("printed").unwrap().weights;
+    assert_eq!(
+        (per_step(p.q_y), per_step(p.tau), per_step(p.omega)),
+        (10.0, 20.0, 0.01)
+    );
     assert_eq!(p.q_y_terminal, 1e5);
 }
 
@@ -90,22 +106,110 @@ fn unordered_bounds_are_rejected() {
     );
 }
 
+/// `text` with the first line starting with `prefix` after the line `table` replaced.
+fn in_table(text: &str, table: &str, prefix: &str, line: &str) -> String {
+    let start = text
+        .find(table)
+        .unwrap_or_else(|| panic!("{table} in the config"));
+    let at = start
+        + text[start..]
+            .lines()
+            .scan(0, |off, l| {
+                let here = *off;
+                *off += l.len() + 1;
+                Some((here, l))
+            })
+            .find(|(_, l)| l.trim_start().starts_with(prefix))
+            .unwrap_or_else(|| panic!("{prefix} in {table}"))
+            .0;
+    let end = at + text[at..].find('\n').unwrap();
+    format!("{}{}{}", &text[..at], line, &text[end..])
+}
+
 #[test]
-fn nu_greater_than_np_is_rejected() {
-    let e = err_of(&with_line("Nu =", "Nu = 31"));
-    assert_eq!(e.key(), "mpc.Np");
+fn moves_must_increase_from_zero_below_np() {
+    let t = "[mpc.presets.fast-20ms]";
+    let cases = [
+        ("moves = [1, 2]", "the first move is at sample 0"),
+        ("moves = [0, 4, 4]", "strictly increasing"),
+        ("moves = [0, 8, 4]", "strictly increasing"),
+        (
+            "moves = [0, 1, 120]",
+            "every move must be below mpc.presets.fast-20ms.Np = 120",
+        ),
+        ("moves = []", "at least one move"),
+    ];
+    for (line, reason) in cases {
+        let e = err_of(&in_table(&shipped_text(), t, "moves =", line));
+        assert_eq!(e.key(), "mpc.presets.fast-20ms.moves", "{line}");
+        assert!(e.to_string().contains(reason), "{line}: {e}");
+    }
+    let e = err_of(&in_table(&shipped_text(), t, "Np =", "Np = 0"));
+    assert_eq!(e.key(), "mpc.presets.fast-20ms.Np");
+    let e = err_of(&in_table(
+        &shipped_text(),
+        t,
+        "constraint_intervals =",
+        "constraint_intervals = 121",
+    ));
+    assert_eq!(e.key(), "mpc.presets.fast-20ms.constraint_intervals");
     assert!(
-        e.to_string().contains("must be >= mpc.Nu = 31, got 30"),
+        e.to_string()
+            .contains("must be <= mpc.presets.fast-20ms.Np = 120"),
         "{e}"
     );
-    let e = err_of(&with_line("Nu =", "Nu = 0"));
-    assert_eq!(e.key(), "mpc.Nu");
+}
+
+#[test]
+fn every_preset_ts_must_be_a_multiple_of_the_plant_step() {
+    let e = err_of(&in_table(
+        &shipped_text(),
+        "[mpc.presets.fast-10ms]",
+        "Ts =",
+        "Ts = 0.0105",
+    ));
+    assert_eq!(e.key(), "scenario.plant_dt");
+    assert!(
+        e.to_string().contains("mpc.presets.fast-10ms.Ts = 0.0105"),
+        "{e}"
+    );
+}
+
+#[test]
+fn the_plan_delay_must_stay_below_ts() {
+    let e = err_of(&with_line("max_plan_delay =", "max_plan_delay = 0.08"));
+    assert_eq!(e.key(), "mpc.max_plan_delay");
+    assert!(
+        e.to_string()
+            .contains("active preset's mpc.presets.robot-80ms.Ts = 0.08"),
+        "{e}"
+    );
+}
+
+#[test]
+fn soft_penalties_and_the_working_set_are_checked() {
+    let e = err_of(&in_table(
+        &shipped_text(),
+        "[mpc.soft]",
+        "q_y =",
+        "q_y = 0.0",
+    ));
+    assert_eq!(e.key(), "mpc.soft.q_y");
+    let e = err_of(&with_line("working_set_rows =", "working_set_rows = 0"));
+    assert_eq!(e.key(), "mpc.solver.working_set_rows");
+    let e = err_of(&with_line("max_rounds =", "max_rounds = 0"));
+    assert_eq!(e.key(), "mpc.solver.max_rounds");
 }
 
 #[test]
 fn wrong_type_and_missing_key_name_the_key() {
-    let e = err_of(&with_line("Ts =", "Ts = \"fast\""));
-    assert_eq!(e.key(), "mpc.Ts");
+    let e = err_of(&in_table(
+        &shipped_text(),
+        "[mpc.presets.paper]",
+        "Ts =",
+        "Ts = \"fast\"",
+    ));
+    assert_eq!(e.key(), "mpc.presets.paper.Ts");
     assert!(e.to_string().contains("invalid type"), "{e}");
     let e = err_of(&with_line("zeta_r", ""));
     assert_eq!(e.key(), "roll_loop");
@@ -114,12 +218,12 @@ fn wrong_type_and_missing_key_name_the_key() {
 
 #[test]
 fn unknown_preset_and_bad_weights_are_rejected() {
-    let e = err_of(&with_line("weights =", "weights = \"fastest\""));
-    assert_eq!(e.key(), "mpc.weights");
+    let e = err_of(&with_line("preset =", "preset = \"fastest\""));
+    assert_eq!(e.key(), "mpc.preset");
     assert!(e.to_string().contains("\"fastest\""), "{e}");
-    let text = shipped_text().replacen("delta_omega_ref = 1.0", "delta_omega_ref = 0.0", 1);
+    let text = shipped_text().replacen("delta_omega_ref = 0.08", "delta_omega_ref = 0.0", 1);
     let e = err_of(&text);
-    assert_eq!(e.key(), "mpc.weight_presets.paper.delta_omega_ref");
+    assert_eq!(e.key(), "mpc.presets.paper.weights.delta_omega_ref");
 }
 
 #[test]
@@ -169,14 +273,22 @@ fn can_section_is_checked() {
 
 #[test]
 fn the_mpc_margin_and_substeps_are_checked() {
-    let e = err_of(&with_line("q_y_margin =", "q_y_margin = 0.09"));
-    assert_eq!(e.key(), "mpc.q_y_margin");
+    let t = "[mpc.presets.robot-80ms]";
+    let e = err_of(&in_table(
+        &shipped_text(),
+        t,
+        "q_y_margin =",
+        "q_y_margin = 0.09",
+    ));
+    assert_eq!(e.key(), "mpc.presets.robot-80ms.q_y_margin");
     assert!(e.to_string().contains("must leave room"), "{e}");
-    let e = err_of(&with_line(
+    let e = err_of(&in_table(
+        &shipped_text(),
+        t,
         "constraint_substeps =",
         "constraint_substeps = 0",
     ));
-    assert_eq!(e.key(), "mpc.constraint_substeps");
+    assert_eq!(e.key(), "mpc.presets.robot-80ms.constraint_substeps");
     let e = err_of(&with_line(
         "support_half_width =",
         "support_half_width = 0.3",

@@ -364,7 +364,7 @@ impl Controller {
             wheel_limit: c.wheel_torque_limit,
             posture_limit: c.posture_torque_limit,
             estimate_stale_ns: secs_to_ns(c.estimate_stale_periods * period),
-            reference_stale_ns: secs_to_ns(c.reference_stale_samples * cfg.mpc.ts),
+            reference_stale_ns: secs_to_ns(c.reference_stale_samples * cfg.mpc.ts()),
             motion_stale_ns: secs_to_ns(c.motion_stale),
             max_steps: c.estimate_stale_periods.ceil().max(1.0) as u32,
             bounds: cfg.mpc.bounds,
@@ -376,7 +376,7 @@ impl Controller {
             safety_stale_ns: SAFETY_STATE
                 .spec()
                 .stale_after_at_least(
-                    &Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts),
+                    &Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts()),
                     Duration::from_secs_f64(cfg.watchdog.deadline_floor),
                 )
                 .map_or(0, |d| d.as_nanos() as u64),

@@ -40,7 +40,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         safety: ipc.subscriber(SAFETY_STATE)?,
         command: ipc.publisher(ACTUATOR_COMMAND)?,
     };
-    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
     let g = core.gains();
     tracing::info!(
         config = %path.display(),

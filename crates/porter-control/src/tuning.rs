@@ -185,7 +185,7 @@ pub fn roll_step_response(cfg: &Config, step_rad: f64, duration_s: f64) -> Vec<R
     let dt = cl.controller.period();
     let model = RollLoopModel::new(&cfg.roll_loop).discretize(dt);
     let mut x = Vector3::zeros();
-    let ts_periods = (cfg.mpc.ts / dt).round().max(1.0) as u64;
+    let ts_periods = (cfg.mpc.ts() / dt).round().max(1.0) as u64;
     let n = (duration_s / dt).round() as u64;
     let mut out = Vec::with_capacity(n as usize + 1);
     cl.motion(0.0, 0.0);

@@ -114,7 +114,7 @@ fn fallback_turn_stays_inside_the_bounds() {
 fn source_switches_at_the_staleness_limits() {
     let cfg = common::cfg();
     let mut c = Controller::new(&cfg);
-    let ref_stale = (cfg.control.reference_stale_samples * cfg.mpc.ts * 1e9) as u64;
+    let ref_stale = (cfg.control.reference_stale_samples * cfg.mpc.ts() * 1e9) as u64;
     let motion_stale = (cfg.control.motion_stale * 1e9) as u64;
     let mut seq = 0;
     let mut at = |c: &mut Controller, now: u64| {

@@ -30,7 +30,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let (cfg, path) = cli.common.start(process::ESTIMATOR)?;
     let estimator = Estimator::new(&cfg);
-    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
     let stale_after = SENSOR_FRAME
         .spec()
         .stale_after(&rates)

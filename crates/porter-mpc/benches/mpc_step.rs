@@ -1,30 +1,38 @@
-//! `cargo bench -p porter-mpc`: the MPC step at the paper's size (Np = 30, Nu = 5, 130 rows),
-//! over the inputs of the fig7 quick turn (the transient, where constraints are active, and
-//! the steady turn), with percentiles. Variants are measured in the same run, so the ratios are
-//! comparable on a noisy machine:
-//! - reuse:  the solver built once, `update_data` each step (what the MPC does);
-//! - fresh:  a new clarabel solver built every step (the baseline);
-//! - build:  the QP build alone (condensing + filling P, q, A, b);
-//! - settings variants of the reused solver, with their largest deviation from the default.
+//! `cargo bench -p porter-mpc`: the MPC step, with percentiles, over the inputs of the fig7
+//! quick turn (the transient, where constraints are active, and the steady turn). Every variant
+//! is measured in the same run, so the ratios are comparable on a noisy machine:
 //!
-//! `PORTER_BENCH_STEPS` sets the number of timed steps per variant (default 4000).
+//! - `baseline`: the step as shipped before the working set — robot-80ms (490 rows), hard q_y
+//!   and τ bounds, the complete QP on a reused solver, iterative refinement and equilibration
+//!   on, tolerances 1e-8;
+//! - each technique alone on top of it: soft bounds, the solver settings (refinement and
+//!   equilibration off, tolerances 1e-7), the working set;
+//! - `shipped`: the configured step (all of them);
+//! - the paper's QP (samples only, 130 rows), baseline and shipped;
+//! - the QP build alone; the presets `fast-20ms` and `fast-10ms` as shipped.
+//!
+//! Each variant's largest deviation is its ΔU against the complete QP solved at tolerances
+//! 1e-11 (same bounds, hard or soft), relative to the largest |ΔU| of the run. Rounds are the
+//! working set's solves per step. The table also goes to `target/porter-bench/mpc_step.json`.
+//!
+//! `PORTER_BENCH_STEPS` sets the number of timed steps per variant (default 2000).
 
 use std::hint::black_box;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use nalgebra::{SVector, Vector2};
 use porter_config::Config;
 use porter_mpc::{Mpc, MpcInput, MpcParams, QpBuilder};
 
-fn fig7_inputs(cfg: &Config) -> Vec<MpcInput> {
-    // At the samples the ideal plant is the model (12) itself: X[k+1] = A X[k] + B u[k].
-    let params = MpcParams::from_config(cfg);
+/// The fig7 inputs of a design: at the samples the ideal plant is the model (12) itself,
+/// X[k+1] = A X[k] + B u[k]; stepped with the design as configured.
+fn fig7_inputs(cfg: &Config, params: &MpcParams) -> Vec<MpcInput> {
     let model = params.model;
-    let mut mpc = Mpc::new(params).unwrap();
+    let mut mpc = Mpc::new(params.clone()).unwrap();
     let mut x = SVector::<f64, 5>::zeros();
     let mut u = Vector2::zeros();
-    let n = (cfg.scenario.duration / cfg.mpc.ts) as usize;
+    let n = (cfg.scenario.duration / params.ts).round() as usize;
     let mut inputs = Vec::new();
     for _ in 0..n {
         let input = MpcInput {
@@ -40,9 +48,6 @@ fn fig7_inputs(cfg: &Config) -> Vec<MpcInput> {
     }
     inputs
 }
-
-/// Changes one solver setting from the shipped default.
-type SettingsTweak = fn(&mut porter_config::Solver);
 
 struct Stats {
     p50: f64,
@@ -78,151 +83,253 @@ fn time_steps(steps: usize, inputs: &[MpcInput], mut f: impl FnMut(&MpcInput)) -
         .collect()
 }
 
+/// The step as shipped before the working set (see the module doc).
+fn baseline(p: &MpcParams) -> MpcParams {
+    let mut p = p.clone();
+    p.soft = None;
+    p.solver.working_set = false;
+    p.solver.iterative_refinement = true;
+    p.solver.equilibrate = true;
+    p.solver.tol_gap_abs = 1e-8;
+    p.solver.tol_gap_rel = 1e-8;
+    p.solver.tol_feas = 1e-8;
+    p
+}
+
+/// The complete QP at tight tolerances (1e-11: at 1e-10 clarabel's answer was itself up to
+/// 2.4e-6 off the optimum on fast-10ms's ill-conditioned rows 1 ms apart): what every
+/// variant's ΔU is compared with.
+fn tight(p: &MpcParams, tol: f64) -> MpcParams {
+    let mut p = p.clone();
+    p.solver.working_set = false;
+    p.solver.iterative_refinement = true;
+    p.solver.equilibrate = true;
+    p.solver.max_iter = 400;
+    p.solver.tol_gap_abs = tol;
+    p.solver.tol_gap_rel = tol;
+    p.solver.tol_feas = tol;
+    p
+}
+
+struct Row {
+    name: String,
+    rows: usize,
+    stats: Stats,
+    iterations: f64,
+    rounds_mean: f64,
+    rounds_max: u32,
+    complete_steps: usize,
+    max_dev: Option<f64>,
+}
+
+/// Steps `p` over `inputs` once for its figures (iterations, rounds, deviation from the tight
+/// complete QP), then times it.
+fn measure(name: &str, p: &MpcParams, inputs: &[MpcInput], steps: usize) -> Row {
+    // 1e-11, or 1e-10 on a step where clarabel stalls at 1e-11 (the hard QP at short Ts).
+    let mut reference = Mpc::new(tight(p, 1e-11)).unwrap();
+    let mut fallback_ref = Mpc::new(tight(p, 1e-10)).unwrap();
+    let mut mpc = Mpc::new(p.clone()).unwrap();
+    let n_du = mpc.qp().prediction().n_du();
+    let (mut it, mut rounds, mut rounds_max, mut complete) = (0.0, 0.0, 0, 0);
+    let (mut dev, mut scale) = (0.0f64, 0.0f64);
+    for i in inputs {
+        let o = mpc.step(i);
+        let mut r = reference.step(i);
+        let mut ref_plan = reference.plan();
+        if r.fallback.is_some() {
+            r = fallback_ref.step(i);
+            ref_plan = fallback_ref.plan();
+        } else {
+            fallback_ref.step(i);
+        }
+        assert!(
+            o.fallback.is_none() && r.fallback.is_none(),
+            "{name}: {o:?} / {r:?}"
+        );
+        it += o.iterations as f64;
+        rounds += o.rounds as f64;
+        rounds_max = rounds_max.max(o.rounds);
+        complete += usize::from(o.path != porter_mpc::SolvePath::WorkingSet);
+        for (a, b) in mpc.plan()[..n_du].iter().zip(&ref_plan[..n_du]) {
+            dev = dev.max((a - b).abs());
+            scale = scale.max(b.abs());
+        }
+    }
+    let n = inputs.len() as f64;
+    let rows = mpc.qp().n_constraints();
+    let t = time_steps(steps, inputs, |i| {
+        black_box(mpc.step(black_box(i)));
+    });
+    Row {
+        name: name.to_owned(),
+        rows,
+        stats: stats(t),
+        iterations: it / n,
+        rounds_mean: rounds / n,
+        rounds_max,
+        complete_steps: complete,
+        max_dev: Some(dev / scale.max(f64::MIN_POSITIVE)),
+    }
+}
+
 fn main() {
     // `cargo bench` passes `--bench`; nothing else to parse.
-    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-        .unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let cfg = Config::load(&root.join("config/porter.toml")).unwrap();
     let steps: usize = std::env::var("PORTER_BENCH_STEPS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(4000);
-    let inputs = fig7_inputs(&cfg);
-    let params = MpcParams::from_config(&cfg);
+        .unwrap_or(2000);
+    let shipped = MpcParams::with_preset(&cfg, "robot-80ms").unwrap();
+    let inputs = fig7_inputs(&cfg, &baseline(&shipped));
+    let base = baseline(&shipped);
 
-    // Reference answers of the default settings, to check the variants' accuracy.
-    let mut reference = Mpc::new(params.clone()).unwrap();
-    let ref_out: Vec<_> = inputs.iter().map(|i| reference.step(i)).collect();
+    let mut rows = Vec::new();
+    rows.push(measure("baseline", &base, &inputs, steps));
+    let mut p = base.clone();
+    p.soft = shipped.soft;
+    rows.push(measure("soft bounds alone", &p, &inputs, steps));
+    let mut p = base.clone();
+    p.solver = shipped.solver;
+    p.solver.working_set = false;
+    rows.push(measure("solver settings alone", &p, &inputs, steps));
+    let mut p = base.clone();
+    p.solver.working_set = true;
+    rows.push(measure("working set alone", &p, &inputs, steps));
+    rows.push(measure("shipped", &shipped, &inputs, steps));
 
-    let mut rows: Vec<(String, Stats, Option<f64>, f64)> = Vec::new();
-    let iters = |mpc: &mut Mpc| -> f64 {
-        inputs
-            .iter()
-            .map(|i| mpc.step(i).iterations as f64)
-            .sum::<f64>()
-            / inputs.len() as f64
-    };
-
-    let mut mpc = Mpc::new(params.clone()).unwrap();
-    let it = iters(&mut mpc);
-    let reuse = time_steps(steps, &inputs, |i| {
-        black_box(mpc.step(black_box(i)));
-    });
-    rows.push(("reuse (update_data)".into(), stats(reuse), Some(0.0), it));
-
-    let mut mpc = Mpc::new(params.clone()).unwrap();
-    let fresh = time_steps(steps, &inputs, |i| {
-        black_box(mpc.step_with_fresh_solver(black_box(i)));
-    });
-    let dev = inputs
-        .iter()
-        .zip(&ref_out)
-        .map(|(i, r)| {
-            let o = mpc.step_with_fresh_solver(i);
-            (o.theta_ref - r.theta_ref)
-                .abs()
-                .max((o.omega_ref - r.omega_ref).abs())
-        })
-        .fold(0.0, f64::max);
-    rows.push(("fresh solver each step".into(), stats(fresh), Some(dev), it));
-
-    // The paper's QP: q_y, τ at the samples only, at the bounds (4·Np + 2·Nu rows).
-    let mut paper = params.clone();
-    paper.constraint_substeps = 1;
-    paper.q_y_margin = 0.0;
-    let mut mpc = Mpc::new(paper).unwrap();
-    let it_paper = iters(&mut mpc);
-    let t_paper = time_steps(steps, &inputs, |i| {
-        black_box(mpc.step(black_box(i)));
-    });
-    rows.push((
-        "the paper's QP (samples only)".into(),
-        stats(t_paper),
-        None,
-        it_paper,
+    let paper_base = baseline(&shipped.clone().at_samples_only());
+    let paper_inputs = fig7_inputs(&cfg, &paper_base);
+    rows.push(measure(
+        "paper's QP, baseline",
+        &paper_base,
+        &paper_inputs,
+        steps,
+    ));
+    rows.push(measure(
+        "paper's QP, shipped",
+        &shipped.clone().at_samples_only(),
+        &paper_inputs,
+        steps,
     ));
 
-    let mut qp = QpBuilder::new(params.clone());
+    let mut qp = QpBuilder::new(shipped.clone());
     let build = time_steps(steps, &inputs, |i| {
         qp.build(black_box(i));
         black_box(&qp);
     });
-    rows.push(("QP build only".into(), stats(build), None, 0.0));
-
-    let variants: [(&str, SettingsTweak); 3] = [
-        ("reuse, no iterative refinement", |s| {
-            s.iterative_refinement = false
-        }),
-        ("reuse, no equilibration", |s| s.equilibrate = false),
-        ("reuse, tolerances 1e-6", |s| {
-            s.tol_gap_abs = 1e-6;
-            s.tol_gap_rel = 1e-6;
-            s.tol_feas = 1e-6;
-        }),
-    ];
-    for (name, tweak) in variants {
-        let mut p = params.clone();
-        tweak(&mut p.solver);
-        let mut mpc = Mpc::new(p).unwrap();
-        let dev = inputs
-            .iter()
-            .zip(&ref_out)
-            .map(|(i, r)| {
-                let o = mpc.step(i);
-                (o.theta_ref - r.theta_ref)
-                    .abs()
-                    .max((o.omega_ref - r.omega_ref).abs())
-            })
-            .fold(0.0, f64::max);
-        let mut mpc2 = Mpc::new({
-            let mut p = params.clone();
-            tweak(&mut p.solver);
-            p
-        })
-        .unwrap();
-        let it = iters(&mut mpc2);
-        let t = time_steps(steps, &inputs, |i| {
-            black_box(mpc2.step(black_box(i)));
-        });
-        rows.push((name.into(), stats(t), Some(dev), it));
+    rows.push(Row {
+        name: "QP build".into(),
+        rows: qp.n_constraints(),
+        stats: stats(build),
+        iterations: 0.0,
+        rounds_mean: 0.0,
+        rounds_max: 0,
+        complete_steps: 0,
+        max_dev: None,
+    });
+    let build = time_steps(steps, &inputs, |i| {
+        qp.build(black_box(i));
+        qp.fill_a();
+        black_box(&qp);
+    });
+    rows.push(Row {
+        name: "QP build + complete A".into(),
+        rows: qp.n_constraints(),
+        stats: stats(build),
+        iterations: 0.0,
+        rounds_mean: 0.0,
+        rounds_max: 0,
+        complete_steps: 0,
+        max_dev: None,
+    });
+    for preset in ["fast-20ms", "fast-10ms"] {
+        let p = MpcParams::with_preset(&cfg, preset).unwrap();
+        let inputs = fig7_inputs(&cfg, &p);
+        rows.push(measure(&format!("{preset}, shipped"), &p, &inputs, steps));
+        rows.push(measure(
+            &format!("{preset}, baseline"),
+            &baseline(&p),
+            &inputs,
+            steps / 4,
+        ));
     }
 
-    let base = rows[0].1.p50;
+    let base_p50 = rows[0].stats.p50;
     println!(
-        "MPC step, Np = {}, Nu = {}, {} rows; {} timed steps per variant over the {} fig7 inputs",
-        cfg.mpc.np,
-        cfg.mpc.nu,
-        4 * cfg.mpc.np * cfg.mpc.constraint_substeps + 2 * cfg.mpc.nu,
-        steps,
-        inputs.len()
+        "MPC step over the fig7 inputs ({} for robot-80ms, Ts {} s); {} timed steps per variant",
+        inputs.len(),
+        shipped.ts,
+        steps
     );
     println!(
-        "{:<32} {:>9} {:>9} {:>9} {:>9} {:>9} {:>8} {:>7} {:>12}",
+        "{:<28} {:>5} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>6} {:>7} {:>9} {:>9}",
         "variant",
+        "rows",
         "p50 µs",
         "p90 µs",
         "p99 µs",
         "max µs",
         "mean µs",
-        "p50/reuse",
+        "base/p50",
         "iters",
-        "max |Δu−ref|"
+        "rounds",
+        "complete",
+        "max dev"
     );
-    for (name, s, dev, it) in &rows {
+    for r in &rows {
+        let s = &r.stats;
         println!(
-            "{:<32} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8.2}x {:>7} {:>12}",
-            name,
+            "{:<28} {:>5} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1} {:>8.1}x {:>6} {:>7} {:>9} {:>9}",
+            r.name,
+            r.rows,
             s.p50,
             s.p90,
             s.p99,
             s.max,
             s.mean,
-            s.p50 / base,
-            if *it > 0.0 {
-                format!("{it:.1}")
+            base_p50 / s.p50,
+            if r.iterations > 0.0 {
+                format!("{:.1}", r.iterations)
             } else {
                 "-".into()
             },
-            dev.map_or("-".into(), |d| format!("{d:.1e}")),
+            if r.rounds_mean > 0.0 {
+                format!("{:.2}/{}", r.rounds_mean, r.rounds_max)
+            } else {
+                "-".into()
+            },
+            r.complete_steps,
+            r.max_dev.map_or("-".into(), |d| format!("{d:.1e}")),
         );
     }
+    let json: Vec<String> = rows
+        .iter()
+        .map(|r| {
+            format!(
+                "  {{\"name\": \"{}\", \"rows\": {}, \"p50_us\": {:.3}, \"p90_us\": {:.3}, \
+                 \"p99_us\": {:.3}, \"max_us\": {:.3}, \"mean_us\": {:.3}, \"iterations\": {:.2}, \
+                 \"rounds_mean\": {:.3}, \"rounds_max\": {}, \"complete_steps\": {}, \"max_dev\": {}}}",
+                r.name,
+                r.rows,
+                r.stats.p50,
+                r.stats.p90,
+                r.stats.p99,
+                r.stats.max,
+                r.stats.mean,
+                r.iterations,
+                r.rounds_mean,
+                r.rounds_max,
+                r.complete_steps,
+                r.max_dev.map_or("null".into(), |d| format!("{d:e}")),
+            )
+        })
+        .collect();
+    let dir: PathBuf = std::env::var_os("CARGO_TARGET_DIR")
+        .map_or_else(|| root.join("target"), PathBuf::from)
+        .join("porter-bench");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("mpc_step.json");
+    std::fs::write(&path, format!("[\n{}\n]\n", json.join(",\n"))).unwrap();
+    println!("wrote {}", path.display());
 }

@@ -68,16 +68,17 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
         .map_err(attach("the Ts interval"))?;
     tracing::info!(
         generator = %generator,
-        ts_s = cfg.mpc.ts,
-        np = cfg.mpc.np,
-        nu = cfg.mpc.nu,
-        weights = %cfg.mpc.weights,
+        preset = %cfg.mpc.preset,
+        ts_s = cfg.mpc.ts(),
+        np = cfg.mpc.active().np,
+        moves = ?cfg.mpc.active().moves,
         config = %path.display(),
         "mpc started"
     );
 
     let mut solver_trouble = Throttle::new(1_000_000_000);
     let mut io_trouble = Throttle::new(1_000_000_000);
+    let mut excess_trouble = Throttle::new(1_000_000_000);
     let mut last_fallback = FallbackKind::None;
     let mut steps = 0u64;
     let mut have_estimate = false;
@@ -138,6 +139,29 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
                     estimate_seq = r.estimate_seq,
                     suppressed = n,
                     "MPC step without a usable solution"
+                );
+            }
+            if let Some(path) = r.path()
+                && path.gave_up()
+                && let Some(n) = solver_trouble.hit(t0)
+            {
+                tracing::warn!(
+                    path = %path,
+                    rounds = r.rounds,
+                    step_time_us = r.step_time_ns / 1000,
+                    suppressed = n,
+                    "MPC working set gave up: the complete QP was solved"
+                );
+            }
+            if (r.q_y_excess > 0.0 || r.tau_excess > 0.0)
+                && let Some(n) = excess_trouble.hit(t0)
+            {
+                tracing::warn!(
+                    q_y_excess_m = r.q_y_excess,
+                    tau_excess_nm = r.tau_excess,
+                    estimate_seq = r.estimate_seq,
+                    suppressed = n,
+                    "MPC plan beyond the q_y / tau bounds: no plan can hold them from this state"
                 );
             }
             if fallback != last_fallback {

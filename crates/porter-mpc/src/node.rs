@@ -33,8 +33,8 @@
 use porter_config::{Config, Robot};
 use porter_model::{NU, NX, theta_ref_conventional};
 use porter_topics::{
-    FallbackKind, Generator, MOTION_COMMAND, MotionCommand, MpcReference, Rates, SolverStatus,
-    StateEstimate,
+    FallbackKind, Generator, MOTION_COMMAND, MotionCommand, MpcReference, Rates, SolvePath,
+    SolverStatus, StateEstimate,
 };
 
 use crate::{Fallback, Mpc, MpcError, MpcInput, MpcParams, StepStatus};
@@ -56,6 +56,18 @@ pub fn solver_status(s: StepStatus) -> SolverStatus {
         | StepStatus::NonFiniteSolution
         | StepStatus::UpdateRejected
         | StepStatus::Other => SolverStatus::NumericalError,
+    }
+}
+
+/// The library's solve path as the topic's [`SolvePath`] code.
+pub fn solve_path(p: crate::SolvePath) -> SolvePath {
+    match p {
+        crate::SolvePath::NotSolved => SolvePath::NotSolved,
+        crate::SolvePath::WorkingSet => SolvePath::WorkingSet,
+        crate::SolvePath::Complete => SolvePath::Complete,
+        crate::SolvePath::CompleteAfterRounds => SolvePath::CompleteAfterRounds,
+        crate::SolvePath::CompleteAfterSize => SolvePath::CompleteAfterSize,
+        crate::SolvePath::CompleteAfterFailure => SolvePath::CompleteAfterFailure,
     }
 }
 
@@ -96,6 +108,8 @@ pub struct ReferenceGenerator {
     resync_theta: f64,
     /// Times the model state was re-synchronised to the estimate.
     resyncs: u64,
+    /// What the last step handed the MPC (the shadow's for the conventional generator).
+    last_input: Option<MpcInput>,
 }
 
 #[derive(Clone)]
@@ -109,7 +123,17 @@ struct RollModel {
     /// The last step's θ_ref change, propagated at the next step when its publish time is
     /// known ([`ReferenceGenerator::on_published`]).
     pending: Option<Pending>,
+    /// The last steps' delays from the sample to the publish, ns (a ring).
+    delays_ns: [u64; DELAY_WINDOW],
+    next_delay: usize,
+    /// `mpc.max_plan_delay`, ns.
+    max_plan_delay_ns: u64,
+    /// θ̈ where the previous plan started (X[k]'s θ̈[k−1]).
+    plan_theta_ddot: f64,
 }
+
+/// Steps whose computation delay the next plan's start looks back on.
+const DELAY_WINDOW: usize = 8;
 
 #[derive(Debug, Clone, Copy)]
 struct Pending {
@@ -133,6 +157,29 @@ impl RollModel {
             after.step(&before.step(&self.x_r, p.theta_before), p.theta_after)
         };
     }
+
+    /// How far after the sample this step's reference is expected to reach the roll loop:
+    /// the largest of the last steps' delays, at most `mpc.max_plan_delay`, ns.
+    fn plan_delay_ns(&self) -> u64 {
+        self.delays_ns
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(0)
+            .min(self.max_plan_delay_ns)
+    }
+
+    /// x_r where the plan starts: the model's state `delay_ns` after the sample, θ_ref[k−1]
+    /// (`theta_prev`) still applied until then.
+    fn plan_start(&self, delay_ns: u64, theta_prev: f64) -> nalgebra::Vector3<f64> {
+        if delay_ns == 0 {
+            self.x_r
+        } else {
+            self.continuous
+                .discretize(delay_ns as f64 * 1e-9)
+                .step(&self.x_r, theta_prev)
+        }
+    }
 }
 
 #[derive(Clone)]
@@ -151,20 +198,19 @@ impl ReferenceGenerator {
         let mut params = MpcParams::from_config(cfg);
         if generator == Generator::Conventional {
             // The paper's Fig. 7 ω_ref: its MPC, constraints at the samples, no margin.
-            params.constraint_substeps = 1;
-            params.q_y_margin = 0.0;
+            params = params.at_samples_only();
         }
         let mpc = Some(Box::new(Mpc::new(params)?));
         let shadow = match generator {
             Generator::Mpc => None,
             Generator::Conventional => Some(Shadow {
-                roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts),
+                roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts()),
                 x_r: nalgebra::Vector3::zeros(),
                 theta_ddot_prev: 0.0,
                 u_prev: [0.0; NU],
             }),
         };
-        let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+        let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
         let ns = |d: Option<core::time::Duration>| {
             d.map_or(u64::MAX, |d| {
                 u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
@@ -176,7 +222,7 @@ impl ReferenceGenerator {
             robot: cfg.robot,
             estimate_stale_after_ns: (cfg.mpc.estimate_max_age * 1e9).round() as u64,
             motion_stale_after_ns: ns(MOTION_COMMAND.spec().stale_after(&rates)),
-            period_ns: (cfg.mpc.ts * 1e9).round() as u64,
+            period_ns: (cfg.mpc.ts() * 1e9).round() as u64,
             estimate: None,
             motion_at_ns: None,
             motion_seq: 0,
@@ -185,16 +231,21 @@ impl ReferenceGenerator {
             u_prev: [0.0; NU],
             shadow,
             model: RollModel {
-                roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts),
+                roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts()),
                 continuous: porter_model::RollLoopModel::new(&cfg.roll_loop),
-                period_s: cfg.mpc.ts,
+                period_s: cfg.mpc.ts(),
                 x_r: nalgebra::Vector3::zeros(),
                 theta_ddot_prev: 0.0,
                 synced: false,
                 pending: None,
+                delays_ns: [0; DELAY_WINDOW],
+                next_delay: 0,
+                max_plan_delay_ns: (cfg.mpc.max_plan_delay * 1e9).round() as u64,
+                plan_theta_ddot: 0.0,
             },
             resync_theta: cfg.mpc.resync_theta,
             resyncs: 0,
+            last_input: None,
         })
     }
 
@@ -222,6 +273,7 @@ impl ReferenceGenerator {
             model: self.model.clone(),
             resync_theta: self.resync_theta,
             resyncs: self.resyncs,
+            last_input: self.last_input,
         })
     }
 
@@ -250,8 +302,11 @@ impl ReferenceGenerator {
     /// then — what the roll loop really gets — instead of assuming θ_ref[k] from the sample
     /// instant. (The solve takes 1–2 ms on the robot PC, tens of ms in an emulated guest.)
     pub fn on_published(&mut self, published_ns: u64) {
-        if let Some(p) = &mut self.model.pending {
+        let m = &mut self.model;
+        if let Some(p) = &mut m.pending {
             p.published_ns = published_ns.max(p.sample_ns);
+            m.delays_ns[m.next_delay] = p.published_ns - p.sample_ns;
+            m.next_delay = (m.next_delay + 1) % DELAY_WINDOW;
         }
     }
 
@@ -259,6 +314,12 @@ impl ReferenceGenerator {
     /// included).
     pub fn resyncs(&self) -> u64 {
         self.resyncs
+    }
+
+    /// What the last [`step`](Self::step) handed the MPC (`None` before the first; the
+    /// shadow MPC's for the conventional generator).
+    pub fn last_input(&self) -> Option<&MpcInput> {
+        self.last_input.as_ref()
     }
 
     /// The MPC (`None` for the conventional generator).
@@ -328,7 +389,7 @@ impl ReferenceGenerator {
                     .as_mut()
                     .expect("the conventional generator has a shadow");
                 let mpc = self.mpc.as_mut().expect("the generator has an MPC");
-                let out = mpc.step(&MpcInput {
+                let input = MpcInput {
                     x: [
                         sh.x_r[0],
                         sh.x_r[1],
@@ -339,7 +400,9 @@ impl ReferenceGenerator {
                     u_prev: sh.u_prev,
                     v_ref,
                     omega_refc,
-                });
+                };
+                self.last_input = Some(input);
+                let out = mpc.step(&input);
                 sh.theta_ddot_prev = sh.x_r[0];
                 sh.x_r = sh.roll.step(&sh.x_r, out.theta_ref);
                 sh.u_prev = [out.theta_ref, out.omega_ref];
@@ -351,6 +414,8 @@ impl ReferenceGenerator {
                 r.q_y_peak = 0.0;
                 r.tau_peak = 0.0;
                 r.iterations = out.iterations;
+                r.rounds = u8::try_from(out.rounds).unwrap_or(u8::MAX);
+                r.set_path(solve_path(out.path));
                 r.set_status(solver_status(out.status));
                 r.set_fallback(fallback_kind(out.fallback));
             }
@@ -361,25 +426,27 @@ impl ReferenceGenerator {
                 if let Some(p) = m.pending.take() {
                     m.propagate(&p);
                 }
+                let delay_ns = m.plan_delay_ns();
                 let x: [f64; NX] = match &used {
                     // (11): X[k] = [θ̈, θ̇, θ, θ̈[k−1], ω_ref[k−1]], the roll states from the
-                    // model (6) the roll loop tracks, re-synchronised when θ departs from it.
+                    // model (6) the roll loop tracks, re-synchronised when θ departs from it,
+                    // where the reference will take effect: the computation delay after the
+                    // sample (θ_ref[k−1] and ω_ref[k−1] apply until then, so the whole plan
+                    // moves by it).
                     Some(e) => {
                         if !m.synced || (e.theta - m.x_r[2]).abs() > self.resync_theta {
                             m.x_r = nalgebra::Vector3::new(e.theta_ddot, e.theta_dot, e.theta);
                             if !m.synced {
                                 m.theta_ddot_prev = e.theta_ddot;
+                                m.plan_theta_ddot = e.theta_ddot;
                             }
                             m.synced = true;
                             self.resyncs += 1;
                         }
-                        [
-                            m.x_r[0],
-                            m.x_r[1],
-                            m.x_r[2],
-                            m.theta_ddot_prev,
-                            self.u_prev[1],
-                        ]
+                        let start = m.plan_start(delay_ns, self.u_prev[0]);
+                        let prev = m.plan_theta_ddot;
+                        m.plan_theta_ddot = start[0];
+                        [start[0], start[1], start[2], prev, self.u_prev[1]]
                     }
                     // No trustworthy state: the library refuses it and falls back; the model
                     // re-synchronises when estimates return.
@@ -394,6 +461,7 @@ impl ReferenceGenerator {
                     v_ref,
                     omega_refc,
                 };
+                self.last_input = Some(input);
                 let mpc = self.mpc.as_mut().expect("the MPC generator has an MPC");
                 let out = mpc.step(&input);
                 let m = &mut self.model;
@@ -425,6 +493,11 @@ impl ReferenceGenerator {
                     0.0
                 };
                 r.iterations = out.iterations;
+                r.rounds = u8::try_from(out.rounds).unwrap_or(u8::MAX);
+                r.set_path(solve_path(out.path));
+                r.q_y_excess = out.slack_q_y;
+                r.tau_excess = out.slack_tau;
+                r.plan_delay_ns = if used.is_some() { delay_ns } else { 0 };
                 r.estimate_seq = used.map_or(0, |e| e.header.seq);
                 r.set_status(solver_status(out.status));
                 r.set_fallback(fallback_kind(out.fallback));

@@ -5,14 +5,17 @@
 //! state that C reads, and an output's rows are a linear combination of those rows with the
 //! coefficients of (14). That keeps the per-step rebuild to a few multiply-adds per entry.
 //!
-//! Constraint points between the samples (`mpc.constraint_substeps` S > 1): the state at
-//! (i + j/S)·Ts is A_j X[k+i] + B_j u[k+i], with (A_j, B_j) the roll loop (6) over j·Ts/S under
-//! the held θ_ref and ω held at ω_ref[k+i−1] (10) (the ω state is not advanced: it changes at
-//! the sample). Those rows follow the Np sample rows; only the constraints read them.
+//! Move blocking: the input may change only at the samples m_0 = 0 < m_1 < … (`moves`; the
+//! paper's N_u moves are m_l = l). ΔU = [Δu_0 … Δu_{Nm−1}] and u(k+j) = u[k−1] + Σ_{l: m_l ≤ j}
+//! Δu_l, so block (i, l) of Θ (prediction step i, 1-based) is S_{i−m_l} = Σ_{m<i−m_l} A^m B
+//! for i > m_l, zero otherwise. With m_l = l that is (31) — whose u[k−1] column, as printed,
+//! ends at Σ_{i<Nu} AⁱB; the derivation gives S_i up to S_Np.
 //!
-//! (31) as printed ends the u[k−1] column at Σ_{i<Nu} AⁱB; the derivation gives, for prediction
-//! step i (1-based), S_i = Σ_{m=0}^{i−1} A^m B, up to S_Np. Block (i, l) of Θ (l = 0 … Nu−1) is
-//! S_{i−l} for i > l, zero otherwise, since u(k+j) = u[k−1] + Σ_{l ≤ min(j, Nu−1)} Δu(k+l).
+//! Constraint points between the samples (S = `constraint_substeps` > 1, on the first
+//! `constraint_intervals` intervals): the state at (i + j/S)·Ts is A_j X[k+i] + B_j u(k+i),
+//! with (A_j, B_j) the roll loop (6) over j·Ts/S under the held θ_ref and ω held at
+//! ω_ref[k+i−1] (10) (the ω state is not advanced: it changes at the sample). Those rows
+//! follow the Np sample rows; only the constraints read them.
 
 use nalgebra::{DMatrix, SMatrix};
 use porter_model::{AugmentedModel, Matrix5, Matrix5x2, NU, NX, OutputCoefficients, state};
@@ -25,39 +28,62 @@ const READ_STATES: [usize; 4] = [
     state::OMEGA_REF_PREV,
 ];
 
-/// One state's rows of the state prediction over the horizon: Np sample rows, then
-/// Np·(S−1) rows between the samples (interval i, point j at row Np + i·(S−1) + j − 1).
+/// The states whose free responses a build needs: those of q_y, τ, ω (θ̈, θ, ω) and θ̈[k−1]
+/// for j_x.
+pub const FREE_STATES: [usize; 4] = [
+    state::THETA_DDOT,
+    state::THETA,
+    state::OMEGA_REF_PREV,
+    state::THETA_DDOT_PREV,
+];
+
+/// One state's rows of the state prediction over the horizon: Np sample rows, then the rows
+/// between the samples (interval i < I, point j at row Np + i·(S−1) + j − 1).
 #[derive(Debug, Clone)]
 pub struct StateRows {
     /// row i < Np is row `s` of A^{i+1}; a sub row of interval i, point j: of A_j A^i.
     pub phi: DMatrix<f64>,
     /// row i < Np is row `s` of S_{i+1}; a sub row: of A_j S_i + B_j.
     pub upsilon: DMatrix<f64>,
-    /// row i < Np, column 2l+c: entry (s, c) of S_{i+1−l} for l ≤ i, else 0; a sub row of
-    /// interval i: of A_j S_{i−l} + B_j for l ≤ i.
+    /// row i < Np, column 2l+c: entry (s, c) of S_{i+1−m_l} for m_l ≤ i, else 0; a sub row of
+    /// interval i: of A_j S_{i−m_l} + B_j for m_l ≤ i.
     pub theta: DMatrix<f64>,
 }
 
-/// The state prediction of the augmented model (12) over N_p steps with N_u moves.
+/// The state prediction of the augmented model (12) over N_p steps with the moves `moves`.
 #[derive(Debug, Clone)]
 pub struct Prediction {
     pub np: usize,
-    pub nu: usize,
+    /// The samples at which the input may change (m_0 = 0 < m_1 < … < Np).
+    pub moves: Vec<usize>,
     /// Constraint points per interval, S (1: the samples only).
     pub substeps: usize,
+    /// Leading intervals that carry the S − 1 points between samples.
+    pub intervals: usize,
     rows: [StateRows; 4],
 }
 
 impl Prediction {
-    /// `sub[j − 1]` = (A_j, B_j) for j = 1 … S−1 (empty: constraints at the samples only).
-    pub fn new(model: &AugmentedModel, sub: &[(Matrix5, Matrix5x2)], np: usize, nu: usize) -> Self {
+    /// `sub[j − 1]` = (A_j, B_j) for j = 1 … S−1 (empty: constraints at the samples only);
+    /// they apply on the first `intervals` intervals.
+    pub fn new(
+        model: &AugmentedModel,
+        sub: &[(Matrix5, Matrix5x2)],
+        np: usize,
+        moves: &[usize],
+        intervals: usize,
+    ) -> Self {
         assert!(
-            np >= nu && nu >= 1,
-            "Np >= Nu >= 1 (validated by porter-config)"
+            !moves.is_empty()
+                && moves[0] == 0
+                && moves.windows(2).all(|w| w[0] < w[1])
+                && *moves.last().unwrap() < np,
+            "moves start at 0, increase, stay below Np (validated by porter-config)"
         );
         let per = sub.len();
-        let rows_total = np * (1 + per);
-        // A^i and S_i = Σ_{m<i} A^m B for i = 1 … Np.
+        let intervals = if per == 0 { 0 } else { intervals.min(np) };
+        let rows_total = np + intervals * per;
+        // A^i and S_i = Σ_{m<i} A^m B for i = 0 … Np.
         let mut a_pow: Vec<Matrix5> = Vec::with_capacity(np + 1);
         let mut s: Vec<Matrix5x2> = Vec::with_capacity(np + 1);
         a_pow.push(Matrix5::identity());
@@ -66,7 +92,7 @@ impl Prediction {
             a_pow.push(model.a * a_pow[i - 1]);
             s.push(s[i - 1] + a_pow[i - 1] * model.b);
         }
-        let n = NU * nu;
+        let n = NU * moves.len();
         let rows = READ_STATES.map(|st| {
             let mut phi = DMatrix::zeros(rows_total, NX);
             let mut upsilon = DMatrix::zeros(rows_total, NU);
@@ -79,12 +105,15 @@ impl Prediction {
                 for c in 0..NU {
                     upsilon[(i, c)] = s[step][(st, c)];
                 }
-                for l in 0..nu.min(step) {
+                for (l, &m) in moves.iter().enumerate().filter(|(_, m)| **m < step) {
                     for c in 0..NU {
-                        theta[(i, NU * l + c)] = s[step - l][(st, c)];
+                        theta[(i, NU * l + c)] = s[step - m][(st, c)];
                     }
                 }
-                // Between X[k+i] and X[k+i+1]: u[k+i] = u[k−1] + Σ_{l ≤ min(i, Nu−1)} Δu(k+l).
+                if i >= intervals {
+                    continue;
+                }
+                // Between X[k+i] and X[k+i+1]: u(k+i) = u[k−1] + Σ_{m_l ≤ i} Δu_l.
                 for (j, (aj, bj)) in sub.iter().enumerate() {
                     let r = np + i * per + j;
                     let ph = aj * a_pow[i];
@@ -95,8 +124,8 @@ impl Prediction {
                     for c in 0..NU {
                         upsilon[(r, c)] = up[(st, c)];
                     }
-                    for l in 0..nu.min(i + 1) {
-                        let blk = aj * s[i - l] + bj;
+                    for (l, &m) in moves.iter().enumerate().filter(|(_, m)| **m <= i) {
+                        let blk = aj * s[i - m] + bj;
                         for c in 0..NU {
                             theta[(r, NU * l + c)] = blk[(st, c)];
                         }
@@ -111,8 +140,9 @@ impl Prediction {
         });
         Prediction {
             np,
-            nu,
+            moves: moves.to_vec(),
             substeps: per + 1,
+            intervals,
             rows,
         }
     }
@@ -127,17 +157,59 @@ impl Prediction {
         &self.rows[idx]
     }
 
-    /// Constraint points: Np samples plus Np·(S−1) between them.
+    /// Constraint points: Np samples plus I·(S−1) between them.
     pub fn n_points(&self) -> usize {
-        self.np * self.substeps
+        self.np + self.intervals * (self.substeps - 1)
     }
 
-    /// Number of decision variables, 2·Nu.
+    /// Number of moves N_m.
+    pub fn n_moves(&self) -> usize {
+        self.moves.len()
+    }
+
+    /// Number of input decision variables, 2·N_m.
     pub fn n_du(&self) -> usize {
-        NU * self.nu
+        NU * self.moves.len()
     }
 
-    /// Fills one output's condensed rows `theta_out` (every constraint point × 2Nu) and its
+    /// The first constraint rows Δu_l acts on: sample rows from m_l on, and the points between
+    /// samples from interval m_l on (rows at or after the returned one, in each block).
+    pub fn first_rows_of_move(&self, l: usize) -> (usize, usize) {
+        let m = self.moves[l];
+        (m, self.np + m.min(self.intervals) * (self.substeps - 1))
+    }
+
+    /// The free response Φ_s X + Υ_s u[k−1] of state `st` at the first `out.len()` points.
+    /// No allocation.
+    pub fn state_free_into(
+        &self,
+        st: usize,
+        x: &SMatrix<f64, NX, 1>,
+        u_prev: &SMatrix<f64, NU, 1>,
+        out: &mut [f64],
+    ) {
+        let r = self.state_rows(st);
+        let n = out.len();
+        out.fill(0.0);
+        for c in 0..NX {
+            let xc = x[c];
+            if xc != 0.0 {
+                for (o, p) in out.iter_mut().zip(&r.phi.column(c).as_slice()[..n]) {
+                    *o += p * xc;
+                }
+            }
+        }
+        for c in 0..NU {
+            let uc = u_prev[c];
+            if uc != 0.0 {
+                for (o, p) in out.iter_mut().zip(&r.upsilon.column(c).as_slice()[..n]) {
+                    *o += p * uc;
+                }
+            }
+        }
+    }
+
+    /// Fills one output's condensed rows `theta_out` (every constraint point × 2N_m) and its
     /// free response, for the output Σ_s coef_s · state_s. No allocation.
     pub fn output_rows_into(
         &self,

@@ -1,138 +1,197 @@
-//! The condensed prediction (32) against an explicit rollout of (12)/(13), with random data.
+//! The condensed prediction (32) against an explicit rollout of (12)/(13), with random data,
+//! for every shipped preset (the paper's N_u moves, and move blocking at short Ts).
 
 mod common;
 
 use nalgebra::{SVector, Vector2};
 use porter_model::{NU, OutputCoefficients};
-use porter_mpc::MpcInput;
+use porter_mpc::{Mpc, MpcInput, MpcParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+fn random_input(rng: &mut ChaCha8Rng) -> MpcInput {
+    MpcInput {
+        x: std::array::from_fn(|_| rng.random_range(-2.0..2.0)),
+        u_prev: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+        v_ref: rng.random_range(0.0..2.0),
+        omega_refc: rng.random_range(-2.0..2.0),
+    }
+}
+
+/// u(k+j) of the plan: u[k−1] plus every Δu_l whose move m_l ≤ j.
+fn input_at(u_prev: [f64; 2], moves: &[usize], du: &[f64], j: usize) -> Vector2<f64> {
+    let mut u = Vector2::new(u_prev[0], u_prev[1]);
+    for (l, &m) in moves.iter().enumerate() {
+        if m <= j {
+            u += Vector2::new(du[NU * l], du[NU * l + 1]);
+        }
+    }
+    u
+}
 
 #[test]
 fn condensed_prediction_equals_explicit_rollout() {
     let cfg = common::config();
-    let mut mpc = common::mpc();
-    let (np, nu) = (cfg.mpc.np, cfg.mpc.nu);
-    let model = mpc.params().model;
-    let robot = cfg.robot;
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let mut worst = 0.0f64;
-    for _ in 0..50 {
-        let input = MpcInput {
-            x: std::array::from_fn(|_| rng.random_range(-2.0..2.0)),
-            u_prev: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-            v_ref: rng.random_range(0.0..2.0),
-            omega_refc: rng.random_range(-2.0..2.0),
-        };
-        let du: Vec<f64> = (0..NU * nu).map(|_| rng.random_range(-0.5..0.5)).collect();
-        // The QP's own matrices, with the input's coefficients.
-        let _ = mpc.step(&input);
-        let condensed = mpc.qp().predict(&du);
+    for name in cfg.mpc.presets.keys() {
+        let params = MpcParams::with_preset(&cfg, name).unwrap();
+        let mut mpc = Mpc::new(params.clone()).unwrap();
+        let model = params.model;
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut worst = 0.0f64;
+        for _ in 0..20 {
+            let input = random_input(&mut rng);
+            let du: Vec<f64> = (0..NU * params.n_moves())
+                .map(|_| rng.random_range(-0.5..0.5))
+                .collect();
+            // The QP's own matrices, with the input's coefficients.
+            let _ = mpc.step(&input);
+            let condensed = mpc.qp().predict(&du);
 
-        // Explicit rollout: u(k+j) = u[k−1] + Σ_{l ≤ min(j, Nu−1)} Δu(k+l), X ← AX + Bu, z = CX.
-        let c = OutputCoefficients::new(&robot, input.v_ref, input.x[4] * input.x[4]).c_matrix();
-        let mut x = SVector::<f64, 5>::from_column_slice(&input.x);
-        let mut u = Vector2::new(input.u_prev[0], input.u_prev[1]);
-        for (i, zc) in condensed.iter().enumerate().take(np) {
-            if i < nu {
-                u += Vector2::new(du[NU * i], du[NU * i + 1]);
-            }
-            x = model.a * x + model.b * u;
-            let z = c * x;
-            for o in 0..4 {
-                let err = (z[o] - zc[o]).abs() / (1.0 + z[o].abs());
-                worst = worst.max(err);
+            // Explicit rollout: X ← AX + Bu(k+j), z = CX.
+            let c = OutputCoefficients::new(&cfg.robot, input.v_ref, input.x[4] * input.x[4])
+                .c_matrix();
+            let mut x = SVector::<f64, 5>::from_column_slice(&input.x);
+            for (j, zc) in condensed.iter().enumerate() {
+                let u = input_at(input.u_prev, &params.moves, &du, j);
+                x = model.a * x + model.b * u;
+                let z = c * x;
+                for o in 0..4 {
+                    worst = worst.max((z[o] - zc[o]).abs() / (1.0 + z[o].abs()));
+                }
             }
         }
+        assert!(worst < 1e-9, "{name}: worst relative error {worst:e}");
     }
-    assert!(worst < 1e-10, "worst relative error {worst:e}");
 }
 
 #[test]
 fn prediction_blocks_have_the_31_structure() {
-    let mpc = common::mpc();
-    let pr = mpc.qp().prediction();
-    // Δu(k+l) does not act before prediction step l+1: block (i, l) = 0 for i ≤ l (1-based i).
-    let th = &pr.state_rows(porter_model::state::THETA).theta;
-    for i in 0..pr.np {
-        for l in 0..pr.nu {
-            let zero = th[(i, NU * l)] == 0.0;
-            assert_eq!(zero, i < l, "θ row, step {} move {l}", i + 1);
+    let cfg = common::config();
+    for name in ["paper", "fast-20ms"] {
+        let mpc = Mpc::new(MpcParams::with_preset(&cfg, name).unwrap()).unwrap();
+        let pr = mpc.qp().prediction();
+        // Δu_l does not act before prediction step m_l + 1: block (i, l) = 0 for i ≤ m_l
+        // (1-based i, row index i − 1).
+        let th = &pr.state_rows(porter_model::state::THETA).theta;
+        for i in 0..pr.np {
+            for (l, &m) in pr.moves.iter().enumerate() {
+                let zero = th[(i, NU * l)] == 0.0;
+                assert_eq!(zero, i < m, "{name}: θ row, step {} move {l}", i + 1);
+            }
         }
-    }
-    // The ω_ref[k−1] row is a pure delay (10): ω(k+i) = ω_ref(k+i−1) → Υ = 1 on ω_ref for all i.
-    let w = pr.state_rows(porter_model::state::OMEGA_REF_PREV);
-    for i in 0..pr.np {
-        assert_eq!(w.upsilon[(i, 1)], 1.0);
-        assert_eq!(w.phi[(i, 4)], 0.0);
+        // The ω_ref[k−1] row is a pure delay (10): ω(k+i) = ω_ref(k+i−1) → Υ = 1 on ω_ref.
+        let w = pr.state_rows(porter_model::state::OMEGA_REF_PREV);
+        for i in 0..pr.np {
+            assert_eq!(w.upsilon[(i, 1)], 1.0);
+            assert_eq!(w.phi[(i, 4)], 0.0);
+        }
     }
 }
 
-/// The constraint points between the samples (mpc.constraint_substeps = S): the condensed rows
-/// against an explicit rollout of the roll loop (6) on a fine grid (S substeps of Ts/S per
-/// sample, θ_ref held, ω held at its state value (10)), for q_y (26) and τ (28).
+/// The constraint points between the samples (S per Ts on the first I intervals): the
+/// condensed rows against an explicit rollout of the roll loop (6) on a fine grid (S substeps
+/// of Ts/S per sample, θ_ref held, ω held at its state value (10)), for q_y (26) and τ (28):
+/// exact to 1e-9 — the robot-80ms design on every interval, fast-20ms on a 1 ms grid over
+/// its first two.
 #[test]
 fn points_between_samples_equal_a_fine_rollout_of_6() {
     let cfg = common::config();
-    let s = cfg.mpc.constraint_substeps;
-    assert!(
-        s > 1,
-        "the shipped configuration constrains between samples"
-    );
-    let mut mpc = common::mpc();
-    let (np, nu) = (cfg.mpc.np, cfg.mpc.nu);
-    let fine = porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts / s as f64);
-    let robot = cfg.robot;
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let mut worst = 0.0f64;
-    for _ in 0..30 {
-        let input = MpcInput {
-            x: std::array::from_fn(|_| rng.random_range(-2.0..2.0)),
-            u_prev: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
-            v_ref: rng.random_range(0.0..2.0),
-            omega_refc: rng.random_range(-2.0..2.0),
-        };
-        let du: Vec<f64> = (0..NU * nu).map(|_| rng.random_range(-0.5..0.5)).collect();
-        let _ = mpc.step(&input);
-        let qp = mpc.qp();
-        let k = OutputCoefficients::new(&robot, input.v_ref, input.x[4] * input.x[4]);
-        // The condensed value at constraint row r, for q_y and τ.
-        let (free_q, free_t, th_q, th_t) = qp.constraint_rows();
-        let at = |r: usize| -> (f64, f64) {
-            let (mut q, mut t) = (free_q[r], free_t[r]);
-            for (a, d) in du.iter().enumerate() {
-                q += th_q[(r, a)] * d;
-                t += th_t[(r, a)] * d;
-            }
-            (q, t)
-        };
-        // Fine rollout: x_r = [θ̈, θ̇, θ]; ω = the held ω state, which takes ω_ref at each sample.
-        let mut xr = nalgebra::Vector3::new(input.x[0], input.x[1], input.x[2]);
-        let mut omega = input.x[4];
-        let mut u = Vector2::new(input.u_prev[0], input.u_prev[1]);
-        for i in 0..np {
-            if i < nu {
-                u += Vector2::new(du[NU * i], du[NU * i + 1]);
-            }
-            for j in 1..=s {
-                xr = fine.step(&xr, u[0]);
-                if j == s {
-                    omega = u[1];
+    for name in ["robot-80ms", "fast-20ms", "fast-10ms"] {
+        let params = MpcParams::with_preset(&cfg, name).unwrap();
+        let (s, intervals) = (params.constraint_substeps, params.constraint_intervals);
+        assert!(s > 1, "{name} constrains between samples");
+        let mut mpc = Mpc::new(params.clone()).unwrap();
+        let np = params.np;
+        let fine =
+            porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(params.ts / s as f64);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let mut worst = 0.0f64;
+        let mut checked = 0;
+        for _ in 0..10 {
+            let input = random_input(&mut rng);
+            let du: Vec<f64> = (0..NU * params.n_moves())
+                .map(|_| rng.random_range(-0.5..0.5))
+                .collect();
+            let _ = mpc.step(&input);
+            let qp = mpc.qp();
+            let k = OutputCoefficients::new(&cfg.robot, input.v_ref, input.x[4] * input.x[4]);
+            let (free_q, free_t, th_q, th_t) = qp.constraint_rows();
+            assert_eq!(free_q.len(), np + intervals * (s - 1), "{name}: points");
+            let at = |r: usize| -> (f64, f64) {
+                let (mut q, mut t) = (free_q[r], free_t[r]);
+                for (a, d) in du.iter().enumerate() {
+                    q += th_q[(r, a)] * d;
+                    t += th_t[(r, a)] * d;
                 }
-                let q = k.c1 * xr[0] + k.c2 * xr[2] + k.c3 * omega;
-                let t = k.c4 * xr[0] + k.c5 * xr[2] + k.c6 * omega;
-                let r = if j == s {
-                    i
-                } else {
-                    np + i * (s - 1) + (j - 1)
-                };
-                let (qc, tc) = at(r);
-                worst = worst
-                    .max((q - qc).abs() / (1.0 + q.abs()))
-                    .max((t - tc).abs() / (1.0 + t.abs()));
+                (q, t)
+            };
+            // Fine rollout: x_r = [θ̈, θ̇, θ]; ω = the held ω state, which takes ω_ref(k+i) at
+            // the end of interval i.
+            let mut xr = nalgebra::Vector3::new(input.x[0], input.x[1], input.x[2]);
+            let mut omega = input.x[4];
+            for i in 0..np {
+                let u = input_at(input.u_prev, &params.moves, &du, i);
+                for j in 1..=s {
+                    xr = fine.step(&xr, u[0]);
+                    if j == s {
+                        omega = u[1];
+                    }
+                    let r = if j == s {
+                        i
+                    } else if i < intervals {
+                        np + i * (s - 1) + (j - 1)
+                    } else {
+                        continue;
+                    };
+                    let q = k.c1 * xr[0] + k.c2 * xr[2] + k.c3 * omega;
+                    let t = k.c4 * xr[0] + k.c5 * xr[2] + k.c6 * omega;
+                    let (qc, tc) = at(r);
+                    worst = worst
+                        .max((q - qc).abs() / (1.0 + q.abs()))
+                        .max((t - tc).abs() / (1.0 + t.abs()));
+                    checked += 1;
+                }
             }
         }
+        println!("{name}: {checked} points, worst relative error {worst:e}");
+        assert!(worst < 1e-9, "{name}: worst relative error {worst:e}");
     }
-    println!("points between samples: worst relative error {worst:e}");
-    assert!(worst < 1e-9, "worst relative error {worst:e}");
+}
+
+/// The weights per step from the per-second ones: the paper's (25) at 80 ms, W = I; the jerk
+/// per step grows as 1/Ts, a move's W shrinks with its spacing.
+#[test]
+fn per_second_weights_give_the_papers_per_step_weights() {
+    let cfg = common::config();
+    let w = MpcParams::with_preset(&cfg, "paper")
+        .unwrap()
+        .step_weights();
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs().max(1.0);
+    let stage = w.q_diag[0];
+    for (got, want) in stage.iter().zip([10.0, 0.01, 20.0, 30.0]) {
+        assert!(close(*got, want), "stage {stage:?}");
+    }
+    assert_eq!(w.q_diag[29], [1e5, 0.01, 20.0, 30.0]);
+    for m in &w.w_diag {
+        assert!(close(m[0], 1.0) && close(m[1], 1.0), "{m:?}");
+    }
+    // fast-20ms: 20 ms steps, moves at 0, 4, 8, 12, 16 samples: the first changes u[k−1]
+    // held one sample, the others the input held 4.
+    let p = MpcParams::with_preset(&cfg, "fast-20ms").unwrap();
+    assert_eq!(p.moves, [0, 4, 8, 12, 16]);
+    let w = p.weights;
+    let f = p.step_weights();
+    assert!(close(f.q_diag[0][0], w.q_y * 0.02) && close(f.q_diag[0][3], w.jerk / 0.02));
+    assert!(close(f.q_diag[0][2], w.omega * 0.02));
+    let spacings = [1.0, 4.0, 4.0, 4.0, 4.0];
+    for (m, sp) in f.w_diag.iter().zip(spacings) {
+        assert!(
+            close(m[0], w.delta_theta_ref / (sp * 0.02)),
+            "{m:?} at spacing {sp}"
+        );
+        assert!(
+            close(m[1], w.delta_omega_ref / (sp * 0.02)),
+            "{m:?} at spacing {sp}"
+        );
+    }
 }

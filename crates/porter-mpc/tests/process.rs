@@ -61,7 +61,7 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 fn fig7_references_equal_a_direct_mpc_rollout() {
     let cfg = common::config();
     let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
-    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let roll = RollLoopModel::new(&cfg.roll_loop).discretize(cfg.scenario.plant_dt);
     let per_sample = cfg.plant_steps_per_sample();
     // As paper.rs: the last sample k with k·Ts ≤ duration (k = 37, t = 2.96 s).
@@ -149,7 +149,7 @@ fn fig7_references_equal_a_direct_mpc_rollout() {
 fn the_model_state_resynchronises_beyond_resync_theta() {
     let cfg = common::config();
     assert_eq!(cfg.mpc.resync_theta, 0.02);
-    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
     let mut plain = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
     // At rest, straight: the same references whatever noisy θ̈ the estimate carries.
@@ -333,7 +333,7 @@ fn stale_motion_command_means_omega_refc_zero_and_v_ref_held() {
 fn conventional_generator_is_5_on_fig7s_omega_ref() {
     let cfg = common::config();
     let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
-    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let roll = RollLoopModel::new(&cfg.roll_loop).discretize(cfg.scenario.plant_dt);
     let per_sample = cfg.plant_steps_per_sample();
     let mut conv = ReferenceGenerator::new(&cfg, Generator::Conventional).unwrap();
@@ -643,11 +643,15 @@ fn the_conventional_flag_publishes_equation_5() {
 
 /// The model the MPC plans from keeps θ_ref[k−1] until the reference was published: with the
 /// publish 26 ms after the sample, the next sample's model state equals a 1 ms rollout of (6)
-/// whose θ_ref switches 26 ms late (and differs from one that switches at the sample).
+/// whose θ_ref switches 26 ms late (and differs from one that switches at the sample). And the
+/// plan starts where its reference will apply: `mpc.max_plan_delay` (26 ms is more) after the
+/// sample, θ_ref[k−1] held until then.
 #[test]
 fn the_model_holds_the_previous_reference_until_it_was_published() {
     let cfg = common::config();
-    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
+    let max_delay_ms = (cfg.mpc.max_plan_delay * 1e3).round() as usize;
+    assert!((1..26).contains(&max_delay_ms), "{max_delay_ms} ms");
     let fine = RollLoopModel::new(&cfg.roll_loop).discretize(0.001);
     let run = |late_ms: u64| -> (MpcReference, MpcReference) {
         let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
@@ -663,17 +667,28 @@ fn the_model_holds_the_previous_reference_until_it_was_published() {
     };
     let (r0, at_once) = run(0);
     let (_, late) = run(26);
-    // The explicit rollouts of the roll loop from rest.
-    let roll_from_rest = |late_ms: usize| {
+    assert_eq!(
+        r0.plan_delay_ns, 0,
+        "no step was published before the first"
+    );
+    assert_eq!(at_once.plan_delay_ns, 0);
+    assert_eq!(
+        late.plan_delay_ns,
+        max_delay_ms as u64 * MS,
+        "bounded by mpc.max_plan_delay"
+    );
+    // The explicit rollouts of the roll loop from rest, to the sample and on to the plan's
+    // start (θ_ref[k−1] = r0's still applies).
+    let roll_from_rest = |late_ms: usize, extra_ms: usize| {
         let mut x = Vector3::<f64>::zeros();
-        for i in 0..80 {
+        for i in 0..80 + extra_ms {
             x = fine.step(&x, if i < late_ms { 0.0 } else { r0.theta_ref });
         }
         x
     };
-    let (x_once, x_late) = (roll_from_rest(0), roll_from_rest(26));
+    let (x_once, x_late) = (roll_from_rest(0, 0), roll_from_rest(26, max_delay_ms));
     println!(
-        "θ at the next sample: θ_ref at once {:.6} rad, 26 ms late {:.6} rad; θ_ref[1] {:.6} vs {:.6}",
+        "θ at the plan's start: θ_ref at once {:.6} rad, 26 ms late (+{max_delay_ms} ms) {:.6} rad; θ_ref[1] {:.6} vs {:.6}",
         x_once[2], x_late[2], at_once.theta_ref, late.theta_ref
     );
     // The plans differ because the model differs; each equals a direct solve from its rollout.

@@ -263,7 +263,7 @@ pub fn replay(rec: &Recording, config: Option<&Config>) -> Result<ReplayReport, 
 }
 
 fn recording_report(rec: &Recording, cfg: &Config, config_source: String) -> RecordingReport {
-    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
     let mut channels = Vec::with_capacity(rec.channels.len());
     for (ch, c) in rec.channels.iter().enumerate() {
         let msgs: Vec<_> = rec.messages.iter().filter(|m| m.channel == ch).collect();

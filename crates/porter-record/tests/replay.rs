@@ -142,7 +142,7 @@ fn live_run(twist: Twist) -> Run {
     let mut j = 0;
     while t < end {
         queue.push(Reverse((t, Event::MpcTick(j))));
-        t += (cfg.mpc.ts * 1e9).round() as u64;
+        t += (cfg.mpc.ts() * 1e9).round() as u64;
         j += 1;
     }
     for m in 0..(RUN_S * 20.0) as u64 {

@@ -247,7 +247,7 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
         }
     };
 
-    let ts_ns = (cfg.mpc.ts * 1e9).round() as u64;
+    let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let turn_ns = ready_ns + (profile.turn_start() * 1e9).round() as u64;
     let end_ns = ready_ns + (profile.end() * 1e9).round() as u64;
     let death_ns = opts
@@ -264,6 +264,8 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
     let mut diag = Vec::new();
     let mut sources: Vec<(f64, &'static str)> = Vec::new();
     let mut control = Vec::new();
+    let mut mpc_inputs = Vec::new();
+    let mut step_us = Vec::new();
 
     while now < end_ns {
         now += MS;
@@ -290,7 +292,12 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             next_motion = now + MOTION_PERIOD_NS;
         }
         if st.mpc_alive && now >= next_mpc {
+            let t0 = std::time::Instant::now();
             let mut r = st.mpc.step(now);
+            step_us.push(t0.elapsed().as_secs_f64() * 1e6);
+            if let Some(i) = st.mpc.last_input() {
+                mpc_inputs.push(*i);
+            }
             r.header.stamp_ns = now;
             r.header.seq = mpc_seq;
             mpc_seq += 1;
@@ -334,7 +341,9 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             });
         }
     }
-    let tr = trajectory(cfg, scenario, &observations, diag);
+    let mut tr = trajectory(cfg, scenario, &observations, diag);
+    tr.mpc_inputs = mpc_inputs;
+    tr.step_us = step_us;
     Ok(FullRun {
         trajectory: tr,
         tipped: tip_over(&observations),

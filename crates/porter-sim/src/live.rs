@@ -66,6 +66,8 @@ pub struct LiveRun {
     /// second of the turn [ms]: above Ts the MPC did not keep its period (its steps took longer
     /// than Ts), and the plan, made in steps of Ts, stretched out in time.
     pub mpc_period_in_turn_ms: (f64, f64),
+    /// The MPC's step time over the turn (its references' `step_time_ns`).
+    pub mpc_step_in_turn: StepTimes,
 }
 
 /// A stretch of safety states of one level and reason during the turn.
@@ -106,6 +108,8 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let mut safety_in_turn: Vec<SafetyEpisode> = Vec::new();
     let mut command_stamps: Vec<u64> = Vec::new();
     let mut reference_stamps: Vec<u64> = Vec::new();
+    // (stamp, step time [ns], working-set rounds) of every MPC reference.
+    let mut reference_steps: Vec<(u64, u64, u8)> = Vec::new();
     let all = node.all_subscribers()?;
     let jsonl_path = opt.out.join(format!("{name}_topics.jsonl"));
     let mut jsonl = std::io::BufWriter::new(
@@ -170,6 +174,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
             }
             reference_sub.drain(|r| {
                 reference_stamps.push(r.header.stamp_ns);
+                reference_steps.push((r.header.stamp_ns, r.step_time_ns, r.rounds));
                 refs.push_back(*r);
             })?;
             truth_sub.drain(|t| truths.push(*t))?;
@@ -358,6 +363,14 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
             )
         }
     });
+    let mpc_step_in_turn = turn_start_ns.map_or_else(StepTimes::default, |turn_ns| {
+        StepTimes::of(
+            reference_steps
+                .iter()
+                .filter(|(t, _, _)| *t >= turn_ns)
+                .map(|&(_, ns, rounds)| (ns, rounds)),
+        )
+    });
     let tr = opt
         .scenario
         .paper()
@@ -374,7 +387,42 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         max_command_gap_in_turn_ms,
         safety_in_turn,
         mpc_period_in_turn_ms,
+        mpc_step_in_turn,
     })
+}
+
+/// The MPC's step times over the turn, from its references' `step_time_ns` [µs].
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct StepTimes {
+    pub steps: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+    /// The most working-set solves one step took.
+    pub rounds_max: u8,
+}
+
+impl StepTimes {
+    fn of(steps: impl Iterator<Item = (u64, u8)>) -> Self {
+        let (mut t, mut rounds_max) = (Vec::new(), 0u8);
+        for (ns, r) in steps {
+            t.push(ns as f64 * 1e-3);
+            rounds_max = rounds_max.max(r);
+        }
+        t.sort_by(f64::total_cmp);
+        let q = |f: f64| {
+            t.get(((t.len().max(1) - 1) as f64 * f).round() as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        StepTimes {
+            steps: t.len(),
+            p50_us: q(0.5),
+            p99_us: q(0.99),
+            max_us: t.last().copied().unwrap_or(0.0),
+            rounds_max,
+        }
+    }
 }
 
 /// The whole run (approach and turn): truth and references, one row per truth sample.

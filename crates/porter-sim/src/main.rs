@@ -58,6 +58,15 @@ enum Command {
         /// --scenario is given.
         #[arg(long)]
         degraded: bool,
+        /// The MPC preset of fig7 and fig8 (a name of [mpc.presets.*]; default: `paper`, the
+        /// paper's MPC, on the ideal plant; the configuration's mpc.preset on the whole robot).
+        #[arg(long)]
+        preset: Option<String>,
+        /// fig7 with each of these presets, side by side: presets.png, presets.json and a
+        /// table (default when no --scenario is given: the plant's default preset, fast-20ms,
+        /// fast-10ms; `--compare none` skips it).
+        #[arg(long, value_delimiter = ',')]
+        compare: Vec<String>,
     },
     /// Emulate the three CiA 402 drives and the IMU on a CAN interface, with the plant
     /// (wheels + roll axis) integrated at plant.rate_hz behind them. Runs until SIGTERM /
@@ -167,9 +176,33 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             scenarios,
             plant,
             degraded,
+            preset,
+            compare,
         } => {
             if degraded && plant != Plant::Full {
                 return Err(UsageError("--degraded runs on --plant full only".to_owned()).into());
+            }
+            let default_preset = match plant {
+                Plant::Ideal => paper::IDEAL_PRESET.to_owned(),
+                Plant::Full => cfg.mpc.preset.clone(),
+            };
+            let preset = preset.unwrap_or(default_preset);
+            let cfg = paper::with_preset(&cfg, &preset).map_err(|e| UsageError(e.to_string()))?;
+            let compare: Vec<String> = match compare.as_slice() {
+                [] if scenarios.is_empty() => {
+                    let mut c = vec![preset.clone()];
+                    for p in ["fast-20ms", "fast-10ms"] {
+                        if p != preset && cfg.mpc.preset(p).is_some() {
+                            c.push(p.to_owned());
+                        }
+                    }
+                    c
+                }
+                [none] if none == "none" => Vec::new(),
+                names => names.to_vec(),
+            };
+            for name in &compare {
+                paper::with_preset(&cfg, name).map_err(|e| UsageError(e.to_string()))?;
             }
             let degraded = plant == Plant::Full && (degraded || scenarios.is_empty());
             let wanted = if scenarios.is_empty() {
@@ -200,6 +233,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let d = porter_sim::full::run_degraded(&cfg)?;
                 porter_sim::full::write_degraded(&cfg, &d, &out)?;
                 print!("{}", d.report.table(&cfg));
+            }
+            if !compare.is_empty() {
+                run_compare(&cfg, plant, &compare, &out)?;
             }
             println!(
                 "wrote {} scenario(s) to {}",
@@ -296,6 +332,56 @@ fn positive_seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
         ))
         .into())
     }
+}
+
+/// `paper --compare`: fig7 with each preset on `plant`; presets.png, presets.json, a table.
+fn run_compare(
+    cfg: &porter_config::Config,
+    plant: Plant,
+    presets: &[String],
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let plant_name = match plant {
+        Plant::Ideal => "ideal",
+        Plant::Full => "full",
+    };
+    let mut runs = Vec::new();
+    for name in presets {
+        let c = paper::with_preset(cfg, name)?;
+        eprintln!("porter-sim: fig7 with preset {name} ({plant_name} plant) ...");
+        let tr = match plant {
+            Plant::Ideal => paper::run(&c, Scenario::Fig7, None)?,
+            Plant::Full => porter_sim::full::run(&c, Scenario::Fig7)?.trajectory,
+        };
+        runs.push((c, tr));
+    }
+    let rows = runs
+        .iter()
+        .map(|(c, tr)| report::PresetRow::of(c, plant_name, tr))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    print!("{}", report::preset_table(&rows));
+    let json = out.join("presets.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&rows)? + "\n")
+        .with_context(|| format!("writing {}", json.display()))?;
+    let png = out.join("presets.png");
+    let named: Vec<(&str, &paper::Trajectory)> = runs
+        .iter()
+        .zip(presets)
+        .map(|((_, tr), n)| (n.as_str(), tr))
+        .collect();
+    porter_sim::plot::write_compare_png(
+        &named,
+        &cfg.mpc.bounds,
+        &format!("fig7 by MPC preset, {plant_name} plant (1 ms grid)"),
+        &png,
+    )?;
+    println!(
+        "compared {} preset(s): {}, {}",
+        rows.len(),
+        png.display(),
+        json.display()
+    );
+    Ok(())
 }
 
 /// `paper --plant full`: each scenario on the whole robot, in-process.
@@ -402,6 +488,8 @@ fn run_live(
         "generators": run.generators,
         "safety_in_turn": run.safety_in_turn,
         "mpc_period_in_turn_ms": {"mean": run.mpc_period_in_turn_ms.0, "max": run.mpc_period_in_turn_ms.1},
+        "mpc_preset": cfg.mpc.preset,
+        "mpc_step_in_turn": run.mpc_step_in_turn,
         "recorded": run.recorded.iter().map(|(t, n, m)| serde_json::json!({"topic": t, "samples": n, "missed": m})).collect::<Vec<_>>(),
     });
     let run_path = out.join(format!("{}_run.json", scenario.name()));
@@ -417,7 +505,18 @@ fn run_live(
         scenario.name(),
         run.mpc_period_in_turn_ms.0,
         run.mpc_period_in_turn_ms.1,
-        cfg.mpc.ts * 1e3
+        cfg.mpc.ts() * 1e3
+    );
+    let st = run.mpc_step_in_turn;
+    println!(
+        "{}: MPC preset {} step time in the turn {:.0} µs p50, {:.0} µs p99, {:.0} µs max over {} steps ({} working-set solves at most)",
+        scenario.name(),
+        cfg.mpc.preset,
+        st.p50_us,
+        st.p99_us,
+        st.max_us,
+        st.steps,
+        st.rounds_max
     );
     if run.safety_in_turn.is_empty() {
         println!("{}: safety OK throughout the turn", scenario.name());

@@ -6,8 +6,8 @@
 //! - From rest: X[0] = 0, u[−1] = 0; the step in ω_refc is seen by the MPC at k = 0.
 //!
 //! The same MPC library the live `porter-mpc` process runs computes the references, with the
-//! constraints at the samples only and at the bounds themselves, as the paper
-//! (`mpc.constraint_substeps` = 1 and `mpc.q_y_margin` = 0 here).
+//! configuration's active preset (`porter-sim paper` makes it `paper`: the paper's MPC, the
+//! constraints at the samples only and at the bounds themselves; `--preset` picks another).
 
 use nalgebra::Vector3;
 use porter_config::Config;
@@ -17,6 +17,9 @@ use porter_model::{
 };
 use porter_mpc::{Mpc, MpcError, MpcInput, MpcParams};
 use serde::Serialize;
+
+/// The preset with the weights (25) exactly as printed (scenario `printed`).
+pub const PRINTED_PRESET: &str = "printed";
 
 /// The scenarios of `porter-sim paper`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
@@ -58,11 +61,12 @@ impl Scenario {
         }
     }
 
-    /// Weight preset of the MPC (None: no MPC).
-    fn preset(self, cfg: &Config) -> Option<String> {
+    /// The MPC preset of the scenario (None: no MPC): the configuration's active one, the
+    /// paper's printed weights for `printed`.
+    pub fn preset(self, cfg: &Config) -> Option<String> {
         match self {
-            Scenario::Fig7 | Scenario::Fig8 => Some(cfg.mpc.weights.clone()),
-            Scenario::Printed => Some("printed".to_owned()),
+            Scenario::Fig7 | Scenario::Fig8 => Some(cfg.mpc.preset.clone()),
+            Scenario::Printed => Some(PRINTED_PRESET.to_owned()),
             Scenario::Fig10 => None,
         }
     }
@@ -136,6 +140,13 @@ pub struct Trajectory {
     pub fine: Vec<Row>,
     /// MPC diagnostics per sample (empty without an MPC).
     pub diag: Vec<SampleDiag>,
+    /// The MPC preset that planned it (None: no MPC).
+    pub preset: Option<String>,
+    /// What the MPC was handed at each of its steps (the turn's and, on the whole robot, the
+    /// approach's), for checks of its answers; empty without an MPC.
+    pub mpc_inputs: Vec<porter_mpc::MpcInput>,
+    /// Wall time of each of those steps [µs] (measured here, not reproducible).
+    pub step_us: Vec<f64>,
 }
 
 /// Where θ_ref[k], ω_ref[k] come from.
@@ -153,6 +164,30 @@ pub enum SimError {
     Mpc(#[from] MpcError),
     #[error("scenario fig10 needs the ω_ref sequence of fig7, which was not run")]
     NeedsFig7,
+    #[error("no MPC preset named {name:?} in mpc.presets (have: {have})")]
+    UnknownPreset { name: String, have: String },
+}
+
+/// The preset `porter-sim paper` plans with on the ideal plant: the paper's MPC.
+pub const IDEAL_PRESET: &str = "paper";
+
+/// `cfg` with `name` as its active MPC preset (every process reads its Ts from there).
+pub fn with_preset(cfg: &Config, name: &str) -> Result<Config, SimError> {
+    if cfg.mpc.preset(name).is_none() {
+        return Err(SimError::UnknownPreset {
+            name: name.to_owned(),
+            have: cfg
+                .mpc
+                .presets
+                .keys()
+                .map(String::as_str)
+                .collect::<Vec<_>>()
+                .join(", "),
+        });
+    }
+    let mut c = cfg.clone();
+    c.mpc.preset = name.to_owned();
+    Ok(c)
 }
 
 /// The ideal plant: (6) discretised exactly at `plant_dt`, ω a delayed copy of ω_ref (10).
@@ -188,26 +223,26 @@ pub fn run(
     scenario: Scenario,
     fig7_omega_ref: Option<&[f64]>,
 ) -> Result<Trajectory, SimError> {
-    let mut refs = match scenario.preset(cfg) {
+    let preset = scenario.preset(cfg);
+    let (mut refs, ts) = match &preset {
         Some(preset) => {
-            // The paper's MPC holds q_y and τ at the samples only, at the bounds themselves
-            // (mpc.constraint_substeps and mpc.q_y_margin are the whole robot's; between the
-            // samples this plant shows what the paper's choice costs).
-            let mut params = MpcParams::with_preset(cfg, &preset)?;
-            params.constraint_substeps = 1;
-            params.q_y_margin = 0.0;
-            References::Mpc(Box::new(Mpc::new(params)?))
+            let params = MpcParams::with_preset(cfg, preset)?;
+            let ts = params.ts;
+            (References::Mpc(Box::new(Mpc::new(params)?)), ts)
         }
-        None => References::Conventional {
-            omega_ref: fig7_omega_ref.ok_or(SimError::NeedsFig7)?.to_vec(),
-        },
+        None => (
+            References::Conventional {
+                omega_ref: fig7_omega_ref.ok_or(SimError::NeedsFig7)?.to_vec(),
+            },
+            cfg.mpc.ts(),
+        ),
     };
     let p = cfg.robot;
     let v = cfg.scenario.v_ref;
     let omega_refc = scenario.omega_refc(cfg);
-    let ts = cfg.mpc.ts;
     let dt = cfg.scenario.plant_dt;
-    let per_sample = cfg.plant_steps_per_sample();
+    // Whole (validated for every preset).
+    let per_sample = (ts / dt).round() as usize;
     let n_fine = (cfg.scenario.duration / dt).round() as usize; // last fine index
     let n_samples = n_fine / per_sample; // last sample index with k·Ts ≤ duration
 
@@ -221,6 +256,8 @@ pub fn run(
     let mut samples = Vec::with_capacity(n_samples + 1);
     let mut fine = Vec::with_capacity(n_fine + 1);
     let mut diag = Vec::new();
+    let mut mpc_inputs = Vec::new();
+    let mut step_us = Vec::new();
 
     for k in 0..=n_samples {
         let t_k = k as f64 * ts;
@@ -234,13 +271,16 @@ pub fn run(
                         plant.x_r[1],
                         plant.x_r[2],
                         theta_ddot_prev_sample,
-                        u_prev.1,
+                        plant.omega,
                     ],
                     u_prev: [u_prev.0, u_prev.1],
                     v_ref: v,
                     omega_refc,
                 };
+                let t0 = std::time::Instant::now();
                 let out = mpc.step(&input);
+                step_us.push(t0.elapsed().as_secs_f64() * 1e6);
+                mpc_inputs.push(input);
                 diag.push(SampleDiag {
                     status: out.status.name(),
                     iterations: out.iterations,
@@ -270,6 +310,9 @@ pub fn run(
         samples,
         fine,
         diag,
+        preset,
+        mpc_inputs,
+        step_us,
     })
 }
 
@@ -312,6 +355,12 @@ pub struct Summary {
     /// First sample time at which ω ≥ 50 % of ω_refc [s] (None: never).
     pub t50: Option<f64>,
     pub t90: Option<f64>,
+    /// The time on the 1 ms grid from which ω stays ≥ 90 % of ω_refc to the end [s] (None: it
+    /// does not end there). At short Ts the first move takes ω to about half at once and ω
+    /// dips while the body leans: the first crossings flatter.
+    pub t90_stay: Option<f64>,
+    /// The MPC preset that planned the run (None: no MPC).
+    pub preset: Option<String>,
     /// ω at the end of the run / ω_refc.
     pub omega_final_ratio: f64,
     pub q_y_samples: Peak,
@@ -340,11 +389,17 @@ impl Summary {
         };
         let s = &tr.samples;
         let f = &tr.fine;
+        let t90_stay = match f.iter().rposition(|r| r.omega < 0.9 * omega_refc) {
+            None => f.first().map(|r| r.t),
+            Some(i) => f.get(i + 1).map(|r| r.t),
+        };
         Summary {
             scenario: tr.scenario,
             omega_refc,
             t50: reach(0.5),
             t90: reach(0.9),
+            t90_stay,
+            preset: tr.preset.clone(),
             omega_final_ratio: s.last().map_or(0.0, |r| r.omega / omega_refc),
             q_y_samples: Peak::of(s.iter().map(|r| r.q_y), b.q_y_min, b.q_y_max),
             q_y_fine: Peak::of(f.iter().map(|r| r.q_y), b.q_y_min, b.q_y_max),

@@ -339,3 +339,146 @@ pub fn write_roll_step_png(
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
+
+/// fig7 planned by several MPC presets, one line each, on the 1 ms grid: [a] ω, [b] θ,
+/// [c] q_y by (3), [d] τ by (27), the bounds dashed.
+pub fn write_compare_png(
+    runs: &[(&str, &Trajectory)],
+    bounds: &Bounds,
+    title: &str,
+    path: &Path,
+) -> Result<(), PlotError> {
+    register_font();
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let t_end = runs
+        .iter()
+        .filter_map(|(_, tr)| tr.fine.last().map(|r| r.t))
+        .fold(0.0f64, f64::max)
+        .clamp(0.1, 1.5);
+    let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (head, body) = root.split_vertically(40);
+    head.draw(&Text::new(
+        title.to_owned(),
+        (20, 10),
+        (FONT, 24).into_font(),
+    ))
+    .map_err(|e| err(&e))?;
+    let panels = body.split_evenly((2, 2));
+    let colors = [
+        RGBColor(31, 119, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(255, 127, 14),
+    ];
+    let grey = RGBColor(90, 90, 90);
+    type Pick = fn(&crate::paper::Row) -> f64;
+    type Panel<'a> = (&'a str, &'a str, Pick, Option<(f64, f64)>);
+    let specs: [Panel; 4] = [
+        (
+            "[a] turning angular velocity ω",
+            "ω [rad/s]",
+            |r| r.omega,
+            None,
+        ),
+        (
+            "[b] roll angle θ",
+            "θ [rad]",
+            |r| r.theta,
+            Some((bounds.theta_ref_min, bounds.theta_ref_max)),
+        ),
+        (
+            "[c] zero moment point, nonlinear (3)",
+            "q_y [m]",
+            |r| r.q_y_nl,
+            Some((bounds.q_y_min, bounds.q_y_max)),
+        ),
+        (
+            "[d] actuator torque, nonlinear (27)",
+            "τ [N·m]",
+            |r| r.tau_nl,
+            Some((bounds.tau_min, bounds.tau_max)),
+        ),
+    ];
+    for (area, (caption, ylabel, pick, bound)) in panels.iter().zip(specs) {
+        let series: Vec<Vec<(f64, f64)>> = runs
+            .iter()
+            .map(|(_, tr)| {
+                tr.fine
+                    .iter()
+                    .filter(|r| r.t <= t_end)
+                    .map(|r| (r.t, pick(r)))
+                    .collect()
+            })
+            .collect();
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for p in series.iter().flatten() {
+            lo = lo.min(p.1);
+            hi = hi.max(p.1);
+        }
+        if let Some((blo, bhi)) = bound {
+            // Show the bound the signal approaches, not the far one.
+            if lo < 0.0 {
+                lo = lo.min(blo);
+            }
+            if hi > 0.0 {
+                hi = hi.max(bhi);
+            }
+        }
+        let pad = 0.08 * (hi - lo).max(1e-6);
+        let mut chart = ChartBuilder::on(area)
+            .caption(caption, (FONT, 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
+            .map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc("t [s]")
+            .y_desc(ylabel)
+            .label_style((FONT, 14))
+            .axis_desc_style((FONT, 16))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| err(&e))?;
+        for (i, ((name, _), pts)) in runs.iter().zip(series).enumerate() {
+            let c = colors[i % colors.len()];
+            chart
+                .draw_series(LineSeries::new(pts, ShapeStyle::from(&c).stroke_width(2)))
+                .map_err(|e| err(&e))?
+                .label(*name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+                });
+        }
+        if let Some((blo, bhi)) = bound {
+            for y in [blo, bhi] {
+                if y >= lo - pad && y <= hi + pad {
+                    chart
+                        .draw_series(DashedLineSeries::new(
+                            vec![(0.0, y), (t_end, y)],
+                            8,
+                            6,
+                            ShapeStyle::from(&grey).stroke_width(2),
+                        ))
+                        .map_err(|e| err(&e))?;
+                }
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}

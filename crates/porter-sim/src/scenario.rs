@@ -83,7 +83,7 @@ impl MotionProfile {
             Scenario::Printed => {
                 return Err(
                     "scenario printed runs on the ideal plant only (the whole robot runs the \
-                     configured mpc.weights)"
+                     configured mpc.preset)"
                         .to_owned(),
                 );
             }
@@ -210,7 +210,7 @@ pub fn trajectory(
         .filter(|o| o.t >= -1e-9 && o.t <= duration + 1e-9)
         .map(|o| row(cfg, o))
         .collect();
-    let ts = cfg.mpc.ts;
+    let ts = cfg.mpc.ts();
     let n = (duration / ts + 1e-9).floor() as usize;
     let mut samples = Vec::with_capacity(n + 1);
     for k in 0..=n {
@@ -222,11 +222,15 @@ pub fn trajectory(
             samples.push(Row { t, ..*r });
         }
     }
+    let preset = (scenario != Scenario::Fig10).then(|| cfg.mpc.preset.clone());
     Trajectory {
         scenario,
         samples,
         fine,
         diag,
+        preset,
+        mpc_inputs: Vec::new(),
+        step_us: Vec::new(),
     }
 }
 

@@ -103,10 +103,10 @@ fn the_mpc_dying_at_the_turn_start_falls_back_inside_the_bounds() {
 
     // The source: the last MPC reference (held, stale-limited), then the conventional (5) to
     // the end. The MPC's last sample came less than one Ts before its death.
-    let hold = cfg.control.reference_stale_samples * cfg.mpc.ts;
+    let hold = cfg.control.reference_stale_samples * cfg.mpc.ts();
     let t_conv = r.conventional_from.expect("never conventional");
     assert!(
-        t_conv > hold - cfg.mpc.ts && t_conv <= hold + 0.004,
+        t_conv > hold - cfg.mpc.ts() && t_conv <= hold + 0.004,
         "conventional from {t_conv} s"
     );
     assert!(r.conventional_to_end, "{:?}", r.sources_in_turn);
@@ -178,5 +178,51 @@ fn the_mpc_dying_mid_turn_falls_back_inside_the_bounds() {
             r.peak_tau
         );
         assert!(r.tipped.is_none(), "{at}: tipped {:?}", r.tipped);
+    }
+}
+
+/// The paper's first future work, to its goal: with the `fast-10ms` design (Ts = 10 ms) fig7
+/// reaches 90 % of ω_refc within 0.35 s and holds every bound on the 1 ms grid — q_y and τ,
+/// the linearised (26)/(28) and the nonlinear (3)/(27), θ_ref — on the paper's ideal plant and
+/// on the whole robot (the true ZMP and torque of the plant, the inner loops at 500 Hz).
+#[test]
+fn fast_10ms_turns_within_0_35_s_inside_every_bound_on_both_plants() {
+    let base =
+        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
+            .unwrap();
+    let cfg = porter_sim::paper::with_preset(&base, "fast-10ms").unwrap();
+    assert_eq!(cfg.mpc.ts(), 0.01);
+    let ideal = porter_sim::paper::run(&cfg, Scenario::Fig7, None).unwrap();
+    let whole = full::run(&cfg, Scenario::Fig7).unwrap();
+    assert!(whole.tipped.is_none(), "{:?}", whole.tipped);
+    for (plant, tr) in [("ideal", &ideal), ("whole robot", &whole.trajectory)] {
+        let s = porter_sim::paper::Summary::of(&cfg, tr);
+        println!(
+            "fast-10ms fig7, {plant}: t50 {:?} t90 {:?} (≥ 90 % from {:?}), q_y {:.4} / {:.4} m, τ {:.2} / {:.2} N·m, θ_ref {:.4} rad",
+            s.t50,
+            s.t90,
+            s.t90_stay,
+            s.q_y_fine.peak_abs,
+            s.q_y_nl_fine.peak_abs,
+            s.tau_fine.peak_abs,
+            s.tau_nl_fine.peak_abs,
+            s.theta_ref.peak_abs
+        );
+        assert!(s.t90.is_some_and(|t| t <= 0.35), "{plant}: t90 {:?}", s.t90);
+        assert!(
+            s.t90_stay.is_some_and(|t| t <= 0.35),
+            "{plant}: ω above 90 % only from {:?}",
+            s.t90_stay
+        );
+        for (what, p) in [
+            ("q_y (26)", &s.q_y_fine),
+            ("q_y (3)", &s.q_y_nl_fine),
+            ("τ (28)", &s.tau_fine),
+            ("τ (27)", &s.tau_nl_fine),
+            ("θ_ref", &s.theta_ref),
+        ] {
+            assert!(p.held, "{plant}: {what} {p:?}");
+        }
+        assert_eq!(s.fallbacks, 0, "{plant}");
     }
 }

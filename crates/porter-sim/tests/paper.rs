@@ -7,8 +7,11 @@ use std::process::Command;
 use porter_config::Config;
 use porter_sim::paper::{self, CSV_HEADER, Scenario, Summary};
 
+/// The shipped configuration with the paper's MPC active, as `porter-sim paper` runs it.
 fn cfg() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")).unwrap()
+    let c = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
+        .unwrap();
+    paper::with_preset(&c, paper::IDEAL_PRESET).unwrap()
 }
 
 fn summaries() -> Vec<Summary> {
@@ -185,7 +188,7 @@ fn a_bad_config_stops_the_command_with_the_key() {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"),
     )
     .unwrap()
-    .replace("Nu = 5", "Nu = 50");
+    .replacen("moves = [0, 1, 2, 3, 4]", "moves = [0, 1, 2, 3, 30]", 1);
     std::fs::write(&bad, text).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_porter-sim"))
         .arg("--config")
@@ -197,7 +200,9 @@ fn a_bad_config_stops_the_command_with_the_key() {
     assert_eq!(out.status.code(), Some(1));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
-        stderr.contains("mpc.Np: must be >= mpc.Nu = 50, got 30"),
+        stderr.contains(
+            "mpc.presets.paper.moves: every move must be below mpc.presets.paper.Np = 30, got [0, 1, 2, 3, 30]"
+        ),
         "{stderr}"
     );
     assert!(

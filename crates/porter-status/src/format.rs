@@ -122,10 +122,23 @@ pub fn table(s: &Snapshot) -> String {
             );
             let _ = writeln!(
                 o,
-                "  MPC                    generator {}, solver {} ({} iterations), fallback {}, \
-                 {} unusable in the window",
-                m.generator, m.solver_status, m.iterations, m.fallback, m.unusable_in_window
+                "  MPC                    generator {}, solver {} ({} iterations, {}, {} round(s)), \
+                 fallback {}, {} unusable in the window",
+                m.generator,
+                m.solver_status,
+                m.iterations,
+                m.solve_path,
+                m.rounds,
+                m.fallback,
+                m.unusable_in_window
             );
+            if m.q_y_excess > 0.0 || m.tau_excess > 0.0 {
+                let _ = writeln!(
+                    o,
+                    "  MPC plan beyond bounds q_y by {:.4} m, τ by {:.3} N·m (no plan can hold them)",
+                    m.q_y_excess, m.tau_excess
+                );
+            }
             let _ = writeln!(
                 o,
                 "  references             θ_ref = {:+.4} rad, ω_ref = {:+.4} rad/s (ω_refc = {:+.4}){}",

@@ -95,7 +95,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let (cfg, path) = cli.common.load_config()?;
     let ipc = cli.common.ipc()?;
     let settings = Settings {
-        rates: Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts),
+        rates: Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts()),
         q_y_max: cfg.mpc.bounds.q_y_max,
         window: Duration::from_secs_f64(cli.window),
     };

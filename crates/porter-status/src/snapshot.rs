@@ -269,6 +269,15 @@ pub struct MpcView {
     pub solver_status: String,
     pub fallback: String,
     pub iterations: u32,
+    /// Which QP the answer came from (working set, or the complete QP and why).
+    pub solve_path: String,
+    /// Working-set solves of the step.
+    pub rounds: u8,
+    /// The plan's excess over the q_y / τ bounds (> 0 only when no plan can hold them).
+    pub q_y_excess: f64,
+    pub tau_excess: f64,
+    /// The plan's start after the sample (the computation delay it plans for), ns.
+    pub plan_delay_ns: u64,
     pub step_time_last_ns: u64,
     /// Over the references stamped in the window.
     pub step_time_max_ns: Option<u64>,
@@ -461,6 +470,11 @@ fn values(obs: &Observations) -> SafetyValues {
         solver_status: code_name(r.status(), r.solver_status),
         fallback: code_name(r.fallback(), r.fallback_kind),
         iterations: r.iterations,
+        solve_path: code_name(r.path(), r.solve_path),
+        rounds: r.rounds,
+        q_y_excess: r.q_y_excess,
+        tau_excess: r.tau_excess,
+        plan_delay_ns: r.plan_delay_ns,
         step_time_last_ns: r.step_time_ns,
         step_time_max_ns: obs.mpc.max_step_time_ns,
         unusable_in_window: obs.mpc.unusable,

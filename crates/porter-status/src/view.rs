@@ -455,7 +455,21 @@ fn mpc_lines(s: &Snapshot) -> Vec<Line<'static>> {
             m.solver_status.clone(),
             if usable { good() } else { warn() },
         ),
-        Span::raw(format!(" ({} it)  fallback ", m.iterations)),
+        Span::raw(format!(" ({} it)  ", m.iterations)),
+        // The working set and its solves, the complete QP, or why the working set gave up.
+        Span::styled(
+            match m.solve_path.as_str() {
+                "working-set" => format!("ws×{}", m.rounds),
+                "complete" => "qp".to_owned(),
+                other => other.to_owned(),
+            },
+            if m.solve_path == "working-set" || m.solve_path == "complete" {
+                good()
+            } else {
+                warn()
+            },
+        ),
+        Span::raw("  fallback "),
         Span::styled(
             m.fallback.clone(),
             if m.fallback == "none" { good() } else { warn() },
@@ -728,9 +742,10 @@ fn compact(s: &Snapshot, mut rest: Rect, buf: &mut Buffer) {
     match &v.mpc {
         None => mpc.push(Span::styled("MPC: no reference received", bad())),
         Some(m) => mpc.push(Span::raw(format!(
-            "MPC {} ({} it), fallback {}, step {} (max {}), {} unusable",
+            "MPC {} ({} it, {}), fallback {}, step {} (max {}), {} unusable",
             m.solver_status,
             m.iterations,
+            m.solve_path,
             m.fallback,
             us(m.step_time_last_ns),
             opt(m.step_time_max_ns, us),

@@ -71,9 +71,11 @@ fn reference(h: Header) -> MpcReference {
         tau_peak: 9.5,
         predicted: 1,
         iterations: 11,
+        rounds: 1,
         estimate_seq: 480,
         ..MpcReference::default()
     };
+    r.set_path(porter_topics::SolvePath::WorkingSet);
     r.set_status(SolverStatus::Solved);
     r.set_fallback(FallbackKind::None);
     r.set_generator(Generator::Mpc);
@@ -405,7 +407,7 @@ fn healthy_stack_wide() {
     assert!(line_with(&screen, "MPC peak").contains("+0.0088 m  predicted |q_y| 0.0712 m"));
     // The newest reference is seq 25 (25 % 4 = 1: 400 µs); the largest 600 µs.
     assert!(line_with(&screen, "step time").contains("last 400 µs  max 600 µs"));
-    assert!(line_with(&screen, "solver").contains("solved (11 it)  fallback none"));
+    assert!(line_with(&screen, "solver").contains("solved (11 it)  ws×1  fallback none"));
     assert!(line_with(&screen, "generator").contains("mpc  0 unusable in the window"));
 
     // Drives: CiA 402 state per drive, statusword, EMCY, heartbeat age.

@@ -4,9 +4,12 @@
 //! the payloads the policy reads, the iceoryx2 node scan, reset requests) and, at every
 //! [`Watchdog::tick`], decides the safety level:
 //!
-//! - **DEGRADED**: the MPC reference is dead, stale, not valid, or falls back
-//!   `watchdog.mpc_failing_samples` times in a row; the MPC process died. Control switches to
-//!   the conventional (5) with a rate-limited ω_ref.
+//! - **DEGRADED**: the MPC reference is dead, stale, not valid, or fails
+//!   `watchdog.mpc_failing_samples` times in a row — it falls back, or its plan exceeds the
+//!   q_y or τ bound by more than `watchdog.mpc_excess_q_y` / `mpc_excess_tau` (the soft bounds
+//!   let the MPC plan from any state; a plan that far out says the state is one it cannot bring
+//!   back); the MPC process died. Control switches to the conventional (5) with a rate-limited
+//!   ω_ref.
 //! - **SAFE_STOP**: the motion command is dead or stale; a topic's rate left its bounds; the CAN
 //!   controller is error-passive (recoverable faults). Control ramps v and ω to zero, balancing, then holds.
 //! - **EMERGENCY**: the estimate, the actuator command, the sensor frames or the drive status
@@ -166,6 +169,10 @@ pub struct Settings {
     pub rate_window_ns: u64,
     pub rate_tolerance: f64,
     pub mpc_failing_samples: u32,
+    /// A plan beyond the q_y bound by more than this is a failing MPC step [m].
+    pub mpc_excess_q_y: f64,
+    /// ... beyond the τ bound by more than this [N·m].
+    pub mpc_excess_tau: f64,
     pub imu_lost_after_ns: u64,
     pub pitch_unrecoverable: f64,
     pub roll_unrecoverable: f64,
@@ -183,7 +190,7 @@ fn ns(s: f64) -> u64 {
 
 impl Settings {
     pub fn from_config(cfg: &Config) -> Settings {
-        let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+        let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
         let w = &cfg.watchdog;
         let tick = SAFETY_STATE
             .spec()
@@ -203,6 +210,8 @@ impl Settings {
             rate_window_ns: ns(w.rate_window),
             rate_tolerance: w.rate_tolerance,
             mpc_failing_samples: w.mpc_failing_samples,
+            mpc_excess_q_y: w.mpc_excess_q_y,
+            mpc_excess_tau: w.mpc_excess_tau,
             imu_lost_after_ns: ns(w.imu_lost_after),
             pitch_unrecoverable: w.pitch_unrecoverable,
             roll_unrecoverable: w.roll_unrecoverable,
@@ -529,10 +538,13 @@ impl Watchdog {
         self.drive = Some((now_ns, *d));
     }
 
-    /// An MPC reference: a run of fallbacks (or invalid references) is a failing MPC.
+    /// An MPC reference: a run of fallbacks, invalid references or plans far beyond the bounds
+    /// is a failing MPC.
     pub fn on_mpc_reference(&mut self, _now_ns: u64, r: &MpcReference) {
         let finite = r.theta_ref.is_finite() && r.omega_ref.is_finite();
-        if r.header.is_valid() && finite && !r.fallback_used() {
+        let within =
+            !(r.q_y_excess > self.s.mpc_excess_q_y || r.tau_excess > self.s.mpc_excess_tau);
+        if r.header.is_valid() && finite && !r.fallback_used() && within {
             self.mpc_failing_run = 0;
         } else {
             self.mpc_failing_run = self.mpc_failing_run.saturating_add(1);
@@ -731,17 +743,19 @@ impl Watchdog {
             );
         }
         if self.mpc_failing_run >= self.s.mpc_failing_samples {
-            let (status, fallback) = self.mpc_last.map_or(("?", "?"), |r| {
+            let (status, fallback, q, t) = self.mpc_last.map_or(("?", "?", 0.0, 0.0), |r| {
                 (
                     r.status().map_or("?", |s| s.name()),
                     r.fallback().map_or("?", |f| f.name()),
+                    r.q_y_excess,
+                    r.tau_excess,
                 )
             });
             d.add(
                 SafetyLevel::Degraded,
                 SafetyReason::MpcFailing,
                 format_args!(
-                    "{} MPC steps failed: {status}, fallback {fallback}",
+                    "{} MPC steps failed: {status}, fallback {fallback}, beyond q_y {q:.3} m / tau {t:.1} Nm",
                     self.mpc_failing_run
                 ),
             );

@@ -93,21 +93,19 @@ pub const SCHEDULING_SLACK_MS: f64 = 200.0;
 /// not as the real-time robot would). The roll loop (ω_e = 25 rad/s) still runs 60× faster
 /// than its bandwidth. On a host with vcan the shipped rates stay.
 ///
-/// The MPC step (1.9 ms p50 on the host) takes ~100 ms in the guest, longer than Ts = 80 ms:
-/// there it runs without iterative refinement (0.58× the time on the host, the same references
-/// to 6e-9, `cargo bench -p porter-mpc`), and holds its q_y and τ bounds at 2 points per Ts
-/// instead of 4 (`mpc.constraint_substeps`; the QP's constraint rows halve, the step takes
-/// ~0.55× the time). Without that, on 2026-12-12 the loaded guest's MPC stepped every 124–128
-/// ms in the turn (66 ms p50 at 8 iterations), its plan of steps of Ts stretched out and ω
-/// reached 90 % of ω_refc after 1.5–1.8 s, not 0.8 s. Offline the 2 sub-steps still hold the
-/// bound: fig7 on the full plant peaks at 0.0753 m on the 1 ms grid (0.0735 m with 4, bound
-/// 0.080 m; `porter-sim paper --plant full` with the config edited).
-pub const GUEST_RATES: [(&str, &str); 4] = [
-    ("control_rate_hz", "250.0"),
-    ("rate_hz", "500.0"),
-    ("iterative_refinement", "false"),
-    ("constraint_substeps", "2"),
-];
+/// The MPC runs as shipped: its working-set step (~0.1 ms on the host, `cargo bench -p
+/// porter-mpc`) replaced the complete QP that took 26–100 ms there, longer than Ts, and made
+/// the guest run it without iterative refinement and at 2 constraint points per Ts.
+pub const GUEST_RATES: [(&str, &str); 2] = [("control_rate_hz", "250.0"), ("rate_hz", "500.0")];
+
+/// A configuration text with another MPC preset active (`preset = ...` of [mpc]).
+pub fn with_preset(text: &str, preset: &str) -> String {
+    let start = text.find("\npreset = ").expect("mpc.preset in the config") + 1;
+    let end = start + text[start..].find('\n').unwrap();
+    let mut t = text.to_owned();
+    t.replace_range(start..end, &format!("preset = \"{preset}\""));
+    t
+}
 
 /// True inside the vcan runner's VM.
 pub fn in_guest() -> bool {
@@ -135,11 +133,22 @@ pub fn write_test_config(dir: &Path) -> PathBuf {
 /// The configuration of the whole-stack tests: [`TEST_TIMEOUTS`], the shipped sensor noise,
 /// and [`GUEST_RATES`] in the guest.
 pub fn write_stack_config(dir: &Path) -> PathBuf {
-    if in_guest() {
+    write_stack_config_with_preset(dir, None)
+}
+
+/// [`write_stack_config`] with `preset` (a name of [mpc.presets.*]) as the MPC's design.
+pub fn write_stack_config_with_preset(dir: &Path, preset: Option<&str>) -> PathBuf {
+    let path = if in_guest() {
         write_config_with(dir, &GUEST_RATES)
     } else {
         write_config_with(dir, &[])
+    };
+    if let Some(p) = preset {
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, with_preset(&text, p)).unwrap();
+        porter_config::Config::load(&path).expect("the test config is valid");
     }
+    path
 }
 
 /// `text` (a porter.toml) with [`TEST_TIMEOUTS`] and then `extra` (key, value) applied: the

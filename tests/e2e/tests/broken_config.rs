@@ -161,11 +161,11 @@ const CASES: &[Case] = &[
     Case {
         kind: "NaN",
         how: Break::Set {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Ts",
             value: "nan",
         },
-        key: "mpc.Ts",
+        key: "mpc.presets.robot-80ms.Ts",
         expect: &["NaN"],
         once: "must be a finite number",
         line: false,
@@ -185,11 +185,11 @@ const CASES: &[Case] = &[
     Case {
         kind: "wrong type (string for a number)",
         how: Break::Set {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Ts",
             value: "\"fast\"",
         },
-        key: "mpc.Ts",
+        key: "mpc.presets.robot-80ms.Ts",
         expect: &["string \"fast\"", "f64"],
         once: "invalid type",
         line: true,
@@ -197,11 +197,11 @@ const CASES: &[Case] = &[
     Case {
         kind: "wrong type (float for an integer)",
         how: Break::Set {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Np",
             value: "30.5",
         },
-        key: "mpc.Np",
+        key: "mpc.presets.robot-80ms.Np",
         expect: &["30.5"],
         once: "invalid type",
         line: true,
@@ -221,11 +221,11 @@ const CASES: &[Case] = &[
     Case {
         kind: "out of range (negative Ts)",
         how: Break::Set {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Ts",
             value: "-0.08",
         },
-        key: "mpc.Ts",
+        key: "mpc.presets.robot-80ms.Ts",
         expect: &["-0.08"],
         once: "must be > 0",
         line: false,
@@ -245,11 +245,11 @@ const CASES: &[Case] = &[
     Case {
         kind: "out of range (integer type)",
         how: Break::Set {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Np",
             value: "-3",
         },
-        key: "mpc.Np",
+        key: "mpc.presets.robot-80ms.Np",
         expect: &["-3"],
         once: "invalid value",
         line: true,
@@ -269,10 +269,10 @@ const CASES: &[Case] = &[
     Case {
         kind: "missing key",
         how: Break::Remove {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Np",
         },
-        key: "mpc",
+        key: "mpc.presets.robot-80ms",
         expect: &[],
         once: "missing field `Np`",
         line: false,
@@ -280,7 +280,7 @@ const CASES: &[Case] = &[
     Case {
         kind: "TOML syntax error",
         how: Break::Set {
-            table: "mpc",
+            table: "mpc.presets.robot-80ms",
             key: "Ts",
             value: "= 0.08",
         },
@@ -293,7 +293,7 @@ const CASES: &[Case] = &[
         kind: "TOML syntax error (unterminated string)",
         how: Break::Set {
             table: "mpc",
-            key: "weights",
+            key: "preset",
             value: "\"paper",
         },
         key: "<root>",

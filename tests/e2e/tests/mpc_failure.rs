@@ -1,9 +1,11 @@
 //! Fault case 7 end to end, on the host (no CAN needed): the real `porter-mpc` and
 //! `porter-watchdog` processes, the test playing every other process over real iceoryx2 shared
-//! memory. The estimate is first fine (fig7's command), then NaN, then a state far outside the
-//! bounds the QP cannot bring back. The MPC reports each (solver status, fallback kind), never
-//! publishes NaN, and the watchdog goes DEGRADED (mpc-failing), and back to OK when the
-//! estimate is sane again.
+//! memory. The estimate is first fine (fig7's command), then a state far outside the bounds
+//! the QP cannot bring back, then NaN. With the soft q_y and τ bounds the far state is not
+//! infeasible: the MPC publishes its least-violating plan with the planned excess, never NaN,
+//! never a fallback; that excess beyond `watchdog.mpc_excess_*` makes the watchdog go DEGRADED
+//! (mpc-failing), and back to OK when the estimate is sane again. The NaN state is refused
+//! (invalid input, a fallback).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU8, Ordering};
@@ -107,7 +109,8 @@ fn config(dir: &std::path::Path) -> std::path::PathBuf {
 }
 
 #[test]
-fn a_nan_or_unrecoverable_state_makes_the_mpc_fall_back_without_nan_and_the_watchdog_degrade() {
+fn an_unrecoverable_state_is_planned_beyond_the_bounds_a_nan_falls_back_and_the_watchdog_degrades()
+{
     let root = ScratchRoot::new("mpc-failure");
     let dir = logdir("mpc-failure");
     let cfg = config(&dir);
@@ -146,8 +149,8 @@ fn a_nan_or_unrecoverable_state_makes_the_mpc_fall_back_without_nan_and_the_watc
             s.level() == SafetyLevel::Ok
         })
         .ok_or("never OK")?;
-        // A state the QP cannot bring back: the MPC fails, the estimate itself is fine →
-        // DEGRADED, and OK again once the state is sane.
+        // A state the QP cannot bring back within the bounds: the MPC's plan exceeds them by
+        // far, the estimate itself is fine → DEGRADED, and OK again once the state is sane.
         mode.store(FAR, Ordering::Relaxed);
         let (t, s) = poll_until(FAR, Duration::from_secs(5), &mut all, &mut |s| {
             s.level() == SafetyLevel::Degraded
@@ -224,13 +227,28 @@ fn a_nan_or_unrecoverable_state_makes_the_mpc_fall_back_without_nan_and_the_watc
         "{nan:?}"
     );
     assert!(nan.iter().skip(1).all(|r| r.predicted == 0));
-    // The far state: the solve does not give a usable plan; a fallback is used.
+    // The far state: solved (soft bounds: never infeasible), no fallback, the plan's excess
+    // over the bounds beyond what the watchdog accepts, θ_ref and ω_ref inside their hard
+    // bounds.
     let far: Vec<_> = by(FAR).collect();
-    let statuses: Vec<_> = far.iter().map(|r| (r.status(), r.fallback())).collect();
+    let statuses: Vec<_> = far
+        .iter()
+        .map(|r| (r.status(), r.fallback(), r.q_y_excess, r.tau_excess))
+        .collect();
     println!("far outside the bounds: {statuses:?}");
-    assert!(
-        far.iter().skip(1).all(|r| r.fallback_used()),
-        "every step after the first falls back: {statuses:?}"
-    );
+    let c = porter_config::Config::load(&cfg).unwrap();
+    assert!(far.len() >= 3, "{} references in the far state", far.len());
+    for r in far.iter().skip(1) {
+        assert!(
+            r.status().is_some_and(|s| s.is_usable()) && !r.fallback_used(),
+            "the least-violating plan, not a fallback: {statuses:?}"
+        );
+        assert!(
+            r.q_y_excess > c.watchdog.mpc_excess_q_y || r.tau_excess > c.watchdog.mpc_excess_tau,
+            "planned beyond the bounds: {statuses:?}"
+        );
+        assert!(r.theta_ref.abs() <= c.mpc.bounds.theta_ref_max + 1e-9);
+        assert!(r.omega_ref.abs() <= c.mpc.bounds.omega_ref_max + 1e-9);
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

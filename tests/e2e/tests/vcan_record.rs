@@ -184,7 +184,7 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         std::fs::read_to_string(&cfg_path).unwrap()
     );
     assert_eq!(rec.channels.len(), TOPICS.len());
-    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts);
+    let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
     for spec in TOPICS {
         let ch = rec
             .channel(spec.name)

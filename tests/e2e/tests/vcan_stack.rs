@@ -218,15 +218,22 @@ struct Turn {
     safety_in_turn: Vec<String>,
     /// The mean interval between MPC references in the turn's first second, over Ts.
     mpc_period_over_ts: f64,
+    /// The MPC's step time in the turn: p50, p99, max [µs].
+    mpc_step_us: (f64, f64, f64),
     stdout: String,
 }
 
 /// `porter-sim up --scenario NAME`: the launcher starts everything, plays, stops, checks.
 /// `tag` names the run's directories.
 fn up(scenario: &str, tag: &str) -> Turn {
+    up_with(scenario, tag, None)
+}
+
+/// [`up`] with another MPC preset.
+fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
     let root = ScratchRoot::new(tag);
     let dir = logdir(tag);
-    let cfg = write_stack_config(&dir);
+    let cfg = porter_e2e::write_stack_config_with_preset(&dir, preset);
     let out = dir.join("out");
     let mut p = Proc::spawn_as(
         "up",
@@ -314,7 +321,12 @@ fn up(scenario: &str, tag: &str) -> Turn {
             })
             .collect(),
         mpc_period_over_ts: run["mpc_period_in_turn_ms"]["mean"].as_f64().unwrap()
-            / (c.mpc.ts * 1e3),
+            / (c.mpc.ts() * 1e3),
+        mpc_step_us: (
+            run["mpc_step_in_turn"]["p50_us"].as_f64().unwrap(),
+            run["mpc_step_in_turn"]["p99_us"].as_f64().unwrap(),
+            run["mpc_step_in_turn"]["max_us"].as_f64().unwrap(),
+        ),
         stdout,
     }
 }
@@ -325,7 +337,7 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
     let report = |name: &str, m: &Turn| {
         println!("{}", m.stdout);
         println!(
-            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms, MPC period {:.2} Ts, safety in the turn: {}",
+            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms, MPC period {:.2} Ts, MPC step {:.0} / {:.0} / {:.0} µs (p50 / p99 / max), safety in the turn: {}",
             m.t50,
             m.t90,
             m.q_y_peak,
@@ -335,6 +347,9 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
             m.tipped,
             m.command_gap_ms,
             m.mpc_period_over_ts,
+            m.mpc_step_us.0,
+            m.mpc_step_us.1,
+            m.mpc_step_us.2,
             if m.safety_in_turn.is_empty() {
                 "OK throughout".to_owned()
             } else {
@@ -392,6 +407,9 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
     );
     let conventional = up("fig10", "fig10");
     report("fig10 (conventional (5))", &conventional);
+    // The paper's first future work through the real stack: Ts = 20 ms (issue 10).
+    let fast = up_with("fig7", "fig7-fast-20ms", Some("fast-20ms"));
+    report("fig7 (MPC, fast-20ms)", &fast);
     assert!(!mpc.tipped, "{}", mpc.stdout);
     assert!(
         mpc.t90.is_some(),
@@ -419,5 +437,24 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
         conventional.q_y_peak > 0.080,
         "conventional (5): peak |q_y| {} m within the bound",
         conventional.q_y_peak
+    );
+    // fast-20ms: the same checks as the paper's Ts.
+    assert!(!fast.tipped, "fast-20ms: {}", fast.stdout);
+    assert!(
+        fast.t90.is_some_and(|t| t <= 1.0),
+        "fast-20ms: t90 {:?} (safety in the turn: {:?})",
+        fast.t90,
+        fast.safety_in_turn
+    );
+    assert!(
+        fast.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN,
+        "fast-20ms: peak |q_y| {} m > 0.080 m + the guest's {GUEST_Q_Y_MARGIN} m",
+        fast.q_y_peak
+    );
+    assert!(
+        fast.theta_track_max < theta_track_bound(),
+        "fast-20ms: θ vs (6): {} rad, bound {} rad",
+        fast.theta_track_max,
+        theta_track_bound()
     );
 }

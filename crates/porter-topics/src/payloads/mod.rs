@@ -25,7 +25,7 @@ pub use drive::{
 };
 pub use estimate::{StateEstimate, estimate_valid};
 pub use motion::MotionCommand;
-pub use mpc::{FallbackKind, Generator, MpcReference, SolverStatus};
+pub use mpc::{FallbackKind, Generator, MpcReference, SolvePath, SolverStatus};
 pub use safety::{REASON_TEXT_LEN, SafetyLevel, SafetyReason, SafetyResetRequest, SafetyState};
 pub use sensor::{Drive, DriveFeedback, ImuFeedback, SensorFrame, missing};
 pub use truth::PlantTruth;
@@ -79,7 +79,7 @@ mod tests {
         check::<DriveStatus>(256);
         check::<ActuatorCommand>(72);
         check::<StateEstimate>(136);
-        check::<MpcReference>(112);
+        check::<MpcReference>(144);
         check::<MotionCommand>(40);
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);

@@ -53,6 +53,37 @@ code_enum! {
 }
 
 code_enum! {
+    /// Which QP the step's answer came from (the working set, or the complete QP and why).
+    pub enum SolvePath {
+        /// No solve (invalid input, the conventional generator's own steps).
+        NotSolved = 0 => "not-solved",
+        /// The working set: its answer satisfied every row of the complete QP.
+        WorkingSet = 1 => "working-set",
+        /// The complete QP, as configured (`mpc.solver.working_set = false`).
+        Complete = 2 => "complete",
+        /// The complete QP: the working set took `mpc.solver.max_rounds` solves.
+        CompleteAfterRounds = 3 => "complete-after-rounds",
+        /// The complete QP: the working set outgrew `mpc.solver.working_set_rows`.
+        CompleteAfterSize = 4 => "complete-after-size",
+        /// The complete QP: a working-set solve failed.
+        CompleteAfterFailure = 5 => "complete-after-failure",
+    }
+}
+
+impl SolvePath {
+    /// True when the working set was tried and given up for the complete QP (its rounds cap,
+    /// its size or a failure): a step that took far longer than usual.
+    pub const fn gave_up(self) -> bool {
+        matches!(
+            self,
+            SolvePath::CompleteAfterRounds
+                | SolvePath::CompleteAfterSize
+                | SolvePath::CompleteAfterFailure
+        )
+    }
+}
+
+code_enum! {
     /// Which reference generator produced the stream (`porter-mpc --generator`).
     pub enum Generator {
         /// The paper's MPC (Section III).
@@ -65,12 +96,12 @@ code_enum! {
 
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
-/// Layout: 112 bytes, align 8.
+/// Layout: 144 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::MpcReference::v3")]
+#[type_name("porter::MpcReference::v4")]
 pub struct MpcReference {
     /// Header. `valid` = 0 when neither the solve nor a fallback gave a usable reference.
     pub header: Header,
@@ -98,7 +129,16 @@ pub struct MpcReference {
     /// staleness is measured from here. With `estimate_seq` and `sample_ns` this names every
     /// input of the step, so a recording replays the MPC exactly (porter-record).
     pub motion_rx_ns: u64,
-    /// Solver iterations.
+    /// The plan starts from the state predicted this far after `sample_ns`, when the
+    /// reference is expected to reach the roll loop (the computation delay, bounded by
+    /// `mpc.max_plan_delay`), ns.
+    pub plan_delay_ns: u64,
+    /// The plan's largest excess over the (tightened) q_y bounds, m: 0 when they hold; > 0
+    /// only when no plan can hold them (the soft bounds' slack ε_q).
+    pub q_y_excess: f64,
+    /// The plan's largest excess over the τ bounds, N·m (ε_τ).
+    pub tau_excess: f64,
+    /// Interior-point iterations, summed over the step's solves.
     pub iterations: u32,
     /// [`SolverStatus`] code.
     pub solver_status: u8,
@@ -110,8 +150,15 @@ pub struct MpcReference {
     /// predicted (a fallback, or the conventional generator): both are 0. The MPC never
     /// publishes NaN.
     pub predicted: u8,
+    /// Working-set solves of the step (0: none ran).
+    pub rounds: u8,
+    /// [`SolvePath`] code.
+    pub solve_path: u8,
+    /// Zero.
+    #[serde(skip)]
+    pub _reserved: [u8; 6],
 }
-impl_payload!(MpcReference, "porter::MpcReference::v3");
+impl_payload!(MpcReference, "porter::MpcReference::v4");
 
 impl MpcReference {
     /// Solver status (`None` for an unknown code).
@@ -142,6 +189,16 @@ impl MpcReference {
     /// Sets the generator.
     pub fn set_generator(&mut self, g: Generator) {
         self.generator = g.code();
+    }
+
+    /// Solve path (`None` for an unknown code).
+    pub const fn path(&self) -> Option<SolvePath> {
+        SolvePath::from_code(self.solve_path)
+    }
+
+    /// Sets the solve path.
+    pub fn set_path(&mut self, p: SolvePath) {
+        self.solve_path = p.code();
     }
 
     /// True when a fallback, not the QP solution, produced this reference.

@@ -1,0 +1,163 @@
+//! The MPC's working-set path gives the complete QP's answer on every step of the paper's
+//! runs and the whole robot's: each step's ΔU against clarabel's solve of the complete QP at
+//! tolerances 1e-11 (1e-10 on a step where clarabel stalls at 1e-11), within 1e-6 of the
+//! largest |ΔU| of the run, with the same status. The inputs are the ones each run handed its
+//! MPC; a fresh MPC of the same design steps them in order (its working set carries over as in
+//! the run), the reference solves each on its own.
+
+use std::path::Path;
+
+use porter_config::Config;
+use porter_mpc::{Mpc, MpcInput, MpcParams, SolvePath};
+use porter_sim::paper::{self, Scenario};
+
+/// The working set must agree with the complete QP to this, relative to the run's largest
+/// |ΔU| (issue 10).
+const AGREEMENT: f64 = 1e-6;
+
+fn config() -> Config {
+    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")).unwrap()
+}
+
+fn tight(p: &MpcParams, tol: f64) -> MpcParams {
+    let mut p = p.clone();
+    p.solver.working_set = false;
+    p.solver.iterative_refinement = true;
+    p.solver.equilibrate = true;
+    p.solver.max_iter = 400;
+    p.solver.tol_gap_abs = tol;
+    p.solver.tol_gap_rel = tol;
+    p.solver.tol_feas = tol;
+    p
+}
+
+struct Agreement {
+    steps: usize,
+    worst: f64,
+    scale: f64,
+    rounds_max: u32,
+    complete: usize,
+    stalled_reference: usize,
+}
+
+fn agreement(name: &str, params: &MpcParams, inputs: &[MpcInput]) -> Agreement {
+    assert!(!inputs.is_empty(), "{name}: the run recorded no MPC input");
+    assert!(
+        params.solver.working_set,
+        "{name}: the shipped design uses the working set"
+    );
+    let mut fast = Mpc::new(params.clone()).unwrap();
+    let mut reference = Mpc::new(tight(params, 1e-11)).unwrap();
+    let mut backup = Mpc::new(tight(params, 1e-10)).unwrap();
+    let n_du = fast.qp().prediction().n_du();
+    let mut a = Agreement {
+        steps: 0,
+        worst: 0.0,
+        scale: 0.0,
+        rounds_max: 0,
+        complete: 0,
+        stalled_reference: 0,
+    };
+    for (k, input) in inputs.iter().enumerate() {
+        let f = fast.step(input);
+        let mut r = reference.step(input);
+        let b = backup.step(input);
+        let mut plan = reference.plan();
+        if !r.status.is_ok() {
+            a.stalled_reference += 1;
+            r = b;
+            plan = backup.plan();
+        }
+        // An input the MPC refuses (no usable estimate: NaN) is refused by both alike.
+        assert_eq!(
+            f.status.is_ok(),
+            r.status.is_ok(),
+            "{name} step {k}: status {:?} vs the complete QP's {:?}",
+            f.status,
+            r.status
+        );
+        if !f.status.is_ok() {
+            continue;
+        }
+        a.steps += 1;
+        a.rounds_max = a.rounds_max.max(f.rounds);
+        a.complete += usize::from(f.path != SolvePath::WorkingSet);
+        for (x, y) in fast.plan()[..n_du].iter().zip(&plan[..n_du]) {
+            a.worst = a.worst.max((x - y).abs());
+            a.scale = a.scale.max(y.abs());
+        }
+    }
+    a
+}
+
+/// 1e-11 solves of the complete QP on every step take 12 min in a debug build and 1 min
+/// optimised: tests/run-all runs this test with `--release`.
+#[test]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "optimised only: tests/run-all runs it with cargo test --release"
+)]
+fn the_working_set_answers_as_the_complete_qp_on_every_step() {
+    let base = config();
+    let mut runs: Vec<(String, MpcParams, Vec<MpcInput>)> = Vec::new();
+    // The ideal plant: the paper's MPC and each design.
+    for preset in ["paper", "robot-80ms", "fast-20ms", "fast-10ms"] {
+        let cfg = paper::with_preset(&base, preset).unwrap();
+        for tr in paper::run_all(&cfg, &[Scenario::Fig7, Scenario::Fig8]).unwrap() {
+            let name = format!("ideal {} {preset}", tr.scenario.name());
+            runs.push((name, MpcParams::from_config(&cfg), tr.mpc_inputs));
+        }
+    }
+    let tr = paper::run(&base, Scenario::Printed, None).unwrap();
+    runs.push((
+        "ideal printed".into(),
+        MpcParams::with_preset(&base, paper::PRINTED_PRESET).unwrap(),
+        tr.mpc_inputs,
+    ));
+    // The whole robot: the approach and the turn, every MPC step.
+    for (preset, scenarios) in [
+        (
+            "robot-80ms",
+            &[Scenario::Fig7, Scenario::Fig8, Scenario::Fig10][..],
+        ),
+        ("fast-20ms", &[Scenario::Fig7][..]),
+        ("fast-10ms", &[Scenario::Fig7][..]),
+    ] {
+        let cfg = paper::with_preset(&base, preset).unwrap();
+        for &sc in scenarios {
+            let run = porter_sim::full::run(&cfg, sc).unwrap();
+            let mut params = MpcParams::from_config(&cfg);
+            if sc == Scenario::Fig10 {
+                // The conventional generator's ω_ref: its shadow MPC, the paper's QP.
+                params = params.at_samples_only();
+            }
+            runs.push((
+                format!("whole robot {} {preset}", sc.name()),
+                params,
+                run.trajectory.mpc_inputs,
+            ));
+        }
+    }
+    println!(
+        "{:<32} {:>5} {:>10} {:>8} {:>7} {:>9} {:>9}",
+        "run", "steps", "max dev", "of |ΔU|", "rounds", "complete", "ref 1e-10"
+    );
+    let mut failed = Vec::new();
+    for (name, params, inputs) in &runs {
+        let a = agreement(name, params, inputs);
+        let rel = a.worst / a.scale.max(f64::MIN_POSITIVE);
+        println!(
+            "{name:<32} {:>5} {:>10.2e} {:>8.2e} {:>7} {:>9} {:>9}",
+            a.steps, a.worst, rel, a.rounds_max, a.complete, a.stalled_reference
+        );
+        assert!(a.steps > 20, "{name}: {} solved steps", a.steps);
+        if rel > AGREEMENT {
+            failed.push(format!("{name}: {rel:.2e}"));
+        }
+    }
+    assert!(
+        failed.is_empty(),
+        "the working set differs from the complete QP by more than {AGREEMENT:e} of the \
+         largest |ΔU|: {failed:?}"
+    );
+}
