@@ -19,7 +19,7 @@
 # Knobs (set before calling; env names in parentheses are read by the runners):
 #   VM_CACHE (PORTER_VM_CACHE)  cache dir, default /var/cache/porter-vm
 #   VM_MODULES                  kernel modules to keep (plus their modules.dep dependencies)
-#   VM_CPUS VM_MEM VM_ACCEL     2, 3G, tcg|kvm
+#   VM_CPUS VM_MEM VM_ACCEL     2, 3G, tcg|kvm|icount
 #   VM_TIMEOUT                  hard limit for qemu in seconds
 #   VM_KERNEL_REFRESH=1         re-resolve linux-image-amd64 and rebuild the kernel cache
 #   VM_KERNEL_PACKAGE (PORTER_VM_KERNEL_PACKAGE) pin a kernel package, e.g.
@@ -474,7 +474,12 @@ vm_run() {
     done
     if [[ $VM_ACCEL == kvm ]]; then
         accel_args=(-accel kvm -cpu host)
-    else
+    elif [[ $VM_ACCEL == icount ]]; then
+        # qemu's instruction-count clock: one vCPU, every guest instruction 1 ns of guest time
+        # (a 1-GIPS core), idle time skipped. The guest's timing no longer depends on the
+        # host's load (docs/vcan.md); with 2 vCPUs and -icount the guest hangs at boot.
+        accel_args=(-accel tcg,thread=single -icount shift=0,sleep=off -cpu max)
+        VM_CPUS=1
         accel_args=(-accel "tcg,thread=multi${PORTER_VM_TCG_OPTS:+,$PORTER_VM_TCG_OPTS}" -cpu max)
     fi
     kernel=$VM_KDIR/vmlinux
