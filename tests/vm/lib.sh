@@ -480,6 +480,7 @@ vm_run() {
         # host's load (docs/vcan.md); with 2 vCPUs and -icount the guest hangs at boot.
         accel_args=(-accel tcg,thread=single -icount shift=0,sleep=off -cpu max)
         VM_CPUS=1
+    else
         accel_args=(-accel "tcg,thread=multi${PORTER_VM_TCG_OPTS:+,$PORTER_VM_TCG_OPTS}" -cpu max)
     fi
     kernel=$VM_KDIR/vmlinux
