@@ -15,38 +15,23 @@
 //! 1e-11 (same bounds, hard or soft), relative to the largest |ΔU| of the run. Rounds are the
 //! working set's solves per step. The table also goes to `target/porter-bench/mpc_step.json`.
 //!
-//! `PORTER_BENCH_STEPS` sets the number of timed steps per variant (default 2000).
+//! `PORTER_BENCH_STEPS` sets the number of timed steps per variant (default 2000);
+//! `PORTER_BENCH_VARIANTS` (names separated by `;`, e.g. `shipped;paper's QP, shipped`) runs
+//! only those variants (tests/perf/gate runs two in the instruction-count guest);
+//! `PORTER_BENCH_JSON` writes the table there instead.
 
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use nalgebra::{SVector, Vector2};
 use porter_config::Config;
 use porter_mpc::{Mpc, MpcInput, MpcParams, QpBuilder};
 
-/// The fig7 inputs of a design: at the samples the ideal plant is the model (12) itself,
-/// X[k+1] = A X[k] + B u[k]; stepped with the design as configured.
+/// The fig7 inputs of a design, stepped as configured on the model (12) itself.
 fn fig7_inputs(cfg: &Config, params: &MpcParams) -> Vec<MpcInput> {
-    let model = params.model;
-    let mut mpc = Mpc::new(params.clone()).unwrap();
-    let mut x = SVector::<f64, 5>::zeros();
-    let mut u = Vector2::zeros();
     let n = (cfg.scenario.duration / params.ts).round() as usize;
-    let mut inputs = Vec::new();
-    for _ in 0..n {
-        let input = MpcInput {
-            x: x.into(),
-            u_prev: u.into(),
-            v_ref: cfg.scenario.v_ref,
-            omega_refc: cfg.scenario.omega_refc_fig7,
-        };
-        let out = mpc.step(&input);
-        u = Vector2::new(out.theta_ref, out.omega_ref);
-        x = model.a * x + model.b * u;
-        inputs.push(input);
-    }
-    inputs
+    porter_mpc::closed_loop_on_model(params, cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7, n)
+        .unwrap()
 }
 
 struct Stats {
@@ -122,6 +107,22 @@ struct Row {
     max_dev: Option<f64>,
 }
 
+impl Row {
+    /// A row of timings alone (no solver figures).
+    fn timing(name: &str, rows: usize, ns: Vec<u64>) -> Row {
+        Row {
+            name: name.to_owned(),
+            rows,
+            stats: stats(ns),
+            iterations: 0.0,
+            rounds_mean: 0.0,
+            rounds_max: 0,
+            complete_steps: 0,
+            max_dev: None,
+        }
+    }
+}
+
 /// Steps `p` over `inputs` once for its figures (iterations, rounds, deviation from the tight
 /// complete QP), then times it.
 fn measure(name: &str, p: &MpcParams, inputs: &[MpcInput], steps: usize) -> Row {
@@ -180,81 +181,110 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(2000);
+    let variants: Option<Vec<String>> = std::env::var("PORTER_BENCH_VARIANTS")
+        .ok()
+        .map(|v| v.split(';').map(|s| s.trim().to_owned()).collect());
+    let known = std::cell::RefCell::new(Vec::<String>::new());
+    let want = |name: &str| {
+        known.borrow_mut().push(name.to_owned());
+        variants
+            .as_ref()
+            .is_none_or(|v| v.iter().any(|n| n == name))
+    };
     let shipped = MpcParams::with_preset(&cfg, "robot-80ms").unwrap();
     let inputs = fig7_inputs(&cfg, &baseline(&shipped));
     let base = baseline(&shipped);
 
     let mut rows = Vec::new();
-    rows.push(measure("baseline", &base, &inputs, steps));
+    if want("baseline") {
+        rows.push(measure("baseline", &base, &inputs, steps));
+    }
     let mut p = base.clone();
     p.soft = shipped.soft;
-    rows.push(measure("soft bounds alone", &p, &inputs, steps));
+    if want("soft bounds alone") {
+        rows.push(measure("soft bounds alone", &p, &inputs, steps));
+    }
     let mut p = base.clone();
     p.solver = shipped.solver;
     p.solver.working_set = false;
-    rows.push(measure("solver settings alone", &p, &inputs, steps));
+    if want("solver settings alone") {
+        rows.push(measure("solver settings alone", &p, &inputs, steps));
+    }
     let mut p = base.clone();
     p.solver.working_set = true;
-    rows.push(measure("working set alone", &p, &inputs, steps));
-    rows.push(measure("shipped", &shipped, &inputs, steps));
+    if want("working set alone") {
+        rows.push(measure("working set alone", &p, &inputs, steps));
+    }
+    if want("shipped") {
+        rows.push(measure("shipped", &shipped, &inputs, steps));
+    }
 
     let paper_base = baseline(&shipped.clone().at_samples_only());
     let paper_inputs = fig7_inputs(&cfg, &paper_base);
-    rows.push(measure(
-        "paper's QP, baseline",
-        &paper_base,
-        &paper_inputs,
-        steps,
-    ));
-    rows.push(measure(
-        "paper's QP, shipped",
-        &shipped.clone().at_samples_only(),
-        &paper_inputs,
-        steps,
-    ));
-
-    let mut qp = QpBuilder::new(shipped.clone());
-    let build = time_steps(steps, &inputs, |i| {
-        qp.build(black_box(i));
-        black_box(&qp);
-    });
-    rows.push(Row {
-        name: "QP build".into(),
-        rows: qp.n_constraints(),
-        stats: stats(build),
-        iterations: 0.0,
-        rounds_mean: 0.0,
-        rounds_max: 0,
-        complete_steps: 0,
-        max_dev: None,
-    });
-    let build = time_steps(steps, &inputs, |i| {
-        qp.build(black_box(i));
-        qp.fill_a();
-        black_box(&qp);
-    });
-    rows.push(Row {
-        name: "QP build + complete A".into(),
-        rows: qp.n_constraints(),
-        stats: stats(build),
-        iterations: 0.0,
-        rounds_mean: 0.0,
-        rounds_max: 0,
-        complete_steps: 0,
-        max_dev: None,
-    });
-    for preset in ["fast-20ms", "fast-10ms"] {
-        let p = MpcParams::with_preset(&cfg, preset).unwrap();
-        let inputs = fig7_inputs(&cfg, &p);
-        rows.push(measure(&format!("{preset}, shipped"), &p, &inputs, steps));
+    if want("paper's QP, baseline") {
         rows.push(measure(
-            &format!("{preset}, baseline"),
-            &baseline(&p),
-            &inputs,
-            steps / 4,
+            "paper's QP, baseline",
+            &paper_base,
+            &paper_inputs,
+            steps,
+        ));
+    }
+    if want("paper's QP, shipped") {
+        rows.push(measure(
+            "paper's QP, shipped",
+            &shipped.clone().at_samples_only(),
+            &paper_inputs,
+            steps,
         ));
     }
 
+    let mut qp = QpBuilder::new(shipped.clone());
+    if want("QP build") {
+        let build = time_steps(steps, &inputs, |i| {
+            qp.build(black_box(i));
+            black_box(&qp);
+        });
+        rows.push(Row::timing("QP build", qp.n_constraints(), build));
+    }
+    if want("QP build + complete A") {
+        let build = time_steps(steps, &inputs, |i| {
+            qp.build(black_box(i));
+            qp.fill_a();
+            black_box(&qp);
+        });
+        rows.push(Row::timing(
+            "QP build + complete A",
+            qp.n_constraints(),
+            build,
+        ));
+    }
+    for preset in ["fast-20ms", "fast-10ms"] {
+        let (ship, base) = (format!("{preset}, shipped"), format!("{preset}, baseline"));
+        if !(want(&ship) | want(&base)) {
+            continue;
+        }
+        let p = MpcParams::with_preset(&cfg, preset).unwrap();
+        let inputs = fig7_inputs(&cfg, &p);
+        if want(&ship) {
+            rows.push(measure(&ship, &p, &inputs, steps));
+        }
+        if want(&base) {
+            rows.push(measure(&base, &baseline(&p), &inputs, (steps / 4).max(1)));
+        }
+    }
+    if let Some(v) = &variants {
+        let known = known.borrow();
+        for n in v {
+            assert!(
+                known.contains(n),
+                "PORTER_BENCH_VARIANTS: no variant {n:?} (have: {})",
+                known.join("; ")
+            );
+        }
+    }
+    assert!(!rows.is_empty(), "PORTER_BENCH_VARIANTS selected nothing");
+
+    // Ratios against the baseline when it ran, else against the first row.
     let base_p50 = rows[0].stats.p50;
     println!(
         "MPC step over the fig7 inputs ({} for robot-80ms, Ts {} s); {} timed steps per variant",
@@ -325,11 +355,15 @@ fn main() {
             )
         })
         .collect();
-    let dir: PathBuf = std::env::var_os("CARGO_TARGET_DIR")
-        .map_or_else(|| root.join("target"), PathBuf::from)
-        .join("porter-bench");
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("mpc_step.json");
+    let path = match std::env::var_os("PORTER_BENCH_JSON") {
+        Some(p) => PathBuf::from(p),
+        None => std::env::var_os("CARGO_TARGET_DIR")
+            .map_or_else(|| root.join("target"), PathBuf::from)
+            .join("porter-bench/mpc_step.json"),
+    };
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).unwrap();
+    }
     std::fs::write(&path, format!("[\n{}\n]\n", json.join(",\n"))).unwrap();
     println!("wrote {}", path.display());
 }

@@ -1309,3 +1309,32 @@ fn new_solver(
     DefaultSolver::new(&p, &qp.q_vec, &a, &qp.b_vec, cones, settings.clone())
         .map_err(|e| MpcError::Setup(e.to_string()))
 }
+
+/// The inputs the MPC sees when the plant is its own model (12): from rest, `steps` samples of
+/// X[k+1] = A X[k] + B u[k] with u[k] the step's answer, under a constant (v_ref, ω_refc).
+/// The benchmarks' fixed inputs (the ideal plant at the samples, as `porter-sim paper`).
+pub fn closed_loop_on_model(
+    params: &MpcParams,
+    v_ref: f64,
+    omega_refc: f64,
+    steps: usize,
+) -> Result<Vec<MpcInput>, MpcError> {
+    let model = params.model;
+    let mut mpc = Mpc::new(params.clone())?;
+    let mut x = nalgebra::SVector::<f64, NX>::zeros();
+    let mut u = nalgebra::SVector::<f64, NU>::zeros();
+    let mut inputs = Vec::with_capacity(steps);
+    for _ in 0..steps {
+        let input = MpcInput {
+            x: x.into(),
+            u_prev: u.into(),
+            v_ref,
+            omega_refc,
+        };
+        let out = mpc.step(&input);
+        u = nalgebra::SVector::<f64, NU>::new(out.theta_ref, out.omega_ref);
+        x = model.a * x + model.b * u;
+        inputs.push(input);
+    }
+    Ok(inputs)
+}

@@ -78,6 +78,29 @@ pub struct FullRun {
     pub sources: Vec<(f64, &'static str)>,
     /// What control did, one entry per observation (same index).
     pub control: Vec<ControlSample>,
+    /// What crossed the processes' boundaries in [`Options::tap`]'s window (else empty).
+    pub tap: Vec<TapEvent>,
+}
+
+/// One message between the processes, or one frame on the bus, as a candump and
+/// porter-record would see them live: the benchmarks' fixed inputs (`tests/perf`).
+/// Topic stamps are the simulated `CLOCK_MONOTONIC` [ns].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum TapEvent {
+    /// A frame on the bus at `t_ns`; `from_master`: canio sent it (else a drive or the IMU).
+    Frame {
+        t_ns: u64,
+        from_master: bool,
+        id: u16,
+        data: Vec<u8>,
+    },
+    SensorFrame(porter_topics::SensorFrame),
+    StateEstimate(StateEstimate),
+    ActuatorCommand(ActuatorCommand),
+    MpcReference(MpcReference),
+    MotionCommand(MotionCommand),
+    DriveStatus(DriveStatus),
 }
 
 /// Control's side of one observation: the source and the references it used, and the posture
@@ -97,6 +120,9 @@ pub struct Options {
     /// The MPC node dies at this time [s since the turn start]: from then on it gets nothing
     /// and publishes nothing (None: it runs throughout).
     pub mpc_dies_at: Option<f64>,
+    /// Record every message and bus frame in [start, end) [s since the turn start] in
+    /// [`FullRun::tap`].
+    pub tap: Option<(f64, f64)>,
 }
 
 /// True when every drive is in Operation enabled under an operational master, and the
@@ -135,11 +161,76 @@ struct Stack {
     command: ActuatorCommand,
     frames: Vec<porter_canopen::CanFrame>,
     frame_seq: u64,
+    status_seq: u64,
     armed: bool,
     mpc_alive: bool,
+    /// Inside the tap's window.
+    tapping: bool,
+    tap: Vec<TapEvent>,
 }
 
 impl Stack {
+    fn new(cfg: &Config, profile: &MotionProfile) -> Result<Stack, FullError> {
+        Ok(Stack {
+            robot: SimulatedRobot::from_config(cfg, Vec::new())?,
+            canio: CanioCore::from_config(cfg, false)?,
+            estimator: Estimator::new(cfg),
+            control: Controller::new(cfg),
+            mpc: ReferenceGenerator::new(cfg, profile.generator())
+                .map_err(|e| FullError::Mpc(e.to_string()))?,
+            status: DriveStatus::default(),
+            estimate: StateEstimate::default(),
+            reference: MpcReference::default(),
+            command: ActuatorCommand::default(),
+            frames: Vec::with_capacity(64),
+            frame_seq: 0,
+            status_seq: 0,
+            armed: false,
+            mpc_alive: true,
+            tapping: false,
+            tap: Vec::new(),
+        })
+    }
+
+    /// Power-on until the stack is ready ([`stack_ready`]); returns that time [ns].
+    fn bring_up(&mut self) -> Result<u64, FullError> {
+        let mut out = porter_canopen::TxBuf::new();
+        self.robot.power_on(T0_NS, &mut out);
+        self.robot_to_canio(T0_NS, &out);
+        let mut now = T0_NS;
+        loop {
+            now += MS;
+            self.step(now);
+            if stack_ready(&self.status, &self.estimate) {
+                return Ok(now);
+            }
+            if now - T0_NS > READY_TIMEOUT_NS {
+                return Err(FullError::NotReady {
+                    timeout_s: READY_TIMEOUT_NS as f64 * 1e-9,
+                    phase: self.status.phase().map_or("?", |p| p.name()),
+                    drives: drives_text(&self.status),
+                    valid: self.estimate.header.is_valid(),
+                    validity: self.estimate.validity,
+                });
+            }
+        }
+    }
+
+    fn record(&mut self, event: impl FnOnce() -> TapEvent) {
+        if self.tapping {
+            self.tap.push(event());
+        }
+    }
+
+    fn record_frame(&mut self, now: u64, from_master: bool, f: &porter_canopen::CanFrame) {
+        self.record(|| TapEvent::Frame {
+            t_ns: now,
+            from_master,
+            id: f.id(),
+            data: f.data().to_vec(),
+        });
+    }
+
     /// One sensor frame through estimator → (mpc, control) → canio, as the live processes.
     /// Stamps and sequence numbers as the publishers would set them.
     fn on_sensor_frame(&mut self, now: u64, frame: &porter_topics::SensorFrame) {
@@ -147,15 +238,18 @@ impl Stack {
         self.frame_seq += 1;
         frame.header.stamp_ns = now;
         frame.header.seq = self.frame_seq;
+        self.record(|| TapEvent::SensorFrame(frame));
         let mut e = self.estimator.update(&frame);
         e.header.stamp_ns = now;
         e.header.seq = self.frame_seq;
+        self.record(|| TapEvent::StateEstimate(e));
         if self.mpc_alive {
             self.mpc.on_estimate(&e);
         }
         let mut c = self.control.on_estimate(now, &e);
         c.header.stamp_ns = now;
         c.header.seq = self.frame_seq;
+        self.record(|| TapEvent::ActuatorCommand(c));
         // Control stays silent until its first enabled command (see porter-control's shell):
         // a disabled command at start-up would latch canio's quick stop.
         self.armed |= c.is_enabled();
@@ -169,6 +263,7 @@ impl Stack {
     /// Frames from the robot to canio (and canio's sensor frames onward).
     fn robot_to_canio(&mut self, now: u64, out: &porter_canopen::TxBuf) {
         for f in out.iter() {
+            self.record_frame(now, false, f);
             if let Ok(Some(frame)) = self.canio.on_rx(now, &Rx::Frame(*f)) {
                 self.on_sensor_frame(now, &frame);
             }
@@ -184,12 +279,19 @@ impl Stack {
             }
             if tick.status_due {
                 self.status = self.canio.drive_status(now);
+                // Stamped and numbered as canio's publisher would.
+                self.status_seq += 1;
+                self.status.header.stamp_ns = now;
+                self.status.header.seq = self.status_seq;
+                let s = self.status;
+                self.record(|| TapEvent::DriveStatus(s));
             }
             self.frames.clear();
             self.frames.extend_from_slice(self.canio.pending_tx());
             self.canio.flush(now, |_| TxOutcome::Sent);
             for i in 0..self.frames.len() {
                 let f = self.frames[i];
+                self.record_frame(now, true, &f);
                 let mut out = porter_canopen::TxBuf::new();
                 let _ = self.robot.on_frame(now, &f, &mut out);
                 self.robot_to_canio(now, &out);
@@ -201,6 +303,16 @@ impl Stack {
     }
 }
 
+/// canio's core after the whole robot's power-on, the drives enabled and the estimate valid
+/// (where every scenario starts), and that time [ns]: what a benchmark of canio's cycle
+/// starts from.
+pub fn ready_canio(cfg: &Config) -> Result<(CanioCore, u64), FullError> {
+    let profile = MotionProfile::new(cfg, Scenario::Fig7).map_err(FullError::Scenario)?;
+    let mut st = Stack::new(cfg, &profile)?;
+    let ready_ns = st.bring_up()?;
+    Ok((st.canio, ready_ns))
+}
+
 /// Runs `scenario` on the whole robot.
 pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
     run_with(cfg, scenario, &Options::default())
@@ -209,47 +321,17 @@ pub fn run(cfg: &Config, scenario: Scenario) -> Result<FullRun, FullError> {
 /// Runs `scenario` on the whole robot, with `opts`' differences.
 pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<FullRun, FullError> {
     let profile = MotionProfile::new(cfg, scenario).map_err(FullError::Scenario)?;
-    let mut st = Stack {
-        robot: SimulatedRobot::from_config(cfg, Vec::new())?,
-        canio: CanioCore::from_config(cfg, false)?,
-        estimator: Estimator::new(cfg),
-        control: Controller::new(cfg),
-        mpc: ReferenceGenerator::new(cfg, profile.generator())
-            .map_err(|e| FullError::Mpc(e.to_string()))?,
-        status: DriveStatus::default(),
-        estimate: StateEstimate::default(),
-        reference: MpcReference::default(),
-        command: ActuatorCommand::default(),
-        frames: Vec::with_capacity(64),
-        frame_seq: 0,
-        armed: false,
-        mpc_alive: true,
-    };
-    let mut out = porter_canopen::TxBuf::new();
-    st.robot.power_on(T0_NS, &mut out);
-    st.robot_to_canio(T0_NS, &out);
-
-    let mut now = T0_NS;
-    let ready_ns = loop {
-        now += MS;
-        st.step(now);
-        if stack_ready(&st.status, &st.estimate) {
-            break now;
-        }
-        if now - T0_NS > READY_TIMEOUT_NS {
-            return Err(FullError::NotReady {
-                timeout_s: READY_TIMEOUT_NS as f64 * 1e-9,
-                phase: st.status.phase().map_or("?", |p| p.name()),
-                drives: drives_text(&st.status),
-                valid: st.estimate.header.is_valid(),
-                validity: st.estimate.validity,
-            });
-        }
-    };
+    let mut st = Stack::new(cfg, &profile)?;
+    let ready_ns = st.bring_up()?;
+    let mut now = ready_ns;
 
     let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let turn_ns = ready_ns + (profile.turn_start() * 1e9).round() as u64;
     let end_ns = ready_ns + (profile.end() * 1e9).round() as u64;
+    let tap_ns = opts.tap.map(|(a, b)| {
+        let at = |t: f64| (turn_ns as f64 + t * 1e9).round().max(ready_ns as f64) as u64;
+        (at(a), at(b))
+    });
     let death_ns = opts
         .mpc_dies_at
         .map(|t| (turn_ns as f64 + t * 1e9).round().max(ready_ns as f64) as u64);
@@ -269,6 +351,7 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
 
     while now < end_ns {
         now += MS;
+        st.tapping = tap_ns.is_some_and(|(a, b)| now >= a && now < b);
         if death_ns.is_some_and(|d| now >= d) {
             st.mpc_alive = false;
         }
@@ -285,6 +368,7 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             m.header.seq = motion_seq;
             m.header.set_valid(true);
             motion_seq += 1;
+            st.record(|| TapEvent::MotionCommand(m));
             if st.mpc_alive {
                 st.mpc.on_motion(now, &m);
             }
@@ -301,6 +385,7 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             r.header.stamp_ns = now;
             r.header.seq = mpc_seq;
             mpc_seq += 1;
+            st.record(|| TapEvent::MpcReference(r));
             st.control.on_reference(now, &r);
             if now >= turn_ns {
                 diag.push(SampleDiag {
@@ -351,6 +436,7 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
         ready_after_s: (ready_ns - T0_NS) as f64 * 1e-9,
         sources,
         control,
+        tap: st.tap,
     })
 }
 
@@ -419,6 +505,7 @@ pub fn run_degraded_at(cfg: &Config, mpc_dies_at: f64) -> Result<DegradedRun, Fu
         Scenario::Fig7,
         &Options {
             mpc_dies_at: Some(mpc_dies_at),
+            ..Options::default()
         },
     )?;
     let v_ref = cfg.scenario.v_ref;

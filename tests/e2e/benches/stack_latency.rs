@@ -14,11 +14,17 @@
 //! `cargo bench -p porter-e2e --bench stack_latency --no-run` (prints the binary), then
 //! `tests/vcan/with-vcan --env PORTER_BIN_DIR -- <binary> [SECONDS]` with
 //! `PORTER_BIN_DIR=$PWD/target/release` (after `cargo build --release --workspace`).
+//! `PORTER_BENCH_RATES=shipped` keeps the shipped 500 Hz and real-time scheduling in the guest
+//! (else the guest's [`porter_e2e::GUEST_RATES`], no real-time scheduling: run as root); `PORTER_BENCH_JSON=FILE` also writes the figures there,
+//! `PORTER_BENCH_SAMPLES=FILE` every matched cycle's hops (CSV, ns).
 
 use std::collections::HashMap;
 use std::time::Duration;
 
-use porter_e2e::{Proc, ScratchRoot, Sniffer, iface, logdir, percentile, write_stack_config};
+use porter_e2e::{
+    Proc, ScratchRoot, Sniffer, iface, logdir, percentile, write_stack_config,
+    write_stack_config_shipped,
+};
 use porter_topics::{
     ACTUATOR_COMMAND, IpcNode, SENSOR_FRAME, STATE_ESTIMATE, monotonic_ns, process,
 };
@@ -37,7 +43,15 @@ fn main() {
     }
     let root = ScratchRoot::new("latency");
     let dir = logdir("latency");
-    let cfg = write_stack_config(&dir);
+    let cfg = if std::env::var("PORTER_BENCH_RATES").is_ok_and(|v| v == "shipped") {
+        write_stack_config_shipped(&dir)
+    } else {
+        write_stack_config(&dir)
+    };
+    let rate_hz = porter_config::Config::load(&cfg)
+        .unwrap()
+        .can
+        .control_rate_hz;
     let c = cfg.to_str().unwrap();
     let sniffer = Sniffer::start(&iface).unwrap();
     let mut procs = Vec::new();
@@ -107,6 +121,8 @@ fn main() {
     let tpdo = |s: &porter_e2e::Seen| (0x181..0x500).contains(&s.frame.id());
     let (mut hop_in, mut hop_est, mut hop_ctl, mut hop_out, mut total) =
         (vec![], vec![], vec![], vec![], vec![]);
+    let mut samples =
+        vec!["sensor_seq,tpdo_ns,canio_ns,estimator_ns,control_ns,to_rpdo_ns".to_owned()];
     for (seq, t_cmd) in &cmds {
         let (Some(&(t_sensor, _)), Some(&t_est)) = (sensor_stamp.get(seq), est_stamp.get(seq))
         else {
@@ -131,6 +147,13 @@ fn main() {
         if t_sensor < t_tpdo || t_est < t_sensor || *t_cmd < t_est {
             continue;
         }
+        samples.push(format!(
+            "{seq},{t_tpdo},{},{},{},{}",
+            t_sensor - t_tpdo,
+            t_est - t_sensor,
+            *t_cmd - t_est,
+            t_rpdo - *t_cmd
+        ));
         hop_in.push((t_sensor - t_tpdo) as f64 / 1e3);
         hop_est.push((t_est - t_sensor) as f64 / 1e3);
         hop_ctl.push((t_cmd - t_est) as f64 / 1e3);
@@ -153,25 +176,37 @@ fn main() {
     let (t50, t99) = med(&mut total);
     println!("| hop | p50 µs | p99 µs | share of the p50 total |");
     println!("|---|---|---|---|");
-    for (name, v) in [
+    let mut json = vec![format!(
+        "\"rate_hz\": {rate_hz}, \"commands\": {}, \"matched\": {}, \"total_p50_us\": {t50:.3}, \"total_p99_us\": {t99:.3}",
+        cmds.len(),
+        total.len()
+    )];
+    for (key, name, v) in [
         (
+            "canio",
             "last TPDO on the bus → SensorFrame published (canio)",
             &mut hop_in,
         ),
         (
+            "estimator",
             "SensorFrame → StateEstimate published (estimator)",
             &mut hop_est,
         ),
         (
+            "control",
             "StateEstimate → ActuatorCommand published (control)",
             &mut hop_ctl,
         ),
         (
+            "to_rpdo",
             "ActuatorCommand → RPDO on the bus (canio, waits for the next SYNC)",
             &mut hop_out,
         ),
     ] {
         let (p50, p99) = med(v);
+        json.push(format!(
+            "\"{key}_p50_us\": {p50:.3}, \"{key}_p99_us\": {p99:.3}"
+        ));
         println!(
             "| {name} | {p50:.0} | {p99:.0} | {:.0} % |",
             100.0 * p50 / t50
@@ -182,4 +217,15 @@ fn main() {
     println!(
         "processing only (last TPDO → ActuatorCommand published): p50 {p50:.0} µs, p99 {p99:.0} µs"
     );
+    json.push(format!(
+        "\"processing_p50_us\": {p50:.3}, \"processing_p99_us\": {p99:.3}"
+    ));
+    if let Some(path) = std::env::var_os("PORTER_BENCH_SAMPLES") {
+        std::fs::write(&path, samples.join("\n") + "\n").unwrap();
+        println!("wrote {}", std::path::Path::new(&path).display());
+    }
+    if let Some(path) = std::env::var_os("PORTER_BENCH_JSON") {
+        std::fs::write(&path, format!("{{{}}}\n", json.join(", "))).unwrap();
+        println!("wrote {}", std::path::Path::new(&path).display());
+    }
 }

@@ -136,6 +136,18 @@ pub fn write_stack_config(dir: &Path) -> PathBuf {
     write_stack_config_with_preset(dir, None)
 }
 
+/// [`write_stack_config`] with the shipped rates and real-time scheduling also in the guest
+/// (the instruction-count guest of tests/perf/gate: there the chain's processes at their
+/// SCHED_FIFO priorities are not time-sliced with the watchdog's node scan, which takes ~7 ms
+/// of its 1-GIPS core every 0.5 s).
+pub fn write_stack_config_shipped(dir: &Path) -> PathBuf {
+    let shipped = std::fs::read_to_string(config_path()).expect("shipped config");
+    let path = dir.join("porter.toml");
+    std::fs::write(&path, with_overrides(&shipped, &[])).unwrap();
+    porter_config::Config::load(&path).expect("the test config is valid");
+    path
+}
+
 /// [`write_stack_config`] with `preset` (a name of [mpc.presets.*]) as the MPC's design.
 pub fn write_stack_config_with_preset(dir: &Path, preset: Option<&str>) -> PathBuf {
     let path = if in_guest() {
