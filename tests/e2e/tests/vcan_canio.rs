@@ -297,11 +297,30 @@ fn a_torque_command_comes_back_within_one_lsb() {
     let t0 = monotonic_ns();
     let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
     let sensor = node.subscriber(topics::SENSOR_FRAME).unwrap();
+    // The first complete frame (every PDO of its cycle arrived) that carries the left wheel's
+    // new torque: the drives apply a command at one SYNC, so the other two axes must carry it
+    // in that same frame. A frame with a missing PDO holds that axis's previous value (a
+    // clean-clone run once took such a frame: "axis 2: sent 3.21 got 0"); those are counted.
+    let mut incomplete = 0u32;
+    let mut last_sync = u64::MAX;
     let frame = poll_until(Duration::from_secs(5), || {
         let f = sensor.latest().ok().flatten()?;
+        if !f.complete() {
+            if f.sync_counter != last_sync {
+                incomplete += 1;
+                last_sync = f.sync_counter;
+            }
+            return None;
+        }
         ((f.wheel_left.torque - cmd[0]).abs() <= lsb[0]).then_some(f)
     })
-    .unwrap_or_else(|| panic!("the command never came back; {}", st.logs()));
+    .unwrap_or_else(|| {
+        panic!(
+            "no complete SensorFrame carried the command ({incomplete} incomplete seen); {}",
+            st.logs()
+        )
+    });
+    println!("{incomplete} incomplete SensorFrames polled before the answer");
     let got = [
         frame.wheel_left.torque,
         frame.wheel_right.torque,

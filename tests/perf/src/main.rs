@@ -65,6 +65,10 @@ enum Cmd {
         /// Write the measured suites over the baselines (after printing the table).
         #[arg(long)]
         update: bool,
+        /// The gate's self-test: exit 0 only when every figure is REGRESSED (against
+        /// baselines lowered by `lower`), 1 otherwise.
+        #[arg(long, conflicts_with = "update")]
+        expect_all_regressed: bool,
     },
     /// BASELINES/*.json with every figure × (1 − BY/100) → INTO.
     Lower {
@@ -158,7 +162,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             results,
             suite,
             update,
-        } => return compare(&baselines, &results, &suite, update),
+            expect_all_regressed,
+        } => return compare(&baselines, &results, &suite, update, expect_all_regressed),
         Cmd::Lower { by, from, into } => {
             for (name, _) in SUITES {
                 let p = from.join(format!("{name}.json"));
@@ -334,6 +339,7 @@ fn compare(
     results: &Path,
     only: &[String],
     update: bool,
+    expect_all_regressed: bool,
 ) -> anyhow::Result<ExitCode> {
     let mut rows = Vec::new();
     let mut notes = Vec::new();
@@ -377,6 +383,28 @@ fn compare(
     print!("{}", gate::table(&rows));
     for n in &notes {
         println!("note: measured with another setup than the baseline: {n}");
+    }
+    if expect_all_regressed {
+        let not: Vec<String> = rows
+            .iter()
+            .filter(|r| r.verdict != gate::Verdict::Regressed)
+            .map(|r| format!("{}/{} {}", r.suite, r.name, r.verdict.name()))
+            .collect();
+        return Ok(if not.is_empty() {
+            println!(
+                "perf gate self-test: passed: all {} figures REGRESSED against the lowered baselines",
+                rows.len()
+            );
+            ExitCode::SUCCESS
+        } else {
+            println!(
+                "perf gate self-test: FAILED: {} of {} figures not flagged: {}",
+                not.len(),
+                rows.len(),
+                not.join("; ")
+            );
+            ExitCode::from(1)
+        });
     }
     let failed: Vec<&gate::Row> = rows.iter().filter(|r| r.verdict.fails()).collect();
     if failed.is_empty() {
