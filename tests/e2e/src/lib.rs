@@ -148,6 +148,40 @@ pub fn write_stack_config_shipped(dir: &Path) -> PathBuf {
     path
 }
 
+/// True on the instruction-count rig (`PORTER_RIG=icount`, set by tests/vcan/run-tests for the
+/// tests it runs there): qemu's `-icount shift=0,sleep=off` guest, one 1-GIPS core whose clock
+/// is its instruction count. The host's load cannot stall it (the perf gate measured its
+/// figures within 0.03 % with both host cores busy), so a late process there is the stack's
+/// own: the tests judged there assert the spec, with the shipped deadlines.
+pub fn on_icount_rig() -> bool {
+    std::env::var("PORTER_RIG").is_ok_and(|v| v == "icount")
+}
+
+/// The configuration of the tests judged at the spec: the shipped file as it is — every
+/// deadline and the real-time scheduling as shipped (the processes run as root in the guest)
+/// — at [`GUEST_RATES`] in a guest (one emulated core does not carry the 500 Hz stack and the
+/// MPC: measured in the instruction-count guest, the estimate came at 160 of 500 Hz and the
+/// robot tipped over standing); `preset` as the MPC's design.
+pub fn write_spec_config(dir: &Path, preset: Option<&str>) -> PathBuf {
+    let shipped = std::fs::read_to_string(config_path()).expect("shipped config");
+    let mut text = if in_guest() {
+        set_keys(
+            &shipped,
+            &GUEST_RATES,
+            "the emulated guest's rates (porter-e2e GUEST_RATES)",
+        )
+    } else {
+        shipped
+    };
+    if let Some(p) = preset {
+        text = with_preset(&text, p);
+    }
+    let path = dir.join("porter.toml");
+    std::fs::write(&path, text).unwrap();
+    porter_config::Config::load(&path).expect("the test config is valid");
+    path
+}
+
 /// [`write_stack_config`] with `preset` (a name of [mpc.presets.*]) as the MPC's design.
 pub fn write_stack_config_with_preset(dir: &Path, preset: Option<&str>) -> PathBuf {
     let path = if in_guest() {
@@ -166,17 +200,21 @@ pub fn write_stack_config_with_preset(dir: &Path, preset: Option<&str>) -> PathB
 /// `text` (a porter.toml) with [`TEST_TIMEOUTS`] and then `extra` (key, value) applied: the
 /// first line `key = ...` of each key is replaced.
 pub fn with_overrides(text: &str, extra: &[(&str, &str)]) -> String {
+    let pairs: Vec<(&str, &str)> = TEST_TIMEOUTS.iter().chain(extra).copied().collect();
+    set_keys(text, &pairs, "widened for the vcan suite")
+}
+
+/// `text` (a porter.toml) with the first line `key = ...` of each key replaced by `key = value
+/// # why`.
+fn set_keys(text: &str, pairs: &[(&str, &str)], why: &str) -> String {
     let mut text = text.to_owned();
-    for &(key, value) in TEST_TIMEOUTS.iter().chain(extra) {
+    for &(key, value) in pairs {
         let start = text
             .find(&format!("\n{key} = "))
             .unwrap_or_else(|| panic!("{key} in the config"))
             + 1;
         let end = start + text[start..].find('\n').unwrap();
-        text.replace_range(
-            start..end,
-            &format!("{key} = {value}   # widened for the vcan suite"),
-        );
+        text.replace_range(start..end, &format!("{key} = {value}   # {why}"));
     }
     text
 }

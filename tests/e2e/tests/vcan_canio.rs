@@ -376,22 +376,25 @@ fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
         st.canio().wait_exit(Duration::from_secs(5)),
         Some(128 + libc::SIGKILL)
     );
-    // The master's last frame on the bus (heartbeat, SYNC or RPDO): the drives' clocks start there.
+    // Each drive's timers start at the master's last frame of their own kind: the RPDO timeout
+    // at the last RPDO to that drive, the heartbeat consumer at the master's last heartbeat.
+    // (Measured from the master's last frame of any kind, a clean-clone run found drive 1's
+    // RPDO-timeout EMCY 283.5 ms after it, against the 300 ms timeout: its last RPDO was older
+    // than the last SYNC or heartbeat.)
     std::thread::sleep(Duration::from_millis(1000));
     let frames = st.sniffer.snapshot();
+    let last_of = |pred: &dyn Fn(u16) -> bool| {
+        frames
+            .iter()
+            .filter(|s| pred(s.frame.id()) && s.t_ns <= kill_ns + 50_000_000)
+            .map(|s| s.t_ns)
+            .max()
+    };
     let master_ids = |id: u16| id == 0x77F || id == SYNC || (0x201..=0x203).contains(&id);
-    let last_master = frames
-        .iter()
-        .filter(|s| master_ids(s.frame.id()) && s.t_ns <= kill_ns + 50_000_000)
-        .map(|s| s.t_ns)
-        .max()
-        .unwrap();
-    let bound_ms = f64::from(
-        cfg.can
-            .drive_heartbeat_consumer_ms
-            .max(cfg.can.drive_rpdo_timeout_ms),
-    );
+    let last_master = last_of(&master_ids).expect("the master's frames on the bus");
+    let last_heartbeat = last_of(&|id| id == 0x77F).expect("the master's heartbeat on the bus");
     for node_id in [1u16, 2, 3] {
+        let last_rpdo = last_of(&|id| id == 0x200 + node_id).expect("an RPDO to the drive");
         let emcy = frames
             .iter()
             .find(|s| s.frame.id() == 0x080 + node_id && s.t_ns > last_master)
@@ -402,24 +405,27 @@ fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
                 )
             });
         let code = u16::from_le_bytes([emcy.frame.data()[0], emcy.frame.data()[1]]);
-        let react_ms = ms(emcy.t_ns - last_master);
+        let (since, timeout_ms) = match code {
+            emcy_code::RPDO_TIMEOUT => (last_rpdo, cfg.can.drive_rpdo_timeout_ms),
+            emcy_code::HEARTBEAT => (last_heartbeat, cfg.can.drive_heartbeat_consumer_ms),
+            other => panic!("drive {node_id}: reason code {other:#06x}"),
+        };
+        let react_ms = ms(emcy.t_ns - since);
         println!(
-            "drive {node_id}: EMCY {code:#06x} {react_ms:.1} ms after the master's last frame (RPDO timeout {} ms, heartbeat consumer {} ms)",
-            cfg.can.drive_rpdo_timeout_ms, cfg.can.drive_heartbeat_consumer_ms
+            "drive {node_id}: EMCY {code:#06x} {react_ms:.1} ms after the frame its timer watches (timeout {timeout_ms} ms); its last RPDO {:.1} ms, the master's last heartbeat {:.1} ms, the master's last frame {:.1} ms before the EMCY",
+            ms(emcy.t_ns - last_rpdo),
+            ms(emcy.t_ns - last_heartbeat),
+            ms(emcy.t_ns - last_master)
+        );
+        // Not before its timeout, and no later than it plus what a scheduling stall of this
+        // machine can add.
+        assert!(
+            react_ms >= f64::from(timeout_ms) - 1.0,
+            "drive {node_id} stopped early, after {react_ms:.1} ms (timeout {timeout_ms} ms)"
         );
         assert!(
-            code == emcy_code::RPDO_TIMEOUT || code == emcy_code::HEARTBEAT,
-            "reason code {code:#06x}"
-        );
-        // Not before the RPDO timeout, and no later than the longest configured timeout plus
-        // what a scheduling stall of this machine can add.
-        assert!(
-            react_ms >= f64::from(cfg.can.drive_rpdo_timeout_ms) - 1.0,
-            "drive {node_id} stopped early, after {react_ms:.1} ms"
-        );
-        assert!(
-            react_ms <= bound_ms + SCHEDULING_SLACK_MS,
-            "drive {node_id} reacted after {react_ms:.1} ms > {bound_ms} ms + slack"
+            react_ms <= f64::from(timeout_ms) + SCHEDULING_SLACK_MS,
+            "drive {node_id} reacted after {react_ms:.1} ms > {timeout_ms} ms + slack"
         );
     }
 }
@@ -534,9 +540,7 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
     st.command(cmd);
     let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
     // Every check is functional: each frame counted, every RPDO kept the command, SYNC on its
-    // grid, no gap reaching the drives' RPDO timeout, no drive stopped. The share of SYNC cycles
-    // canio skipped in short gaps (how hard the machine starved it while the flood ran) is
-    // printed, not asserted: it is 5-15 % in the emulated guest on a loaded host.
+    // grid with no cycle skipped, no gap reaching the drives' RPDO timeout, no drive stopped.
     {
         let (_, before) = wait_status(&node, Duration::from_secs(5), |_| true).unwrap();
         let expected_raw = [100i16, -100, 100]; // ‰ of 10, 10, 20 N·m
@@ -652,15 +656,25 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
             sync.max_us < f64::from(st.cfg.can.drive_rpdo_timeout_ms) * 1e3,
             "a SYNC gap as long as the RPDO timeout: {sync}"
         );
-        // Reported, not asserted: in one CI run (clean clone) the drives were in quick stop
-        // after the flood although every RPDO kept the command and no SYNC gap reached the
-        // RPDO timeout (not investigated yet).
-        println!(
-            "flood: drive states after it {:?}",
-            after.nodes[..3]
+        // On the instruction-count rig (tests/vcan/run-tests runs this binary there) the flood
+        // cost canio no cycle: 0 skipped, and every drive stayed in Operation enabled. In the
+        // two-vCPU guest on the host's clock the drives were twice found in quick stop after
+        // the flood (all three RPDO-timeout EMCYs at once, 0.73 s into it, with SYNC on time
+        // on the bus: as if the simulated robot, one process for the three drives, had not
+        // read the bus for 300 ms; not measured further), a guest whose stalls are the host's.
+        assert_eq!(
+            sync.skipped, 0,
+            "SYNC cycles skipped during the flood: {sync}"
+        );
+        let states: Vec<Option<porter_topics::Cia402State>> =
+            after.nodes[..3].iter().map(|n| n.cia402()).collect();
+        println!("flood: drive states after it {states:?}");
+        assert!(
+            states
                 .iter()
-                .map(|n| n.cia402_state)
-                .collect::<Vec<_>>()
+                .all(|s| *s == Some(porter_topics::Cia402State::OperationEnabled)),
+            "drives after the flood: {states:?} (quick stop: {:?})",
+            after.quick_stop()
         );
     }
 }

@@ -4,10 +4,13 @@
 //! `porter-sim scenario` (or `porter-sim up --scenario`). Judged by the plant's truth
 //! (`porter/sim/truth`), not by the estimator.
 //!
-//! Run through `tests/vcan/run-tests` (the host's vcan or a throwaway VM). The timeouts are the
-//! suite's widened ones (`TEST_TIMEOUTS`), because the guest stalls processes for up to
-//! ~180 ms; in the emulated guest the control rate is lowered to 250 Hz and the plant's to
-//! 500 Hz (`GUEST_RATES`, the reason is there); on a host with vcan the shipped 500 Hz / 1 kHz.
+//! Run through `tests/vcan/run-tests` (the host's vcan or a throwaway VM). The standing and
+//! start-order tests run with the suite's widened timeouts (`TEST_TIMEOUTS`) in the guest on
+//! the host's clock, which stalls processes for up to ~180 ms. The quick turn is judged at the
+//! spec with the shipped deadlines, on the instruction-count rig when there is no host vcan
+//! (`write_spec_config`, `on_icount_rig`). In a guest the control rate is 250 Hz and the
+//! plant's 500 Hz (`GUEST_RATES`, the reason is there); on a host with vcan the shipped
+//! 500 Hz / 1 kHz.
 
 use std::path::Path;
 use std::time::Duration;
@@ -164,46 +167,13 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
     assert!(left.is_empty(), "left behind: {left:#?}");
 }
 
-/// Commands stopping this long during the turn mean the machine stalled the stack [ms]: ten
-/// control periods at the guest's 250 Hz.
-const STALL_MS: f64 = 40.0;
+/// How far θ may depart from the closed roll loop (6) driven by the recorded θ_ref [rad]. The
+/// roll loop following (6) itself is asserted where time is simulated
+/// (crates/porter-control/tests/roll.rs: within 3 % of a step).
+const THETA_TRACK: f64 = 0.03;
 
-/// The MPC references coming this much slower than Ts on average in the turn's first second
-/// mean the machine stalled the MPC: its plan, made in steps of Ts, stretches out in time.
-const MPC_PERIOD_STALL: f64 = 1.25;
-
-/// Stalled fig7 runs repeated at most this often.
-const STALL_REPEATS: usize = 3;
-
-/// What the emulated guest adds to the live ZMP peak over the MPC's bound (0.080 m) [m].
-///
-/// The bound itself is asserted where time is simulated: `porter-sim paper --plant full` runs
-/// the same cores on the same plant (crates/porter-sim/tests/full_plant.rs, peak 0.0735 m).
-/// Live in the guest the inner loops run on two emulated CPUs shared by seven processes:
-/// unstalled runs measured 0.068–0.071 m in the previous session and 0.083–0.099 m on
-/// 2026-12-12 (with the watchdog process added), stalled ones up to 0.109 m. Here the live
-/// test checks the turn works through the real stack and stays well away from the support's
-/// edge (0.20 m); the figure against 0.080 m is printed and reported.
-const GUEST_Q_Y_MARGIN: f64 = 0.035;
-
-/// How far θ may depart from the closed roll loop (6) driven by the recorded θ_ref [rad]: 0.03
-/// where the stack runs in real time, [`GUEST_THETA_TRACK`] in the emulated guest.
-fn theta_track_bound() -> f64 {
-    if porter_e2e::in_guest() {
-        GUEST_THETA_TRACK
-    } else {
-        0.03
-    }
-}
-
-/// The same in the emulated guest [rad]. The roll loop following (6) itself is asserted where
-/// time is simulated (crates/porter-control/tests/roll.rs: within 3 % of a step). Live in the
-/// guest the posture drive saturates briefly at the turn's start (12.06 N·m) and θ lags (6): the
-/// runs measured 0.007–0.020 rad until 2026-12-12, then 0.015–0.077 rad in CI runs that were
-/// not stalled by the measures below (the command stream, the MPC's period, stale topics), as
-/// the host got busier. Here the live test checks that θ follows the reference through the
-/// real stack at all (the lean is 0.24 rad); the figure is printed and reported.
-const GUEST_THETA_TRACK: f64 = 0.10;
+/// The MPC's bound on |q_y| (the paper's 0.080 m, config mpc.bounds) [m].
+const Q_Y_BOUND: f64 = 0.080;
 
 struct Turn {
     /// The longest gap between actuator commands in the turn's first second [ms].
@@ -220,6 +190,11 @@ struct Turn {
     mpc_period_over_ts: f64,
     /// The MPC's step time in the turn: p50, p99, max [µs].
     mpc_step_us: (f64, f64, f64),
+    /// The same scenario and configuration in simulated time (porter_sim::full: the same cores
+    /// on the same plant, every process on time): its t90 [s].
+    t90_in_process: Option<f64>,
+    /// The MPC's Ts of the configuration [s].
+    ts: f64,
     stdout: String,
 }
 
@@ -233,7 +208,7 @@ fn up(scenario: &str, tag: &str) -> Turn {
 fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
     let root = ScratchRoot::new(tag);
     let dir = logdir(tag);
-    let cfg = porter_e2e::write_stack_config_with_preset(&dir, preset);
+    let cfg = porter_e2e::write_spec_config(&dir, preset);
     let out = dir.join("out");
     let mut p = Proc::spawn_as(
         "up",
@@ -290,6 +265,14 @@ fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
     // θ follows θ_ref as (6) does: the closed roll loop (6) driven by the recorded θ_ref
     // staircase, against the plant's θ.
     let c = porter_config::Config::load(&cfg).unwrap();
+    // After the live run, never beside it: the rig has one core.
+    let sc = porter_sim::paper::Scenario::ALL
+        .into_iter()
+        .find(|s| s.name() == scenario)
+        .expect("a paper scenario");
+    let in_process = porter_sim::full::run(&c, sc)
+        .unwrap_or_else(|e| panic!("{scenario} in simulated time: {e}"));
+    let t90_in_process = porter_sim::paper::Summary::of(&c, &in_process.trajectory).t90;
     let dt = rows[1][0] - rows[0][0];
     let model = porter_model::RollLoopModel::new(&c.roll_loop).discretize(dt);
     let mut x = nalgebra::Vector3::new(0.0, 0.0, rows[0][theta]);
@@ -327,134 +310,118 @@ fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
             run["mpc_step_in_turn"]["p99_us"].as_f64().unwrap(),
             run["mpc_step_in_turn"]["max_us"].as_f64().unwrap(),
         ),
+        t90_in_process,
+        ts: c.mpc.ts(),
         stdout,
     }
 }
 
+/// The rig a live test runs on, for its output.
+fn rig_name() -> &'static str {
+    if porter_e2e::on_icount_rig() {
+        "qemu's instruction-count guest (1 GIPS, one core)"
+    } else if porter_e2e::in_guest() {
+        "the emulated guest on the host's clock (its stalls are the host's: the spec may not hold)"
+    } else {
+        "the host"
+    }
+}
+
+/// Prints a live turn's figures.
+fn report(name: &str, m: &Turn) {
+    println!("{}", m.stdout);
+    println!(
+        "{name} live: t50 {:?} s, t90 {:?} s (in simulated time {:?} s, Ts {} s), peak |q_y| (3) {:.4} m (bound {Q_Y_BOUND}, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad (bound {THETA_TRACK}), tipped {}, longest command gap in the turn {:.1} ms, MPC period {:.2} Ts, MPC step {:.0} / {:.0} / {:.0} µs (p50 / p99 / max), safety in the turn: {}",
+        m.t50,
+        m.t90,
+        m.t90_in_process,
+        m.ts,
+        m.q_y_peak,
+        Q_Y_BOUND - m.q_y_peak,
+        m.tau_peak,
+        m.theta_track_max,
+        m.tipped,
+        m.command_gap_ms,
+        m.mpc_period_over_ts,
+        m.mpc_step_us.0,
+        m.mpc_step_us.1,
+        m.mpc_step_us.2,
+        if m.safety_in_turn.is_empty() {
+            "OK throughout".to_owned()
+        } else {
+            m.safety_in_turn.join(", ")
+        }
+    );
+}
+
+/// The live fig7 judged at the spec: the shipped deadlines and real-time scheduling
+/// ([`porter_e2e::write_spec_config`]), one run each, no repeat. tests/vcan/run-tests runs it
+/// on the instruction-count rig ([`porter_e2e::on_icount_rig`]), where the host's load cannot
+/// stall the stack: a late process there is the product's fault.
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound() {
-    let report = |name: &str, m: &Turn| {
-        println!("{}", m.stdout);
-        println!(
-            "{name} live: t50 {:?} s, t90 {:?} s, peak |q_y| (3) {:.4} m (bound 0.080, margin {:+.4} m), peak |τ| {:.2} N·m, max |θ − θ of (6)| {:.4} rad, tipped {}, longest command gap in the turn {:.1} ms, MPC period {:.2} Ts, MPC step {:.0} / {:.0} / {:.0} µs (p50 / p99 / max), safety in the turn: {}",
-            m.t50,
-            m.t90,
-            m.q_y_peak,
-            0.080 - m.q_y_peak,
-            m.tau_peak,
-            m.theta_track_max,
-            m.tipped,
-            m.command_gap_ms,
-            m.mpc_period_over_ts,
-            m.mpc_step_us.0,
-            m.mpc_step_us.1,
-            m.mpc_step_us.2,
-            if m.safety_in_turn.is_empty() {
-                "OK throughout".to_owned()
-            } else {
-                m.safety_in_turn.join(", ")
-            }
-        );
-    };
-    // Everything asserted of the MPC's run below.
-    let judged_ok = |m: &Turn| {
-        !m.tipped
-            && m.t90.is_some_and(|t| t <= 1.0)
-            && m.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN
-            && m.theta_track_max < theta_track_bound()
-    };
-    let mut runs = vec![up("fig7", "fig7")];
-    report("fig7 (MPC)", &runs[0]);
-    // A run the machine stalled during the transient measures the machine, not the
-    // controller: commands stopped for longer than STALL_MS (the drives held a torque through
-    // it), MPC references slower than MPC_PERIOD_STALL × Ts (its plan stretched out), or a
-    // process so late that the watchdog found its topic stale (control may fall back to the
-    // conventional reference). The emulated guest does this now and then, a real-time robot
-    // PC must not. A stalled run that fails is repeated, up to STALL_REPEATS times; the least
-    // stalled run is judged (chosen by the stall, not by the result).
-    let stale_in_turn = |m: &Turn| m.safety_in_turn.iter().any(|e| e.contains("-stale)"));
-    // 1 at a stall threshold.
-    let stall =
-        |m: &Turn| (m.command_gap_ms / STALL_MS).max(m.mpc_period_over_ts / MPC_PERIOD_STALL);
-    let stalled = |m: &Turn| stall(m) > 1.0 || stale_in_turn(m);
-    for again in 1..=STALL_REPEATS {
-        let last = runs.last().unwrap();
-        if judged_ok(last) || !stalled(last) {
-            break;
-        }
-        println!(
-            "fig7: the stack was stalled during the turn (commands stopped {:.0} ms, limit {STALL_MS} ms; MPC period {:.2} Ts, limit {MPC_PERIOD_STALL}; safety: {:?}): repeating ({again} of {STALL_REPEATS})",
-            last.command_gap_ms, last.mpc_period_over_ts, last.safety_in_turn
-        );
-        runs.push(up("fig7", &format!("fig7-again{again}")));
-        report("fig7 (MPC), repeated", runs.last().unwrap());
-    }
-    let mpc = runs
-        .into_iter()
-        .min_by(|a, b| {
-            stale_in_turn(a)
-                .cmp(&stale_in_turn(b))
-                .then(stall(a).total_cmp(&stall(b)))
-        })
-        .unwrap();
-    println!(
-        "fig7 judged: the least stalled run (commands stopped {:.1} ms, MPC period {:.2} Ts): peak |q_y| {:.4} m (bound 0.080 m, guest limit {:.3} m)",
-        mpc.command_gap_ms,
-        mpc.mpc_period_over_ts,
-        mpc.q_y_peak,
-        0.080 + GUEST_Q_Y_MARGIN
-    );
+    println!("rig: {}", rig_name());
+    let mpc = up("fig7", "fig7");
+    report("fig7 (MPC)", &mpc);
     let conventional = up("fig10", "fig10");
     report("fig10 (conventional (5))", &conventional);
-    // The paper's first future work through the real stack: Ts = 20 ms (issue 10).
-    let fast = up_with("fig7", "fig7-fast-20ms", Some("fast-20ms"));
-    report("fig7 (MPC, fast-20ms)", &fast);
-    assert!(!mpc.tipped, "{}", mpc.stdout);
+    assert_turn_at_spec("fig7", &mpc);
     assert!(
-        mpc.t90.is_some(),
-        "ω never reached 90 % of ω_refc\n{}",
-        mpc.stdout
-    );
-    assert!(
-        mpc.t90.unwrap() <= 1.0,
-        "t90 {:?} (safety in the turn: {:?})",
-        mpc.t90,
-        mpc.safety_in_turn
-    );
-    assert!(
-        mpc.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN,
-        "MPC: peak |q_y| {} m > 0.080 m + the guest's {GUEST_Q_Y_MARGIN} m",
-        mpc.q_y_peak
-    );
-    assert!(
-        mpc.theta_track_max < theta_track_bound(),
-        "θ vs (6): {} rad, bound {} rad",
-        mpc.theta_track_max,
-        theta_track_bound()
-    );
-    assert!(
-        conventional.q_y_peak > 0.080,
+        conventional.q_y_peak > Q_Y_BOUND,
         "conventional (5): peak |q_y| {} m within the bound",
         conventional.q_y_peak
     );
-    // fast-20ms: the same checks as the paper's Ts.
-    assert!(!fast.tipped, "fast-20ms: {}", fast.stdout);
+}
+
+/// The paper's first future work through the real stack: fig7 at Ts = 20 ms (the fast-20ms
+/// preset, issue 10), judged as [`fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound`].
+/// An expected failure on the instruction-count rig (tests/vcan/run-tests lists it with its
+/// reason): there the working set gives up at the turn's first step and the complete QP takes
+/// ~56 ms of the 1-GIPS core (Ts 20 ms) at SCHED_FIFO 50, above the simulated robot, whose IMU
+/// PDOs stop for more than the shipped 10 ms: the watchdog's imu-lost emergency, a tip-over.
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn fig7_fast_20ms_through_the_live_stack() {
+    println!("rig: {}", rig_name());
+    let fast = up_with("fig7", "fig7-fast-20ms", Some("fast-20ms"));
+    report("fig7 (MPC, fast-20ms)", &fast);
+    assert_turn_at_spec("fig7 fast-20ms", &fast);
+}
+
+/// The spec of a live MPC turn: no tip-over, safety OK throughout the turn, t90 at most one
+/// sample after the same run in simulated time, the true |q_y| within the MPC's bound, θ
+/// within [`THETA_TRACK`] of (6) driven by the recorded θ_ref.
+fn assert_turn_at_spec(name: &str, m: &Turn) {
     assert!(
-        fast.t90.is_some_and(|t| t <= 1.0),
-        "fast-20ms: t90 {:?} (safety in the turn: {:?})",
-        fast.t90,
-        fast.safety_in_turn
+        !m.tipped,
+        "{name}: tipped over (peak |q_y| {:.4} m, MPC step p99 {:.0} µs, safety in the turn: {:?})",
+        m.q_y_peak, m.mpc_step_us.1, m.safety_in_turn
     );
     assert!(
-        fast.q_y_peak <= 0.080 + GUEST_Q_Y_MARGIN,
-        "fast-20ms: peak |q_y| {} m > 0.080 m + the guest's {GUEST_Q_Y_MARGIN} m",
-        fast.q_y_peak
+        m.safety_in_turn.is_empty(),
+        "{name}: safety in the turn: {:?}",
+        m.safety_in_turn
+    );
+    let t90_in_process = m
+        .t90_in_process
+        .unwrap_or_else(|| panic!("{name}: ω never reached 90 % in simulated time"));
+    // t90 is a sample time (the grid of Ts): compared in samples.
+    let late_samples = m.t90.map(|t| ((t - t90_in_process) / m.ts).round() as i64);
+    assert!(
+        late_samples.is_some_and(|k| k <= 1),
+        "{name}: t90 {:?} s, in simulated time {t90_in_process} s: {late_samples:?} samples of Ts {} s later (at most 1)",
+        m.t90,
+        m.ts
     );
     assert!(
-        fast.theta_track_max < theta_track_bound(),
-        "fast-20ms: θ vs (6): {} rad, bound {} rad",
-        fast.theta_track_max,
-        theta_track_bound()
+        m.q_y_peak <= Q_Y_BOUND,
+        "{name}: peak |q_y| {} m > {Q_Y_BOUND} m",
+        m.q_y_peak
+    );
+    assert!(
+        m.theta_track_max < THETA_TRACK,
+        "{name}: θ vs (6): {} rad, bound {THETA_TRACK} rad",
+        m.theta_track_max
     );
 }
