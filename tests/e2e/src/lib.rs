@@ -133,7 +133,7 @@ pub fn write_test_config(dir: &Path) -> PathBuf {
 /// The configuration of the whole-stack tests: [`TEST_TIMEOUTS`], the shipped sensor noise,
 /// and [`GUEST_RATES`] in the guest.
 pub fn write_stack_config(dir: &Path) -> PathBuf {
-    write_stack_config_with_preset(dir, None)
+    write_config_with(dir, if in_guest() { &GUEST_RATES } else { &[] })
 }
 
 /// [`write_stack_config`] with the shipped rates and real-time scheduling also in the guest
@@ -141,9 +141,18 @@ pub fn write_stack_config(dir: &Path) -> PathBuf {
 /// SCHED_FIFO priorities are not time-sliced with the watchdog's node scan, which takes ~7 ms
 /// of its 1-GIPS core every 0.5 s).
 pub fn write_stack_config_shipped(dir: &Path) -> PathBuf {
-    let shipped = std::fs::read_to_string(config_path()).expect("shipped config");
+    write_checked(dir, &with_overrides(&shipped_text(), &[]))
+}
+
+/// The shipped configuration's text.
+fn shipped_text() -> String {
+    std::fs::read_to_string(config_path()).expect("shipped config")
+}
+
+/// Writes `text` as `dir`/porter.toml, checks it loads, returns its path.
+fn write_checked(dir: &Path, text: &str) -> PathBuf {
     let path = dir.join("porter.toml");
-    std::fs::write(&path, with_overrides(&shipped, &[])).unwrap();
+    std::fs::write(&path, text).unwrap();
     porter_config::Config::load(&path).expect("the test config is valid");
     path
 }
@@ -163,7 +172,7 @@ pub fn on_icount_rig() -> bool {
 /// MPC: measured in the instruction-count guest, the estimate came at 160 of 500 Hz and the
 /// robot tipped over standing); `preset` as the MPC's design.
 pub fn write_spec_config(dir: &Path, preset: Option<&str>) -> PathBuf {
-    let shipped = std::fs::read_to_string(config_path()).expect("shipped config");
+    let shipped = shipped_text();
     let mut text = if in_guest() {
         set_keys(
             &shipped,
@@ -176,25 +185,7 @@ pub fn write_spec_config(dir: &Path, preset: Option<&str>) -> PathBuf {
     if let Some(p) = preset {
         text = with_preset(&text, p);
     }
-    let path = dir.join("porter.toml");
-    std::fs::write(&path, text).unwrap();
-    porter_config::Config::load(&path).expect("the test config is valid");
-    path
-}
-
-/// [`write_stack_config`] with `preset` (a name of [mpc.presets.*]) as the MPC's design.
-pub fn write_stack_config_with_preset(dir: &Path, preset: Option<&str>) -> PathBuf {
-    let path = if in_guest() {
-        write_config_with(dir, &GUEST_RATES)
-    } else {
-        write_config_with(dir, &[])
-    };
-    if let Some(p) = preset {
-        let text = std::fs::read_to_string(&path).unwrap();
-        std::fs::write(&path, with_preset(&text, p)).unwrap();
-        porter_config::Config::load(&path).expect("the test config is valid");
-    }
-    path
+    write_checked(dir, &text)
 }
 
 /// `text` (a porter.toml) with [`TEST_TIMEOUTS`] and then `extra` (key, value) applied: the
@@ -244,12 +235,10 @@ pub fn without_realtime(text: &str) -> String {
 }
 
 fn write_config_with(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
-    let shipped = std::fs::read_to_string(config_path()).expect("shipped config");
-    let text = with_overrides(&shipped, extra);
-    let path = dir.join("porter.toml");
-    std::fs::write(&path, without_realtime(&text)).unwrap();
-    porter_config::Config::load(&path).expect("the test config is valid");
-    path
+    write_checked(
+        dir,
+        &without_realtime(&with_overrides(&shipped_text(), extra)),
+    )
 }
 
 /// A process we started; SIGTERM then SIGKILL on drop, and its stderr kept for the failure
