@@ -9,7 +9,9 @@
 //!
 //! Quick-stop policy: a stale command, a drive in Fault, a drive that left Operation enabled
 //! on its own, a lost heartbeat or TPDO stream, a node that rebooted or left Operational, bus-off,
-//! or [`Master::request_quick_stop`] latch a quick stop: every started drive gets the quick-stop
+//! or [`Master::request_quick_stop`] latch a quick stop (a lost heartbeat, TPDO stream or a
+//! reboot only once the drives have been enabled: before, they hold the enable until they
+//! clear, see `Master::latch_liveness`): every started drive gets the quick-stop
 //! controlword (0x0002) and zero torque. The latch holds until [`Master::request_reset`], which is
 //! refused while a cause remains; it resets faults with a rising edge of bit 7, checks that each
 //! drive really left Fault, and only then lets the walk enable the drives again.
@@ -819,6 +821,19 @@ impl Master {
         self.nodes.iter().position(|n| n.id == node)
     }
 
+    /// Latches a quick stop for a node's lost liveness (heartbeat, TPDO stream, reboot), once
+    /// the drives have been enabled since the master started. Before that nothing can move:
+    /// the loss is reported (event, counter) and holds the enable through [`Self::all_started`]
+    /// until it clears, instead of a latch that needs an operator's reset. At start-up the bus
+    /// is busiest (SDO configuration) and a node's first PDOs the least regular, and a latch
+    /// there left the stack never ready (seen on the instruction-count rig: the IMU's TPDOs
+    /// missing for 5 cycles 44–52 ms after its start, during the drives' configuration).
+    fn latch_liveness(&mut self, reason: QuickStopReason) {
+        if self.enabled_at_ns.is_some() {
+            self.latch(reason);
+        }
+    }
+
     fn latch(&mut self, reason: QuickStopReason) {
         let bit = 1u16 << reason.code();
         if self.qs_first.is_none() {
@@ -1096,7 +1111,7 @@ impl Master {
             match prev {
                 NodePhase::Operational => {
                     self.event(MasterEvent::UnexpectedBootUp { node });
-                    self.latch(QuickStopReason::NodeRebooted(node));
+                    self.latch_liveness(QuickStopReason::NodeRebooted(node));
                 }
                 NodePhase::Configuring => self.event(MasterEvent::UnexpectedBootUp { node }),
                 NodePhase::WaitingBootUp | NodePhase::Failed => {}
@@ -1335,7 +1350,7 @@ impl Master {
                 let node = n.id;
                 sat_inc(&mut self.counters.heartbeat_losses);
                 self.event(MasterEvent::HeartbeatLost { node, silent_ns });
-                self.latch(QuickStopReason::HeartbeatLost(node));
+                self.latch_liveness(QuickStopReason::HeartbeatLost(node));
             }
         }
     }
@@ -1431,7 +1446,7 @@ impl Master {
                     n.tpdo_lost = true;
                     sat_inc(&mut self.counters.tpdo_losses);
                     self.event(MasterEvent::TpdoLost { node });
-                    self.latch(QuickStopReason::TpdoLost(node));
+                    self.latch_liveness(QuickStopReason::TpdoLost(node));
                 }
             }
             let n = &self.nodes[i];

@@ -622,3 +622,104 @@ fn other_node_ids_and_scaling_work() {
     );
     assert_eq!(b.master.counters().unknown_id, 1);
 }
+
+#[test]
+fn a_tpdo_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
+    // Start-up: the IMU is started while the drives are still being configured by SDO. Its
+    // TPDOs missing then must not latch a quick stop that only an operator's reset clears
+    // (the stack was never ready on the instruction-count rig): the loss is reported and
+    // holds the enable, and the boot completes by itself once the TPDOs are back.
+    let mut b = Bench::new();
+    b.power_on();
+    let imu = n(4);
+    b.run_until(1000 * MS, |b| {
+        b.has_event(|e| *e == MasterEvent::Started { node: imu })
+    })
+    .expect("the IMU is started");
+    assert!(
+        !b.master.all_enabled(),
+        "the IMU starts before the drives are enabled"
+    );
+    b.imu.set_tpdo_fault(TpdoFault::Drop);
+    let t0 = b.now;
+    let lost = b
+        .run_until(100 * MS, |b| {
+            b.has_event(|e| *e == MasterEvent::TpdoLost { node: imu })
+        })
+        .expect("the loss is reported");
+    let cycles = u64::from(b.master.config().tpdo_missing_cycles);
+    assert!(lost - t0 <= (cycles + 1) * b.params.sync_period_ns());
+    assert_eq!(b.master.counters().tpdo_losses, 1);
+    // Long enough for every drive's configuration to finish: still no latch, nothing enabled.
+    b.run_for(300 * MS);
+    assert_eq!(b.master.quick_stop_reason(), None);
+    assert!(b.master.status(b.now).nodes[3].tpdo_lost);
+    for d in &b.drives {
+        assert_ne!(d.state(), State::OperationEnabled, "node {}", d.node());
+    }
+    assert!(!b.master.all_enabled());
+    // TPDOs back: restored, and the drives are enabled without a reset.
+    b.imu.set_tpdo_fault(TpdoFault::Normal);
+    let back = b.now;
+    let enabled = b
+        .run_until(100 * MS, |b| b.master.all_enabled())
+        .expect("enabled once the TPDOs are back");
+    assert!(b.has_event(|e| *e == MasterEvent::TpdoRestored { node: imu }));
+    // The walk takes three cycles after the first complete one (shutdown, switch on, enable).
+    // One cycle to see a TPDO again, then the walk's three steps (shutdown, switch on,
+    // enable) at two cycles each (the controlword goes with the RPDO after a SYNC, the drive's
+    // new state comes back with the next SYNC's TPDO), then the cycle that shows all enabled.
+    eprintln!(
+        "enabled {} µs after the TPDOs were back",
+        (enabled - back) / 1000
+    );
+    assert!(enabled - back <= 8 * b.params.sync_period_ns());
+    assert_eq!(b.master.quick_stop_reason(), None);
+    // Once the drives have been enabled, the same loss latches as before.
+    b.command = Some(TorqueCommand::default());
+    b.run_for(20 * MS);
+    b.imu.set_tpdo_fault(TpdoFault::Drop);
+    b.run_until(100 * MS, |b| b.master.quick_stop_reason().is_some())
+        .expect("latched after the first enable");
+    assert_eq!(
+        b.master.quick_stop_reason(),
+        Some(QuickStopReason::TpdoLost(imu))
+    );
+}
+
+#[test]
+fn a_heartbeat_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
+    // The drives are enabled ~100 ms after power-on, before a heartbeat timeout can pass; the
+    // IMU's missing TPDOs hold the enable here so that the heartbeat loss comes first.
+    let mut b = Bench::new();
+    b.power_on();
+    let imu = n(4);
+    let drive = n(2);
+    b.run_until(1000 * MS, |b| {
+        b.has_event(|e| *e == MasterEvent::Started { node: imu })
+    })
+    .expect("the IMU is started");
+    b.imu.set_tpdo_fault(TpdoFault::Drop);
+    b.run_until(1000 * MS, |b| {
+        b.has_event(|e| *e == MasterEvent::Started { node: drive })
+    })
+    .expect("drive 2 is started");
+    b.drives[1].set_heartbeat_muted(true);
+    b.run_until(2000 * MS, |b| {
+        b.has_event(|e| matches!(e, MasterEvent::HeartbeatLost { node, .. } if *node == drive))
+    })
+    .expect("the loss is reported");
+    assert_eq!(b.master.quick_stop_reason(), None);
+    assert!(b.master.status(b.now).nodes[1].heartbeat_lost);
+    b.imu.set_tpdo_fault(TpdoFault::Normal);
+    b.run_for(50 * MS);
+    assert!(
+        !b.master.all_enabled(),
+        "the lost heartbeat holds the enable"
+    );
+    b.drives[1].set_heartbeat_muted(false);
+    b.run_until(2000 * MS, |b| b.master.all_enabled())
+        .expect("enabled once the heartbeat is back");
+    assert!(b.has_event(|e| *e == MasterEvent::HeartbeatRestored { node: drive }));
+    assert_eq!(b.master.quick_stop_reason(), None);
+}

@@ -305,7 +305,6 @@ pub struct Controller {
     robot: Robot,
     gains: Gains,
     period: f64,
-    period_ns: u64,
     wheel_limit: f64,
     posture_limit: f64,
     estimate_stale_ns: u64,
@@ -331,7 +330,8 @@ pub struct Controller {
     source: ReferenceSource,
     reason: &'static str,
     engaged: bool,
-    last_sensor_stamp_ns: u64,
+    /// `sensor_seq` of the estimate the last control step was computed from.
+    stepped_sensor_seq: u64,
     last_sensor_seq: u64,
     last_sensor_stamp_seen_ns: u64,
     v_ref: f64,
@@ -360,7 +360,6 @@ impl Controller {
             robot: cfg.robot,
             gains: Gains::from_config(cfg),
             period,
-            period_ns: secs_to_ns(period),
             wheel_limit: c.wheel_torque_limit,
             posture_limit: c.posture_torque_limit,
             estimate_stale_ns: secs_to_ns(c.estimate_stale_periods * period),
@@ -387,7 +386,7 @@ impl Controller {
             source: ReferenceSource::Disabled,
             reason: "no estimate yet",
             engaged: false,
-            last_sensor_stamp_ns: 0,
+            stepped_sensor_seq: 0,
             last_sensor_seq: 0,
             last_sensor_stamp_seen_ns: 0,
             v_ref: 0.0,
@@ -543,12 +542,15 @@ impl Controller {
         }
 
         // Steps of the control grid since the last estimate (a missed one still advances the
-        // reference model and the integrators by its period).
-        let steps = if self.engaged && e.sensor_stamp_ns > self.last_sensor_stamp_ns {
-            let n = ((e.sensor_stamp_ns - self.last_sensor_stamp_ns) as f64
-                / self.period_ns as f64)
-                .round();
-            (n as u32).clamp(1, self.max_steps)
+        // reference model and the integrators by its period). Counted by the sensor frames'
+        // sequence numbers: canio publishes one frame per SYNC, complete or closed incomplete
+        // (docs/canio.md), so they count SYNC periods exactly. Their stamps are publication
+        // times: a cycle closed incomplete is stamped at the next SYNC and its successor ~1 ms
+        // later, and rounding the stamps advanced (6) three steps over two periods, a 4.6 N·m
+        // kick of the posture torque in the turn (seen on the instruction-count rig).
+        let steps = if self.engaged && e.sensor_seq > self.stepped_sensor_seq {
+            let n = (e.sensor_seq - self.stepped_sensor_seq).min(u64::from(self.max_steps));
+            n as u32
         } else {
             1
         };
@@ -561,7 +563,7 @@ impl Controller {
             self.yaw_integral = 0.0;
             self.x_r = Vector3::new(0.0, e.theta_dot, e.theta);
         }
-        self.last_sensor_stamp_ns = e.sensor_stamp_ns;
+        self.stepped_sensor_seq = e.sensor_seq;
         let dt = f64::from(steps) * self.period;
 
         // Source and references.

@@ -404,3 +404,52 @@ fn the_safety_state_narrows_the_source_and_a_reset_bumps_the_counter() {
     }
     assert_eq!(c.source(), ReferenceSource::Mpc);
 }
+
+/// The roll reference model (6) advances by the SYNC periods the sensor frames count, not by
+/// their publication stamps. The pattern is the one recorded on the instruction-count rig: a
+/// cycle closed incomplete is published at the next SYNC (a period late) and its successor
+/// 0.7 ms after it. Rounding the stamps stepped (6) twice, then once: one step ahead for good,
+/// a 4.6 N·m posture-torque kick 44 ms after a θ_ref step.
+#[test]
+fn a_late_published_frame_does_not_advance_the_roll_reference_model() {
+    let cfg = common::cfg();
+    let period = (1e9 / cfg.can.control_rate_hz) as u64;
+    let (v, w) = (cfg.scenario.v_ref, 1.5);
+    let mut regular = Controller::new(&cfg);
+    let mut jittered = Controller::new(&cfg);
+    for c in [&mut regular, &mut jittered] {
+        c.on_motion(T0, &motion_command(T0, v, w));
+        c.on_reference(T0, &mpc_reference(T0, -0.19, w));
+    }
+    let late = 20u64;
+    let mut worst = 0.0f64;
+    for k in 1..=60u64 {
+        let sync = T0 + k * period;
+        let stamp = match k {
+            _ if k == late => sync + period,
+            _ if k == late + 1 => sync + period + 700_000,
+            _ => sync + 200_000,
+        };
+        if k == 11 {
+            // A θ_ref step, as when a new MPC sample arrives.
+            for c in [&mut regular, &mut jittered] {
+                c.on_reference(sync, &mpc_reference(sync, -0.2111, w));
+            }
+        }
+        let mut e = estimate(sync + 200_000, k);
+        e.v = v;
+        let a = regular.on_estimate(sync + 200_000, &e);
+        e.header.stamp_ns = stamp;
+        e.sensor_stamp_ns = stamp;
+        let b = jittered.on_estimate(stamp, &e);
+        let (ta, tb) = (regular.terms(), jittered.terms());
+        assert_eq!(
+            (ta.theta_d, ta.theta_dot_d, ta.theta_ddot_d),
+            (tb.theta_d, tb.theta_dot_d, tb.theta_ddot_d),
+            "frame {k}: (6) advanced differently"
+        );
+        worst = worst.max((a.posture_torque - b.posture_torque).abs());
+    }
+    eprintln!("largest posture-torque difference: {worst:.3e} N·m");
+    assert!(worst < 1e-9, "{worst}");
+}

@@ -183,26 +183,32 @@ fn safety_level(s: &Value) -> String {
         .to_owned()
 }
 
-/// The watchdog's "safety level" transitions to `to` logged after `since_s`, with their times.
-fn transitions_to(to: &str, since_s: f64) -> Vec<f64> {
+/// The "safety level" transitions to `to` that the watchdog process `pid` logged after
+/// `since_s`, with their times. By process, not only by time: journald stamps an entry when it
+/// reads it, so the previous watchdog's last transitions (its stop) can carry a later time.
+fn transitions_to(to: &str, since_s: f64, pid: &str) -> Vec<f64> {
     journal("porter-watchdog")
         .iter()
-        .filter(|e| field(e, "MESSAGE") == "safety level" && field(e, "F_TO") == to)
+        .filter(|e| {
+            field(e, "MESSAGE") == "safety level"
+                && field(e, "F_TO") == to
+                && field(e, "_PID") == pid
+        })
         .map(mono_s)
         .filter(|&t| t > since_s)
         .collect()
 }
 
-/// What a person would look at: every unit's state and STATUS= line, the status CLI's table,
-/// the journal's tail.
-/// Every safety-level transition the watchdog logged after `since_s`: (time after, from, to, reason).
-fn all_transitions(since_s: f64) -> Vec<(String, String, String, String)> {
+/// Every safety-level transition the watchdog logged after `since_s`: (time after, watchdog
+/// PID, from, to, reason).
+fn all_transitions(since_s: f64) -> Vec<(String, String, String, String, String)> {
     journal("porter-watchdog")
         .iter()
         .filter(|e| field(e, "MESSAGE") == "safety level" && mono_s(e) > since_s)
         .map(|e| {
             (
                 format!("{:+.2} s", mono_s(e) - since_s),
+                format!("pid {}", field(e, "_PID")),
                 field(e, "F_FROM").to_owned(),
                 field(e, "F_TO").to_owned(),
                 field(e, "F_TEXT").to_owned(),
@@ -211,6 +217,8 @@ fn all_transitions(since_s: f64) -> Vec<(String, String, String, String)> {
         .collect()
 }
 
+/// What a person would look at: every unit's state and STATUS= line, the status CLI's table,
+/// the journal's tail.
 fn dump_state() -> String {
     let mut s = String::new();
     for u in UNITS
@@ -436,6 +444,15 @@ fn porter_under_systemd() {
         "measured: safety level OK {:.1} s after `systemctl start`",
         ok_at - start_s
     );
+    // This start's watchdog: systemd restarts others below, never this one.
+    let watchdog_pid = prop("porter-watchdog", "MainPID");
+    let earlier: Vec<_> = all_transitions(start_s)
+        .into_iter()
+        .filter(|t| t.1 != format!("pid {watchdog_pid}"))
+        .collect();
+    println!(
+        "measured: transitions of the previous watchdog stamped after this start: {earlier:?}"
+    );
     std::thread::sleep(Duration::from_secs(3));
     let s = status_json(false);
     assert_eq!(safety_level(&s), "ok", "{s:#}");
@@ -456,8 +473,10 @@ fn porter_under_systemd() {
         );
     }
     assert!(
-        transitions_to("emergency", start_s).is_empty(),
-        "no EMERGENCY while standing"
+        transitions_to("emergency", start_s, &watchdog_pid).is_empty(),
+        "no EMERGENCY while standing: {:?}\n{}",
+        all_transitions(start_s),
+        dump_state()
     );
     println!("measured: standing: q_y {:+.4} m (bound {q_y_max} m)", q_y);
 
@@ -499,7 +518,9 @@ fn porter_under_systemd() {
     })
     .unwrap_or_else(|| panic!("the MPC was not restarted\n{}", dump_state()));
     let degraded = wait_for(Duration::from_secs(10), || {
-        transitions_to("degraded", kill_s).first().copied()
+        transitions_to("degraded", kill_s, &watchdog_pid)
+            .first()
+            .copied()
     })
     .unwrap_or_else(|| {
         panic!(
@@ -509,7 +530,9 @@ fn porter_under_systemd() {
         )
     });
     let ok_again = wait_for(Duration::from_secs(30), || {
-        transitions_to("ok", degraded).first().copied()
+        transitions_to("ok", degraded, &watchdog_pid)
+            .first()
+            .copied()
     })
     .unwrap_or_else(|| panic!("not OK again after the MPC's restart\n{}", dump_state()));
     println!(
@@ -520,8 +543,9 @@ fn porter_under_systemd() {
         ok_again - kill_s
     );
     assert!(
-        transitions_to("emergency", start_s).is_empty(),
-        "the MPC's death is not an emergency"
+        transitions_to("emergency", start_s, &watchdog_pid).is_empty(),
+        "the MPC's death is not an emergency: {:?}",
+        all_transitions(start_s)
     );
 
     // --- SIGSTOP: systemd's watchdog kills the process WatchdogSec after its last ping. ---

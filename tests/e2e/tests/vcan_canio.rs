@@ -433,101 +433,96 @@ fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
-    for attempt in 0..2 {
-        let mut st = Stack::start("hb-loss", &["--inject", "4:wheel_right:heartbeat-stop"]);
-        st.wait_enabled(Duration::from_secs(10));
-        st.command([0.2, 0.2, 0.0]);
-        let cfg = st.cfg.clone();
-        let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
-        let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
-            s.nodes[1].heartbeat_lost != 0
-        })
-        .unwrap_or_else(|| panic!("heartbeat loss never reported; {}", st.logs()));
-        let last_hb = st
-            .sniffer
-            .snapshot()
+    let mut st = Stack::start("hb-loss", &["--inject", "4:wheel_right:heartbeat-stop"]);
+    st.wait_enabled(Duration::from_secs(10));
+    st.command([0.2, 0.2, 0.0]);
+    let cfg = st.cfg.clone();
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
+        s.nodes[1].heartbeat_lost != 0
+    })
+    .unwrap_or_else(|| panic!("heartbeat loss never reported; {}", st.logs()));
+    let last_hb = st
+        .sniffer
+        .snapshot()
+        .iter()
+        .filter(|s| s.frame.id() == 0x702 && s.t_ns < seen_ns)
+        .map(|s| s.t_ns)
+        .max()
+        .unwrap();
+    // The first quick-stop controlword to `node_id` after the last heartbeat.
+    let quick_stop_after = |frames: &[porter_e2e::Seen], node_id: u16| {
+        frames
             .iter()
-            .filter(|s| s.frame.id() == 0x702 && s.t_ns < seen_ns)
-            .map(|s| s.t_ns)
-            .max()
-            .unwrap();
-        // DriveStatus may report the loss before the quick-stop RPDOs of the next SYNC reach
-        // the sniffer: wait for them (or 2 s) before looking.
-        // The first quick-stop controlword to `node_id` after the last heartbeat.
-        let quick_stop_after = |frames: &[porter_e2e::Seen], node_id: u16| {
-            frames
-                .iter()
-                .find(|s| {
-                    s.t_ns > last_hb
-                        && s.frame.id() == 0x200 + node_id
-                        && decode_drive_rpdo1(&s.frame)
-                            .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
-                })
-                .cloned()
-        };
-        let waited = std::time::Instant::now();
-        let frames = loop {
-            let frames = st.sniffer.snapshot();
-            if [1u16, 3]
-                .iter()
-                .all(|&n| quick_stop_after(&frames, n).is_some())
-                || waited.elapsed() > Duration::from_secs(2)
-            {
-                break frames;
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        };
-        // canio's own reaction on the bus: quick-stop controlwords to the other drives, which must
-        // have been running normally until then. When they were not, the machine had stalled the
-        // stack past even the widened timeouts before the fault (the drives stopped on their own):
-        // that run measured the machine, not the reaction, and is repeated once.
-        let stopped_before: Vec<u16> = [1u16, 3]
-            .into_iter()
-            .filter(|&node_id| {
-                let cw = frames
-                    .iter()
-                    .rfind(|s| s.t_ns <= last_hb && s.frame.id() == 0x200 + node_id)
-                    .and_then(|s| decode_drive_rpdo1(&s.frame).ok())
-                    .expect("RPDOs before the loss")
-                    .1
-                    .controlword;
-                is_quick_stop_cw(cw)
+            .find(|s| {
+                s.t_ns > last_hb
+                    && s.frame.id() == 0x200 + node_id
+                    && decode_drive_rpdo1(&s.frame)
+                        .is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
             })
-            .collect();
-        if !stopped_before.is_empty() {
-            assert!(
-                attempt == 0,
-                "drives {stopped_before:?} were already quick-stopped before the loss, again; {}",
-                st.logs()
-            );
-            println!(
-                "heartbeat loss: drives {stopped_before:?} already quick-stopped before the fault (the machine stalled the stack); repeating once"
-            );
-            continue;
+            .cloned()
+    };
+    // DriveStatus may report the loss before the quick-stop RPDOs of the next SYNC reach the
+    // sniffer: wait for them (or 2 s) before looking.
+    let waited = std::time::Instant::now();
+    let frames = loop {
+        let frames = st.sniffer.snapshot();
+        if [1u16, 3]
+            .iter()
+            .all(|&n| quick_stop_after(&frames, n).is_some())
+            || waited.elapsed() > Duration::from_secs(2)
+        {
+            break frames;
         }
-        for node_id in [1u16, 3] {
-            let qs = quick_stop_after(&frames, node_id)
-                .unwrap_or_else(|| panic!("no quick stop to drive {node_id}; {}", st.logs()));
-            let react_ms = ms(qs.t_ns - last_hb);
-            println!(
-                "drive 2 heartbeat lost → quick stop to drive {node_id} {react_ms:.1} ms after its last heartbeat (timeout {} ms); DriveStatus saw it {:.1} ms after",
-                cfg.can.node_heartbeat_timeout_ms,
-                ms(seen_ns - last_hb)
-            );
-            // Detected at the timeout (not before), acted on at the next SYNC.
-            let timeout = f64::from(cfg.can.node_heartbeat_timeout_ms);
-            assert!(
-                react_ms >= timeout - 1.0,
-                "reported early: {react_ms:.1} ms"
-            );
-            assert!(
-                react_ms <= timeout + SCHEDULING_SLACK_MS,
-                "{react_ms:.1} ms"
-            );
-        }
-        assert_ne!(status.quick_stop_reason, 0, "DriveStatus says why");
-        return;
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    // The other drives ran normally until the loss: a quick stop before it had another cause,
+    // and this run would not measure the heartbeat's reaction. On the instruction-count rig the
+    // host cannot stall the stack, so that is a fault (no repeat).
+    for node_id in [1u16, 3] {
+        let cw = frames
+            .iter()
+            .rfind(|s| s.t_ns <= last_hb && s.frame.id() == 0x200 + node_id)
+            .and_then(|s| decode_drive_rpdo1(&s.frame).ok())
+            .expect("RPDOs before the loss")
+            .1
+            .controlword;
+        assert!(
+            !is_quick_stop_cw(cw),
+            "drive {node_id} was already quick-stopped before the heartbeat loss; {}",
+            st.logs()
+        );
     }
+    for node_id in [1u16, 3] {
+        let qs = quick_stop_after(&frames, node_id)
+            .unwrap_or_else(|| panic!("no quick stop to drive {node_id}; {}", st.logs()));
+        let react_ms = ms(qs.t_ns - last_hb);
+        println!(
+            "drive 2 heartbeat lost → quick stop to drive {node_id} {react_ms:.1} ms after its last heartbeat (timeout {} ms); DriveStatus saw it {:.1} ms after",
+            cfg.can.node_heartbeat_timeout_ms,
+            ms(seen_ns - last_hb)
+        );
+        // Detected at the timeout (not before), acted on at the next SYNC.
+        let timeout = f64::from(cfg.can.node_heartbeat_timeout_ms);
+        assert!(
+            react_ms >= timeout - 1.0,
+            "reported early: {react_ms:.1} ms"
+        );
+        assert!(
+            react_ms <= timeout + SCHEDULING_SLACK_MS,
+            "{react_ms:.1} ms"
+        );
+    }
+    // The reason is the heartbeat's own: the first reason canio latched (it keeps the first).
+    let (_, later) = wait_status(&node, Duration::from_secs(2), |s| s.quick_stop_reason != 0)
+        .unwrap_or_else(|| panic!("no quick-stop reason in DriveStatus; {}", st.logs()));
+    assert_eq!(
+        porter_topics::QuickStopReason::from_code(later.quick_stop_reason),
+        Some(porter_topics::QuickStopReason::HeartbeatLost),
+        "DriveStatus says why (at the loss: {}); {}",
+        status.quick_stop_reason,
+        st.logs()
+    );
 }
 
 #[test]
@@ -679,64 +674,42 @@ fn random_frames_are_counted_and_the_command_stream_survives() {
     }
 }
 
-/// Quick-stop reasons a stalled guest latches on its own (an IMU PDO or the command stream
-/// late): with one of them latched first, a run cannot show the EMCY's own reaction.
-const STALL_REASONS: [porter_topics::QuickStopReason; 2] = [
-    porter_topics::QuickStopReason::ImuLost,
-    porter_topics::QuickStopReason::CommandStale,
-];
-
-/// Runs of the EMCY test at most: a run in which a stall latched its own reason first is
-/// repeated.
-const EMCY_ATTEMPTS: usize = 3;
-
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn an_emcy_from_a_drive_reaches_drive_status() {
     use porter_topics::QuickStopReason;
-    for attempt in 1..=EMCY_ATTEMPTS {
-        let st = Stack::start(
-            &format!("emcy-{attempt}"),
-            &["--inject", "4:posture:emcy=0x2310"],
-        );
-        st.wait_enabled(Duration::from_secs(10));
-        let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
-        let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
-            s.nodes[2].last_emcy_code == 0x2310
-        })
-        .unwrap_or_else(|| panic!("EMCY never reached DriveStatus; {}", st.logs()));
-        let emcy = st
-            .sniffer
-            .snapshot()
-            .into_iter()
-            .find(|s| s.frame.id() == 0x083 && s.frame.data().starts_with(&[0x10, 0x23]))
-            .expect("the EMCY on the bus");
-        println!(
-            "EMCY 0x2310 from the posture drive in DriveStatus {:.1} ms after it was on the bus (emcy_count {})",
-            ms(seen_ns - emcy.t_ns),
-            status.nodes[2].emcy_count
-        );
-        assert!(status.nodes[2].emcy_count >= 1);
-        assert_eq!(status.nodes[2].node_id, 3);
-        // A faulted drive quick-stops everyone: canio latches the reason at its next cycle.
-        let (_, later) = wait_status(&node, Duration::from_secs(2), |s| s.quick_stop_reason != 0)
-            .unwrap_or_else(|| panic!("no quick-stop reason after the fault; {}", st.logs()));
-        let reason = QuickStopReason::from_code(later.quick_stop_reason);
-        if reason == Some(QuickStopReason::DriveFault) {
-            return;
-        }
-        let stalled = reason.is_some_and(|r| STALL_REASONS.contains(&r));
-        assert!(
-            stalled && attempt < EMCY_ATTEMPTS,
-            "quick-stop reason {reason:?}, not drive-fault (attempt {attempt} of \
-             {EMCY_ATTEMPTS}); {}",
-            st.logs()
-        );
-        println!(
-            "attempt {attempt}: the guest stalled the stack, which latched {reason:?} before the \
-             EMCY's drive-fault: repeating"
-        );
-    }
+    let st = Stack::start("emcy", &["--inject", "4:posture:emcy=0x2310"]);
+    st.wait_enabled(Duration::from_secs(10));
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (seen_ns, status) = wait_status(&node, Duration::from_secs(15), |s| {
+        s.nodes[2].last_emcy_code == 0x2310
+    })
+    .unwrap_or_else(|| panic!("EMCY never reached DriveStatus; {}", st.logs()));
+    let emcy = st
+        .sniffer
+        .snapshot()
+        .into_iter()
+        .find(|s| s.frame.id() == 0x083 && s.frame.data().starts_with(&[0x10, 0x23]))
+        .expect("the EMCY on the bus");
+    println!(
+        "EMCY 0x2310 from the posture drive in DriveStatus {:.1} ms after it was on the bus (emcy_count {})",
+        ms(seen_ns - emcy.t_ns),
+        status.nodes[2].emcy_count
+    );
+    assert!(status.nodes[2].emcy_count >= 1);
+    assert_eq!(status.nodes[2].node_id, 3);
+    // A faulted drive quick-stops everyone: canio latches the reason at its next cycle, and
+    // the reason is the fault's own. On the instruction-count rig the host cannot stall the
+    // stack into latching another reason first (the two-vCPU guest did: IMU lost, command
+    // stale), so there is no repeat.
+    let (_, later) = wait_status(&node, Duration::from_secs(2), |s| s.quick_stop_reason != 0)
+        .unwrap_or_else(|| panic!("no quick-stop reason after the fault; {}", st.logs()));
+    assert_eq!(
+        QuickStopReason::from_code(later.quick_stop_reason),
+        Some(QuickStopReason::DriveFault),
+        "{}",
+        st.logs()
+    );
 }
 
 fn ip_link(iface: &str, state: &str) {
