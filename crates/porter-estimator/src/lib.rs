@@ -1,9 +1,10 @@
 //! porter-estimator: the state estimator as a library (functional core, no I/O, no clock).
 //!
 //! [`Estimator::update`] takes one [`SensorFrame`] (one SYNC cycle) and returns one
-//! [`StateEstimate`]. Time is the frame's `header.stamp_ns`; the frames are sampled on the SYNC
-//! grid, so the step `dt` is the stamp difference rounded to whole control periods (at least
-//! one): canio's publish jitter does not reach the derivatives.
+//! [`StateEstimate`]. Time is the frame's `sync_stamp_ns`, the SYNC that sampled it, not its
+//! publication stamp: a cycle closed incomplete is published at the next SYNC and its successor
+//! within a millisecond, which counted as two periods and then one. The step `dt` is the
+//! difference of the SYNC stamps rounded to whole control periods (at least one).
 //!
 //! Sign conventions: docs of the workspace (`x` forward, `y` left, `z` up; pitch ψ > 0 leans
 //! forward; roll θ of the upper body about the base's x axis; the IMU on the upper body at the
@@ -154,9 +155,9 @@ pub enum ResetReason {
     Start,
     /// [`Estimator::reset`] was called.
     Requested,
-    /// More than `max_gap_periods` control periods since the previous frame.
+    /// More than `max_gap_periods` control periods since the previous frame's SYNC.
     Gap,
-    /// The stamp did not increase (a replay, a bogus frame).
+    /// The SYNC stamp did not increase (canio restarted, a replay, a bogus frame).
     StampNotIncreasing,
     /// A filtered input came back after an outage of more than `max_gap_periods`.
     InputOutage,
@@ -399,7 +400,7 @@ impl Estimator {
     /// One sensor frame in, one estimate out. See the crate docs.
     pub fn update(&mut self, frame: &SensorFrame) -> StateEstimate {
         self.seq += 1;
-        let stamp = frame.header.stamp_ns;
+        let stamp = frame.sync_stamp_ns;
         let (mut reset, elapsed) = match (self.pending_reset.take(), self.last_stamp_ns) {
             (Some(reason), _) => (Some(reason), 1.0),
             (None, None) => (Some(ResetReason::Start), 1.0),
@@ -601,7 +602,7 @@ impl Estimator {
         let held_for_s = if self.fresh & input::ROLL_POSITION != 0 {
             0.0
         } else {
-            frame.header.stamp_ns.saturating_sub(self.theta_stamp_ns) as f64 * 1e-9
+            frame.sync_stamp_ns.saturating_sub(self.theta_stamp_ns) as f64 * 1e-9
         };
         let theta = self.held.theta + x.theta_dot * held_for_s.min(p.hold_periods * p.period_s);
         let settled = self.since_reset > p.settle_frames;

@@ -32,6 +32,7 @@ fn updates_do_not_allocate() {
         if k % 1_000 == 500 {
             // A repeated stamp: not increasing, a reset.
             frames[k].header.stamp_ns = frames[k - 1].header.stamp_ns;
+            frames[k].sync_stamp_ns = frames[k - 1].sync_stamp_ns;
         }
     }
     for (k, f) in frames.iter_mut().enumerate() {
@@ -50,6 +51,7 @@ fn updates_do_not_allocate() {
     // Gaps: shift the second half by 50 ms.
     for f in frames[5_000..].iter_mut() {
         f.header.stamp_ns += 50_000_000;
+        f.sync_stamp_ns += 50_000_000;
     }
     let mut est = Estimator::new(&cfg);
     let mut valid = 0usize;

@@ -121,7 +121,8 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
     const BURST: u64 = 10;
     const BURSTS: u64 = 30;
     const PAUSE_AFTER: u64 = 15;
-    // The pause shows in the stamps too: the estimator resets on the gap (so does the local one).
+    // The pause shows in the SYNC stamps too: the estimator resets on the gap (so does the
+    // local one).
     let pause_ns = 300_000_000;
     let mut shift_ns = 0;
     for burst in 0..BURSTS {
@@ -135,7 +136,8 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
             assert_eq!(count(&during, "resumed"), 0, "{during:?}");
         }
         for i in burst * BURST..(burst + 1) * BURST {
-            let frame = synth.frame(i, &motion(i as f64 * 0.002));
+            let mut frame = synth.frame(i, &motion(i as f64 * 0.002));
+            frame.sync_stamp_ns += shift_ns;
             let stamp = frame.header.stamp_ns + shift_ns;
             let seq = frames.publish_at(stamp, frame).unwrap();
             let mut sent = frame;

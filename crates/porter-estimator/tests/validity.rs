@@ -281,6 +281,7 @@ fn frames(
         .map(|i| {
             let mut f = synth.frame(i, &turn(i as f64 * 0.002));
             f.header.stamp_ns = f.header.stamp_ns.wrapping_add_signed(shift_ns);
+            f.sync_stamp_ns = f.sync_stamp_ns.wrapping_add_signed(shift_ns);
             let e = est.update(&f);
             (e.validity, e)
         })
@@ -401,6 +402,7 @@ fn garbage_never_panics_and_never_comes_out_non_finite() {
             _ => stamp.wrapping_add(2_000_000),
         };
         f.header.stamp_ns = stamp;
+        f.sync_stamp_ns = stamp;
         f.header.seq = i;
         let e = est.update(&f);
         assert!(finite(&e), "frame {i}: {e:?} from {f:?}");
@@ -488,4 +490,32 @@ fn a_held_theta_is_carried_on_with_theta_dot() {
     println!("θ over 3 missing posture PDOs: worst error {worst:.2e} rad (frozen: 1.8e-3)");
     // Frozen, the error would grow 0.3 rad/s × 2 ms per frame: 0.6, 1.2, 1.8 mrad.
     assert!(worst < 3e-4, "{worst}");
+}
+
+/// The filters step by the SYNC that sampled each frame, not by its publication stamp. The
+/// pattern is the one recorded on the instruction-count rig: a cycle closed incomplete (every
+/// PDO missing) is published at the next SYNC, a period late, and its successor 0.7 ms after
+/// it. Counted from the publication stamps, that was two periods and then one.
+#[test]
+fn a_late_published_frame_steps_the_filters_by_its_sync() {
+    let (mut regular, mut synth, k) = settled(300);
+    let mut late = regular.clone();
+    let period = (synth.period_s() * 1e9) as u64;
+    for i in k..k + 40 {
+        let mut f = synth.frame(i, &turn(i as f64 * 0.002));
+        if i == k + 10 {
+            f.missing = 0xff;
+        }
+        let a = regular.update(&f);
+        // The same frames, published as on the rig.
+        if i == k + 10 {
+            f.header.stamp_ns += period;
+        } else if i == k + 11 {
+            f.header.stamp_ns += 700_000;
+        }
+        let mut b = late.update(&f);
+        b.header = a.header;
+        b.sensor_stamp_ns = a.sensor_stamp_ns;
+        assert_eq!(b, a, "frame {i}");
+    }
 }

@@ -124,10 +124,63 @@ pub const IDEAL_SENSORS: [(&str, &str); 7] = [
     ("torque_noise", "0.0"),
 ];
 
-/// Writes the shipped configuration with [`TEST_TIMEOUTS`] and [`IDEAL_SENSORS`] into `dir`
-/// (the bus tests); returns its path.
+/// The bus tests' configuration (vcan_canio), written into `dir`; returns its path. On the
+/// instruction-count rig: the shipped file with every deadline and the real-time scheduling as
+/// shipped, and [`IDEAL_SENSORS`]. Elsewhere (the host's clock, which stalls processes for up
+/// to ~200 ms): [`TEST_TIMEOUTS`] and [`IDEAL_SENSORS`], at the normal scheduler.
 pub fn write_test_config(dir: &Path) -> PathBuf {
-    write_config_with(dir, &IDEAL_SENSORS)
+    if on_icount_rig() {
+        write_checked(
+            dir,
+            &set_keys(
+                &shipped_text(),
+                &IDEAL_SENSORS,
+                "ideal sensors for the bus tests",
+            ),
+        )
+    } else {
+        write_config_with(dir, &IDEAL_SENSORS)
+    }
+}
+
+/// The stall probe's figures of the guest the tests run in (tests/e2e/src/bin/stall_probe.rs,
+/// run by tests/vcan/run-tests before the tests; `PORTER_STALL_PROBE` names its JSON).
+#[derive(Debug, Clone, Copy)]
+pub struct StallProbe {
+    /// Wake-up lateness of 1 ms sleeps, p99 [ms].
+    pub late_p99_ms: f64,
+    /// … and the largest [ms].
+    pub late_max_ms: f64,
+}
+
+/// Reads the stall probe of this guest (`PORTER_STALL_PROBE`), with the reason when it cannot.
+pub fn stall_probe() -> anyhow::Result<StallProbe> {
+    let path = std::env::var("PORTER_STALL_PROBE").context(
+        "PORTER_STALL_PROBE is not set: run the vcan tests through tests/vcan/run-tests",
+    )?;
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {path}"))?;
+    let j: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {path}"))?;
+    let get = |k: &str| {
+        j[k].as_f64()
+            .with_context(|| format!("{path}: no number {k}"))
+    };
+    Ok(StallProbe {
+        late_p99_ms: get("late_p99_ms")?,
+        late_max_ms: get("late_max_ms")?,
+    })
+}
+
+/// How late a process may act on a deadline where the tests run [ms]: on the
+/// instruction-count rig the stall probe's p99 (measured at the suite's start); elsewhere
+/// [`SCHEDULING_SLACK_MS`], the host clock's stalls.
+pub fn scheduling_slack_ms() -> f64 {
+    if on_icount_rig() {
+        let p = stall_probe().unwrap_or_else(|e| panic!("the rig's stall probe: {e:#}"));
+        p.late_p99_ms
+    } else {
+        SCHEDULING_SLACK_MS
+    }
 }
 
 /// The configuration of the whole-stack tests: [`TEST_TIMEOUTS`], the shipped sensor noise,

@@ -183,16 +183,16 @@ fn safety_level(s: &Value) -> String {
         .to_owned()
 }
 
-/// The "safety level" transitions to `to` that the watchdog process `pid` logged after
-/// `since_s`, with their times. By process, not only by time: journald stamps an entry when it
-/// reads it, so the previous watchdog's last transitions (its stop) can carry a later time.
-fn transitions_to(to: &str, since_s: f64, pid: &str) -> Vec<f64> {
+/// The "safety level" transitions to `to` logged after `since_s` by any watchdog process but
+/// `not_pid`, with their times. journald stamps an entry when it reads it, so the previous
+/// start's watchdog's last transitions (at its stop) can carry a later time than the stop.
+fn transitions_to(to: &str, since_s: f64, not_pid: &str) -> Vec<f64> {
     journal("porter-watchdog")
         .iter()
         .filter(|e| {
             field(e, "MESSAGE") == "safety level"
                 && field(e, "F_TO") == to
-                && field(e, "_PID") == pid
+                && field(e, "_PID") != not_pid
         })
         .map(mono_s)
         .filter(|&t| t > since_s)
@@ -244,16 +244,21 @@ fn dump_state() -> String {
     let (_, ps, _) = run(&["ps", "-eo", "pid,pcpu,cputime,comm", "--sort=-pcpu"]);
     s += &ps.lines().take(15).collect::<Vec<_>>().join("\n");
     s += "\n";
+    // The journal's last 80 lines of porter's units but canio's once-a-second SYNC-overrun
+    // line, which in the emulated guest fills any fixed-size tail and hides what happened.
     let (_, j, _) = run(&[
         "journalctl",
         "-b",
         "--no-pager",
-        "-n",
-        "60",
+        "-o",
+        "short-monotonic",
         "-u",
         "porter*",
     ]);
-    s + &j
+    let lines: Vec<&str> = j.lines().filter(|l| !l.contains("SYNC overrun")).collect();
+    let overruns = j.lines().count() - lines.len();
+    s += &format!("journal (without {overruns} SYNC-overrun lines), last 80:\n");
+    s + &lines[lines.len().saturating_sub(80)..].join("\n")
 }
 
 #[test]
@@ -414,6 +419,9 @@ fn porter_under_systemd() {
     // the robot PC it costs nanoseconds. From here on, the filter is reset by a drop-in of
     // this guest's own, documented in docs/deployment.md. The core dump of the process systemd's
     // watchdog aborts (below) is switched off the same way.
+    // The watchdog of this first start: its last transitions (at its stop, when the others
+    // stop first) are not this test's below.
+    let previous_watchdog_pid = prop("porter-watchdog", "MainPID");
     ok(&["systemctl", "stop", "porter.target", "porter-sim.target"]);
     std::fs::create_dir_all("/etc/systemd/system/porter-.service.d").unwrap();
     std::fs::write(
@@ -444,14 +452,12 @@ fn porter_under_systemd() {
         "measured: safety level OK {:.1} s after `systemctl start`",
         ok_at - start_s
     );
-    // This start's watchdog: systemd restarts others below, never this one.
-    let watchdog_pid = prop("porter-watchdog", "MainPID");
     let earlier: Vec<_> = all_transitions(start_s)
         .into_iter()
-        .filter(|t| t.1 != format!("pid {watchdog_pid}"))
+        .filter(|t| t.1 == format!("pid {previous_watchdog_pid}"))
         .collect();
     println!(
-        "measured: transitions of the previous watchdog stamped after this start: {earlier:?}"
+        "measured: transitions of the previous watchdog (pid {previous_watchdog_pid}) stamped after this start: {earlier:?}"
     );
     std::thread::sleep(Duration::from_secs(3));
     let s = status_json(false);
@@ -473,7 +479,7 @@ fn porter_under_systemd() {
         );
     }
     assert!(
-        transitions_to("emergency", start_s, &watchdog_pid).is_empty(),
+        transitions_to("emergency", start_s, &previous_watchdog_pid).is_empty(),
         "no EMERGENCY while standing: {:?}\n{}",
         all_transitions(start_s),
         dump_state()
@@ -518,7 +524,7 @@ fn porter_under_systemd() {
     })
     .unwrap_or_else(|| panic!("the MPC was not restarted\n{}", dump_state()));
     let degraded = wait_for(Duration::from_secs(10), || {
-        transitions_to("degraded", kill_s, &watchdog_pid)
+        transitions_to("degraded", kill_s, &previous_watchdog_pid)
             .first()
             .copied()
     })
@@ -530,7 +536,7 @@ fn porter_under_systemd() {
         )
     });
     let ok_again = wait_for(Duration::from_secs(30), || {
-        transitions_to("ok", degraded, &watchdog_pid)
+        transitions_to("ok", degraded, &previous_watchdog_pid)
             .first()
             .copied()
     })
@@ -543,7 +549,7 @@ fn porter_under_systemd() {
         ok_again - kill_s
     );
     assert!(
-        transitions_to("emergency", start_s, &watchdog_pid).is_empty(),
+        transitions_to("emergency", start_s, &previous_watchdog_pid).is_empty(),
         "the MPC's death is not an emergency: {:?}",
         all_transitions(start_s)
     );

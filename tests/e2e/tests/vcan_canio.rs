@@ -417,15 +417,17 @@ fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
             ms(emcy.t_ns - last_heartbeat),
             ms(emcy.t_ns - last_master)
         );
-        // Not before its timeout, and no later than it plus what a scheduling stall of this
-        // machine can add.
+        // Not before its timeout, and no later than it plus one step of the simulated drive
+        // (it checks its timers once per plant step) plus what a scheduling stall where the
+        // test runs can add (the rig: its stall probe's p99).
+        let bound = f64::from(timeout_ms) + 1e3 / cfg.plant.rate_hz + scheduling_slack_ms();
         assert!(
             react_ms >= f64::from(timeout_ms) - 1.0,
             "drive {node_id} stopped early, after {react_ms:.1} ms (timeout {timeout_ms} ms)"
         );
         assert!(
-            react_ms <= f64::from(timeout_ms) + SCHEDULING_SLACK_MS,
-            "drive {node_id} reacted after {react_ms:.1} ms > {timeout_ms} ms + slack"
+            react_ms <= bound,
+            "drive {node_id} reacted after {react_ms:.1} ms > {bound:.1} ms (timeout {timeout_ms} ms + a plant step + slack)"
         );
     }
 }
@@ -502,15 +504,18 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
             cfg.can.node_heartbeat_timeout_ms,
             ms(seen_ns - last_hb)
         );
-        // Detected at the timeout (not before), acted on at the next SYNC.
+        // Detected at the timeout (not before) by the next tick of canio (at least one per
+        // SYNC period), acted on at the SYNC after it (the tick sends the cycle's RPDOs before
+        // it checks the heartbeats), plus what a scheduling stall where the test runs can add.
         let timeout = f64::from(cfg.can.node_heartbeat_timeout_ms);
+        let bound = timeout + 2e3 / cfg.can.control_rate_hz + scheduling_slack_ms();
         assert!(
             react_ms >= timeout - 1.0,
             "reported early: {react_ms:.1} ms"
         );
         assert!(
-            react_ms <= timeout + SCHEDULING_SLACK_MS,
-            "{react_ms:.1} ms"
+            react_ms <= bound,
+            "{react_ms:.1} ms > {bound:.1} ms (timeout + two SYNC periods + slack)"
         );
     }
     // The reason is the heartbeat's own: the first reason canio latched (it keeps the first).
