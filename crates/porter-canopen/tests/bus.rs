@@ -665,7 +665,6 @@ fn a_tpdo_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
         .run_until(100 * MS, |b| b.master.all_enabled())
         .expect("enabled once the TPDOs are back");
     assert!(b.has_event(|e| *e == MasterEvent::TpdoRestored { node: imu }));
-    // The walk takes three cycles after the first complete one (shutdown, switch on, enable).
     // One cycle to see a TPDO again, then the walk's three steps (shutdown, switch on,
     // enable) at two cycles each (the controlword goes with the RPDO after a SYNC, the drive's
     // new state comes back with the next SYNC's TPDO), then the cycle that shows all enabled.

@@ -143,32 +143,19 @@ pub fn write_test_config(dir: &Path) -> PathBuf {
     }
 }
 
-/// The stall probe's figures of the guest the tests run in (tests/e2e/src/bin/stall_probe.rs,
-/// run by tests/vcan/run-tests before the tests; `PORTER_STALL_PROBE` names its JSON).
-#[derive(Debug, Clone, Copy)]
-pub struct StallProbe {
-    /// Wake-up lateness of 1 ms sleeps, p99 [ms].
-    pub late_p99_ms: f64,
-    /// … and the largest [ms].
-    pub late_max_ms: f64,
-}
-
-/// Reads the stall probe of this guest (`PORTER_STALL_PROBE`), with the reason when it cannot.
-pub fn stall_probe() -> anyhow::Result<StallProbe> {
+/// The stall probe's p99 wake-up lateness of 1 ms sleeps in the guest the tests run in [ms]
+/// (tests/e2e/src/bin/stall_probe.rs, run by tests/vcan/run-tests before the tests;
+/// `PORTER_STALL_PROBE` names its JSON), with the reason when it cannot be read.
+pub fn stall_probe_p99_ms() -> anyhow::Result<f64> {
     let path = std::env::var("PORTER_STALL_PROBE").context(
         "PORTER_STALL_PROBE is not set: run the vcan tests through tests/vcan/run-tests",
     )?;
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {path}"))?;
     let j: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("parsing {path}"))?;
-    let get = |k: &str| {
-        j[k].as_f64()
-            .with_context(|| format!("{path}: no number {k}"))
-    };
-    Ok(StallProbe {
-        late_p99_ms: get("late_p99_ms")?,
-        late_max_ms: get("late_max_ms")?,
-    })
+    j["late_p99_ms"]
+        .as_f64()
+        .with_context(|| format!("{path}: no number late_p99_ms"))
 }
 
 /// How late a process may act on a deadline where the tests run [ms]: on the
@@ -176,8 +163,7 @@ pub fn stall_probe() -> anyhow::Result<StallProbe> {
 /// [`SCHEDULING_SLACK_MS`], the host clock's stalls.
 pub fn scheduling_slack_ms() -> f64 {
     if on_icount_rig() {
-        let p = stall_probe().unwrap_or_else(|e| panic!("the rig's stall probe: {e:#}"));
-        p.late_p99_ms
+        stall_probe_p99_ms().unwrap_or_else(|e| panic!("the rig's stall probe: {e:#}"))
     } else {
         SCHEDULING_SLACK_MS
     }

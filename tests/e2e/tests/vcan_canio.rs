@@ -393,6 +393,7 @@ fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
     let master_ids = |id: u16| id == 0x77F || id == SYNC || (0x201..=0x203).contains(&id);
     let last_master = last_of(&master_ids).expect("the master's frames on the bus");
     let last_heartbeat = last_of(&|id| id == 0x77F).expect("the master's heartbeat on the bus");
+    let slack_ms = scheduling_slack_ms();
     for node_id in [1u16, 2, 3] {
         let last_rpdo = last_of(&|id| id == 0x200 + node_id).expect("an RPDO to the drive");
         let emcy = frames
@@ -420,7 +421,7 @@ fn sigkill_of_canio_makes_every_drive_stop_on_its_own() {
         // Not before its timeout, and no later than it plus one step of the simulated drive
         // (it checks its timers once per plant step) plus what a scheduling stall where the
         // test runs can add (the rig: its stall probe's p99).
-        let bound = f64::from(timeout_ms) + 1e3 / cfg.plant.rate_hz + scheduling_slack_ms();
+        let bound = f64::from(timeout_ms) + 1e3 / cfg.plant.rate_hz + slack_ms;
         assert!(
             react_ms >= f64::from(timeout_ms) - 1.0,
             "drive {node_id} stopped early, after {react_ms:.1} ms (timeout {timeout_ms} ms)"
@@ -495,6 +496,7 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
             st.logs()
         );
     }
+    let slack_ms = scheduling_slack_ms();
     for node_id in [1u16, 3] {
         let qs = quick_stop_after(&frames, node_id)
             .unwrap_or_else(|| panic!("no quick stop to drive {node_id}; {}", st.logs()));
@@ -508,7 +510,7 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
         // SYNC period), acted on at the SYNC after it (the tick sends the cycle's RPDOs before
         // it checks the heartbeats), plus what a scheduling stall where the test runs can add.
         let timeout = f64::from(cfg.can.node_heartbeat_timeout_ms);
-        let bound = timeout + 2e3 / cfg.can.control_rate_hz + scheduling_slack_ms();
+        let bound = timeout + 2e3 / cfg.can.control_rate_hz + slack_ms;
         assert!(
             react_ms >= timeout - 1.0,
             "reported early: {react_ms:.1} ms"
