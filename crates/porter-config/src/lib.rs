@@ -534,6 +534,9 @@ pub struct Realtime {
     pub mpc: ProcessRealtime,
     pub control: ProcessRealtime,
     pub watchdog: ProcessRealtime,
+    /// The simulated robot (`porter-sim drives`): it stands for the drives and the IMU,
+    /// hardware that the robot PC's load never delays.
+    pub sim: ProcessRealtime,
 }
 
 impl Realtime {
@@ -545,17 +548,19 @@ impl Realtime {
             "mpc" => Some(&self.mpc),
             "control" => Some(&self.control),
             "watchdog" => Some(&self.watchdog),
+            "sim" => Some(&self.sim),
             _ => None,
         }
     }
 
-    fn each(&self) -> [(&'static str, &ProcessRealtime); 5] {
+    fn each(&self) -> [(&'static str, &ProcessRealtime); 6] {
         [
             ("canio", &self.canio),
             ("estimator", &self.estimator),
             ("mpc", &self.mpc),
             ("control", &self.control),
             ("watchdog", &self.watchdog),
+            ("sim", &self.sim),
         ]
     }
 }

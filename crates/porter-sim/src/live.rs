@@ -315,7 +315,11 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                 };
                 m.header.set_valid(true);
                 motion.publish_at(now, m)?;
-                next_motion = now + MOTION_PERIOD_NS;
+                // On the motion rate's grid: counted from each wake-up (every WAKE), a period
+                // grew by up to WAKE (measured on the rig: 18.9 of 20 Hz).
+                while next_motion <= now {
+                    next_motion += MOTION_PERIOD_NS;
+                }
             }
             Ok(true)
         })();

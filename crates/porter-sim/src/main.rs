@@ -169,6 +169,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Drives { iface, .. } => {
             let (specs, duration) = drives_args.unwrap_or_default();
+            // The emulated hardware is scheduled as hardware: [realtime.sim].
+            porter_proc::realtime::apply(porter_topics::process::SIM, &cfg.realtime.sim);
             run_drives(&cfg, iface, &specs, duration)
         }
         Command::Paper {

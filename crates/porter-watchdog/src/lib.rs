@@ -39,9 +39,9 @@ use core::fmt::Write as _;
 use porter_config::Config;
 use porter_topics::{
     ACTUATOR_COMMAND, BusState, Cia402State, DRIVE_STATUS, DriveStatus, Header, MOTION_COMMAND,
-    MPC_REFERENCE, MpcReference, NODE_COUNT, NodeRole, REASON_TEXT_LEN, Rates, SAFETY_STATE,
-    SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel, SafetyReason, SafetyResetRequest, SafetyState,
-    SensorFrame, StateEstimate, TopicSpec, estimate_valid, missing, process,
+    MPC_REFERENCE, MpcReference, NODE_COUNT, NodeRole, QuickStopReason, REASON_TEXT_LEN, Rates,
+    SAFETY_STATE, SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel, SafetyReason, SafetyResetRequest,
+    SafetyState, SensorFrame, StateEstimate, TopicSpec, estimate_valid, missing, process,
 };
 
 /// What the policy does when a watched topic is dead, stale or not valid.
@@ -57,20 +57,11 @@ pub struct TopicRule {
     pub judge_valid: bool,
 }
 
-/// The watched topics, in the order the policy reports them when several demand one level.
+/// The watched topics, in the order the policy reports them when several demand one level:
+/// upstream first, along the chain (canio's frames and status, the estimate, control's
+/// command), so that the topics a fault starves downstream in the same tick do not hide its
+/// cause (canio killed: its frames stop, and with them the estimate).
 pub const RULES: [TopicRule; 6] = [
-    TopicRule {
-        spec: *STATE_ESTIMATE.spec(),
-        level: SafetyLevel::Emergency,
-        reason: SafetyReason::EstimatorStale,
-        judge_valid: true,
-    },
-    TopicRule {
-        spec: *ACTUATOR_COMMAND.spec(),
-        level: SafetyLevel::Emergency,
-        reason: SafetyReason::ControlStale,
-        judge_valid: true,
-    },
     TopicRule {
         // Partial frames (`valid` = 0) are normal: the missing bits are judged instead (IMU).
         spec: *SENSOR_FRAME.spec(),
@@ -83,6 +74,18 @@ pub const RULES: [TopicRule; 6] = [
         level: SafetyLevel::Emergency,
         reason: SafetyReason::CanioStale,
         judge_valid: false,
+    },
+    TopicRule {
+        spec: *STATE_ESTIMATE.spec(),
+        level: SafetyLevel::Emergency,
+        reason: SafetyReason::EstimatorStale,
+        judge_valid: true,
+    },
+    TopicRule {
+        spec: *ACTUATOR_COMMAND.spec(),
+        level: SafetyLevel::Emergency,
+        reason: SafetyReason::ControlStale,
+        judge_valid: true,
     },
     TopicRule {
         spec: *MOTION_COMMAND.spec(),
@@ -116,18 +119,19 @@ pub const UNWATCHED: [(&str, &str); 3] = [
 ];
 
 /// Index of the state estimate in [`RULES`].
-pub const ESTIMATE_RULE: usize = 0;
+pub const ESTIMATE_RULE: usize = 2;
 
 /// Index of a topic in [`RULES`].
 pub fn rule_index(name: &str) -> Option<usize> {
     RULES.iter().position(|r| r.spec.name == name)
 }
 
-/// Processes whose death the policy acts on: name, level, in report order.
+/// Processes whose death the policy acts on: name, level, in report order (upstream first, as
+/// [`RULES`]).
 pub const PROCESS_RULES: [(&str, SafetyLevel); 5] = [
+    (process::CANIO, SafetyLevel::Emergency),
     (process::ESTIMATOR, SafetyLevel::Emergency),
     (process::CONTROL, SafetyLevel::Emergency),
-    (process::CANIO, SafetyLevel::Emergency),
     (process::MOTION, SafetyLevel::SafeStop),
     (process::MPC, SafetyLevel::Degraded),
 ];
@@ -699,6 +703,45 @@ impl Watchdog {
                         format_args!("{} in fault", role.name()),
                     ),
                     _ => {}
+                }
+            }
+            // canio holding the drives in quick stop, or a drive out of Operation enabled: the
+            // robot cannot balance, whatever else is well (found on the rig: canio latched a
+            // quick stop just after the first enable, and the level went OK with every drive
+            // disabled). canio's own reason names the cause. Neither refuses the reset: canio's
+            // latch clears with it (canio refuses it while its own cause remains), and the
+            // reset's grace lets the walk re-enable the drives.
+            if !in_grace {
+                if let Some(q) = ds.quick_stop().filter(|q| *q != QuickStopReason::None) {
+                    let reason = match q {
+                        QuickStopReason::CommandStale => SafetyReason::ControlStale,
+                        QuickStopReason::DriveFault => SafetyReason::DriveFault,
+                        QuickStopReason::HeartbeatLost => SafetyReason::HeartbeatLost,
+                        QuickStopReason::ImuLost => SafetyReason::ImuLost,
+                        QuickStopReason::BusDown => SafetyReason::BusDown,
+                        _ => SafetyReason::DrivesNotEnabled,
+                    };
+                    d.add_cause(
+                        SafetyLevel::Emergency,
+                        reason,
+                        false,
+                        format_args!("canio holds the drives in quick stop ({})", q.name()),
+                    );
+                }
+                for role in [NodeRole::WheelLeft, NodeRole::WheelRight, NodeRole::Posture] {
+                    let state = ds.node(role).cia402();
+                    if state != Some(Cia402State::OperationEnabled) {
+                        d.add_cause(
+                            SafetyLevel::Emergency,
+                            SafetyReason::DrivesNotEnabled,
+                            false,
+                            format_args!(
+                                "{} {}",
+                                role.name(),
+                                state.map_or("state unknown", |s| s.name())
+                            ),
+                        );
+                    }
                 }
             }
             if ds.bus() == Some(BusState::ErrorPassive) {

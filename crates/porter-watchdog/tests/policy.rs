@@ -241,6 +241,37 @@ fn before_the_first_ok_nothing_is_worse_than_safe_stop() {
     assert!(f.wd.latched());
 }
 
+/// canio killed: its frames and status stop, and the estimate with them (the estimator runs on
+/// the frames), so both are past their deadline in one tick. The report names the cause
+/// upstream, not the estimate it starved (measured on the rig: the estimate was named).
+#[test]
+fn a_starved_chain_reports_its_upstream_cause() {
+    let mut f = Feed::started();
+    for name in [
+        "porter/sensor_frame",
+        "porter/drive_status",
+        "porter/state_estimate",
+        "porter/actuator_command",
+    ] {
+        f.stop(name, true);
+    }
+    f.until(SafetyLevel::Emergency, 1000).expect("EMERGENCY");
+    assert_eq!(f.reason(), SafetyReason::CanioStale);
+    assert!(
+        f.wd.state()
+            .reason_text()
+            .starts_with("porter/sensor_frame: no sample for"),
+        "{}",
+        f.wd.state().reason_text()
+    );
+    // The estimator dead and control with it: the estimate is named.
+    let mut f = Feed::started();
+    f.stop("porter/state_estimate", true);
+    f.stop("porter/actuator_command", true);
+    f.until(SafetyLevel::Emergency, 1000).expect("EMERGENCY");
+    assert_eq!(f.reason(), SafetyReason::EstimatorStale);
+}
+
 #[test]
 fn estimator_loss_is_emergency_at_its_deadline_and_latched_until_reset() {
     let mut f = Feed::started();
@@ -387,6 +418,52 @@ fn a_stall_gives_no_grace_to_a_topic_already_dead() {
     f.stop("porter/motion_command", true);
     f.run(1500);
     assert_eq!(f.level(), SafetyLevel::SafeStop, "{:?}", f.log);
+}
+
+/// canio's own quick stop, and a drive out of Operation enabled: the robot cannot balance, so
+/// never OK (found on the rig: canio latched a quick stop just after the first enable, its
+/// cause gone a cycle later, and the level went OK with every drive disabled).
+#[test]
+fn a_quick_stop_held_by_canio_or_a_disabled_drive_is_never_ok() {
+    use porter_topics::QuickStopReason;
+    // Before the first OK: held at SAFE_STOP, never OK.
+    let mut f = Feed::new();
+    f.drive.set_quick_stop(QuickStopReason::HeartbeatLost);
+    f.run(3000);
+    assert_eq!(f.level(), SafetyLevel::SafeStop);
+    assert_eq!(f.reason(), SafetyReason::HeartbeatLost);
+    assert_eq!(
+        f.wd.state().reason_text(),
+        "canio holds the drives in quick stop (heartbeat-lost)"
+    );
+    assert!(!f.wd.armed());
+    // After it: EMERGENCY with canio's reason, within a drive-status period and a tick.
+    let mut f = Feed::started();
+    f.drive.set_quick_stop(QuickStopReason::CommandStale);
+    let t = f.until(SafetyLevel::Emergency, 1000).unwrap();
+    assert!(
+        t <= 32,
+        "{t} ms (drive status every 20 ms, ticks every 10 ms)"
+    );
+    assert_eq!(f.reason(), SafetyReason::ControlStale);
+    // canio's latch does not refuse the reset (canio clears it then, or refuses it itself);
+    // the grace lets canio release and re-enable the drives.
+    assert_eq!(f.reset(), Some(ResetOutcome::Accepted { reset_count: 1 }));
+    f.drive.set_quick_stop(QuickStopReason::None);
+    f.run(1500);
+    assert_eq!(f.level(), SafetyLevel::Ok, "{:?}", f.log);
+    // A quick stop whose cause canio does not name (here its own shutdown): drives-not-enabled.
+    f.drive.set_quick_stop(QuickStopReason::Shutdown);
+    f.until(SafetyLevel::Emergency, 1000).unwrap();
+    assert_eq!(f.reason(), SafetyReason::DrivesNotEnabled);
+    // A wheel dropped out of Operation enabled without a fault or a quick stop.
+    let mut f = Feed::started();
+    f.drive
+        .node_mut(NodeRole::WheelLeft)
+        .set_cia402(Cia402State::SwitchOnDisabled);
+    f.until(SafetyLevel::Emergency, 1000).unwrap();
+    assert_eq!(f.reason(), SafetyReason::DrivesNotEnabled);
+    assert_eq!(f.wd.state().reason_text(), "wheel_left switch-on-disabled");
 }
 
 #[test]

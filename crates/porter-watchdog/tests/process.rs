@@ -11,9 +11,9 @@ use std::time::{Duration, Instant};
 
 use porter_status::reset::{ResetReport, reset};
 use porter_topics::{
-    ACTUATOR_COMMAND, ActuatorCommand, DRIVE_STATUS, DriveStatus, FallbackKind, IpcNode,
-    MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, SAFETY_STATE, SENSOR_FRAME,
-    STATE_ESTIMATE, SafetyLevel, SafetyReason, SafetyState, ScratchRoot, SensorFrame,
+    ACTUATOR_COMMAND, ActuatorCommand, Cia402State, DRIVE_STATUS, DriveStatus, FallbackKind,
+    IpcNode, MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, NodeRole, SAFETY_STATE,
+    SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel, SafetyReason, SafetyState, ScratchRoot, SensorFrame,
     StateEstimate, estimate_valid, process,
 };
 
@@ -77,7 +77,11 @@ fn spawn_publishers(root: &ScratchRoot, k: Arc<Knobs>) -> std::thread::JoinHandl
             c.header.set_valid(true);
             cmd.publish(c).unwrap();
             if i.is_multiple_of(10) {
+                // The drives enabled, as canio reports them once it has walked them there.
                 let mut d = DriveStatus::default();
+                for role in [NodeRole::WheelLeft, NodeRole::WheelRight, NodeRole::Posture] {
+                    d.node_mut(role).set_cia402(Cia402State::OperationEnabled);
+                }
                 d.header.set_valid(true);
                 drive.publish(d).unwrap();
             }

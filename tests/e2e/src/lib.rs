@@ -169,10 +169,17 @@ pub fn scheduling_slack_ms() -> f64 {
     }
 }
 
-/// The configuration of the whole-stack tests: [`TEST_TIMEOUTS`], the shipped sensor noise,
-/// and [`GUEST_RATES`] in the guest.
+/// The configuration of the whole-stack tests. On the instruction-count rig
+/// ([`on_icount_rig`]): the spec, [`write_spec_config`] (the shipped file with every deadline
+/// and the real-time scheduling as shipped, at [`GUEST_RATES`]). Elsewhere (the host's clock,
+/// which stalls processes for up to ~200 ms): [`TEST_TIMEOUTS`], the shipped sensor noise, the
+/// normal scheduler, and [`GUEST_RATES`] in a guest.
 pub fn write_stack_config(dir: &Path) -> PathBuf {
-    write_config_with(dir, if in_guest() { &GUEST_RATES } else { &[] })
+    if on_icount_rig() {
+        write_spec_config(dir, None)
+    } else {
+        write_config_with(dir, if in_guest() { &GUEST_RATES } else { &[] })
+    }
 }
 
 /// [`write_stack_config`] with the shipped rates and real-time scheduling also in the guest

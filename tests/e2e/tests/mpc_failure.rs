@@ -73,7 +73,16 @@ fn spawn_publishers(
             c.header.set_valid(true);
             cmd.publish(c).unwrap();
             if i.is_multiple_of(10) {
+                // The drives enabled, as canio reports them once it has walked them there.
                 let mut d = DriveStatus::default();
+                for role in [
+                    porter_topics::NodeRole::WheelLeft,
+                    porter_topics::NodeRole::WheelRight,
+                    porter_topics::NodeRole::Posture,
+                ] {
+                    d.node_mut(role)
+                        .set_cia402(porter_topics::Cia402State::OperationEnabled);
+                }
                 d.header.set_valid(true);
                 drive.publish(d).unwrap();
             }

@@ -412,6 +412,25 @@ fn porter_under_systemd() {
         field(&sched, "F_PRIORITY")
     );
     assert_eq!(field(&sched, "F_POLICY"), "Fifo");
+    // porter-can-up raised the kernel's softirq threads above the stack (docs/deployment.md):
+    // policy and rt_priority are fields 41 and 40 of /proc/<pid>/stat (SCHED_FIFO = 1).
+    let (_, pids, _) = run(&["pgrep", "^ksoftirqd/"]);
+    let mut softirq = Vec::new();
+    for pid in pids.split_whitespace() {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+        let after_comm = &stat[stat.rfind(')').unwrap() + 2..];
+        let f: Vec<&str> = after_comm.split_whitespace().collect();
+        // after_comm starts at field 3 (state).
+        softirq.push((pid.to_owned(), f[40 - 3].to_owned(), f[41 - 3].to_owned()));
+    }
+    println!("measured: ksoftirqd (pid, rt_priority, policy): {softirq:?}");
+    assert!(!softirq.is_empty(), "no ksoftirqd thread found");
+    assert!(
+        softirq
+            .iter()
+            .all(|(_, prio, policy)| prio == "95" && policy == "1"),
+        "ksoftirqd not at SCHED_FIFO 95: {softirq:?}"
+    );
 
     // The shipped units ran the whole stack to READY above, seccomp filter included. Under
     // TCG emulation that filter costs so much per system call that the stack runs at ~60 % of

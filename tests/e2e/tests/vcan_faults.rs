@@ -2,41 +2,94 @@
 //! stack on vcan — the simulated robot, canio, estimator, mpc, control and the watchdog, each a
 //! real process on a private iceoryx2 root — and its reaction measured against a bound.
 //!
-//! The bounds are the configured deadlines of the suite's configuration (`TEST_TIMEOUTS`:
-//! `watchdog.deadline_floor` 0.5 s, the drives' RPDO timeout 0.3 s, ...) plus the watchdog's
-//! tick and [`SCHEDULING_SLACK_MS`], because the emulated guest stalls processes for up to
-//! ~200 ms. Every measured time is printed (`reaction:` lines) for docs/safety.md.
+//! tests/vcan/run-tests runs it on the instruction-count rig ([`porter_e2e::on_icount_rig`]),
+//! with the shipped file as it is ([`porter_e2e::write_spec_config`]: every deadline and the
+//! real-time scheduling as shipped, at the guest's rates). Every bound is derived from that
+//! configuration ([`Bounds`]): the deadline the reaction waits for, the ticks of the processes
+//! that react, and the scheduling slack of the machine ([`porter_e2e::scheduling_slack_ms`]:
+//! the rig's stall-probe p99). Reaction times are read from the processes' own stamps (the
+//! watchdog's SafetyState, canio's DriveStatus: CLOCK_MONOTONIC at publication) against the
+//! instant of the fault, so the test's own polling does not count. Every measured time is
+//! printed (`reaction:` lines) for docs/safety.md. Elsewhere (a host with vcan) the suite runs
+//! with [`porter_e2e::TEST_TIMEOUTS`] and the host clock's slack, the bounds derived the same way.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use porter_e2e::{
-    Proc, SCHEDULING_SLACK_MS, ScratchRoot, Stack, keep_artifacts, logdir, write_stack_config,
-};
+use porter_e2e::{Proc, ScratchRoot, Stack, keep_artifacts, logdir};
 use porter_topics::{
-    DRIVE_STATUS, DriveStatus, IpcNode, MOTION_COMMAND, MotionCommand, PlantTruth, QuickStopReason,
-    SAFETY_STATE, SIM_TRUTH, SafetyLevel, SafetyReason, SafetyState, Subscriber, process,
+    ACTUATOR_COMMAND, DRIVE_STATUS, DriveStatus, IpcNode, MOTION_COMMAND, MPC_REFERENCE,
+    MotionCommand, PlantTruth, QuickStopReason, Rates, SAFETY_STATE, SENSOR_FRAME, SIM_TRUTH,
+    STATE_ESTIMATE, SafetyLevel, SafetyReason, SafetyState, Subscriber, TopicSpec, monotonic_ns,
+    process,
 };
+use porter_watchdog::{RULES, Settings, rule_index};
 
-/// The suite's `watchdog.deadline_floor` [s] (TEST_TIMEOUTS).
-const DEADLINE: f64 = 0.5;
-/// The watchdog's tick [s].
-const TICK: f64 = 0.01;
-/// The node scan period [s] (shipped).
-const SCAN: f64 = 0.5;
-
-fn slack() -> f64 {
-    SCHEDULING_SLACK_MS * 1e-3
+/// The reaction bounds the configuration implies [s].
+struct Bounds {
+    wd: Settings,
+    /// The watchdog's tick.
+    tick: f64,
+    /// The watchdog's node scan period.
+    scan: f64,
+    /// One SYNC (canio's cycle).
+    sync: f64,
+    /// The drives' RPDO timeout.
+    rpdo_timeout: f64,
+    /// The simulated drives' step (the plant's period).
+    plant_step: f64,
+    /// How late a process may act here ([`porter_e2e::scheduling_slack_ms`]).
+    slack: f64,
+    rates: Rates,
 }
 
-/// What a reaction time is judged against: its design bound (deadline + tick + scheduling
-/// slack, printed and documented) plus a margin for a loaded CI machine, whose emulated guest
-/// stalls the watchdog itself for up to a second. The watchdog restarts its deadlines after
-/// its own stall (crates/porter-watchdog), so a loaded guest delays detection by the stall.
-/// The margin catches a broken reaction (none, or many times late), not scheduling noise.
-const LOADED_MARGIN_S: f64 = 1.0;
+impl Bounds {
+    fn of(cfg: &porter_config::Config) -> Bounds {
+        let wd = Settings::from_config(cfg);
+        Bounds {
+            tick: wd.tick_ns as f64 * 1e-9,
+            scan: cfg.watchdog.node_scan_period,
+            sync: 1.0 / cfg.can.control_rate_hz,
+            rpdo_timeout: f64::from(cfg.can.drive_rpdo_timeout_ms) * 1e-3,
+            plant_step: 1.0 / cfg.plant.rate_hz,
+            slack: porter_e2e::scheduling_slack_ms() * 1e-3,
+            rates: Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts()),
+            wd,
+        }
+    }
 
-fn within(t: Duration, bound: f64) -> bool {
-    t.as_secs_f64() <= bound + LOADED_MARGIN_S
+    /// The watchdog's deadline of `topic` (its registry deadline, at least
+    /// `watchdog.deadline_floor`, plus the tick in which it drains) [s].
+    fn deadline(&self, topic: &TopicSpec) -> f64 {
+        let i = rule_index(topic.name).unwrap_or_else(|| panic!("{} has no rule", topic.name));
+        assert_eq!(RULES[i].spec.name, topic.name);
+        self.wd.deadline_ns[i] as f64 * 1e-9
+    }
+
+    /// From the last sample of `topic` published (or the fault, when it comes later) to the
+    /// watchdog's reaction: the deadline, one tick until that sample is drained, one tick of
+    /// granularity of the check, the slack.
+    fn lost(&self, topic: &TopicSpec) -> f64 {
+        self.deadline(topic) + 2.0 * self.tick + self.slack
+    }
+
+    /// A process's death: its topic's deadline ([`Bounds::lost`]) or the node scan (a period
+    /// and one tick), whichever comes first.
+    fn died(&self, topic: &TopicSpec) -> f64 {
+        self.lost(topic).min(self.scan + self.tick + self.slack)
+    }
+
+    /// A topic's nominal period [s].
+    fn period(&self, topic: &TopicSpec) -> f64 {
+        topic
+            .period(&self.rates)
+            .map_or(f64::INFINITY, |d| d.as_secs_f64())
+    }
+}
+
+fn secs(ns: u64) -> f64 {
+    ns as f64 * 1e-9
 }
 
 /// What the test watches: the safety state, canio's drive status, the plant's truth, the
@@ -56,7 +109,15 @@ struct Monitor {
     peak_q_y: f64,
     peak_pitch: f64,
     tipped: bool,
-    levels: Vec<(Instant, SafetyLevel, String)>,
+    /// Every level transition: the SafetyState's stamp, the level, its reason, "reason: text".
+    levels: Vec<(u64, SafetyLevel, Option<SafetyReason>, String)>,
+    /// DriveStatus stamped before this does not count for the two below: the start-up (the
+    /// drives report their boot-time timeouts until canio has enabled them).
+    since_ns: u64,
+    /// The stamp of the first DriveStatus that showed a quick stop.
+    quick_stop_ns: Option<u64>,
+    /// The stamp of the first DriveStatus that reported a node's EMCY or a lost node.
+    node_fault_ns: Option<u64>,
 }
 
 impl Monitor {
@@ -77,6 +138,9 @@ impl Monitor {
             peak_pitch: 0.0,
             tipped: false,
             levels: Vec::new(),
+            since_ns: u64::MAX,
+            quick_stop_ns: None,
+            node_fault_ns: None,
         }
     }
 
@@ -86,8 +150,9 @@ impl Monitor {
         for s in states {
             if self.state.is_none_or(|p| p.level != s.level) {
                 self.levels.push((
-                    Instant::now(),
+                    s.header.stamp_ns,
                     s.level(),
+                    s.reason(),
                     format!(
                         "{}: {}",
                         s.reason().map_or("?", |r| r.name()),
@@ -98,7 +163,23 @@ impl Monitor {
             self.state = Some(s);
         }
         let mut d = None;
-        self.drive.drain(|x| d = Some(*x)).unwrap();
+        let (mut qs, mut nf, since) = (self.quick_stop_ns, self.node_fault_ns, self.since_ns);
+        self.drive
+            .drain(|x| {
+                if x.header.stamp_ns < since {
+                    d = Some(*x);
+                    return;
+                }
+                if x.quick_stop().is_some_and(|r| r != QuickStopReason::None) {
+                    qs.get_or_insert(x.header.stamp_ns);
+                }
+                if x.nodes.iter().any(|n| n.last_emcy_code != 0 || n.is_lost()) {
+                    nf.get_or_insert(x.header.stamp_ns);
+                }
+                d = Some(*x);
+            })
+            .unwrap();
+        (self.quick_stop_ns, self.node_fault_ns) = (qs, nf);
         if d.is_some() {
             self.drive_last = d;
         }
@@ -164,10 +245,23 @@ impl Monitor {
         }
     }
 
+    /// The stamp of the first transition to `level` at or after `since_ns`.
+    fn reached(&self, level: SafetyLevel, since_ns: u64) -> Option<u64> {
+        self.transition(level, since_ns).map(|(t, _)| t)
+    }
+
+    /// The first transition to `level` at or after `since_ns`: its stamp and reason.
+    fn transition(&self, level: SafetyLevel, since_ns: u64) -> Option<(u64, Option<SafetyReason>)> {
+        self.levels
+            .iter()
+            .find(|(t, l, _, _)| *l == level && *t >= since_ns)
+            .map(|(t, _, r, _)| (*t, *r))
+    }
+
     fn history(&self) -> String {
         self.levels
             .iter()
-            .map(|(_, l, r)| format!("{l} ({r})"))
+            .map(|(_, l, _, r)| format!("{l} ({r})"))
             .collect::<Vec<_>>()
             .join(" → ")
     }
@@ -176,21 +270,24 @@ impl Monitor {
 /// Publishes (v_ref, ω_refc) at 20 Hz from its own thread (as `motion`), whatever the test's
 /// thread is doing; `None` stops the commands.
 struct MotionSource {
-    command: std::sync::Arc<std::sync::Mutex<Option<(f64, f64)>>>,
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    command: Arc<std::sync::Mutex<Option<(f64, f64)>>>,
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    /// CLOCK_MONOTONIC just before the last command was published [ns].
+    last_ns: Arc<AtomicU64>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl MotionSource {
     fn start(root: &ScratchRoot) -> MotionSource {
-        let command = std::sync::Arc::new(std::sync::Mutex::new(Some((0.0, 0.0))));
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let command = Arc::new(std::sync::Mutex::new(Some((0.0, 0.0))));
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let last_ns = Arc::new(AtomicU64::new(0));
         let cfg = root.config().clone();
-        let (c, st) = (command.clone(), stop.clone());
+        let (c, st, last) = (command.clone(), stop.clone(), last_ns.clone());
         let thread = std::thread::spawn(move || {
             let node = IpcNode::open(process::MOTION, &cfg).unwrap();
             let out = node.publisher(MOTION_COMMAND).unwrap();
-            while !st.load(std::sync::atomic::Ordering::Relaxed) {
+            while !st.load(Ordering::Relaxed) {
                 let now = *c.lock().unwrap();
                 if let Some((v_ref, omega_refc)) = now {
                     let mut m = MotionCommand {
@@ -199,6 +296,7 @@ impl MotionSource {
                         ..Default::default()
                     };
                     m.header.set_valid(true);
+                    last.store(monotonic_ns(), Ordering::Relaxed);
                     out.publish(m).unwrap();
                 }
                 std::thread::sleep(Duration::from_millis(50));
@@ -207,6 +305,7 @@ impl MotionSource {
         MotionSource {
             command,
             stop,
+            last_ns,
             thread: Some(thread),
         }
     }
@@ -218,7 +317,7 @@ impl MotionSource {
 
 impl Drop for MotionSource {
     fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -232,6 +331,7 @@ struct Rig {
     cfg: std::path::PathBuf,
     stack: Stack,
     mon: Monitor,
+    b: Bounds,
     tag: String,
 }
 
@@ -241,7 +341,8 @@ impl Rig {
     fn up(tag: &str, sim_inject: &[&str]) -> Rig {
         let root = ScratchRoot::new(tag);
         let dir = logdir(tag);
-        let cfg = write_stack_config(&dir);
+        let cfg = porter_e2e::write_stack_config(&dir);
+        let b = Bounds::of(&porter_config::Config::load(&cfg).unwrap());
         let mut stack = Stack::start(&root, &dir, &cfg, &[]);
         let all = porter_sim::up::stack(&porter_e2e::iface(), "mpc");
         for spec in &all {
@@ -265,6 +366,7 @@ impl Rig {
             cfg,
             stack,
             mon,
+            b,
             tag: tag.to_owned(),
         };
         let ready = rig
@@ -281,6 +383,7 @@ impl Rig {
             "{tag}: stack OK after {:.1} s",
             ready.unwrap().as_secs_f64()
         );
+        rig.mon.since_ns = rig.mon.reached(SafetyLevel::Ok, 0).unwrap_or(0);
         rig
     }
 
@@ -300,8 +403,9 @@ impl Rig {
         self.mon.run_for(into_turn);
     }
 
-    fn kill(&mut self, name: &str, sig: i32) -> Instant {
-        let t = Instant::now();
+    /// Sends `sig` to process `name`; CLOCK_MONOTONIC just before [ns].
+    fn kill(&mut self, name: &str, sig: i32) -> u64 {
+        let t = monotonic_ns();
         self.stack.get(name).signal(sig);
         t
     }
@@ -312,32 +416,35 @@ impl Rig {
     }
 }
 
-/// Reads the bus from its own thread (so nothing is dropped while the test waits elsewhere) for
-/// 5 s and returns when each drive (nodes 1–3) first sent EMCY 0x8250 (RPDO timeout), since `t0`.
-fn spawn_emcy_watcher(t0: Instant) -> std::thread::JoinHandle<[Option<Duration>; 3]> {
-    let bus = porter_canbus::CanBus::open(&porter_e2e::iface()).unwrap();
-    std::thread::spawn(move || {
-        let mut seen = [None; 3];
-        while t0.elapsed() < Duration::from_secs(5) && seen.iter().any(Option::is_none) {
-            while let Ok(Some(rx)) = bus.recv() {
-                if let porter_canbus::Rx::Frame(f) = rx
-                    && (0x081..=0x083).contains(&f.id())
+/// When each drive (nodes 1–3) first sent EMCY 0x8250 (RPDO timeout) at or after `since_ns`,
+/// by the kernel's receive stamps of `sniffer`, waiting up to `timeout` for each.
+fn rpdo_timeout_emcys(
+    sniffer: &porter_e2e::Sniffer,
+    since_ns: u64,
+    timeout: Duration,
+) -> [Option<u64>; 3] {
+    [0x081u16, 0x082, 0x083].map(|id| {
+        sniffer
+            .wait_for(since_ns, timeout, |f| {
+                f.id() == id
                     && f.data().len() >= 2
                     && u16::from_le_bytes([f.data()[0], f.data()[1]]) == 0x8250
-                {
-                    seen[usize::from(f.id() - 0x081)].get_or_insert(t0.elapsed());
-                }
-            }
-            std::thread::sleep(Duration::from_micros(500));
-        }
-        seen
+            })
+            .map(|s| s.t_ns)
     })
 }
 
-fn report(case: &str, what: &str, t: Duration, bound: f64) {
+/// Prints a reaction and asserts it within `bound` [s].
+fn judge(case: &str, what: &str, t: f64, bound: f64) {
     println!(
-        "reaction: {case}: {what} after {:.0} ms (bound {:.0} ms)",
-        t.as_secs_f64() * 1e3,
+        "reaction: {case}: {what} after {:.1} ms (bound {:.1} ms)",
+        t * 1e3,
+        bound * 1e3
+    );
+    assert!(
+        t <= bound,
+        "{case}: {what} after {:.1} ms, bound {:.1} ms",
+        t * 1e3,
         bound * 1e3
     );
 }
@@ -352,23 +459,28 @@ fn fault_1_mpc_killed_in_the_turn_degrades_and_its_restart_rejoins() {
     let q_before = rig.mon.peak_q_y;
     let t_kill = rig.kill("mpc", libc::SIGKILL);
     let degraded = rig.mon.wait(Duration::from_secs(5), |m| {
-        m.level() == SafetyLevel::Degraded
+        m.reached(SafetyLevel::Degraded, t_kill).is_some()
     });
-    // The node scan (the death) or the MPC's deadline (its references stop), whichever first.
-    let bound = SCAN.min(DEADLINE) + TICK + slack();
-    let Some(t) = degraded else {
+    let Some(_) = degraded else {
         panic!("no DEGRADED: {}\n{}", rig.mon.history(), rig.logs());
     };
-    report("mpc SIGKILL", "DEGRADED", t, bound);
+    let t = secs(rig.mon.reached(SafetyLevel::Degraded, t_kill).unwrap() - t_kill);
+    // The node scan (the death) or the MPC's deadline (its references stop), whichever first.
+    judge(
+        "mpc SIGKILL",
+        "DEGRADED",
+        t,
+        rig.b.died(MPC_REFERENCE.spec()),
+    );
+    let why = rig.mon.transition(SafetyLevel::Degraded, t_kill).unwrap().1;
     assert!(
         matches!(
-            rig.mon.reason(),
+            why,
             Some(SafetyReason::ProcessDied | SafetyReason::MpcStale)
         ),
-        "{:?}",
-        rig.mon.reason()
+        "{why:?}: {}",
+        rig.mon.history()
     );
-    assert!(within(t, bound), "{t:?}");
     // The turn goes on at the fallback's rate: 2 s of it.
     rig.mon.peak_q_y = 0.0;
     rig.mon.run_for(Duration::from_secs(2));
@@ -389,24 +501,31 @@ fn fault_1_mpc_killed_in_the_turn_degrades_and_its_restart_rejoins() {
     assert!(omega > 0.5, "still turning: ω {omega}");
     assert!(rig.mon.peak_q_y < 0.18, "q_y {}", rig.mon.peak_q_y);
     // Restarted: no manual cleanup, back to OK.
-    let t_restart = Instant::now();
+    let t_restart = monotonic_ns();
     rig.stack.restart(&rig.root, &rig.dir, &rig.cfg, "mpc");
-    let ok = rig
-        .mon
-        .wait(Duration::from_secs(30), |m| m.level() == SafetyLevel::Ok);
-    let Some(t) = ok else {
+    let ok = rig.mon.wait(Duration::from_secs(30), |m| {
+        m.reached(SafetyLevel::Ok, t_restart).is_some()
+    });
+    let Some(_) = ok else {
         panic!(
             "not OK after the restart: {}\n{}",
             rig.mon.history(),
             rig.logs()
         );
     };
-    report("mpc restart", "OK", t, 30.0);
+    let t_ok = rig.mon.reached(SafetyLevel::Ok, t_restart).unwrap();
+    // A DEGRADED cause must be gone for watchdog.recover_after before the level drops: the
+    // restart is judged by its figure (printed for docs/safety.md), not a bound.
     println!(
-        "  kill to OK again {:.1} s",
-        (Instant::now() - t_kill).as_secs_f64()
+        "reaction: mpc restart: OK after {:.0} ms (recover_after {:.0} ms); kill to OK again {:.1} s",
+        secs(t_ok - t_restart) * 1e3,
+        secs(rig.b.wd.recover_after_ns) * 1e3,
+        secs(t_ok - t_kill)
     );
-    let _ = t_restart;
+    assert!(
+        secs(t_ok - t_restart) >= secs(rig.b.wd.recover_after_ns),
+        "OK before recover_after"
+    );
     let wd = rig.stack.get("watchdog").log_text();
     assert!(
         wd.contains("removed the stale iceoryx2 resources of a dead node"),
@@ -421,62 +540,91 @@ fn fault_1_mpc_killed_in_the_turn_degrades_and_its_restart_rejoins() {
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn fault_2_killing_estimator_control_or_canio_is_an_emergency_stop() {
-    for name in ["estimator", "control", "canio"] {
+    for (name, topics) in [
+        ("estimator", [STATE_ESTIMATE.spec(), STATE_ESTIMATE.spec()]),
+        (
+            "control",
+            [ACTUATOR_COMMAND.spec(), ACTUATOR_COMMAND.spec()],
+        ),
+        ("canio", [SENSOR_FRAME.spec(), DRIVE_STATUS.spec()]),
+    ] {
         let mut rig = Rig::up(&format!("fault-kill-{name}"), &[]);
         rig.mon.run_for(Duration::from_millis(500));
-        // Listening from before the kill: the drives' EMCYs come ~0.3 s after it.
-        let emcys = (name == "canio").then(|| spawn_emcy_watcher(Instant::now()));
-        rig.kill(name, libc::SIGKILL);
-        let t0 = Instant::now();
+        // Recording the bus from before the kill: the drives' EMCYs come one RPDO timeout after.
+        let sniffer =
+            (name == "canio").then(|| porter_e2e::Sniffer::start(&porter_e2e::iface()).unwrap());
+        let t_kill = rig.kill(name, libc::SIGKILL);
         let em = rig.mon.wait(Duration::from_secs(5), |m| {
-            m.level() == SafetyLevel::Emergency
+            m.reached(SafetyLevel::Emergency, t_kill).is_some()
         });
-        let Some(t) = em else {
+        let Some(_) = em else {
             panic!(
                 "{name}: no EMERGENCY: {}\n{}",
                 rig.mon.history(),
                 rig.logs()
             );
         };
-        let bound = SCAN.min(DEADLINE) + TICK + slack();
-        report(&format!("{name} SIGKILL"), "EMERGENCY", t, bound);
+        let t_em = rig.mon.reached(SafetyLevel::Emergency, t_kill).unwrap();
+        let bound = rig.b.died(topics[0]).min(rig.b.died(topics[1]));
+        judge(
+            &format!("{name} SIGKILL"),
+            "EMERGENCY",
+            secs(t_em - t_kill),
+            bound,
+        );
         println!("  reason {:?}: {}", rig.mon.reason(), rig.mon.text());
-        assert!(within(t, bound), "{name}: {t:?}");
-        if name == "canio" {
-            // The drives stop on their own: no RPDO for their timeout (0.3 s in the suite) →
-            // quick stop, reported by EMCY 0x8250 from each of the three drives.
-            let seen = emcys.unwrap().join().unwrap();
-            let t = seen
-                .iter()
-                .copied()
-                .collect::<Option<Vec<Duration>>>()
-                .and_then(|v| v.into_iter().max());
-            let Some(t) = t else {
+        let expected = match name {
+            "estimator" => [SafetyReason::EstimatorStale, SafetyReason::ProcessDied],
+            "control" => [SafetyReason::ControlStale, SafetyReason::ProcessDied],
+            _ => [SafetyReason::CanioStale, SafetyReason::ProcessDied],
+        };
+        let why = rig
+            .mon
+            .transition(SafetyLevel::Emergency, t_kill)
+            .unwrap()
+            .1;
+        assert!(
+            why.is_some_and(|r| expected.contains(&r)),
+            "{name}: reason {why:?}, expected one of {expected:?}: {}",
+            rig.mon.history()
+        );
+        if let Some(sniffer) = sniffer {
+            // The drives stop on their own: no RPDO for their timeout → quick stop, reported
+            // by EMCY 0x8250 from each of the three drives (a drive checks the timeout at its
+            // step).
+            let seen = rpdo_timeout_emcys(&sniffer, t_kill, Duration::from_secs(5));
+            let Some(last) = seen.iter().copied().collect::<Option<Vec<u64>>>() else {
                 panic!(
                     "drives did not report their RPDO timeout: {seen:?}\n{}",
                     rig.logs()
                 );
             };
-            let bound = 0.3 + slack();
-            report(
+            let t = secs(last.into_iter().max().unwrap() - t_kill);
+            judge(
                 "canio SIGKILL",
                 "every drive in quick stop on its own (EMCY 0x8250)",
                 t,
-                bound,
+                rig.b.rpdo_timeout + rig.b.plant_step + rig.b.slack,
             );
-            assert!(within(t, bound), "{t:?}");
         } else {
-            let qs = rig.mon.wait(Duration::from_secs(5), |m| {
-                m.quick_stop() != QuickStopReason::None
-            });
-            let t = qs.map(|_| t0.elapsed());
-            let Some(t) = t else {
+            let qs = rig
+                .mon
+                .wait(Duration::from_secs(5), |m| m.quick_stop_ns.is_some());
+            let Some(_) = qs else {
                 panic!("{name}: canio did not quick-stop\n{}", rig.logs());
             };
-            let bound = SCAN.min(DEADLINE) + TICK + 2.0 * slack();
-            report(&format!("{name} SIGKILL"), "canio quick stop", t, bound);
+            // canio reads the safety state at its next SYNC and quick-stops in that cycle; its
+            // DriveStatus shows it at the next publication (drive_status_rate_hz).
+            let cfg = porter_config::Config::load(&rig.cfg).unwrap();
+            let status_period = 1.0 / cfg.can.drive_status_rate_hz;
+            let t = secs(rig.mon.quick_stop_ns.unwrap().saturating_sub(t_em));
+            judge(
+                &format!("{name} SIGKILL"),
+                "canio quick stop after the EMERGENCY (its DriveStatus)",
+                t,
+                rig.b.sync + status_period + rig.b.slack,
+            );
             println!("  quick stop {:?}", rig.mon.quick_stop());
-            assert!(within(t, bound), "{name}: {t:?}");
         }
         rig.done();
     }
@@ -488,25 +636,37 @@ fn fault_2_killing_estimator_control_or_canio_is_an_emergency_stop() {
 fn fault_3_a_hung_estimator_is_detected_by_its_stale_topic() {
     let mut rig = Rig::up("fault-sigstop", &[]);
     rig.mon.run_for(Duration::from_millis(500));
-    rig.kill("estimator", libc::SIGSTOP);
+    let t_stop = rig.kill("estimator", libc::SIGSTOP);
     let em = rig.mon.wait(Duration::from_secs(5), |m| {
-        m.level() == SafetyLevel::Emergency
+        m.reached(SafetyLevel::Emergency, t_stop).is_some()
     });
     rig.stack.get("estimator").signal(libc::SIGCONT);
-    let Some(t) = em else {
+    let Some(_) = em else {
         panic!("no EMERGENCY: {}\n{}", rig.mon.history(), rig.logs());
     };
-    let bound = DEADLINE + TICK + slack();
-    report("estimator SIGSTOP", "EMERGENCY", t, bound);
+    let t = secs(rig.mon.reached(SafetyLevel::Emergency, t_stop).unwrap() - t_stop);
+    let topic = STATE_ESTIMATE.spec();
+    judge("estimator SIGSTOP", "EMERGENCY", t, rig.b.lost(topic));
     println!("  reason {:?}: {}", rig.mon.reason(), rig.mon.text());
-    assert_eq!(rig.mon.reason(), Some(SafetyReason::EstimatorStale));
-    assert!(
-        t.as_secs_f64() >= DEADLINE - 0.05,
-        "not before the deadline: {t:?}"
+    assert_eq!(
+        rig.mon
+            .transition(SafetyLevel::Emergency, t_stop)
+            .unwrap()
+            .1,
+        Some(SafetyReason::EstimatorStale),
+        "{}",
+        rig.mon.history()
     );
-    assert!(within(t, bound), "{t:?}");
-    // Latched: the estimator back does not end it; a reset is refused while the robot lies
-    // on the floor (the quick stop let it fall) — the cause must be gone.
+    // Not before the deadline: the last estimate was published at most one period before the
+    // stop.
+    let earliest = rig.b.deadline(topic) - rig.b.period(topic);
+    assert!(
+        t >= earliest,
+        "EMERGENCY {:.1} ms after the stop, before the deadline allows ({:.1} ms)",
+        t * 1e3,
+        earliest * 1e3
+    );
+    // Latched: the estimator back does not end it.
     rig.mon.run_for(Duration::from_secs(1));
     assert_eq!(rig.mon.level(), SafetyLevel::Emergency);
     rig.done();
@@ -523,17 +683,29 @@ fn fault_4_motion_command_loss_is_a_safe_stop_and_the_robot_stands() {
     rig.mon.source.set(Some((cfg.scenario.v_ref, 0.0)));
     rig.mon.run_for(Duration::from_secs(3));
     rig.mon.source.set(None);
+    let t_set = monotonic_ns();
     let ss = rig.mon.wait(Duration::from_secs(5), |m| {
-        m.level() == SafetyLevel::SafeStop
+        m.reached(SafetyLevel::SafeStop, t_set).is_some()
     });
-    let Some(t) = ss else {
+    let Some(_) = ss else {
         panic!("no SAFE_STOP: {}\n{}", rig.mon.history(), rig.logs());
     };
-    // The deadline counts from the last command (the test polls every 2 ms).
-    let bound = DEADLINE + TICK + slack();
-    report("motion command lost", "SAFE_STOP", t, bound);
+    // The deadline counts from the last command published.
+    let t_last = rig.mon.source.last_ns.load(Ordering::Relaxed);
+    let t = secs(rig.mon.reached(SafetyLevel::SafeStop, t_set).unwrap() - t_last);
+    judge(
+        "motion command lost",
+        "SAFE_STOP after the last command",
+        t,
+        rig.b.lost(MOTION_COMMAND.spec()),
+    );
     println!("  reason {:?}: {}", rig.mon.reason(), rig.mon.text());
-    assert!(within(t, bound), "{t:?}");
+    assert_eq!(
+        rig.mon.transition(SafetyLevel::SafeStop, t_set).unwrap().1,
+        Some(SafetyReason::MotionCommandStale),
+        "{}",
+        rig.mon.history()
+    );
     // Balancing to a stand: 4 s later the robot is upright and (nearly) still.
     rig.mon.peak_pitch = 0.0;
     rig.mon.run_for(Duration::from_secs(4));
@@ -555,9 +727,6 @@ fn fault_4_motion_command_loss_is_a_safe_stop_and_the_robot_stands() {
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn fault_5_a_drive_emcy_or_a_lost_heartbeat_is_an_emergency() {
     for (tag, fault, reason) in [
-        // A wheel: the robot falls in pitch (unstable pole 5.2 /s), slower than canio reports.
-        // A posture fault drops the roll onto its end stop within ~0.1 s, which a stalled
-        // canio can report after the watchdog saw the state go unrecoverable.
         (
             "fault-emcy",
             "wheel_right:emcy=0x2310",
@@ -569,45 +738,107 @@ fn fault_5_a_drive_emcy_or_a_lost_heartbeat_is_an_emergency() {
             SafetyReason::HeartbeatLost,
         ),
     ] {
-        // Injected 25 s after the simulator starts (the stack is OK well before).
-        let spec = format!("25:{fault}");
+        // Injected 8 s after the simulator starts: the stack is OK after ~1 s on the rig (it
+        // must be: a fault before OK leaves the level at SAFE_STOP, and Rig::up fails).
+        let spec = format!("8:{fault}");
         let mut rig = Rig::up(tag, &[&spec]);
         // When canio reports it (EMCY seen / heartbeat declared lost) → EMERGENCY.
-        let seen = rig.mon.wait(Duration::from_secs(60), |m| {
-            m.drive_last
-                .is_some_and(|d| d.nodes.iter().any(|n| n.last_emcy_code != 0 || n.is_lost()))
-        });
+        let seen = rig
+            .mon
+            .wait(Duration::from_secs(60), |m| m.node_fault_ns.is_some());
         assert!(
             seen.is_some(),
             "{tag}: canio never reported it\n{}",
             rig.logs()
         );
+        let t_report = rig.mon.node_fault_ns.unwrap();
+        // The first EMERGENCY since start-up (one before canio's report would be judged too:
+        // its reason is then not the fault's).
         let em = rig.mon.wait(Duration::from_secs(5), |m| {
-            m.level() == SafetyLevel::Emergency
+            m.reached(SafetyLevel::Emergency, 0).is_some()
         });
-        let Some(t) = em else {
+        let Some(_) = em else {
             panic!("{tag}: no EMERGENCY: {}\n{}", rig.mon.history(), rig.logs());
         };
-        let bound = TICK + slack();
-        report(tag, "EMERGENCY after canio's report", t, bound);
+        let (t_em, why) = rig.mon.transition(SafetyLevel::Emergency, 0).unwrap();
+        let t = (t_em as f64 - t_report as f64) * 1e-9;
+        // The watchdog drains the DriveStatus at its next tick and decides in it.
+        judge(
+            tag,
+            "EMERGENCY after canio's report (its DriveStatus)",
+            t,
+            rig.b.tick + rig.b.slack,
+        );
         println!("  reason {:?}: {}", rig.mon.reason(), rig.mon.text());
-        // A node whose heartbeat stops is also cut off by canio, so it may report its RPDO
-        // timeout (EMCY 0x8250) before canio declares the heartbeat lost: either is the fault.
-        // On a loaded machine the consequence can reach the watchdog first: the robot spinning
-        // on one wheel (q_y beyond the support) before canio's report of the cause.
-        let ok = rig.mon.reason() == Some(reason)
-            || (reason == SafetyReason::HeartbeatLost
-                && rig.mon.reason() == Some(SafetyReason::DriveFault))
-            || rig.mon.reason() == Some(SafetyReason::StateUnrecoverable);
-        assert!(ok, "{:?}: {}", rig.mon.reason(), rig.mon.history());
-        assert!(within(t, bound), "{t:?}");
-        let qs = rig.mon.wait(Duration::from_secs(5), |m| {
-            m.quick_stop() != QuickStopReason::None
-        });
+        assert_eq!(why, Some(reason), "{tag}: {}", rig.mon.history());
+        let qs = rig
+            .mon
+            .wait(Duration::from_secs(5), |m| m.quick_stop_ns.is_some());
         assert!(qs.is_some(), "{tag}: no quick stop\n{}", rig.logs());
         println!("  quick stop {:?}", rig.mon.quick_stop());
         rig.done();
     }
+}
+
+/// Case 10: the IMU's PDOs stop (the sensor unplugged) → EMERGENCY (imu-lost) at the shipped
+/// `watchdog.imu_lost_after`, and canio quick-stops.
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn fault_10_imu_pdos_lost_is_an_emergency_at_imu_lost_after() {
+    let mut rig = Rig::up("fault-imu", &["8:imu:tpdo-drop"]);
+    let node = IpcNode::open(process::STATUS, rig.root.config()).unwrap();
+    let sensor = node.subscriber(porter_topics::SENSOR_FRAME).unwrap();
+    let imu = porter_topics::missing::IMU_TPDO1_RATE | porter_topics::missing::IMU_TPDO2_ACCEL;
+    // The first frame canio closed without the IMU's PDOs (its stamp: the cycle's end).
+    let mut first_missing = None;
+    let t0 = Instant::now();
+    while first_missing.is_none() && t0.elapsed() < Duration::from_secs(30) {
+        sensor
+            .drain(|f| {
+                if f.missing & imu != 0 && f.header.stamp_ns >= rig.mon.since_ns {
+                    first_missing.get_or_insert(f.header.stamp_ns);
+                }
+            })
+            .unwrap();
+        rig.mon.poll();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let Some(t_missing) = first_missing else {
+        panic!("no frame without the IMU's PDOs\n{}", rig.logs());
+    };
+    let em = rig.mon.wait(Duration::from_secs(5), |m| {
+        m.reached(SafetyLevel::Emergency, 0).is_some()
+    });
+    let Some(_) = em else {
+        panic!("no EMERGENCY: {}\n{}", rig.mon.history(), rig.logs());
+    };
+    let (t_em, why) = rig.mon.transition(SafetyLevel::Emergency, 0).unwrap();
+    let t = (t_em as f64 - t_missing as f64) * 1e-9;
+    // The watchdog drains the frame at its next tick, and decides at the first tick after
+    // imu_lost_after has passed.
+    let bound = secs(rig.b.wd.imu_lost_after_ns) + 2.0 * rig.b.tick + rig.b.slack;
+    judge(
+        "IMU PDOs dropped",
+        "EMERGENCY after the first frame without them",
+        t,
+        bound,
+    );
+    println!("  reason {why:?}: {}", rig.mon.text());
+    assert_eq!(why, Some(SafetyReason::ImuLost), "{}", rig.mon.history());
+    // Not before: the watchdog counts from the frame's arrival, after its stamp.
+    assert!(
+        t > secs(rig.b.wd.imu_lost_after_ns),
+        "EMERGENCY {:.1} ms after the first frame without the IMU: before imu_lost_after",
+        t * 1e3
+    );
+    let qs = rig
+        .mon
+        .wait(Duration::from_secs(5), |m| m.quick_stop_ns.is_some());
+    assert!(qs.is_some(), "no quick stop\n{}", rig.logs());
+    println!("  quick stop {:?}", rig.mon.quick_stop());
+    drop(sensor);
+    drop(node);
+    rig.done();
 }
 
 /// Case 6: the bus flooded with random frames at ~10 kHz, then a burst of malformed ones, while
@@ -657,7 +888,9 @@ fn fault_6_a_flooded_bus_keeps_the_cycle_and_every_frame_is_counted() {
         let sub = node.subscriber(porter_topics::SENSOR_FRAME).unwrap();
         (node, sub)
     };
-    let mut sync_stamps: Vec<u64> = Vec::new();
+    // (seq, the SYNC stamp) of every SensorFrame: canio publishes one per SYNC, so consecutive
+    // seqs tell the test lost none, and the stamps give the SYNC grid.
+    let mut sync_stamps: Vec<(u64, u64)> = Vec::new();
     let t0 = Instant::now();
     for (i, f) in frames.iter().enumerate() {
         while bus.send(f).unwrap() == porter_canbus::Sent::QueueFull {
@@ -666,27 +899,31 @@ fn fault_6_a_flooded_bus_keeps_the_cycle_and_every_frame_is_counted() {
         // ~10 kHz (bursts of 10 each millisecond), the malformed burst back to back.
         if i < 5_000 && i % 10 == 9 {
             std::thread::sleep(Duration::from_micros(900));
-            if i % 100 == 99 {
-                sensor
-                    .1
-                    .drain(|s| sync_stamps.push(s.sync_stamp_ns))
-                    .unwrap();
-                rig.mon.poll();
-            }
+        }
+        // Drained in the burst too: it takes longer than the subscriber's 128 frames (0.5 s at
+        // 250 Hz) on the rig's core, and a frame the test lost would read as a skipped SYNC.
+        if i % 100 == 99 {
+            sensor
+                .1
+                .drain(|s| sync_stamps.push((s.header.seq, s.sync_stamp_ns)))
+                .unwrap();
+            rig.mon.poll();
         }
     }
     let flood_s = t0.elapsed().as_secs_f64();
     rig.mon.run_for(Duration::from_millis(500));
     sensor
         .1
-        .drain(|s| sync_stamps.push(s.sync_stamp_ns))
+        .drain(|s| sync_stamps.push((s.header.seq, s.sync_stamp_ns)))
         .unwrap();
     let after = rig.mon.drive_last.expect("drive status").bus;
-    let worst_ms = sync_stamps
+    let lost_by_the_test = sync_stamps
         .windows(2)
-        .map(|w| w[1].saturating_sub(w[0]) as f64 * 1e-6)
-        .fold(0.0, f64::max);
-    let nominal_ms = 1e3 / write_cfg_rate(&rig.cfg);
+        .filter(|w| w[1].0 != w[0].0 + 1)
+        .count();
+    let stamps: Vec<u64> = sync_stamps.iter().map(|s| s.1).collect();
+    let nominal_ns = 1e9 / write_cfg_rate(&rig.cfg);
+    let sync = porter_e2e::SyncStats::of(&stamps, nominal_ns);
     let (d_unknown, d_malformed, d_dropped) = (
         after.unknown_id - before.unknown_id,
         after.malformed - before.malformed,
@@ -696,30 +933,44 @@ fn fault_6_a_flooded_bus_keeps_the_cycle_and_every_frame_is_counted() {
         "reaction: bus flood: {} frames in {flood_s:.2} s ({n_unknown} unknown-id, {n_malformed} \
          malformed, 1000 of them back to back); canio counted {d_unknown} unknown, \
          {d_malformed} malformed, and the kernel dropped {d_dropped} before canio read them \
-         (its receive queue full); SYNC cycle worst {worst_ms:.1} ms (nominal {nominal_ms:.1} ms) \
-         over {} cycles; level {}",
+         (its receive queue full); SYNC during and after it (SensorFrame stamps): {sync}; \
+         level {}",
         frames.len(),
-        sync_stamps.len(),
         rig.mon.history()
     );
     drop(sensor);
     // Every frame accounted for: read and counted by canio, or dropped by the kernel and
     // counted by it (the drops may include a few of the stack's own PDOs).
-    assert!(
-        d_unknown + d_malformed <= n_unknown + n_malformed
-            && d_unknown + d_malformed + d_dropped >= n_unknown + n_malformed,
-        "sent {n_unknown} + {n_malformed}, counted {d_unknown} + {d_malformed} + {d_dropped} dropped"
-    );
+    if d_dropped == 0 {
+        assert_eq!(d_unknown, n_unknown, "unknown ids counted");
+        assert_eq!(d_malformed, n_malformed, "malformed frames counted");
+    } else {
+        assert!(
+            d_unknown + d_malformed <= n_unknown + n_malformed
+                && d_unknown + d_malformed + d_dropped >= n_unknown + n_malformed,
+            "sent {n_unknown} + {n_malformed}, counted {d_unknown} + {d_malformed} + {d_dropped} dropped"
+        );
+    }
     assert!(!rig.mon.tipped, "tipped\n{}", rig.logs());
     assert_eq!(rig.mon.level(), SafetyLevel::Ok, "{}", rig.mon.history());
     assert!(
         rig.mon.levels[levels_before..]
             .iter()
-            .all(|(_, l, _)| *l == SafetyLevel::Ok),
+            .all(|(_, l, _, _)| *l == SafetyLevel::Ok),
         "left OK during the flood: {}",
         rig.mon.history()
     );
-    assert!(worst_ms < DEADLINE * 1e3, "worst cycle {worst_ms} ms");
+    // The cycle kept: no SYNC skipped, none late by the drives' RPDO timeout.
+    assert_eq!(
+        lost_by_the_test, 0,
+        "the test lost SensorFrames (its buffer overflowed): the SYNC count cannot be judged"
+    );
+    assert_eq!(sync.skipped, 0, "SYNC cycles skipped: {sync}");
+    assert!(
+        sync.max_us * 1e-6 < rig.b.rpdo_timeout,
+        "a SYNC gap as long as the RPDO timeout ({} s): {sync}",
+        rig.b.rpdo_timeout
+    );
     rig.done();
 }
 
@@ -742,6 +993,7 @@ fn fault_9_sigterm_of_everything_is_clean_and_a_restart_works() {
         cfg,
         mut stack,
         mon,
+        b: _,
         tag,
     } = rig;
     drop(mon);
@@ -776,4 +1028,32 @@ fn fault_9_sigterm_of_everything_is_clean_and_a_restart_works() {
         assert_eq!(*c, Some(0), "{name} did not exit 0 (second run)");
     }
     keep_artifacts(&dir, &tag);
+}
+
+/// The bounds the suite judges by, against the values derived by hand from the shipped file at
+/// the guest's rates (SYNC 250 Hz, Ts 80 ms, the watchdog's tick 10 ms): each topic's deadline
+/// is its registry's periods plus the tick in which it drains, each loss two ticks and the
+/// slack later. Runs on the host (no vcan): a bound that moved would show here first.
+#[test]
+fn the_bounds_are_the_shipped_deadlines() {
+    let mut cfg = porter_config::Config::load(&porter_e2e::config_path()).unwrap();
+    cfg.can.control_rate_hz = 250.0;
+    let b = Bounds::of(&cfg);
+    let ms = |x: f64| (x * 1e3 * 1e3).round() / 1e3;
+    let slack = porter_e2e::scheduling_slack_ms();
+    assert_eq!(ms(b.tick), 10.0);
+    assert_eq!(ms(b.sync), 4.0);
+    assert_eq!(ms(b.rpdo_timeout), 20.0);
+    assert_eq!(ms(b.scan), 500.0);
+    // 5 SYNC periods of 4 ms, plus the tick.
+    assert_eq!(ms(b.deadline(STATE_ESTIMATE.spec())), 30.0);
+    assert_eq!(ms(b.deadline(SENSOR_FRAME.spec())), 30.0);
+    assert_eq!(ms(b.deadline(ACTUATOR_COMMAND.spec())), 30.0);
+    // 3 Ts of 80 ms; 5 periods of the 20 Hz motion command; each plus the tick.
+    assert_eq!(ms(b.deadline(MPC_REFERENCE.spec())), 250.0);
+    assert_eq!(ms(b.deadline(MOTION_COMMAND.spec())), 260.0);
+    assert_eq!(ms(b.lost(STATE_ESTIMATE.spec())), 50.0 + slack);
+    assert_eq!(ms(b.died(MPC_REFERENCE.spec())), 270.0 + slack);
+    assert_eq!(ms(b.period(STATE_ESTIMATE.spec())), 4.0);
+    assert_eq!(ms(secs(b.wd.imu_lost_after_ns)), 10.0);
 }

@@ -12,15 +12,20 @@
 //! stated sources of non-determinism within the stated bounds. Prints the recording's size per
 //! minute.
 //!
-//! Run through `tests/vcan/run-tests vcan_record` (the host's vcan or a throwaway VM, ~4.5×
-//! slower and stalling processes for up to ~180 ms: every wait here is a bounded poll).
+//! Run through `tests/vcan/run-tests vcan_record`: on the instruction-count rig
+//! ([`porter_e2e::on_icount_rig`]), with the shipped deadlines and real-time scheduling, the
+//! stack and the recorder keep their rates, so there the checks are the spec's: the scenario
+//! completes, the recorder misses nothing, every periodic topic holds [`RIG_SHARE`] of its
+//! rate, and every replayed output of the three processes is reproduced. Elsewhere (a host's
+//! vcan, whose clock stalls processes) the looser shares below apply.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use porter_e2e::{
-    Proc, ScratchRoot, Stack, bin, in_guest, keep_artifacts, logdir, write_stack_config,
+    Proc, ScratchRoot, Stack, bin, in_guest, keep_artifacts, logdir, on_icount_rig,
+    write_stack_config,
 };
 use porter_topics::{Rates, SENSOR_FRAME, STATE_ESTIMATE, TOPICS};
 
@@ -32,7 +37,11 @@ const SCENARIO: &str = "fig8";
 const SENSOR_SHARE: f64 = 0.8;
 /// The same for the other periodic topics, whose publishers stall too.
 const OTHER_SHARE: f64 = 0.6;
-/// In the emulated guest, whatever the topic. The rates are the stack's, not the recorder's
+/// On the instruction-count rig, every periodic topic: its publishers run on time there
+/// (measured: 100.0–100.4 % of every rate over 9 s; the scenario player's motion commands
+/// 95 % until they were put on their rate's grid).
+const RIG_SHARE: f64 = 0.99;
+/// In the emulated guest on the host's clock, whatever the topic. The rates are the stack's, not the recorder's
 /// (which the sequence numbers judge): with other VMs on the 2-core host the whole stack ran
 /// at 57 % of its rates in one run (sensor frames 141.6 of 250 Hz, drive status 28 of 50 Hz,
 /// the MPC 8.4 of 12.5 Hz with steps of 60–240 ms) and at 38–43 % in another (the plant's
@@ -151,6 +160,11 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
     // The recorder and the replay are judged whatever the stack did: a guest starved by other
     // VMs on the host has had the robot tip over before the scenario could start (the stack is
     // judged in vcan_stack.rs; the recording of such a run replays just the same).
+    assert!(
+        code == 0 || !on_icount_rig(),
+        "porter-sim scenario {SCENARIO} on the rig (exit {code}):\n{log}\n{}",
+        stack.logs()
+    );
     if code != 0 {
         println!(
             "porter-sim scenario {SCENARIO} did not complete (exit {code}): judging the recording of what the stack did\n{}\n{}",
@@ -238,6 +252,9 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
     let missed_total = r["missed"].as_u64().unwrap();
     let messages = r["messages"].as_u64().unwrap();
     println!("recorder missed {missed_total} of {messages} samples");
+    if on_icount_rig() {
+        assert_eq!(missed_total, 0, "the recorder missed samples on the rig");
+    }
     assert!(
         missed_total * 100 <= messages,
         "the recorder missed {missed_total} of {messages} samples"
@@ -258,7 +275,9 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         assert_eq!(c["missed"], c["sequence_gaps"], "{topic}");
         match spec.rate_hz(&rates) {
             Some(hz) => {
-                let share = if in_guest() {
+                let share = if on_icount_rig() {
+                    RIG_SHARE
+                } else if in_guest() {
                     GUEST_SHARE
                 } else if topic == "porter/sensor_frame" {
                     SENSOR_SHARE
@@ -419,8 +438,15 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         compared as f64 >= 0.5 * count(est, "recorded") as f64,
         "{ctl:#}"
     );
+    // On the rig every output: the recorder missed no input (asserted above). (Measured
+    // there: 2169 identical + 8 after reordering of 2177.)
+    let share = if on_icount_rig() {
+        1.0
+    } else {
+        REPRODUCED_SHARE
+    };
     assert!(
-        reproduced as f64 >= REPRODUCED_SHARE * compared as f64,
+        reproduced as f64 >= share * compared as f64,
         "control: {reproduced} of {compared} reproduced: {:#}",
         ctl["first_difference"]
     );

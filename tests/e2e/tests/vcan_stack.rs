@@ -377,9 +377,10 @@ fn fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound()
 /// The paper's first future work through the real stack: fig7 at Ts = 20 ms (the fast-20ms
 /// preset, issue 10), judged as [`fig7_quick_turn_through_the_live_stack_and_conventional_5_exceeds_the_bound`].
 /// An expected failure on the instruction-count rig (tests/vcan/run-tests lists it with its
-/// reason): there the working set gives up at the turn's first step and the complete QP takes
-/// ~56 ms of the 1-GIPS core (Ts 20 ms) at SCHED_FIFO 50, above the simulated robot, whose IMU
-/// PDOs stop for more than the shipped 10 ms: the watchdog's imu-lost emergency, a tip-over.
+/// reason): there the working set gives up at the turn's first steps and the complete QP takes
+/// up to ~60 ms of the 1-GIPS core (Ts 20 ms): the references go stale, DEGRADED for ~0.5 s of
+/// the turn, and t90 is late. (With the simulated robot at the normal scheduler the MPC's
+/// SCHED_FIFO 50 also starved the plant: its IMU PDOs stopped, imu-lost, a tip-over.)
 #[test]
 #[ignore = "needs vcan: run through tests/vcan/run-tests"]
 fn fig7_fast_20ms_through_the_live_stack() {

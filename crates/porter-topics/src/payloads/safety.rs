@@ -70,6 +70,9 @@ code_enum! {
         RateOutOfBounds = 15 => "rate-out-of-bounds",
         /// The CAN controller is error-passive: the bus still works, but unreliably.
         BusErrors = 16 => "bus-errors",
+        /// canio holds the drives in quick stop, or a drive is not in Operation enabled: the
+        /// robot cannot balance (canio's reason, when it names no other cause).
+        DrivesNotEnabled = 17 => "drives-not-enabled",
     }
 }
 
