@@ -149,6 +149,8 @@ fn tail(s: &str) -> String {
 /// Publishes an ActuatorCommand every 2 ms from its own thread, as the control process would.
 struct Commander {
     stop: Arc<AtomicBool>,
+    /// CLOCK_MONOTONIC just after the last command was published [ns].
+    last_ns: Arc<std::sync::atomic::AtomicU64>,
     /// `fault_reset_request` of every command; bump it to ask canio for a fault reset.
     reset: Arc<std::sync::atomic::AtomicU32>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -160,6 +162,8 @@ impl Commander {
         let s = stop.clone();
         let reset = Arc::new(std::sync::atomic::AtomicU32::new(0));
         let r = reset.clone();
+        let last_ns = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let l = last_ns.clone();
         let cfg = root.config().clone();
         let thread = std::thread::spawn(move || {
             // iceoryx2 ports are not Send: the node lives in this thread.
@@ -178,11 +182,13 @@ impl Commander {
                 };
                 c.header.set_valid(true);
                 let _ = publisher.publish(c);
+                l.store(monotonic_ns(), Ordering::Relaxed);
                 std::thread::sleep(Duration::from_millis(2));
             }
         });
         Commander {
             stop,
+            last_ns,
             reset,
             thread: Some(thread),
         }
@@ -528,6 +534,75 @@ fn a_lost_drive_heartbeat_is_reported_and_the_others_quick_stop() {
         Some(porter_topics::QuickStopReason::HeartbeatLost),
         "DriveStatus says why (at the loss: {}); {}",
         status.quick_stop_reason,
+        st.logs()
+    );
+}
+
+/// The shipped `can.command_stale_cycles`: the commands stop (control hung or dead) → canio
+/// quick-stops every drive itself, reason command-stale, that many SYNC cycles after the last
+/// command (canio runs here without a watchdog: the reaction is canio's own).
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn commands_that_stop_are_a_quick_stop_after_command_stale_cycles() {
+    let mut st = Stack::start("cmd-stale", &[]);
+    st.wait_enabled(Duration::from_secs(10));
+    st.command([0.2, 0.2, 0.0]);
+    std::thread::sleep(Duration::from_millis(500));
+    let commander = st.commander.take().unwrap();
+    let last_ns = commander.last_ns.clone();
+    drop(commander);
+    let t_last = last_ns.load(Ordering::Relaxed);
+    let period_ms = 1e3 / st.cfg.can.control_rate_hz;
+    let n = f64::from(st.cfg.can.command_stale_cycles);
+    let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();
+    let (_, status) = wait_status(&node, Duration::from_secs(5), |s| s.quick_stop_reason != 0)
+        .unwrap_or_else(|| panic!("no quick stop after the commands stopped; {}", st.logs()));
+    // The first quick-stop controlword to each drive after the last command, by its kernel
+    // stamp; none before it.
+    let frames = st.sniffer.snapshot();
+    let slack_ms = scheduling_slack_ms();
+    for node_id in [1u16, 2, 3] {
+        let rpdo = |s: &&porter_e2e::Seen| s.frame.id() == 0x200 + node_id;
+        let quick = |s: &porter_e2e::Seen| {
+            decode_drive_rpdo1(&s.frame).is_ok_and(|(_, p)| is_quick_stop_cw(p.controlword))
+        };
+        let before = frames
+            .iter()
+            .filter(rpdo)
+            .rfind(|s| s.t_ns <= t_last)
+            .expect("RPDOs before the stop");
+        assert!(
+            !quick(before),
+            "drive {node_id} quick-stopped before the commands stopped; {}",
+            st.logs()
+        );
+        let qs = frames
+            .iter()
+            .filter(rpdo)
+            .find(|s| s.t_ns > t_last && quick(s))
+            .unwrap_or_else(|| panic!("no quick stop to drive {node_id}; {}", st.logs()));
+        let react_ms = ms(qs.t_ns - t_last);
+        // canio counts the SYNC cycles without a command: past N of them the tick latches the
+        // quick stop and that cycle's RPDOs carry it. The last command may have arrived just
+        // before a SYNC (so at least N − 1 full periods) and canio's tick sees it one cycle
+        // late at most.
+        let (lo, hi) = ((n - 1.0) * period_ms, (n + 2.0) * period_ms + slack_ms);
+        println!(
+            "commands stopped → quick stop to drive {node_id} {react_ms:.1} ms after the last command ({n} cycles of {period_ms} ms; bounds {lo:.1} … {hi:.1} ms)"
+        );
+        assert!(
+            react_ms >= lo,
+            "drive {node_id}: {react_ms:.1} ms < {lo:.1} ms"
+        );
+        assert!(
+            react_ms <= hi,
+            "drive {node_id}: {react_ms:.1} ms > {hi:.1} ms"
+        );
+    }
+    assert_eq!(
+        QuickStopReason::from_code(status.quick_stop_reason),
+        Some(QuickStopReason::CommandStale),
+        "DriveStatus says why; {}",
         st.logs()
     );
 }
