@@ -273,14 +273,11 @@ fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
     let in_process = porter_sim::full::run(&c, sc)
         .unwrap_or_else(|e| panic!("{scenario} in simulated time: {e}"));
     let t90_in_process = porter_sim::paper::Summary::of(&c, &in_process.trajectory).t90;
-    let dt = rows[1][0] - rows[0][0];
-    let model = porter_model::RollLoopModel::new(&c.roll_loop).discretize(dt);
-    let mut x = nalgebra::Vector3::new(0.0, 0.0, rows[0][theta]);
-    let mut worst: f64 = 0.0;
-    for r in &rows {
-        worst = worst.max((r[theta] - x[2]).abs());
-        x = model.step(&x, r[theta_ref]);
-    }
+    let pairs: Vec<(f64, f64, f64)> = rows
+        .iter()
+        .map(|r| (r[0], r[theta], r[theta_ref]))
+        .collect();
+    let worst = theta_track_max(&c, &pairs);
     Turn {
         command_gap_ms: run["max_command_gap_in_turn_ms"].as_f64().unwrap(),
         t50: s["t50"].as_f64(),
@@ -314,6 +311,53 @@ fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
         ts: c.mpc.ts(),
         stdout,
     }
+}
+
+/// The largest |θ − θ of (6)|: the closed roll loop (6) driven by the recorded θ_ref staircase,
+/// from the first θ, against the plant's θ; `rows` are (t, θ, θ_ref) on a uniform grid [rad].
+fn theta_track_max(c: &porter_config::Config, rows: &[(f64, f64, f64)]) -> f64 {
+    let dt = rows[1].0 - rows[0].0;
+    let model = porter_model::RollLoopModel::new(&c.roll_loop).discretize(dt);
+    let mut x = nalgebra::Vector3::new(0.0, 0.0, rows[0].1);
+    let mut worst: f64 = 0.0;
+    for &(_, theta, theta_ref) in rows {
+        worst = worst.max((theta - x[2]).abs());
+        x = model.step(&x, theta_ref);
+    }
+    worst
+}
+
+/// [`THETA_TRACK`] tells a working roll loop from a broken one: fig7 on the whole robot in
+/// simulated time (the same cores, every process on time) stays well inside it, and the same
+/// run with θ one MPC sample late (a reference applied a Ts late) or the roll loop a quarter
+/// slower falls outside. Runs on the host.
+#[test]
+fn theta_track_passes_the_working_roll_loop_and_fails_a_late_or_slow_one() {
+    let c = porter_config::Config::load(&porter_e2e::config_path()).unwrap();
+    let run = porter_sim::full::run(&c, porter_sim::paper::Scenario::Fig7).unwrap();
+    let rows: Vec<(f64, f64, f64)> = run
+        .trajectory
+        .fine
+        .iter()
+        .map(|r| (r.t, r.theta, r.theta_ref))
+        .collect();
+    let working = theta_track_max(&c, &rows);
+    let dt = rows[1].0 - rows[0].0;
+    let lag = (c.mpc.ts() / dt).round() as usize;
+    let late: Vec<(f64, f64, f64)> = (0..rows.len())
+        .map(|i| (rows[i].0, rows[i.saturating_sub(lag)].1, rows[i].2))
+        .collect();
+    let late = theta_track_max(&c, &late);
+    // The roll loop 25 % slower: its natural frequency scaled by 0.75, the same θ.
+    let mut slow = c.clone();
+    slow.roll_loop.omega_r *= 0.75;
+    let slow = theta_track_max(&slow, &rows);
+    println!(
+        "max |θ − θ of (6)|: working {working:.4} rad, θ one Ts late {late:.4} rad, (6) 25 % slower {slow:.4} rad (bound {THETA_TRACK} rad)"
+    );
+    assert!(working < THETA_TRACK / 3.0, "working: {working}");
+    assert!(late > THETA_TRACK, "late: {late}");
+    assert!(slow > THETA_TRACK, "slow: {slow}");
 }
 
 /// The rig a live test runs on, for its output.
