@@ -228,6 +228,15 @@ impl Settings {
     }
 }
 
+/// canio holds the drives in quick stop, or a wheel or the posture drive is out of Operation
+/// enabled.
+fn drives_stopped(d: &DriveStatus) -> bool {
+    d.quick_stop().is_some_and(|q| q != QuickStopReason::None)
+        || [NodeRole::WheelLeft, NodeRole::WheelRight, NodeRole::Posture]
+            .iter()
+            .any(|r| d.node(*r).cia402() != Some(Cia402State::OperationEnabled))
+}
+
 /// A reason text being composed, in a fixed buffer (allocation-free; truncates).
 #[derive(Clone, Copy)]
 struct Text {
@@ -414,6 +423,8 @@ pub struct Watchdog {
     drive: Option<(u64, DriveStatus)>,
     imu_missing_since: Option<u64>,
     unrecoverable_since: Option<u64>,
+    /// Since when canio's DriveStatus shows its quick stop or a drive out of Operation enabled.
+    drives_stopped_since: Option<u64>,
     estimate: Option<StateEstimate>,
     mpc_failing_run: u32,
     mpc_last: Option<MpcReference>,
@@ -447,6 +458,7 @@ impl Watchdog {
             drive: None,
             imu_missing_since: None,
             unrecoverable_since: None,
+            drives_stopped_since: None,
             estimate: None,
             mpc_failing_run: 0,
             mpc_last: None,
@@ -540,6 +552,11 @@ impl Watchdog {
     /// canio's drive status.
     pub fn on_drive_status(&mut self, now_ns: u64, d: &DriveStatus) {
         self.drive = Some((now_ns, *d));
+        if drives_stopped(d) {
+            self.drives_stopped_since.get_or_insert(now_ns);
+        } else {
+            self.drives_stopped_since = None;
+        }
     }
 
     /// An MPC reference: a run of fallbacks, invalid references or plans far beyond the bounds
@@ -705,45 +722,6 @@ impl Watchdog {
                     _ => {}
                 }
             }
-            // canio holding the drives in quick stop, or a drive out of Operation enabled: the
-            // robot cannot balance, whatever else is well (found on the rig: canio latched a
-            // quick stop just after the first enable, and the level went OK with every drive
-            // disabled). canio's own reason names the cause. Neither refuses the reset: canio's
-            // latch clears with it (canio refuses it while its own cause remains), and the
-            // reset's grace lets the walk re-enable the drives.
-            if !in_grace {
-                if let Some(q) = ds.quick_stop().filter(|q| *q != QuickStopReason::None) {
-                    let reason = match q {
-                        QuickStopReason::CommandStale => SafetyReason::ControlStale,
-                        QuickStopReason::DriveFault => SafetyReason::DriveFault,
-                        QuickStopReason::HeartbeatLost => SafetyReason::HeartbeatLost,
-                        QuickStopReason::ImuLost => SafetyReason::ImuLost,
-                        QuickStopReason::BusDown => SafetyReason::BusDown,
-                        _ => SafetyReason::DrivesNotEnabled,
-                    };
-                    d.add_cause(
-                        SafetyLevel::Emergency,
-                        reason,
-                        false,
-                        format_args!("canio holds the drives in quick stop ({})", q.name()),
-                    );
-                }
-                for role in [NodeRole::WheelLeft, NodeRole::WheelRight, NodeRole::Posture] {
-                    let state = ds.node(role).cia402();
-                    if state != Some(Cia402State::OperationEnabled) {
-                        d.add_cause(
-                            SafetyLevel::Emergency,
-                            SafetyReason::DrivesNotEnabled,
-                            false,
-                            format_args!(
-                                "{} {}",
-                                role.name(),
-                                state.map_or("state unknown", |s| s.name())
-                            ),
-                        );
-                    }
-                }
-            }
             if ds.bus() == Some(BusState::ErrorPassive) {
                 // Frames still get through, but the controller counts many errors: stop the
                 // robot while the bus still carries the commands.
@@ -802,6 +780,54 @@ impl Watchdog {
                     self.mpc_failing_run
                 ),
             );
+        }
+        // canio holding the drives in quick stop, or a drive out of Operation enabled: the
+        // robot cannot balance, whatever else is well (found on the rig: canio latched a quick
+        // stop just after the first enable, and the level went OK with every drive disabled).
+        // Judged last and only once it has held for `unrecoverable_after`, like the robot's
+        // state: canio has stopped the drives already, and by then the cause upstream that
+        // made it (the IMU lost, the estimate, a fault) has been named by its own rule, not by
+        // its consequence. canio's own reason names the cause otherwise. Neither refuses the
+        // reset: canio's latch clears with it (canio refuses it while its own cause remains),
+        // and the reset's grace lets the walk re-enable the drives.
+        let in_grace = self
+            .reset_at_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < self.s.reset_grace_ns);
+        if let (Some(t), Some((_, ds))) = (self.drives_stopped_since, &self.drive)
+            && now_ns.saturating_sub(t) >= self.s.unrecoverable_after_ns
+            && !in_grace
+        {
+            if let Some(q) = ds.quick_stop().filter(|q| *q != QuickStopReason::None) {
+                let reason = match q {
+                    QuickStopReason::CommandStale => SafetyReason::ControlStale,
+                    QuickStopReason::DriveFault => SafetyReason::DriveFault,
+                    QuickStopReason::HeartbeatLost => SafetyReason::HeartbeatLost,
+                    QuickStopReason::ImuLost => SafetyReason::ImuLost,
+                    QuickStopReason::BusDown => SafetyReason::BusDown,
+                    _ => SafetyReason::DrivesNotEnabled,
+                };
+                d.add_cause(
+                    SafetyLevel::Emergency,
+                    reason,
+                    false,
+                    format_args!("canio holds the drives in quick stop ({})", q.name()),
+                );
+            }
+            for role in [NodeRole::WheelLeft, NodeRole::WheelRight, NodeRole::Posture] {
+                let state = ds.node(role).cia402();
+                if state != Some(Cia402State::OperationEnabled) {
+                    d.add_cause(
+                        SafetyLevel::Emergency,
+                        SafetyReason::DrivesNotEnabled,
+                        false,
+                        format_args!(
+                            "{} {}",
+                            role.name(),
+                            state.map_or("state unknown", |s| s.name())
+                        ),
+                    );
+                }
+            }
         }
         d
     }

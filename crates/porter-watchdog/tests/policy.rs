@@ -420,6 +420,20 @@ fn a_stall_gives_no_grace_to_a_topic_already_dead() {
     assert_eq!(f.level(), SafetyLevel::SafeStop, "{:?}", f.log);
 }
 
+/// The IMU lost: canio's quick stop that follows (control disables on the invalid estimate,
+/// canio quick-stops on the disabled command) does not name the fault; the IMU's own rule does
+/// (measured on the rig before the hold: `drives-not-enabled` won the race once in three).
+#[test]
+fn the_quick_stop_a_fault_causes_does_not_hide_the_fault() {
+    use porter_topics::QuickStopReason;
+    let mut f = Feed::started();
+    f.sensor.missing = missing::IMU_TPDO1_RATE | missing::IMU_TPDO2_ACCEL;
+    f.run(8);
+    f.drive.set_quick_stop(QuickStopReason::CommandDisabled);
+    f.until(SafetyLevel::Emergency, 1000).unwrap();
+    assert_eq!(f.reason(), SafetyReason::ImuLost, "{:?}", f.log);
+}
+
 /// canio's own quick stop, and a drive out of Operation enabled: the robot cannot balance, so
 /// never OK (found on the rig: canio latched a quick stop just after the first enable, its
 /// cause gone a cycle later, and the level went OK with every drive disabled).
@@ -437,13 +451,14 @@ fn a_quick_stop_held_by_canio_or_a_disabled_drive_is_never_ok() {
         "canio holds the drives in quick stop (heartbeat-lost)"
     );
     assert!(!f.wd.armed());
-    // After it: EMERGENCY with canio's reason, within a drive-status period and a tick.
+    // After it: EMERGENCY with canio's reason once it has held for unrecoverable_after
+    // (50 ms), within a drive-status period and a tick more.
     let mut f = Feed::started();
     f.drive.set_quick_stop(QuickStopReason::CommandStale);
     let t = f.until(SafetyLevel::Emergency, 1000).unwrap();
     assert!(
-        t <= 32,
-        "{t} ms (drive status every 20 ms, ticks every 10 ms)"
+        (50..=82).contains(&t),
+        "{t} ms (held 50 ms; drive status every 20 ms, ticks every 10 ms)"
     );
     assert_eq!(f.reason(), SafetyReason::ControlStale);
     // canio's latch does not refuse the reset (canio clears it then, or refuses it itself);

@@ -1039,8 +1039,9 @@ fn the_bounds_are_the_shipped_deadlines() {
     let mut cfg = porter_config::Config::load(&porter_e2e::config_path()).unwrap();
     cfg.can.control_rate_hz = 250.0;
     let b = Bounds::of(&cfg);
-    let ms = |x: f64| (x * 1e3 * 1e3).round() / 1e3;
-    let slack = porter_e2e::scheduling_slack_ms();
+    // [ms], to the ns (the slack is the stall probe's measured p99 on the rig).
+    let ms = |x: f64| (x * 1e9).round() / 1e6;
+    let slack = (porter_e2e::scheduling_slack_ms() * 1e6).round() / 1e6;
     assert_eq!(ms(b.tick), 10.0);
     assert_eq!(ms(b.sync), 4.0);
     assert_eq!(ms(b.rpdo_timeout), 20.0);
@@ -1052,8 +1053,8 @@ fn the_bounds_are_the_shipped_deadlines() {
     // 3 Ts of 80 ms; 5 periods of the 20 Hz motion command; each plus the tick.
     assert_eq!(ms(b.deadline(MPC_REFERENCE.spec())), 250.0);
     assert_eq!(ms(b.deadline(MOTION_COMMAND.spec())), 260.0);
-    assert_eq!(ms(b.lost(STATE_ESTIMATE.spec())), 50.0 + slack);
-    assert_eq!(ms(b.died(MPC_REFERENCE.spec())), 270.0 + slack);
+    assert!((ms(b.lost(STATE_ESTIMATE.spec())) - (50.0 + slack)).abs() < 1e-6);
+    assert!((ms(b.died(MPC_REFERENCE.spec())) - (270.0 + slack)).abs() < 1e-6);
     assert_eq!(ms(b.period(STATE_ESTIMATE.spec())), 4.0);
     assert_eq!(ms(secs(b.wd.imu_lost_after_ns)), 10.0);
 }
