@@ -185,9 +185,24 @@ pub fn write_stack_config(dir: &Path) -> PathBuf {
 /// [`write_stack_config`] with the shipped rates and real-time scheduling also in the guest
 /// (the instruction-count guest of tests/perf/gate: there the chain's processes at their
 /// SCHED_FIFO priorities are not time-sliced with the watchdog's node scan, which takes ~7 ms
-/// of its 1-GIPS core every 0.5 s).
+/// of its 1-GIPS core every 0.5 s). The simulated robot there at the normal scheduler: above
+/// the stack its step lands between the last TPDO and canio's frame, at a phase that differs
+/// from run to run (the chain's p99 measured 102 and 117 µs in two runs), and the gate
+/// measures the product's chain, not the simulator (standing still, the robot needs no more).
 pub fn write_stack_config_shipped(dir: &Path) -> PathBuf {
-    write_checked(dir, &with_overrides(&shipped_text(), &[]))
+    let text = with_overrides(&shipped_text(), &[]);
+    let start = text.find("\n[realtime.sim]").expect("[realtime.sim]") + 1;
+    let end = text[start + 1..]
+        .find("\n[")
+        .map_or(text.len(), |i| start + 1 + i);
+    let sim = without_realtime(&format!("\n{}", &text[start..end]));
+    let text = format!(
+        "{}{}{}",
+        &text[..start],
+        sim.trim_start_matches('\n'),
+        &text[end..]
+    );
+    write_checked(dir, &text)
 }
 
 /// The shipped configuration's text.
