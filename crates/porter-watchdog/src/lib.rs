@@ -612,6 +612,10 @@ impl Watchdog {
 
     fn demand(&self, now_ns: u64) -> Demand {
         let mut d = Demand::new();
+        // Within reset_grace of an accepted reset: a drive's way back (Fault, re-enable) is not judged yet.
+        let in_grace = self
+            .reset_at_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < self.s.reset_grace_ns);
         for (i, rule) in RULES.iter().enumerate() {
             let t = &self.topics[i];
             let name = rule.spec.name;
@@ -676,9 +680,6 @@ impl Watchdog {
             }
         }
         if let Some((_, ds)) = &self.drive {
-            let in_grace = self
-                .reset_at_ns
-                .is_some_and(|t| now_ns.saturating_sub(t) < self.s.reset_grace_ns);
             let roles: [NodeRole; NODE_COUNT] = [
                 NodeRole::WheelLeft,
                 NodeRole::WheelRight,
@@ -790,9 +791,6 @@ impl Watchdog {
         // its consequence. canio's own reason names the cause otherwise. Neither refuses the
         // reset: canio's latch clears with it (canio refuses it while its own cause remains),
         // and the reset's grace lets the walk re-enable the drives.
-        let in_grace = self
-            .reset_at_ns
-            .is_some_and(|t| now_ns.saturating_sub(t) < self.s.reset_grace_ns);
         if let (Some(t), Some((_, ds))) = (self.drives_stopped_since, &self.drive)
             && now_ns.saturating_sub(t) >= self.s.unrecoverable_after_ns
             && !in_grace
