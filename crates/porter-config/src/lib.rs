@@ -69,6 +69,88 @@ pub struct Config {
     pub watchdog: Watchdog,
     pub ipc: Ipc,
     pub realtime: Realtime,
+    pub payload: Payload,
+}
+
+/// The bag in the basket (docs/payload.md): what the robot may carry, where, how it learns the
+/// bag's mass and which model the MPC and control plan with.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Payload {
+    /// The heaviest bag the robot turns with [kg]: the robust design plans with it.
+    pub max_mass: f64,
+    /// Height of a bag's centre of gravity above the roll axis [m] (the basket's).
+    pub basket_height: f64,
+    /// Which model the MPC and control's roll feed-forward (27) use.
+    pub design: PayloadDesign,
+    /// How fast the planned mass follows the estimate [kg/s] (no step in the references).
+    pub slew_rate: f64,
+    /// The identifier in the estimator (recursive least squares on (27)).
+    pub identifier: PayloadIdentifier,
+    /// The roll wiggle that excites (27) while the robot drives straight and the payload is
+    /// not identified.
+    pub excitation: PayloadExcitation,
+}
+
+/// The model the MPC and control plan with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PayloadDesign {
+    /// Identify, then plan with the estimate; the robust design until the estimate is
+    /// confident (the shipped design).
+    Adaptive,
+    /// Always the heaviest bag, `payload.max_mass`.
+    Robust,
+    /// Always the empty upper body (Table I), whatever is carried (the paper's MPC).
+    Nominal,
+}
+
+impl PayloadDesign {
+    pub const fn name(self) -> &'static str {
+        match self {
+            PayloadDesign::Adaptive => "adaptive",
+            PayloadDesign::Robust => "robust",
+            PayloadDesign::Nominal => "nominal",
+        }
+    }
+}
+
+/// The payload identifier (porter_estimator::payload).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PayloadIdentifier {
+    /// Viscous friction of the roll joint the identifier assumes [N·m·s/rad].
+    pub roll_damping: f64,
+    /// Double pole of the regressor filter [Hz].
+    pub filter_cutoff_hz: f64,
+    /// Forgetting time constant of the least squares [s].
+    pub forgetting_time: f64,
+    /// A sample updates the estimate only when its regressor is at least this [N·m/kg].
+    pub min_excitation: f64,
+    /// Prior standard deviation of the bag's mass [kg] (the prior mean is max_mass / 2).
+    pub prior_std: f64,
+    /// Floor of the torque residual's standard deviation [N·m].
+    pub noise_floor: f64,
+    /// Informative samples before the estimate may be confident.
+    pub min_updates: u32,
+    /// The estimate is confident at a standard deviation at most this [kg].
+    pub confident_std: f64,
+    /// An estimate without an informative sample for this long is stale [s].
+    pub max_info_age: f64,
+    /// Standing still this long, the bag may have changed: the estimate is forgotten [s].
+    pub standstill_forget: f64,
+}
+
+/// The identification wiggle of θ_ref (porter_mpc::node).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PayloadExcitation {
+    /// Amplitude of the θ_ref sine [rad].
+    pub amplitude: f64,
+    /// Its frequency [Hz].
+    pub frequency_hz: f64,
+    /// Whole periods at most per wiggle; it stops early, at a zero crossing, once confident.
+    pub max_periods: u32,
 }
 
 /// The iceoryx2 configuration every porter process shares (porter_topics::IpcConfig).
@@ -404,6 +486,18 @@ pub struct Plant {
     pub max_catch_up: f64,
     /// The sensor models of the emulated drives and IMU.
     pub sensors: PlantSensors,
+    /// The bag the simulated robot carries from power-on.
+    pub payload: PlantPayload,
+}
+
+/// A bag in the simulated robot's basket: a point mass on the upper body.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantPayload {
+    /// [kg] (0: the basket is empty).
+    pub mass: f64,
+    /// Its centre of gravity above the roll axis [m].
+    pub height: f64,
 }
 
 /// Sensor models behind the emulated drives and IMU: white Gaussian noise (standard
@@ -787,6 +881,57 @@ impl Config {
         for (i, b) in sn.imu_accel_bias.iter().enumerate() {
             v.finite(&format!("plant.sensors.imu_accel_bias[{i}]"), *b);
         }
+        let pp = &self.plant.payload;
+        v.non_negative("plant.payload.mass", pp.mass);
+        v.positive("plant.payload.height", pp.height);
+        let py = &self.payload;
+        v.non_negative("payload.max_mass", py.max_mass);
+        v.positive("payload.basket_height", py.basket_height);
+        v.positive("payload.slew_rate", py.slew_rate);
+        let id = &py.identifier;
+        v.non_negative("payload.identifier.roll_damping", id.roll_damping);
+        v.positive("payload.identifier.filter_cutoff_hz", id.filter_cutoff_hz);
+        v.check(
+            "payload.identifier.filter_cutoff_hz",
+            id.filter_cutoff_hz < 0.5 * self.can.control_rate_hz,
+            || {
+                format!(
+                    "must be below the Nyquist frequency {} Hz of can.control_rate_hz, got {}",
+                    0.5 * self.can.control_rate_hz,
+                    id.filter_cutoff_hz
+                )
+            },
+        );
+        v.positive("payload.identifier.forgetting_time", id.forgetting_time);
+        v.positive("payload.identifier.min_excitation", id.min_excitation);
+        v.positive("payload.identifier.prior_std", id.prior_std);
+        v.positive("payload.identifier.noise_floor", id.noise_floor);
+        v.check(
+            "payload.identifier.min_updates",
+            id.min_updates >= 1,
+            || "must be >= 1".into(),
+        );
+        v.positive("payload.identifier.confident_std", id.confident_std);
+        v.positive("payload.identifier.max_info_age", id.max_info_age);
+        v.positive("payload.identifier.standstill_forget", id.standstill_forget);
+        let ex = &py.excitation;
+        v.positive("payload.excitation.amplitude", ex.amplitude);
+        v.check(
+            "payload.excitation.amplitude",
+            ex.amplitude < m.bounds.theta_ref_max.min(-m.bounds.theta_ref_min),
+            || {
+                format!(
+                    "must be inside the theta_ref bounds (mpc.bounds), got {}",
+                    ex.amplitude
+                )
+            },
+        );
+        v.positive("payload.excitation.frequency_hz", ex.frequency_hz);
+        v.check(
+            "payload.excitation.max_periods",
+            ex.max_periods >= 1,
+            || "must be >= 1".into(),
+        );
         let e = &self.estimator;
         v.positive("estimator.pitch_filter_tau", e.pitch_filter_tau);
         v.positive("estimator.roll_rate_cutoff_hz", e.roll_rate_cutoff_hz);

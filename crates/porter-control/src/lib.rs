@@ -302,7 +302,13 @@ struct Stamped<T> {
 /// The inner loops. See the crate doc.
 #[derive(Debug, Clone)]
 pub struct Controller {
+    /// The upper body with the bag the MPC plans with (its reference's
+    /// `planned_payload_mass`): what the roll feed-forward (27) inverts.
     robot: Robot,
+    /// The empty upper body ([robot]), the basket's height and the heaviest bag allowed.
+    body: Robot,
+    basket_height: f64,
+    max_payload: f64,
     gains: Gains,
     period: f64,
     wheel_limit: f64,
@@ -356,8 +362,16 @@ impl Controller {
         let period = 1.0 / cfg.can.control_rate_hz;
         let roll_model = RollLoopModel::new(&cfg.roll_loop).discretize(period);
         let fallback = FallbackLimits::new(cfg, &roll_model);
+        // Until the first reference: the bag the MPC starts planning with.
+        let start_mass = match cfg.payload.design {
+            porter_config::PayloadDesign::Nominal => 0.0,
+            _ => cfg.payload.max_mass,
+        };
         Controller {
-            robot: cfg.robot,
+            robot: porter_model::with_payload(&cfg.robot, start_mass, cfg.payload.basket_height),
+            body: cfg.robot,
+            basket_height: cfg.payload.basket_height,
+            max_payload: cfg.payload.max_mass,
             gains: Gains::from_config(cfg),
             period,
             wheel_limit: c.wheel_torque_limit,
@@ -452,10 +466,19 @@ impl Controller {
             _ => r.omega_ref,
         };
         self.omega_ref_prev_sample = ok.then_some(r.omega_ref);
+        let m = r.planned_payload_mass;
+        if ok && m.is_finite() && (0.0..=self.max_payload).contains(&m) {
+            self.robot = porter_model::with_payload(&self.body, m, self.basket_height);
+        }
         self.reference = Some(Stamped {
             stamp_ns: r.header.stamp_ns,
             value: (r.theta_ref, omega_prev),
         });
+    }
+
+    /// The upper body the roll feed-forward inverts (27) for.
+    pub fn planned_robot(&self) -> &Robot {
+        &self.robot
     }
 
     /// The watchdog's safety state. Its level applies while fresh (see the crate doc); a grown

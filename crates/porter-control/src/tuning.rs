@@ -61,6 +61,7 @@ pub fn estimate_of(plant: &RobotPlant, seq: u64, stamp_ns: u64, tau: f64) -> Sta
         q_y: plant.q_y(),
         tau,
         payload_mass: 0.0,
+        payload_std: 0.0,
         sensor_seq: seq,
         sensor_stamp_ns: stamp_ns,
         validity: estimate_valid::REQUIRED,

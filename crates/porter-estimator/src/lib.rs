@@ -40,8 +40,11 @@
 //!   de-rolled y axis is not used: its bias is larger than the odometry's error).
 //! - **ZMP**: q_y by (3), [`porter_model::q_y_nonlinear`] with the estimated v, ω, θ, θ̈.
 //! - **τ**: the posture drive's torque actual, unfiltered.
-//! - **Payload mass**: not estimated; the estimate holds `robot.M` and leaves
-//!   `estimate_valid::PAYLOAD_MASS` clear.
+//! - **Payload mass**: the bag's mass by recursive least squares on (27) ([`payload`]), fed the
+//!   estimated θ, θ̇, the unfiltered odometry's v, ω and the measured τ of every frame whose roll, odometry and torque
+//!   groups are valid (restarted with the filters). `payload_mass` / `payload_std` are its
+//!   estimate; `estimate_valid::PAYLOAD_MASS` is set when it is confident. The measured ZMP (3)
+//!   uses the upper body with the bag once confident, the empty one until then.
 //!
 //! # Validity
 //!
@@ -62,10 +65,12 @@
 //!
 //! Never panics, allocation-free, never a non-finite number out.
 
+pub mod payload;
+
 use core::f64::consts::{PI, TAU};
 
 use porter_config::Config;
-use porter_model::{Robot, q_y_nonlinear};
+use porter_model::{Robot, q_y_nonlinear, with_payload};
 use porter_topics::{SensorFrame, StateEstimate, estimate_valid, missing};
 
 /// An input beyond ± this magnitude does not count (as if non-finite). Every value the PDO
@@ -205,6 +210,8 @@ pub struct EstimatorParams {
     pub hold_periods: f64,
     /// Frames after a reset before the filtered groups are valid.
     pub settle_frames: u32,
+    /// The payload identifier's.
+    pub payload: payload::PayloadParams,
 }
 
 impl EstimatorParams {
@@ -226,6 +233,7 @@ impl EstimatorParams {
             max_gap_periods: e.max_gap_periods,
             settle_frames: e.settle_frames,
             hold_periods: e.hold_periods,
+            payload: payload::PayloadParams::from_config(cfg),
         }
     }
 }
@@ -318,6 +326,12 @@ pub struct Estimator {
     last_reset: Option<ResetReason>,
     fresh: u32,
     last_out: StateEstimate,
+    identifier: payload::PayloadIdentifier,
+    /// The step the identifier's next sample is after [s] (0: none since its restart).
+    payload_dt: f64,
+    /// This frame's v, ω before the odometry low-pass: the identifier filters every signal of
+    /// (27) alike, and the low-pass's lag (5 ms at 30 Hz) would be a lag of v ω alone.
+    raw_v_omega: (f64, f64),
 }
 
 /// 1 − exp(−dt/T): the gain of a first-order low-pass with time constant `tc` over `dt`.
@@ -361,10 +375,25 @@ impl Estimator {
             last_reset: None,
             fresh: 0,
             last_out: StateEstimate {
-                payload_mass: params.robot.m,
+                payload_mass: params.payload.prior_mean,
+                payload_std: params.payload.prior_std,
                 ..StateEstimate::default()
             },
+            identifier: payload::PayloadIdentifier::new(params.payload),
+            payload_dt: 0.0,
+            raw_v_omega: (0.0, 0.0),
         }
+    }
+
+    /// The payload identifier.
+    pub fn payload(&self) -> &payload::PayloadIdentifier {
+        &self.identifier
+    }
+
+    /// Forget the bag (it may have changed; the robust design holds until it is identified
+    /// again).
+    pub fn forget_payload(&mut self) {
+        self.identifier.forget();
     }
 
     /// The parameters in use.
@@ -433,10 +462,16 @@ impl Estimator {
         }
 
         let raw = self.raw();
+        self.raw_v_omega = (raw.v, raw.omega);
         match reset {
-            Some(reason) => self.initialise(&raw, reason),
+            Some(reason) => {
+                self.initialise(&raw, reason);
+                self.identifier.reset();
+                self.payload_dt = 0.0;
+            }
             None => {
                 let dt = self.params.period_s * elapsed.round().max(1.0);
+                self.payload_dt += dt;
                 self.step(&raw, dt);
                 if !self.filters.all_finite() {
                     self.initialise(&raw, ResetReason::NonFiniteState);
@@ -620,6 +655,32 @@ impl Estimator {
                 validity |= bit;
             }
         }
+        // The identifier sees the frames whose roll, odometry and torque are valid; the others
+        // lengthen its next step.
+        const PAYLOAD_INPUTS: u32 =
+            estimate_valid::ROLL | estimate_valid::ODOMETRY | estimate_valid::TORQUE;
+        let bag = if validity & PAYLOAD_INPUTS == PAYLOAD_INPUTS && self.payload_dt > 0.0 {
+            let s = payload::RollSample {
+                theta,
+                theta_dot: x.theta_dot,
+                v: self.raw_v_omega.0,
+                omega: self.raw_v_omega.1,
+                tau: self.held.tau,
+            };
+            let dt = core::mem::take(&mut self.payload_dt);
+            self.identifier.update(dt, &s)
+        } else {
+            self.identifier.estimate()
+        };
+        if bag.confident {
+            validity |= estimate_valid::PAYLOAD_MASS;
+        }
+        // (3) of the upper body with the bag once it is known.
+        let body = if bag.confident {
+            with_payload(&p.robot, bag.mass.max(0.0), p.payload.z)
+        } else {
+            p.robot
+        };
         let mut e = StateEstimate {
             v: x.v,
             omega: x.omega,
@@ -630,9 +691,10 @@ impl Estimator {
             theta_ddot: x.theta_ddot,
             lateral_accel: x.v * x.omega,
             // (3)
-            q_y: q_y_nonlinear(&p.robot, x.v, x.omega, theta, x.theta_ddot),
+            q_y: q_y_nonlinear(&body, x.v, x.omega, theta, x.theta_ddot),
             tau: self.held.tau,
-            payload_mass: p.robot.m,
+            payload_mass: bag.mass,
+            payload_std: bag.std,
             sensor_seq: frame.header.seq,
             sensor_stamp_ns: frame.header.stamp_ns,
             validity: 0,

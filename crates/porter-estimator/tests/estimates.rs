@@ -82,8 +82,11 @@ fn standing_still_with_imu_bias() {
     );
     assert!(v.max < 3e-3 && w.max < 1e-2, "{v:?} {w:?}");
     assert!(q.max < 0.02 && q.rms < 0.006, "{q:?}");
+    // Standing upright carries no information on the bag: the identifier's prior, not
+    // confident.
     for s in tail {
-        assert_eq!(s.est.payload_mass, cfg.robot.m);
+        assert_eq!(s.est.payload_mass, 0.5 * cfg.payload.max_mass);
+        assert_eq!(s.est.payload_std, cfg.payload.identifier.prior_std);
         assert!(!s.est.has(estimate_valid::PAYLOAD_MASS));
     }
 }

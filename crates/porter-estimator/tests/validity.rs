@@ -44,6 +44,7 @@ fn finite(e: &StateEstimate) -> bool {
         e.q_y,
         e.tau,
         e.payload_mass,
+        e.payload_std,
     ]
     .iter()
     .all(|x| x.is_finite())
@@ -78,8 +79,8 @@ fn not_valid_until_settled_at_start() {
             assert_eq!(e.validity, ev::REQUIRED, "frame {}", k + 1);
             assert!(e.header.is_valid());
         }
-        // The payload mass is not estimated: nominal M, never valid.
-        assert_eq!(e.payload_mass, cfg.robot.m);
+        // 20 frames of the turn are too few for the payload identifier to be confident
+        // (payload.identifier.min_updates): not in the validity above.
         // (3) and v·ω of the very numbers published.
         assert_eq!(e.lateral_accel, e.v * e.omega);
         assert_eq!(

@@ -6,7 +6,10 @@
 //! centre of gravity is at p_y = −h·sin θ), ω turning rate [rad/s], v travel speed [m/s],
 //! q_y ZMP [m], τ posture-actuator torque [N·m]. Pure functions, no clock, no I/O.
 
+pub mod payload;
 pub mod plant;
+
+pub use payload::{RollParameters, with_payload};
 
 use nalgebra::{Matrix3, Matrix4, SMatrix, Vector3};
 pub use porter_config::{Robot, RollLoop};

@@ -171,7 +171,13 @@ struct Accel {
 
 #[derive(Debug, Clone)]
 pub struct RobotPlant {
+    /// The upper body with what it carries ([`crate::with_payload`]): what the ZMP (3) and the
+    /// pitch and yaw dynamics take. Set by [`RobotPlant::new`] and [`RobotPlant::set_payload`].
     pub robot: Robot,
+    /// The empty upper body ([robot], Table I).
+    pub body: Robot,
+    /// The bag in the basket: (mass [kg], height of its CoG above the roll axis [m]).
+    pub payload: (f64, f64),
     pub params: Plant,
     pub state: PlantState,
     /// Accelerations at the end of the last step, under that step's torques [rad/s², m/s²]
@@ -185,18 +191,55 @@ pub struct RobotPlant {
     /// Calls of [`RobotPlant::step`] since new (frozen steps included).
     pub steps: u64,
     lumped: Lumped,
+    roll: RollTerms,
     tipped: Option<TipOver>,
     at_end_stop: bool,
+}
+
+/// The roll equation (27)'s parameters, as its terms use them: J + M h², M h and the arm of the
+/// centrifugal term, M h² / (M h) (h itself for a rigid body; with a point-mass bag, the exact
+/// sum m·z² over M h + m z, [`crate::RollParameters::with_bag`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RollTerms {
+    i_axis: f64,
+    m_h: f64,
+    h_c: f64,
+}
+
+impl RollTerms {
+    fn new(body: &Robot, payload: (f64, f64)) -> Self {
+        let (mass, height) = payload;
+        if mass == 0.0 {
+            // As (27) is written (bit for bit the empty robot's figures).
+            return Self {
+                i_axis: body.j + body.m * body.h * body.h,
+                m_h: body.h * body.m,
+                h_c: body.h,
+            };
+        }
+        let p = crate::RollParameters::of(body).with_bag(mass, height);
+        Self {
+            i_axis: p.i_axis,
+            m_h: p.m_h,
+            h_c: p.m_h2 / p.m_h,
+        }
+    }
 }
 
 /// [φ_L, φ_R, ψ, θ, x, yaw, φ̇_L, φ̇_R, ψ̇, θ̇].
 type X = [f64; 10];
 
 impl RobotPlant {
-    pub fn new(robot: Robot, params: Plant) -> Self {
+    /// The robot `robot` (the empty upper body) carrying `params.payload`.
+    pub fn new(body: Robot, params: Plant) -> Self {
+        let payload = (params.payload.mass, params.payload.height);
+        let robot = crate::with_payload(&body, payload.0, payload.1);
         RobotPlant {
             lumped: Lumped::new(&robot, &params),
+            roll: RollTerms::new(&body, payload),
             robot,
+            body,
+            payload,
             params,
             state: PlantState::default(),
             theta_ddot: 0.0,
@@ -208,6 +251,15 @@ impl RobotPlant {
             tipped: None,
             at_end_stop: false,
         }
+    }
+
+    /// A bag of `mass` [kg] at `height` [m] above the roll axis is put in (0: taken out), the
+    /// state unchanged: from the next step the dynamics, the ZMP and the tip-over use it.
+    pub fn set_payload(&mut self, mass: f64, height: f64) {
+        self.payload = (mass, height);
+        self.robot = crate::with_payload(&self.body, mass, height);
+        self.lumped = Lumped::new(&self.robot, &self.params);
+        self.roll = RollTerms::new(&self.body, self.payload);
     }
 
     /// The lumped parameters the equations use.
@@ -302,10 +354,11 @@ impl RobotPlant {
             / k.yaw_inertia(x[2]);
         let (s, c) = x[3].sin_cos();
         // (27): (J + M h²) θ̈ = τ + h M g sin θ + h M (v ω + ω² h sin θ) cos θ − b_θ θ̇.
-        let theta_ddot =
-            (u.posture + p.h * p.m * p.g * s + p.h * p.m * (v * w + w * w * p.h * s) * c
-                - self.params.roll_damping * theta_dot)
-                / (p.j + p.m * p.h * p.h);
+        // The bag's share exact (RollTerms).
+        let rt = &self.roll;
+        let theta_ddot = (u.posture + rt.m_h * p.g * s + rt.m_h * (v * w + w * w * rt.h_c * s) * c
+            - self.params.roll_damping * theta_dot)
+            / rt.i_axis;
         Accel {
             v_dot,
             omega_dot,
@@ -488,6 +541,10 @@ mod tests {
                 pitch_limit: 0.6,
                 support_half_width: 0.20,
                 max_catch_up: 0.02,
+                payload: porter_config::PlantPayload {
+                    mass: 0.0,
+                    height: 0.46,
+                },
                 sensors: porter_config::PlantSensors {
                     seed: 7,
                     imu_rate_noise: 0.0,

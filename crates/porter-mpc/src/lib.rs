@@ -31,6 +31,7 @@
 
 mod condense;
 pub mod node;
+pub mod payload;
 pub mod prediction;
 mod working_set;
 
@@ -1009,6 +1010,8 @@ pub struct Mpc {
     plan: Vec<f64>,
     plan_age: usize,
     have_plan: bool,
+    /// The upper body the solvers' equilibration was computed on ([`Mpc::new`]'s).
+    built_for: Robot,
 }
 
 /// clarabel's settings from porter's.
@@ -1047,6 +1050,7 @@ impl Mpc {
             None
         };
         let n = qp.n_variables();
+        let built_for = qp.params.robot;
         Ok(Mpc {
             qp,
             settings,
@@ -1056,7 +1060,16 @@ impl Mpc {
             plan: vec![0.0; n],
             plan_age: 0,
             have_plan: false,
+            built_for,
         })
+    }
+
+    /// The upper body the model is built for (c1 … c6 of (14), so the q_y and τ rows and
+    /// their weights): from the next step on. A bag changes M, J and h
+    /// (porter_model::with_payload). No allocation; the solvers' equilibration stays
+    /// [`Mpc::new`]'s (it only scales the rows).
+    pub fn set_robot(&mut self, robot: Robot) {
+        self.qp.params.robot = robot;
     }
 
     pub fn params(&self) -> &MpcParams {
@@ -1070,12 +1083,16 @@ impl Mpc {
     /// inputs (tested).
     pub fn try_clone(&self) -> Result<Self, MpcError> {
         let mut qp = self.qp.clone();
+        // The equilibration of the original's solvers: on its at-rest data.
+        let robot = qp.params.robot;
+        qp.params.robot = self.built_for;
         qp.build(&MpcInput::at_rest(0.0, 1.0));
         let solver = new_solver(&mut qp, &self.cones, &self.settings)?;
         let working_set = match &self.working_set {
             Some(ws) => Some(ws.try_clone(&qp)?),
             None => None,
         };
+        qp.params.robot = robot;
         Ok(Mpc {
             qp,
             settings: self.settings.clone(),
@@ -1085,6 +1102,7 @@ impl Mpc {
             plan: self.plan.clone(),
             plan_age: self.plan_age,
             have_plan: self.have_plan,
+            built_for: self.built_for,
         })
     }
 
@@ -1153,7 +1171,9 @@ impl Mpc {
                     }
                     working_set::Outcome::TooManyRounds => SolvePath::CompleteAfterRounds,
                     working_set::Outcome::TooManyRows => SolvePath::CompleteAfterSize,
-                    working_set::Outcome::Failed => SolvePath::CompleteAfterFailure,
+                    working_set::Outcome::Failed | working_set::Outcome::Uncertified => {
+                        SolvePath::CompleteAfterFailure
+                    }
                 }
             }
             _ => SolvePath::Complete,

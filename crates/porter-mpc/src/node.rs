@@ -37,6 +37,7 @@ use porter_topics::{
     SolverStatus, StateEstimate,
 };
 
+use crate::payload::PayloadPlanner;
 use crate::{Fallback, Mpc, MpcError, MpcInput, MpcParams, StepStatus};
 
 /// The library's step status as the topic's [`SolverStatus`] code. The topic has fewer codes:
@@ -110,6 +111,8 @@ pub struct ReferenceGenerator {
     resyncs: u64,
     /// What the last step handed the MPC (the shadow's for the conventional generator).
     last_input: Option<MpcInput>,
+    /// Which bag the MPC's model carries, and the identification wiggle (MPC only).
+    payload: PayloadPlanner,
 }
 
 #[derive(Clone)]
@@ -246,6 +249,7 @@ impl ReferenceGenerator {
             resync_theta: cfg.mpc.resync_theta,
             resyncs: 0,
             last_input: None,
+            payload: PayloadPlanner::new(cfg),
         })
     }
 
@@ -274,6 +278,7 @@ impl ReferenceGenerator {
             resync_theta: self.resync_theta,
             resyncs: self.resyncs,
             last_input: self.last_input,
+            payload: self.payload,
         })
     }
 
@@ -320,6 +325,11 @@ impl ReferenceGenerator {
     /// shadow MPC's for the conventional generator).
     pub fn last_input(&self) -> Option<&MpcInput> {
         self.last_input.as_ref()
+    }
+
+    /// Which bag the MPC plans with.
+    pub fn payload(&self) -> &PayloadPlanner {
+        &self.payload
     }
 
     /// The MPC (`None` for the conventional generator).
@@ -418,9 +428,15 @@ impl ReferenceGenerator {
                 r.set_path(solve_path(out.path));
                 r.set_status(solver_status(out.status));
                 r.set_fallback(fallback_kind(out.fallback));
+                // (5) and control's feed-forward with it: the empty upper body (the paper's).
+                r.set_payload_plan(porter_topics::PayloadPlan::Nominal);
+                r.planned_payload_mass = 0.0;
             }
             Generator::Mpc => {
                 let used = self.usable_estimate(now_ns).copied();
+                // The bag the model carries this step (slewed toward the design's target).
+                self.payload
+                    .update(self.period_ns as f64 * 1e-9, used.as_ref());
                 let m = &mut self.model;
                 // The model to this sample, with the last θ_ref from when it was published.
                 if let Some(p) = m.pending.take() {
@@ -463,22 +479,34 @@ impl ReferenceGenerator {
                 };
                 self.last_input = Some(input);
                 let mpc = self.mpc.as_mut().expect("the MPC generator has an MPC");
+                mpc.set_robot(self.payload.robot());
                 let out = mpc.step(&input);
+                // While the bag is unknown and the robot goes straight, θ_ref is the
+                // identification wiggle instead of the plan's (ω_ref stays the plan's).
+                let wiggle = self
+                    .payload
+                    .wiggle(now_ns, omega_refc, self.u_prev[1], used.as_ref());
+                let theta_ref = wiggle.unwrap_or(out.theta_ref);
                 let m = &mut self.model;
-                if m.synced && out.theta_ref.is_finite() {
+                if m.synced && theta_ref.is_finite() {
                     // Published at once unless the shell says otherwise (on_published).
                     m.pending = Some(Pending {
                         theta_before: self.u_prev[0],
-                        theta_after: out.theta_ref,
+                        theta_after: theta_ref,
                         sample_ns: now_ns,
                         published_ns: now_ns,
                     });
                 }
-                r.theta_ref = out.theta_ref;
+                r.theta_ref = theta_ref;
                 r.omega_ref = out.omega_ref;
+                r.excitation = u8::from(wiggle.is_some());
+                r.set_payload_plan(self.payload.plan());
+                r.planned_payload_mass = self.payload.mass();
                 // A fallback predicts nothing: `predicted` = 0 says so (the peaks are 0, never
-                // NaN), so a reader never mistakes it for a plan with zero ZMP.
-                let predicted = out.fallback.is_none()
+                // NaN), so a reader never mistakes it for a plan with zero ZMP; nor does a
+                // wiggle (the plan's θ_ref was not published).
+                let predicted = wiggle.is_none()
+                    && out.fallback.is_none()
                     && out.predicted_peak_q_y.is_finite()
                     && out.predicted_peak_tau.is_finite();
                 r.predicted = u8::from(predicted);
@@ -547,13 +575,26 @@ impl Throttle {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use porter_topics::PayloadPlan;
 
     /// A copy made mid-run steps exactly as the original from there (bit for bit): every
-    /// solve starts afresh, so the copy's new solver gives what the old one gives.
+    /// solve starts afresh, so the copy's new solver gives what the old one gives — with the
+    /// empty body (nominal) and with the heaviest bag (adaptive, no confident estimate: the
+    /// robust design, the model rebuilt for it, the wiggle while straight).
     #[test]
     fn a_copy_steps_exactly_as_the_original() {
+        for design in [
+            porter_config::PayloadDesign::Nominal,
+            porter_config::PayloadDesign::Adaptive,
+        ] {
+            copy_steps_exactly_as_the_original(design);
+        }
+    }
+
+    fn copy_steps_exactly_as_the_original(design: porter_config::PayloadDesign) {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
-        let cfg = Config::load(std::path::Path::new(path)).unwrap();
+        let mut cfg = Config::load(std::path::Path::new(path)).unwrap();
+        cfg.payload.design = design;
         let feed = |g: &mut ReferenceGenerator, k: u64| {
             let t = 1_000_000_000 + k * g.period_ns();
             let x = k as f64 * 0.3;
@@ -581,8 +622,9 @@ mod tests {
             r
         };
         let mut a = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+        let mut wiggled = 0;
         for k in 0..8 {
-            feed(&mut a, k);
+            wiggled += usize::from(feed(&mut a, k).excitation == 1);
         }
         let mut b = a.try_clone().unwrap();
         let bits =
@@ -592,14 +634,25 @@ mod tests {
             let (ra, rb) = (feed(&mut a, k), feed(&mut b, k));
             assert_eq!(bits(&ra), bits(&rb), "step {k}");
             assert_eq!(
+                (ra.planned_payload_mass.to_bits(), ra.payload_plan),
+                (rb.planned_payload_mass.to_bits(), rb.payload_plan)
+            );
+            assert_eq!(
                 (ra.iterations, ra.solver_status, ra.fallback_kind),
                 (rb.iterations, rb.solver_status, rb.fallback_kind)
             );
             solved += usize::from(ra.status() == Some(SolverStatus::Solved));
         }
         assert!(solved >= 15, "{solved} of 22 steps solved");
+        let (plan, min_omega, wiggles) = match design {
+            porter_config::PayloadDesign::Nominal => (PayloadPlan::Nominal, 0.5, 0),
+            // 15 kg planned: a slower turn; straight before it, the wiggle.
+            _ => (PayloadPlan::Robust, 0.3, 8),
+        };
+        assert_eq!(a.payload().plan(), plan);
+        assert_eq!(wiggled, wiggles);
         assert!(
-            a.u_prev()[1] > 0.5,
+            a.u_prev()[1] > min_omega,
             "the turn was planned: ω_ref {}",
             a.u_prev()[1]
         );

@@ -80,6 +80,11 @@ pub(crate) enum Outcome {
     TooManyRows,
     /// A solve failed (the complete QP is tried next).
     Failed,
+    /// Every row holds at clarabel's answer, but the polish could not make it exact: along
+    /// rows 1 ms apart the QP is so ill-conditioned that clarabel's tolerance on the set's rows
+    /// (1e-7) left ΔU 2.4e-5 from the optimum (9e-4 of the largest |ΔU|; fast-10ms, fig7 on the
+    /// whole robot, found 2026-12-23). The complete QP is solved instead.
+    Uncertified,
 }
 
 pub(crate) struct SolveReport {
@@ -297,18 +302,21 @@ impl WorkingSet {
             }
             // Unpolished: clarabel's own answer holds the set's rows to its tolerance, the
             // others are judged.
-            let violated = match violated {
+            let (violated, certified) = match violated {
                 Some(v) => {
                     self.polished += 1;
-                    v
+                    (v, true)
                 }
                 None => {
                     self.unpolished += 1;
-                    self.check(qp, false, judge_tol)
+                    (self.check(qp, false, judge_tol), false)
                 }
             };
             if violated == 0 {
                 self.carry_rows(qp);
+                if !certified {
+                    return report(Outcome::Uncertified, rounds, iterations);
+                }
                 return report(Outcome::Solved(status), rounds, iterations);
             }
             if rounds >= self.max_rounds {

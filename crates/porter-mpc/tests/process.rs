@@ -51,6 +51,15 @@ fn motion(v_ref: f64, omega_refc: f64) -> MotionCommand {
     m
 }
 
+/// The shipped configuration planning with the empty upper body (`payload.design =
+/// "nominal"`, the paper's MPC): these tests compare the node's mechanics with a direct rollout
+/// of the same model (the bag it plans with: crates/porter-mpc/src/payload.rs).
+fn nominal() -> Config {
+    let mut c = common::config();
+    c.payload.design = porter_config::PayloadDesign::Nominal;
+    c
+}
+
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a.is_nan() && b.is_nan()) || (a - b).abs() <= tol
 }
@@ -59,7 +68,7 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 /// 1 ms grid, θ_ref held between samples. Estimates carry the plant's θ̈, θ̇, θ at k·Ts.
 #[test]
 fn fig7_references_equal_a_direct_mpc_rollout() {
-    let cfg = common::config();
+    let cfg = nominal();
     let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
     let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let roll = RollLoopModel::new(&cfg.roll_loop).discretize(cfg.scenario.plant_dt);
@@ -187,7 +196,7 @@ fn the_model_state_resynchronises_beyond_resync_theta() {
 /// shifted plan for Nu − 1 = 4 steps, then hold; identical to the library fed a NaN state.
 #[test]
 fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
-    let cfg = common::config();
+    let cfg = nominal();
     let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
     let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
     // mpc.estimate_max_age = 20 ms; MOTION_COMMAND: 5 periods at 20 Hz.
@@ -273,7 +282,7 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
 /// The motion command stops: ω_refc = 0 once it is older than 250 ms; v_ref is held.
 #[test]
 fn stale_motion_command_means_omega_refc_zero_and_v_ref_held() {
-    let cfg = common::config();
+    let cfg = nominal();
     // Conventional (5) shows v_ref directly: θ_ref = −v ω_ref / (h/(h+r) g + h ω_ref²).
     let five = |v: f64, w: f64| -v * w / (0.31 / 0.41 * 9.81 + 0.31 * w * w);
     let mut conv = ReferenceGenerator::new(&cfg, Generator::Conventional).unwrap();
@@ -648,7 +657,7 @@ fn the_conventional_flag_publishes_equation_5() {
 /// sample, θ_ref[k−1] held until then.
 #[test]
 fn the_model_holds_the_previous_reference_until_it_was_published() {
-    let cfg = common::config();
+    let cfg = nominal();
     let ts_ns = (cfg.mpc.ts() * 1e9).round() as u64;
     let max_delay_ms = (cfg.mpc.max_plan_delay * 1e3).round() as usize;
     assert!((1..26).contains(&max_delay_ms), "{max_delay_ms} ms");

@@ -30,7 +30,7 @@ use porter_topics::{
 
 use crate::bus_sim::SimulatedRobot;
 use crate::paper::{SampleDiag, Scenario, Trajectory};
-use crate::scenario::{MotionProfile, Observation, tip_over, trajectory};
+use crate::scenario::{MotionProfile, Observation, PayloadObservation, tip_over, trajectory};
 
 /// The simulated clock starts here (CLOCK_MONOTONIC never starts at 0).
 const T0_NS: u64 = 1_000_000_000_000;
@@ -80,6 +80,11 @@ pub struct FullRun {
     pub control: Vec<ControlSample>,
     /// What crossed the processes' boundaries in [`Options::tap`]'s window (else empty).
     pub tap: Vec<TapEvent>,
+    /// The bag's estimate and plan, one entry per observation (same index).
+    pub payload: Vec<PayloadObservation>,
+    /// The upper body the MPC's model carried at each of `trajectory.mpc_inputs` (the bag it
+    /// planned with), so a replay of the inputs builds the same QPs.
+    pub mpc_robots: Vec<porter_config::Robot>,
 }
 
 /// One message between the processes, or one frame on the bus, as a candump and
@@ -112,6 +117,12 @@ pub struct ControlSample {
     pub theta_ref: f64,
     /// τ_ff + τ_fb of the roll 2-DOF loop [N·m], unclamped.
     pub posture_demand: f64,
+    /// Its feed-forward, the inverse of (27) at θ̈_d [N·m].
+    pub tau_ff: f64,
+    /// Its PD on θ − θ_d, θ̇ − θ̇_d [N·m].
+    pub tau_fb: f64,
+    /// θ_d of control's internal reference model (6) [rad].
+    pub theta_d: f64,
 }
 
 /// What differs from the scenario's normal run.
@@ -348,10 +359,26 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
     let mut control = Vec::new();
     let mut mpc_inputs = Vec::new();
     let mut step_us = Vec::new();
+    let mut payload = Vec::new();
+    let mut mpc_robots = Vec::new();
+    let bag_ns = profile
+        .bag
+        .map(|(at, m)| (ready_ns + (at * 1e9).round() as u64, m));
+    let mut bag_in = false;
 
     while now < end_ns {
         now += MS;
         st.tapping = tap_ns.is_some_and(|(a, b)| now >= a && now < b);
+        if let Some((at, m)) = bag_ns
+            && !bag_in
+            && now >= at
+        {
+            // Put in the basket (at the basket's height).
+            st.robot
+                .plant_mut()
+                .set_payload(m, cfg.plant.payload.height);
+            bag_in = true;
+        }
         if death_ns.is_some_and(|d| now >= d) {
             st.mpc_alive = false;
         }
@@ -381,6 +408,9 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             step_us.push(t0.elapsed().as_secs_f64() * 1e6);
             if let Some(i) = st.mpc.last_input() {
                 mpc_inputs.push(*i);
+                if let Some(m) = st.mpc.mpc() {
+                    mpc_robots.push(m.params().robot);
+                }
             }
             r.header.stamp_ns = now;
             r.header.seq = mpc_seq;
@@ -417,12 +447,26 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
                 omega_ref,
                 theta_ref,
                 truth: st.robot.truth(),
+                bag: st.robot.plant().payload.0,
+            });
+            payload.push(PayloadObservation {
+                t: t_of(now),
+                bag: st.robot.plant().payload.0,
+                estimate: st.estimate.payload_mass,
+                std: st.estimate.payload_std,
+                confident: st.estimate.has(porter_topics::estimate_valid::PAYLOAD_MASS),
+                planned: st.reference.planned_payload_mass,
+                plan: st.reference.payload_plan().map_or("?", |p| p.name()),
+                excitation: st.reference.excitation != 0,
             });
             control.push(ControlSample {
                 source: st.control.source(),
                 omega_ref: t.omega_ref,
                 theta_ref: t.theta_ref,
                 posture_demand: t.tau_ff + t.tau_fb,
+                tau_ff: t.tau_ff,
+                tau_fb: t.tau_fb,
+                theta_d: t.theta_d,
             });
         }
     }
@@ -437,6 +481,8 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
         sources,
         control,
         tap: st.tap,
+        payload,
+        mpc_robots,
     })
 }
 
@@ -648,6 +694,33 @@ impl DegradedReport {
     }
 }
 
+/// Writes control's side of every period of `run` to `path`: its source, references, the
+/// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, and the
+/// plant's true ω, θ, q_y and τ.
+pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
+    let mut text = String::from(
+        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta\n",
+    );
+    for (o, c) in run.observations.iter().zip(&run.control) {
+        text += &format!(
+            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            o.t,
+            c.source.name(),
+            c.omega_ref,
+            c.theta_ref,
+            c.posture_demand,
+            o.truth.omega,
+            o.truth.q_y,
+            o.truth.tau,
+            c.tau_ff,
+            c.tau_fb,
+            c.theta_d,
+            o.truth.theta
+        );
+    }
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
 /// Writes `degraded_samples.csv`, `degraded_fine.csv`, `degraded.png` (the figures' columns and
 /// panels; ω_ref, θ_ref are control's), `degraded_whole.csv` (the whole run),
 /// `degraded_control.csv` (control's source and references every period) and `degraded.json`.
@@ -663,23 +736,7 @@ pub fn write_degraded(cfg: &Config, d: &DegradedRun, dir: &Path) -> anyhow::Resu
         &dir.join(format!("{name}.png")),
     )?;
     crate::live::write_whole(&d.run.observations, &dir.join(format!("{name}_whole.csv")))?;
-    let path = dir.join(format!("{name}_control.csv"));
-    let mut text =
-        String::from("t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl\n");
-    for (o, c) in d.run.observations.iter().zip(&d.run.control) {
-        text += &format!(
-            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
-            o.t,
-            c.source.name(),
-            c.omega_ref,
-            c.theta_ref,
-            c.posture_demand,
-            o.truth.omega,
-            o.truth.q_y,
-            o.truth.tau
-        );
-    }
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    write_control_csv(&d.run, &dir.join(format!("{name}_control.csv")))?;
     let path = dir.join(format!("{name}.json"));
     std::fs::write(&path, serde_json::to_string_pretty(&d.report)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;

@@ -274,6 +274,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                                 omega_ref: in_force.omega_ref,
                                 theta_ref: in_force.theta_ref,
                                 truth: t,
+                                bag: cfg.plant.payload.mass,
                             });
                         }
                     }

@@ -40,6 +40,26 @@ enum Plant {
     Full,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum PayloadDesignArg {
+    /// Identify the bag, plan with it once confident, the heaviest bag until then.
+    Adaptive,
+    /// Always the heaviest bag allowed (payload.max_mass).
+    Robust,
+    /// Always the empty upper body (the paper's MPC).
+    Nominal,
+}
+
+impl PayloadDesignArg {
+    fn design(self) -> porter_config::PayloadDesign {
+        match self {
+            PayloadDesignArg::Adaptive => porter_config::PayloadDesign::Adaptive,
+            PayloadDesignArg::Robust => porter_config::PayloadDesign::Robust,
+            PayloadDesignArg::Nominal => porter_config::PayloadDesign::Nominal,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Reproduce Fig. 7, 8, 10 (and fig7 with the printed weights) offline.
@@ -67,6 +87,10 @@ enum Command {
         /// fast-10ms; `--compare none` skips it).
         #[arg(long, value_delimiter = ',')]
         compare: Vec<String>,
+        /// The bag the MPC and control plan with (default: payload.design of the
+        /// configuration; docs/payload.md).
+        #[arg(long, value_enum)]
+        payload_design: Option<PayloadDesignArg>,
     },
     /// Emulate the three CiA 402 drives and the IMU on a CAN interface, with the plant
     /// (wheels + roll axis) integrated at plant.rate_hz behind them. Runs until SIGTERM /
@@ -180,7 +204,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             degraded,
             preset,
             compare,
+            payload_design,
         } => {
+            let mut cfg = cfg;
+            if let Some(d) = payload_design {
+                cfg.payload.design = d.design();
+            }
+            if plant == Plant::Ideal
+                && let Some(s) = scenarios.iter().find(|s| s.bag(&cfg).is_some())
+            {
+                return Err(UsageError(format!(
+                    "scenario {} carries a bag: it runs on the whole robot only (--plant full)",
+                    s.name()
+                ))
+                .into());
+            }
             if degraded && plant != Plant::Full {
                 return Err(UsageError("--degraded runs on --plant full only".to_owned()).into());
             }
@@ -403,6 +441,14 @@ fn run_full(
             &run.observations,
             &out.join(format!("{}_whole.csv", sc.name())),
         )?;
+        if sc.bag(cfg).is_some() {
+            porter_sim::full::write_control_csv(
+                &run,
+                &out.join(format!("{}_control.csv", sc.name())),
+            )?;
+            let p = porter_sim::report::write_payload(cfg, sc, &run, out)?;
+            println!("{}", p.line);
+        }
         let switches: Vec<String> = run
             .sources
             .iter()

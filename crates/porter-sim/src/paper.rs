@@ -33,6 +33,22 @@ pub enum Scenario {
     Fig10,
     /// Fig. 7 with the weights (25) exactly as printed.
     Printed,
+    /// Fig. 7 on the whole robot with a 5 kg bag put in while it stands (docs/payload.md).
+    #[value(name = "baggage-5kg")]
+    #[serde(rename = "baggage-5kg")]
+    Baggage5kg,
+    /// ... with 10 kg.
+    #[value(name = "baggage-10kg")]
+    #[serde(rename = "baggage-10kg")]
+    Baggage10kg,
+    /// ... with 15 kg.
+    #[value(name = "baggage-15kg")]
+    #[serde(rename = "baggage-15kg")]
+    Baggage15kg,
+    /// ... with the heaviest bag the configuration allows (`payload.max_mass`).
+    #[value(name = "baggage-max")]
+    #[serde(rename = "baggage-max")]
+    BaggageMax,
 }
 
 impl Scenario {
@@ -49,6 +65,10 @@ impl Scenario {
             Scenario::Fig8 => "fig8",
             Scenario::Fig10 => "fig10",
             Scenario::Printed => "printed",
+            Scenario::Baggage5kg => "baggage-5kg",
+            Scenario::Baggage10kg => "baggage-10kg",
+            Scenario::Baggage15kg => "baggage-15kg",
+            Scenario::BaggageMax => "baggage-max",
         }
     }
 
@@ -58,6 +78,10 @@ impl Scenario {
             Scenario::Fig8 => "Fig. 8: MPC, v_ref = 1.667 m/s, ω_refc = 0.5886 rad/s",
             Scenario::Fig10 => "Fig. 10: conventional (5), fig7's ω_ref",
             Scenario::Printed => "Fig. 7 with the weights (25) as printed",
+            Scenario::Baggage5kg => "Fig. 7 carrying a 5 kg bag (whole robot)",
+            Scenario::Baggage10kg => "Fig. 7 carrying a 10 kg bag (whole robot)",
+            Scenario::Baggage15kg => "Fig. 7 carrying a 15 kg bag (whole robot)",
+            Scenario::BaggageMax => "Fig. 7 carrying the heaviest bag allowed (whole robot)",
         }
     }
 
@@ -66,10 +90,33 @@ impl Scenario {
     pub fn preset(self, cfg: &Config) -> Option<String> {
         match self {
             Scenario::Fig7 | Scenario::Fig8 => Some(cfg.mpc.preset.clone()),
+            Scenario::Baggage5kg
+            | Scenario::Baggage10kg
+            | Scenario::Baggage15kg
+            | Scenario::BaggageMax => Some(cfg.mpc.preset.clone()),
             Scenario::Printed => Some(PRINTED_PRESET.to_owned()),
             Scenario::Fig10 => None,
         }
     }
+
+    /// The bag of a baggage scenario [kg] (None for the paper's).
+    pub fn bag(self, cfg: &Config) -> Option<f64> {
+        match self {
+            Scenario::Baggage5kg => Some(5.0),
+            Scenario::Baggage10kg => Some(10.0),
+            Scenario::Baggage15kg => Some(15.0),
+            Scenario::BaggageMax => Some(cfg.payload.max_mass),
+            _ => None,
+        }
+    }
+
+    /// The baggage scenarios.
+    pub const BAGGAGE: [Scenario; 4] = [
+        Scenario::Baggage5kg,
+        Scenario::Baggage10kg,
+        Scenario::Baggage15kg,
+        Scenario::BaggageMax,
+    ];
 
     fn omega_refc(self, cfg: &Config) -> f64 {
         match self {
@@ -164,6 +211,8 @@ pub enum SimError {
     Mpc(#[from] MpcError),
     #[error("scenario fig10 needs the ω_ref sequence of fig7, which was not run")]
     NeedsFig7,
+    #[error("scenario {0} carries a bag: it runs on the whole robot only (--plant full)")]
+    NeedsWholeRobot(&'static str),
     #[error("no MPC preset named {name:?} in mpc.presets (have: {have})")]
     UnknownPreset { name: String, have: String },
 }
@@ -223,6 +272,9 @@ pub fn run(
     scenario: Scenario,
     fig7_omega_ref: Option<&[f64]>,
 ) -> Result<Trajectory, SimError> {
+    if scenario.bag(cfg).is_some() {
+        return Err(SimError::NeedsWholeRobot(scenario.name()));
+    }
     let preset = scenario.preset(cfg);
     let (mut refs, ts) = match &preset {
         Some(preset) => {

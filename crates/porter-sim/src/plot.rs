@@ -482,3 +482,109 @@ pub fn write_compare_png(
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
+
+/// A baggage run's identification: the estimate with its ±2σ band, the true bag and the mass
+/// the MPC planned with, over the whole run (t = 0 at the turn start); the wiggle's span
+/// shaded. The turn itself is in `<scenario>.png` (the four panels of Fig. 7).
+pub fn write_payload_png(
+    cfg: &porter_config::Config,
+    sc: crate::paper::Scenario,
+    _tr: &Trajectory,
+    obs: &[crate::scenario::PayloadObservation],
+    path: &Path,
+) -> Result<(), PlotError> {
+    register_font();
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let (t0, t1) = (
+        obs.first().map_or(0.0, |p| p.t),
+        obs.last().map_or(1.0, |p| p.t),
+    );
+    let hi = cfg.payload.max_mass * 1.3 + 1.0;
+    let root = BitMapBackend::new(path, (1100, 550)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let caption = format!(
+        "{}: the bag's mass, identified (design {})",
+        sc.title(),
+        cfg.payload.design.name()
+    );
+    let mut chart = ChartBuilder::on(&root)
+        .caption(caption, (FONT, 20))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(t0..t1, -1.0..hi)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("t [s] (0: the turn starts)")
+        .y_desc("bag [kg]")
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 16))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+    // The wiggle's samples, shaded.
+    let shade = RGBColor(255, 230, 180);
+    chart
+        .draw_series(
+            obs.windows(2)
+                .filter(|w| w[0].excitation)
+                .map(|w| Rectangle::new([(w[0].t, -1.0), (w[1].t, hi)], shade.filled())),
+        )
+        .map_err(|e| err(&e))?
+        .label("identification wiggle")
+        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], shade.filled()));
+    let band = RGBColor(31, 119, 180);
+    let clamp = |m: f64| m.clamp(-1.0, hi);
+    let upper: Vec<(f64, f64)> = obs
+        .iter()
+        .map(|p| (p.t, clamp(p.estimate + 2.0 * p.std)))
+        .collect();
+    let lower: Vec<(f64, f64)> = obs
+        .iter()
+        .rev()
+        .map(|p| (p.t, clamp(p.estimate - 2.0 * p.std)))
+        .collect();
+    let poly: Vec<(f64, f64)> = upper.into_iter().chain(lower).collect();
+    chart
+        .draw_series(std::iter::once(Polygon::new(poly, band.mix(0.25).filled())))
+        .map_err(|e| err(&e))?
+        .label("estimate ± 2σ")
+        .legend(move |(x, y)| {
+            Rectangle::new([(x, y - 5), (x + 20, y + 5)], band.mix(0.25).filled())
+        });
+    type Pick = fn(&crate::scenario::PayloadObservation) -> f64;
+    let series: [(&str, RGBColor, Pick); 3] = [
+        ("true bag", RGBColor(20, 20, 20), |p| p.bag),
+        ("estimate", band, |p| p.estimate),
+        ("planned (MPC, control)", RGBColor(214, 39, 40), |p| {
+            p.planned
+        }),
+    ];
+    for (label, color, f) in series {
+        let pts: Vec<(f64, f64)> = obs.iter().map(|p| (p.t, clamp(f(p)))).collect();
+        chart
+            .draw_series(LineSeries::new(
+                pts,
+                ShapeStyle::from(&color).stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?
+            .label(label)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FONT, 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}

@@ -240,3 +240,207 @@ pub fn preset_table(rows: &[PresetRow]) -> String {
     );
     o
 }
+
+/// What a baggage run identified (docs/payload.md). Times in seconds since the turn start.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PayloadReport {
+    pub scenario: &'static str,
+    pub design: &'static str,
+    /// The true bag [kg] and when it was put in.
+    pub bag: f64,
+    pub bag_in_at: Option<f64>,
+    /// The first wiggle after the bag went in started here.
+    pub wiggle_from: Option<f64>,
+    /// The estimate within 0.5 kg of the bag from here to the end of the run.
+    pub within_half_kg_at: Option<f64>,
+    /// ... that many seconds after the bag went in.
+    pub within_half_kg_after_s: Option<f64>,
+    /// The estimate first confident after the bag went in.
+    pub confident_at: Option<f64>,
+    /// At the turn start: the estimate, its std, what the MPC planned with and from where.
+    pub estimate_at_turn: f64,
+    pub std_at_turn: f64,
+    pub planned_at_turn: f64,
+    pub plan_at_turn: &'static str,
+    /// The peak |τ| control asked of the posture drive in the turn, before its clamp to
+    /// `control.posture_torque_limit` [N·m] (the applied τ cannot exceed the clamp).
+    pub peak_tau_demand_turn: f64,
+    /// One line for the terminal.
+    #[serde(skip)]
+    pub line: String,
+}
+
+/// `<scenario>_payload.csv` (every observation: the true bag, the estimate, its std, whether
+/// it is confident, what the MPC planned with) and `<scenario>_payload.json`.
+pub fn write_payload(
+    cfg: &Config,
+    sc: crate::paper::Scenario,
+    run: &crate::full::FullRun,
+    dir: &Path,
+) -> anyhow::Result<PayloadReport> {
+    let path = dir.join(format!("{}_payload.csv", sc.name()));
+    let mut w = std::io::BufWriter::new(
+        std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?,
+    );
+    writeln!(w, "t,bag,estimate,std,confident,planned,plan,excitation")?;
+    for p in &run.payload {
+        writeln!(
+            w,
+            "{},{},{},{},{},{},{},{}",
+            p.t,
+            p.bag,
+            p.estimate,
+            p.std,
+            u8::from(p.confident),
+            p.planned,
+            p.plan,
+            u8::from(p.excitation)
+        )?;
+    }
+    w.flush()?;
+    let mut r = payload_report(cfg, sc, &run.payload);
+    let peak = tau_demand_peak(cfg, run);
+    r.peak_tau_demand_turn = peak.demand.abs();
+    r.line += &format!(
+        "; peak τ demand in the turn {peak} (bound {})",
+        cfg.mpc.bounds.tau_max
+    );
+    let json = dir.join(format!("{}_payload.json", sc.name()));
+    std::fs::write(&json, serde_json::to_string_pretty(&r)? + "\n")
+        .with_context(|| format!("writing {}", json.display()))?;
+    crate::plot::write_payload_png(
+        cfg,
+        sc,
+        &run.trajectory,
+        &run.payload,
+        &dir.join(format!("{}_payload.png", sc.name())),
+    )?;
+    Ok(r)
+}
+
+/// The peak |τ| control asked for over the turn (t in [0, duration]) [N·m].
+pub fn peak_tau_demand_turn(cfg: &Config, run: &crate::full::FullRun) -> f64 {
+    tau_demand_peak(cfg, run).demand.abs()
+}
+
+/// Control's largest posture-torque demand in the turn and what it is made of.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TauDemandPeak {
+    /// When [s since the turn start].
+    pub t: f64,
+    /// τ_ff + τ_fb [N·m].
+    pub demand: f64,
+    /// The feed-forward, the inverse of (27) at θ̈_d with the measured θ, v, ω [N·m].
+    pub tau_ff: f64,
+    /// The PD on the roll tracking error (mostly the gyro's noise through k_d) [N·m].
+    pub tau_fb: f64,
+    /// The part of τ_ff the MPC's model does not have: (28) takes ω = ω_ref[k−1], control
+    /// the measured ω; −(M h)·v·(ω − ω_ref)·cos θ with the planned body and the plant's
+    /// ω, v, θ [N·m].
+    pub yaw_lag: f64,
+}
+
+/// The peak of [`peak_tau_demand_turn`] with its parts.
+pub fn tau_demand_peak(cfg: &Config, run: &crate::full::FullRun) -> TauDemandPeak {
+    let mut best: Option<TauDemandPeak> = None;
+    for (i, (o, c)) in run.observations.iter().zip(&run.control).enumerate() {
+        if o.t < -1e-9 || o.t > cfg.scenario.duration + 1e-9 {
+            continue;
+        }
+        if best.is_some_and(|b| b.demand.abs() >= c.posture_demand.abs()) {
+            continue;
+        }
+        let planned = run.payload.get(i).map_or(0.0, |p| p.planned);
+        let body = porter_model::with_payload(&cfg.robot, planned, cfg.payload.basket_height);
+        let w = &o.truth;
+        best = Some(TauDemandPeak {
+            t: o.t,
+            demand: c.posture_demand,
+            tau_ff: c.tau_ff,
+            tau_fb: c.tau_fb,
+            yaw_lag: -body.m * body.h * w.v * (w.omega - c.omega_ref) * w.theta.cos(),
+        });
+    }
+    best.unwrap_or(TauDemandPeak {
+        t: f64::NAN,
+        demand: 0.0,
+        tau_ff: 0.0,
+        tau_fb: 0.0,
+        yaw_lag: 0.0,
+    })
+}
+
+impl std::fmt::Display for TauDemandPeak {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{:.2} N·m at {:+.3} s = τ_ff {:.2} (of which the yaw loop's lag behind ω_ref {:.2}) \
+             + τ_fb {:.2}",
+            self.demand, self.t, self.tau_ff, self.yaw_lag, self.tau_fb
+        )
+    }
+}
+
+/// The figures of [`PayloadReport`] from a run's payload observations.
+pub fn payload_report(
+    cfg: &Config,
+    sc: crate::paper::Scenario,
+    obs: &[crate::scenario::PayloadObservation],
+) -> PayloadReport {
+    let bag = sc.bag(cfg).unwrap_or(cfg.plant.payload.mass);
+    let bag_in = obs.iter().position(|p| p.bag == bag && bag > 0.0);
+    let after = bag_in.unwrap_or(0);
+    let wiggle = obs[after..]
+        .iter()
+        .position(|p| p.excitation)
+        .map(|i| i + after);
+    let mut within = None;
+    for p in &obs[after..] {
+        if (p.estimate - bag).abs() <= 0.5 {
+            within.get_or_insert(p.t);
+        } else {
+            within = None;
+        }
+    }
+    let confident_at = obs[after..]
+        .iter()
+        .find(|p| p.confident && p.t > obs[after].t + 1e-9)
+        .map(|p| p.t);
+    let at_turn = obs
+        .iter()
+        .find(|p| p.t >= -1e-9)
+        .copied()
+        .unwrap_or_default();
+    let opt = |t: Option<f64>| t.map_or("never".to_owned(), |t| format!("{t:+.3} s"));
+    let line = format!(
+        "{}: bag {bag} kg in at {}, wiggle from {}, estimate within 0.5 kg from {} ({} after \
+         the bag; confident from {}); at the turn: {:.2} ± {:.2} kg, the MPC plans with {:.2} kg \
+         ({})",
+        sc.name(),
+        opt(bag_in.map(|i| obs[i].t)),
+        opt(wiggle.map(|i| obs[i].t)),
+        opt(within),
+        within.map_or("never".to_owned(), |t| format!("{:.3} s", t - obs[after].t)),
+        opt(confident_at),
+        at_turn.estimate,
+        at_turn.std,
+        at_turn.planned,
+        at_turn.plan
+    );
+    PayloadReport {
+        scenario: sc.name(),
+        design: cfg.payload.design.name(),
+        bag,
+        bag_in_at: bag_in.map(|i| obs[i].t),
+        wiggle_from: wiggle.map(|i| obs[i].t),
+        within_half_kg_at: within,
+        within_half_kg_after_s: within.map(|t| t - obs[after].t),
+        confident_at,
+        estimate_at_turn: at_turn.estimate,
+        std_at_turn: at_turn.std,
+        planned_at_turn: at_turn.planned,
+        plan_at_turn: at_turn.plan,
+        peak_tau_demand_turn: f64::NAN,
+        line,
+    }
+}

@@ -71,14 +71,30 @@ pub struct MotionProfile {
     pub settle: f64,
     /// Length of the turn, the figures' time axis [s].
     pub duration: f64,
+    /// Standing still before the approach [s] (a bag is put in meanwhile).
+    pub stand: f64,
+    /// A bag put in while standing: (when [s after ready], mass [kg]).
+    pub bag: Option<(f64, f64)>,
 }
+
+/// The baggage scenarios stand this long before the approach [s]: the bag goes in after
+/// [`BAG_IN_AT`], the estimator forgets what it knew after `payload.identifier.standstill_forget`
+/// and the wiggle (at most `payload.excitation.max_periods` periods) identifies it.
+pub const BAGGAGE_STAND: f64 = 3.0;
+/// ... and the bag is put in at this time after ready [s].
+pub const BAG_IN_AT: f64 = 0.2;
 
 impl MotionProfile {
     /// The profile of a scenario. `Printed` needs other MPC weights than the configured ones,
     /// which a live mpc process does not switch: refused (run it with `--plant ideal`).
     pub fn new(cfg: &Config, scenario: Scenario) -> Result<Self, String> {
         let omega_refc = match scenario {
-            Scenario::Fig7 | Scenario::Fig10 => cfg.scenario.omega_refc_fig7,
+            Scenario::Fig7
+            | Scenario::Fig10
+            | Scenario::Baggage5kg
+            | Scenario::Baggage10kg
+            | Scenario::Baggage15kg
+            | Scenario::BaggageMax => cfg.scenario.omega_refc_fig7,
             Scenario::Fig8 => cfg.scenario.omega_refc_fig8,
             Scenario::Printed => {
                 return Err(
@@ -95,6 +111,12 @@ impl MotionProfile {
             accel: cfg.scenario.approach_accel,
             settle: cfg.scenario.approach_settle,
             duration: cfg.scenario.duration,
+            stand: if scenario.bag(cfg).is_some() {
+                BAGGAGE_STAND
+            } else {
+                0.0
+            },
+            bag: scenario.bag(cfg).map(|m| (BAG_IN_AT, m)),
         })
     }
 
@@ -107,6 +129,8 @@ impl MotionProfile {
             accel: 1.0,
             settle: 0.0,
             duration,
+            stand: 0.0,
+            bag: None,
         }
     }
 
@@ -128,7 +152,7 @@ impl MotionProfile {
 
     /// When ω_refc steps, seconds after ready (the figures' t = 0).
     pub fn turn_start(&self) -> f64 {
-        self.v_ref.abs() / self.accel + self.settle
+        self.stand + self.v_ref.abs() / self.accel + self.settle
     }
 
     /// When the run is over, seconds after ready.
@@ -138,9 +162,9 @@ impl MotionProfile {
 
     /// (v_ref, ω_refc) at `t` seconds after ready.
     pub fn command(&self, t: f64) -> (f64, f64) {
-        let t = t.max(0.0);
+        let t = (t - self.stand).max(0.0);
         let v = (self.accel * t).min(self.v_ref.abs()).copysign(self.v_ref);
-        let w = if t >= self.turn_start() {
+        let w = if t + self.stand >= self.turn_start() {
             self.omega_refc
         } else {
             0.0
@@ -158,13 +182,34 @@ pub struct Observation {
     pub omega_ref: f64,
     pub theta_ref: f64,
     pub truth: PlantTruth,
+    /// The bag in the basket [kg], true (what the plant carries at that instant).
+    pub bag: f64,
+}
+
+/// The payload's side of one whole-robot observation: the estimator's estimate and what the
+/// MPC planned with (docs/payload.md).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct PayloadObservation {
+    /// Seconds since the turn started.
+    pub t: f64,
+    /// The true bag [kg].
+    pub bag: f64,
+    /// The estimate and its standard deviation [kg], and whether it is confident.
+    pub estimate: f64,
+    pub std: f64,
+    pub confident: bool,
+    /// The bag the MPC's model carries [kg], where it came from, and the wiggle.
+    pub planned: f64,
+    pub plan: &'static str,
+    pub excitation: bool,
 }
 
 /// A run's row in the paper's columns. On the whole robot: `q_y` = (4) and `tau` = (28) from
 /// the true v, ω, θ, θ̈ (the MPC's linearised outputs), `q_y_nl` = (3) the true ZMP,
 /// `tau_nl` = the torque the posture drive applies.
 pub fn row(cfg: &Config, o: &Observation) -> Row {
-    let p = &cfg.robot;
+    // The upper body with what it really carries.
+    let p = &porter_model::with_payload(&cfg.robot, o.bag, cfg.plant.payload.height);
     let tr = &o.truth;
     Row {
         t: o.t,
@@ -294,6 +339,7 @@ mod tests {
                     omega_refc: 1.766,
                     omega_ref: 1.766,
                     theta_ref: 0.0,
+                    bag: 0.0,
                     truth: PlantTruth {
                         v: 1.667,
                         omega: t.max(0.0),

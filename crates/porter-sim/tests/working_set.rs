@@ -40,7 +40,14 @@ struct Agreement {
     stalled_reference: usize,
 }
 
-fn agreement(name: &str, params: &MpcParams, inputs: &[MpcInput]) -> Agreement {
+/// `robots`: the upper body (with the bag it planned with) of each input's step, or empty
+/// (the configuration's, for every step).
+fn agreement(
+    name: &str,
+    params: &MpcParams,
+    inputs: &[MpcInput],
+    robots: &[porter_config::Robot],
+) -> Agreement {
     assert!(!inputs.is_empty(), "{name}: the run recorded no MPC input");
     assert!(
         params.solver.working_set,
@@ -59,6 +66,11 @@ fn agreement(name: &str, params: &MpcParams, inputs: &[MpcInput]) -> Agreement {
         stalled_reference: 0,
     };
     for (k, input) in inputs.iter().enumerate() {
+        if let Some(r) = robots.get(k) {
+            fast.set_robot(*r);
+            reference.set_robot(*r);
+            backup.set_robot(*r);
+        }
         let f = fast.step(input);
         let mut r = reference.step(input);
         let b = backup.step(input);
@@ -99,13 +111,18 @@ fn agreement(name: &str, params: &MpcParams, inputs: &[MpcInput]) -> Agreement {
 )]
 fn the_working_set_answers_as_the_complete_qp_on_every_step() {
     let base = config();
-    let mut runs: Vec<(String, MpcParams, Vec<MpcInput>)> = Vec::new();
+    let mut runs: Vec<(String, MpcParams, Vec<MpcInput>, Vec<porter_config::Robot>)> = Vec::new();
     // The ideal plant: the paper's MPC and each design.
     for preset in ["paper", "robot-80ms", "fast-20ms", "fast-10ms"] {
         let cfg = paper::with_preset(&base, preset).unwrap();
         for tr in paper::run_all(&cfg, &[Scenario::Fig7, Scenario::Fig8]).unwrap() {
             let name = format!("ideal {} {preset}", tr.scenario.name());
-            runs.push((name, MpcParams::from_config(&cfg), tr.mpc_inputs));
+            runs.push((
+                name,
+                MpcParams::from_config(&cfg),
+                tr.mpc_inputs,
+                Vec::new(),
+            ));
         }
     }
     let tr = paper::run(&base, Scenario::Printed, None).unwrap();
@@ -113,12 +130,19 @@ fn the_working_set_answers_as_the_complete_qp_on_every_step() {
         "ideal printed".into(),
         MpcParams::with_preset(&base, paper::PRINTED_PRESET).unwrap(),
         tr.mpc_inputs,
+        Vec::new(),
     ));
     // The whole robot: the approach and the turn, every MPC step.
     for (preset, scenarios) in [
         (
             "robot-80ms",
-            &[Scenario::Fig7, Scenario::Fig8, Scenario::Fig10][..],
+            &[
+                Scenario::Fig7,
+                Scenario::Fig8,
+                Scenario::Fig10,
+                // The model rebuilt for the bag it plans with, step by step.
+                Scenario::Baggage10kg,
+            ][..],
         ),
         ("fast-20ms", &[Scenario::Fig7][..]),
         ("fast-10ms", &[Scenario::Fig7][..]),
@@ -135,6 +159,12 @@ fn the_working_set_answers_as_the_complete_qp_on_every_step() {
                 format!("whole robot {} {preset}", sc.name()),
                 params,
                 run.trajectory.mpc_inputs,
+                if sc == Scenario::Fig10 {
+                    // The shadow plans with the empty body.
+                    Vec::new()
+                } else {
+                    run.mpc_robots
+                },
             ));
         }
     }
@@ -143,8 +173,8 @@ fn the_working_set_answers_as_the_complete_qp_on_every_step() {
         "run", "steps", "max dev", "of |ΔU|", "rounds", "complete", "ref 1e-10"
     );
     let mut failed = Vec::new();
-    for (name, params, inputs) in &runs {
-        let a = agreement(name, params, inputs);
+    for (name, params, inputs, robots) in &runs {
+        let a = agreement(name, params, inputs, robots);
         let rel = a.worst / a.scale.max(f64::MIN_POSITIVE);
         println!(
             "{name:<32} {:>5} {:>10.2e} {:>8.2e} {:>7} {:>9} {:>9}",

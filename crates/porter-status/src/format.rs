@@ -141,6 +141,30 @@ pub fn table(s: &Snapshot) -> String {
             }
             let _ = writeln!(
                 o,
+                "  payload                {}; the MPC plans with {:.2} kg ({}){}",
+                match &v.payload {
+                    None => "no estimate".to_owned(),
+                    Some(p) => format!(
+                        "estimate {:.2} ± {:.2} kg{}",
+                        p.mass,
+                        p.std,
+                        if p.confident {
+                            ", confident"
+                        } else {
+                            ", not confident"
+                        }
+                    ),
+                },
+                m.planned_payload_mass,
+                m.payload_plan,
+                if m.excitation {
+                    ", identification wiggle"
+                } else {
+                    ""
+                }
+            );
+            let _ = writeln!(
+                o,
                 "  references             θ_ref = {:+.4} rad, ω_ref = {:+.4} rad/s (ω_refc = {:+.4}){}",
                 m.theta_ref,
                 m.omega_ref,

@@ -291,6 +291,21 @@ pub struct MpcView {
     pub predicted_tau_peak: Option<f64>,
     pub estimate_seq: u64,
     pub valid: bool,
+    /// Which bag the MPC plans with (nominal, robust, estimate) and its mass, kg; whether θ_ref
+    /// carries the identification wiggle (docs/payload.md).
+    pub payload_plan: String,
+    pub planned_payload_mass: f64,
+    pub excitation: bool,
+}
+
+/// The estimator's payload identification (docs/payload.md).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PayloadView {
+    /// The bag's estimated mass and its standard deviation, kg.
+    pub mass: f64,
+    pub std: f64,
+    /// Confident (`estimate_valid::PAYLOAD_MASS`): good to plan with.
+    pub confident: bool,
 }
 
 /// The watchdog's newest safety state.
@@ -350,6 +365,8 @@ pub struct SafetyValues {
     pub q_y_margin: Option<f64>,
     /// q_y_max − the MPC's predicted peak |q_y|, m.
     pub predicted_q_y_margin: Option<f64>,
+    /// The newest StateEstimate's payload estimate.
+    pub payload: Option<PayloadView>,
     pub mpc: Option<MpcView>,
     pub safety: Option<SafetyView>,
     pub canio: Option<CanioView>,
@@ -485,6 +502,9 @@ fn values(obs: &Observations) -> SafetyValues {
         predicted_tau_peak: (r.predicted != 0).then_some(r.tau_peak).and_then(finite),
         estimate_seq: r.estimate_seq,
         valid: r.header.is_valid(),
+        payload_plan: code_name(r.payload_plan(), r.payload_plan),
+        planned_payload_mass: r.planned_payload_mass,
+        excitation: r.excitation != 0,
     });
     let safety = obs.safety.map(|s| SafetyView {
         level: s.level().to_string(),
@@ -532,6 +552,11 @@ fn values(obs: &Observations) -> SafetyValues {
             .as_ref()
             .and_then(|m| m.predicted_q_y_peak)
             .map(|p| obs.q_y_max - p),
+        payload: obs.estimate.map(|e| PayloadView {
+            mass: e.payload_mass,
+            std: e.payload_std,
+            confident: e.has(porter_topics::estimate_valid::PAYLOAD_MASS),
+        }),
         mpc,
         safety,
         canio,

@@ -490,6 +490,31 @@ fn mpc_lines(s: &Snapshot) -> Vec<Line<'static>> {
     ];
     lines.push(Line::from(generator));
     lines.push(Line::from(vec![
+        key("payload"),
+        match &v.payload {
+            None => Span::styled("no estimate".to_owned(), dim()),
+            Some(p) => Span::styled(
+                format!(
+                    "{:.2} ± {:.2} kg {}",
+                    p.mass,
+                    p.std,
+                    if p.confident {
+                        "confident"
+                    } else {
+                        "not confident"
+                    }
+                ),
+                if p.confident { good() } else { warn() },
+            ),
+        },
+        Span::raw(format!(
+            "  plans with {:.2} kg ({}){}",
+            m.planned_payload_mass,
+            m.payload_plan,
+            if m.excitation { "  wiggle" } else { "" }
+        )),
+    ]));
+    lines.push(Line::from(vec![
         key("references"),
         Span::raw(format!(
             "θ {:+.4} rad  ω {:+.4} rad/s",

@@ -11,7 +11,9 @@
 //!   back); the MPC process died. Control switches to the conventional (5) with a rate-limited
 //!   ω_ref.
 //! - **SAFE_STOP**: the motion command is dead or stale; a topic's rate left its bounds; the CAN
-//!   controller is error-passive (recoverable faults). Control ramps v and ω to zero, balancing, then holds.
+//!   controller is error-passive (recoverable faults); the estimator is sure the bag is heavier
+//!   than `payload.max_mass` (its estimate minus 3 std above it, with a std within
+//!   `payload.identifier.confident_std`): no design holds the bounds with it (docs/payload.md). Control ramps v and ω to zero, balancing, then holds.
 //! - **EMERGENCY**: the estimate, the actuator command, the sensor frames or the drive status
 //!   dead, stale or not valid; estimator, control or canio died; a drive fault (EMCY, Fault
 //!   state), a lost heartbeat, the bus down, the IMU lost; the state unrecoverable (pitch, roll,
@@ -186,6 +188,9 @@ pub struct Settings {
     pub reset_grace_ns: u64,
     /// A gap in the watchdog's own ticks longer than this means it was not scheduled [ns].
     pub self_stall_ns: u64,
+    /// `payload.max_mass` [kg] and `payload.identifier.confident_std` [kg].
+    pub max_payload: f64,
+    pub payload_confident_std: f64,
 }
 
 fn ns(s: f64) -> u64 {
@@ -224,6 +229,8 @@ impl Settings {
             recover_after_ns: ns(w.recover_after),
             reset_grace_ns: ns(w.reset_grace),
             self_stall_ns: 3 * tick,
+            max_payload: cfg.payload.max_mass,
+            payload_confident_std: cfg.payload.identifier.confident_std,
         }
     }
 }
@@ -761,6 +768,19 @@ impl Watchdog {
                 format_args!(
                     "pitch {:.2} rad, roll {:.2} rad, q_y {:.3} m",
                     e.pitch, e.theta, e.q_y
+                ),
+            );
+        }
+        if let Some(e) = &self.estimate
+            && e.payload_std <= self.s.payload_confident_std
+            && e.payload_mass - 3.0 * e.payload_std > self.s.max_payload
+        {
+            d.add(
+                SafetyLevel::SafeStop,
+                SafetyReason::PayloadOverMax,
+                format_args!(
+                    "bag {:.1} +- {:.1} kg over the maximum {} kg",
+                    e.payload_mass, e.payload_std, self.s.max_payload
                 ),
             );
         }

@@ -551,6 +551,35 @@ fn an_unrecoverable_state_is_emergency() {
     );
 }
 
+/// A bag the estimator is sure is over payload.max_mass (15 kg): SAFE_STOP (no design holds
+/// the bounds with it); an unsure estimate over it, or one within 3 std of it, is not.
+#[test]
+fn a_bag_over_the_maximum_is_safe_stop() {
+    let mut f = Feed::started();
+    f.estimate.payload_mass = 16.0;
+    f.estimate.payload_std = 2.0;
+    f.run(500);
+    assert_eq!(
+        f.level(),
+        SafetyLevel::Ok,
+        "not sure: the robust design holds"
+    );
+    f.estimate.payload_std = 0.2;
+    f.estimate.payload_mass = 15.5;
+    f.run(500);
+    assert_eq!(f.level(), SafetyLevel::Ok, "within 3 std of the maximum");
+    f.estimate.payload_mass = 16.0;
+    f.until(SafetyLevel::SafeStop, 100).unwrap();
+    assert_eq!(f.reason(), SafetyReason::PayloadOverMax);
+    assert_eq!(
+        f.wd.state().reason_text(),
+        "bag 16.0 +- 0.2 kg over the maximum 15 kg"
+    );
+    // Taken out: the stop lifts after recover_after.
+    f.estimate.payload_mass = 0.0;
+    f.until(SafetyLevel::Ok, 3000).unwrap();
+}
+
 #[test]
 fn a_failing_mpc_is_degraded() {
     let mut f = Feed::started();

@@ -19,7 +19,8 @@ pub mod estimate_valid {
     pub const ZMP: u32 = 1 << 4;
     /// `tau` (posture actuator torque).
     pub const TORQUE: u32 = 1 << 5;
-    /// `payload_mass` has converged (until then it holds the configured nominal mass).
+    /// The payload identifier is confident of `payload_mass` (porter_estimator::payload):
+    /// enough informative samples, `payload_std` small, recent, plausible.
     pub const PAYLOAD_MASS: u32 = 1 << 6;
     /// What control needs to balance: everything but the payload mass.
     pub const REQUIRED: u32 = ODOMETRY | PITCH | ROLL | LATERAL_ACCEL | ZMP | TORQUE;
@@ -37,12 +38,12 @@ pub mod estimate_valid {
 
 /// The robot's state as the estimator sees it, symbols as in the paper, SI units.
 ///
-/// Layout: 136 bytes, align 8.
+/// Layout: 144 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::StateEstimate::v1")]
+#[type_name("porter::StateEstimate::v2")]
 pub struct StateEstimate {
     /// Header.
     pub header: Header,
@@ -66,8 +67,13 @@ pub struct StateEstimate {
     pub q_y: f64,
     /// Posture actuator torque τ, N·m.
     pub tau: f64,
-    /// Estimated payload (baggage) mass, kg.
+    /// Estimated mass of the bag in the basket, kg (0: empty; the identifier's prior mean,
+    /// `payload.max_mass` / 2, until it has seen the roll move).
     pub payload_mass: f64,
+    /// Its standard deviation, kg. Absent in a v1 recording, whose `payload_mass` was the
+    /// upper body's nominal mass: read as unknown (∞), so no reader takes it for a bag.
+    #[serde(default = "unknown_std")]
+    pub payload_std: f64,
     /// `header.seq` of the sensor frame this estimate was computed from.
     pub sensor_seq: u64,
     /// `header.stamp_ns` of that sensor frame, ns.
@@ -78,7 +84,12 @@ pub struct StateEstimate {
     #[serde(skip)]
     pub _reserved: [u8; 4],
 }
-impl_payload!(StateEstimate, "porter::StateEstimate::v1");
+impl_payload!(StateEstimate, "porter::StateEstimate::v2");
+
+/// `payload_std` of a recording made before it existed.
+fn unknown_std() -> f64 {
+    f64::INFINITY
+}
 
 impl StateEstimate {
     /// True when every bit of `mask` is set in `validity`.

@@ -25,7 +25,7 @@ pub use drive::{
 };
 pub use estimate::{StateEstimate, estimate_valid};
 pub use motion::MotionCommand;
-pub use mpc::{FallbackKind, Generator, MpcReference, SolvePath, SolverStatus};
+pub use mpc::{FallbackKind, Generator, MpcReference, PayloadPlan, SolvePath, SolverStatus};
 pub use safety::{REASON_TEXT_LEN, SafetyLevel, SafetyReason, SafetyResetRequest, SafetyState};
 pub use sensor::{Drive, DriveFeedback, ImuFeedback, SensorFrame, missing};
 pub use truth::PlantTruth;
@@ -78,8 +78,8 @@ mod tests {
         check::<SensorFrame>(192);
         check::<DriveStatus>(256);
         check::<ActuatorCommand>(72);
-        check::<StateEstimate>(136);
-        check::<MpcReference>(144);
+        check::<StateEstimate>(144);
+        check::<MpcReference>(152);
         check::<MotionCommand>(40);
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);
@@ -242,5 +242,24 @@ mod tests {
             ..Default::default()
         };
         assert!(!c.torques_finite());
+    }
+
+    /// A v1 recording's estimate (no `payload_std`, `payload_mass` = the upper body's 17.76 kg)
+    /// reads with an unknown std, so the watchdog's over-maximum rule cannot take it for a bag;
+    /// a v2 estimate round-trips.
+    #[test]
+    fn a_v1_estimate_reads_with_an_unknown_payload_std() {
+        let mut e = StateEstimate {
+            payload_mass: 17.76,
+            payload_std: 0.25,
+            ..StateEstimate::default()
+        };
+        let v2 = serde_json::to_string(&e).unwrap();
+        assert_eq!(serde_json::from_str::<StateEstimate>(&v2).unwrap(), e);
+        let mut v1: serde_json::Value = serde_json::from_str(&v2).unwrap();
+        v1.as_object_mut().unwrap().remove("payload_std");
+        let read: StateEstimate = serde_json::from_value(v1).unwrap();
+        e.payload_std = f64::INFINITY;
+        assert_eq!(read, e);
     }
 }

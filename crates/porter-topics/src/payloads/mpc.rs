@@ -96,12 +96,12 @@ code_enum! {
 
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
-/// Layout: 144 bytes, align 8.
+/// Layout: 152 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::MpcReference::v4")]
+#[type_name("porter::MpcReference::v5")]
 pub struct MpcReference {
     /// Header. `valid` = 0 when neither the solve nor a fallback gave a usable reference.
     pub header: Header,
@@ -154,11 +154,20 @@ pub struct MpcReference {
     pub rounds: u8,
     /// [`SolvePath`] code.
     pub solve_path: u8,
+    /// [`PayloadPlan`] code: which bag the MPC's model (and control's feed-forward) carries.
+    #[serde(default)]
+    pub payload_plan: u8,
+    /// 1 while θ_ref carries the identification wiggle (`payload.excitation`).
+    #[serde(default)]
+    pub excitation: u8,
     /// Zero.
     #[serde(skip)]
-    pub _reserved: [u8; 6],
+    pub _reserved: [u8; 4],
+    /// The bag's mass the MPC's model carries, kg (`payload_plan` says where it comes from).
+    #[serde(default)]
+    pub planned_payload_mass: f64,
 }
-impl_payload!(MpcReference, "porter::MpcReference::v4");
+impl_payload!(MpcReference, "porter::MpcReference::v5");
 
 impl MpcReference {
     /// Solver status (`None` for an unknown code).
@@ -201,8 +210,69 @@ impl MpcReference {
         self.solve_path = p.code();
     }
 
+    /// Payload plan (`None` for an unknown code).
+    pub const fn payload_plan(&self) -> Option<PayloadPlan> {
+        PayloadPlan::from_code(self.payload_plan)
+    }
+
+    /// Sets the payload plan.
+    pub fn set_payload_plan(&mut self, p: PayloadPlan) {
+        self.payload_plan = p.code();
+    }
+
     /// True when a fallback, not the QP solution, produced this reference.
     pub const fn fallback_used(&self) -> bool {
         self.fallback_kind != FallbackKind::None.code()
+    }
+}
+
+/// Which bag the MPC plans with (`payload.design`, docs/payload.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PayloadPlan {
+    /// The empty upper body, whatever is carried (`design = "nominal"`: the paper's MPC).
+    Nominal,
+    /// The heaviest bag allowed (`design = "robust"`, or adaptive without a confident
+    /// estimate).
+    Robust,
+    /// The identified bag (`design = "adaptive"`, the estimate confident).
+    Estimate,
+}
+
+impl PayloadPlan {
+    pub const ALL: [PayloadPlan; 3] = [
+        PayloadPlan::Nominal,
+        PayloadPlan::Robust,
+        PayloadPlan::Estimate,
+    ];
+
+    pub const fn code(self) -> u8 {
+        match self {
+            PayloadPlan::Nominal => 0,
+            PayloadPlan::Robust => 1,
+            PayloadPlan::Estimate => 2,
+        }
+    }
+
+    pub const fn from_code(c: u8) -> Option<Self> {
+        match c {
+            0 => Some(PayloadPlan::Nominal),
+            1 => Some(PayloadPlan::Robust),
+            2 => Some(PayloadPlan::Estimate),
+            _ => None,
+        }
+    }
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            PayloadPlan::Nominal => "nominal",
+            PayloadPlan::Robust => "robust",
+            PayloadPlan::Estimate => "estimate",
+        }
+    }
+}
+
+impl core::fmt::Display for PayloadPlan {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
     }
 }

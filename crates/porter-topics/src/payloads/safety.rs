@@ -73,6 +73,9 @@ code_enum! {
         /// canio holds the drives in quick stop, or a drive is not in Operation enabled: the
         /// robot cannot balance (canio's reason, when it names no other cause).
         DrivesNotEnabled = 17 => "drives-not-enabled",
+        /// The estimator is sure the bag is heavier than the robot may turn with
+        /// (`payload.max_mass`): no design can hold the bounds.
+        PayloadOverMax = 18 => "payload-over-max",
     }
 }
 

@@ -1,0 +1,348 @@
+//! The payload identifier against hand-derived data: θ(t), v(t), ω(t) chosen in closed form,
+//! θ̈ by hand, τ from (27) with the bag's exact share m·[z², z, z²] and the roll friction —
+//! the signals (27) says go together, sampled at the control rate as the estimator sees them.
+
+use core::f64::consts::TAU;
+use std::path::Path;
+
+use porter_config::Config;
+use porter_estimator::payload::{PayloadEstimate, PayloadIdentifier, RollSample};
+use porter_model::RollParameters;
+
+const DT: f64 = 0.002;
+
+fn cfg() -> Config {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+    Config::load(Path::new(path)).unwrap()
+}
+
+/// The robot's roll motion: θ, θ̇, θ̈ and v, ω at t.
+#[derive(Clone, Copy)]
+struct Motion {
+    /// θ = amplitude · sin(2π f t) + offset.
+    amplitude: f64,
+    freq: f64,
+    offset: f64,
+    v: f64,
+    omega: f64,
+}
+
+impl Motion {
+    fn wiggle(v: f64) -> Self {
+        Self {
+            amplitude: 0.02,
+            freq: 1.0,
+            offset: 0.0,
+            v,
+            omega: 0.0,
+        }
+    }
+
+    fn at(&self, t: f64) -> (f64, f64, f64) {
+        let w = TAU * self.freq;
+        let (s, c) = (w * t).sin_cos();
+        (
+            self.offset + self.amplitude * s,
+            self.amplitude * w * c,
+            -self.amplitude * w * w * s,
+        )
+    }
+}
+
+/// A deterministic Gaussian (Box–Muller on a 64-bit LCG).
+struct Noise(u64);
+
+impl Noise {
+    fn uniform(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    fn gauss(&mut self) -> f64 {
+        let (u1, u2) = (self.uniform(), self.uniform());
+        (-2.0 * u1.ln()).sqrt() * (TAU * u2).cos()
+    }
+}
+
+/// τ by (27) for the upper body with a bag of `mass` at `height`, plus the roll friction.
+fn tau(c: &Config, mass: f64, height: f64, m: &Motion, t: f64) -> f64 {
+    let p = RollParameters::of(&c.robot).with_bag(mass, height);
+    let (th, thd, thdd) = m.at(t);
+    let phi = RollParameters::regressor(c.robot.g, m.v, m.omega, th, thdd);
+    p.dot(&phi) + c.payload.identifier.roll_damping * thd
+}
+
+/// Runs `id` over [t0, t1) and returns the estimate at the end and the first time from t0 at
+/// which the estimate came within `tol` of `mass` and stayed there.
+fn run(
+    c: &Config,
+    id: &mut PayloadIdentifier,
+    (mass, height): (f64, f64),
+    m: &Motion,
+    (t0, t1): (f64, f64),
+    noise: Option<(&mut Noise, f64)>,
+    tol: f64,
+) -> (PayloadEstimate, Option<f64>) {
+    let mut noise = noise;
+    let n = ((t1 - t0) / DT).round() as usize;
+    let mut within: Option<f64> = None;
+    let mut est = id.estimate();
+    for k in 0..n {
+        let t = t0 + k as f64 * DT;
+        let (th, thd, _) = m.at(t);
+        let mut tq = tau(c, mass, height, m, t);
+        if let Some((g, sd)) = noise.as_mut() {
+            tq += *sd * g.gauss();
+        }
+        est = id.update(
+            DT,
+            &RollSample {
+                theta: th,
+                theta_dot: thd,
+                v: m.v,
+                omega: m.omega,
+                tau: tq,
+            },
+        );
+        if (est.mass - mass).abs() <= tol {
+            within.get_or_insert(t - t0);
+        } else {
+            within = None;
+        }
+    }
+    (est, within)
+}
+
+/// Noise-free data of the 1 Hz, 0.02 rad wiggle while driving straight: the estimate is the
+/// bag's mass (the filters' ZOH discretisation is the only error) and it is confident.
+#[test]
+fn exact_regression_finds_the_mass() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    for mass in [0.0, 5.0, 10.0, 15.0] {
+        let mut id = PayloadIdentifier::from_config(&c);
+        let (e, within) = run(
+            &c,
+            &mut id,
+            (mass, z),
+            &Motion::wiggle(1.0),
+            (0.0, 1.0),
+            None,
+            0.05,
+        );
+        println!(
+            "{mass} kg: {:.4} ± {:.4} kg, within 0.05 kg from {within:?} s",
+            e.mass, e.std
+        );
+        assert!((e.mass - mass).abs() < 0.02, "{mass} kg: {e:?}");
+        assert!(e.confident, "{e:?}");
+        assert!(within.is_some_and(|t| t < 0.5), "{within:?}");
+    }
+}
+
+/// The torque noise of the shipped sensors and more (0.05 N·m std): within 0.5 kg within 1 s
+/// of the wiggle's start, for 5, 10 and 15 kg, and the reported std covers the error.
+#[test]
+fn noisy_torque_within_half_a_kilogram_in_a_second() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let mut g = Noise(42);
+    for mass in [5.0, 10.0, 15.0] {
+        let mut id = PayloadIdentifier::from_config(&c);
+        let (e, within) = run(
+            &c,
+            &mut id,
+            (mass, z),
+            &Motion::wiggle(1.0),
+            (0.0, 1.0),
+            Some((&mut g, 0.05)),
+            0.5,
+        );
+        println!(
+            "{mass} kg: {:.3} ± {:.3} kg (σ {:.4} N·m), within 0.5 kg from {within:?} s",
+            e.mass, e.std, e.residual_std
+        );
+        assert!(within.is_some_and(|t| t <= 1.0), "{mass} kg: {e:?}");
+        assert!((e.mass - mass).abs() <= 3.0 * e.std.max(0.02), "{e:?}");
+        assert!(e.confident, "{e:?}");
+    }
+}
+
+/// Driving straight upright (or standing) carries no information: no update, the prior stays,
+/// not confident — however noisy the torque.
+#[test]
+fn no_excitation_no_update() {
+    let c = cfg();
+    let mut g = Noise(7);
+    let mut id = PayloadIdentifier::from_config(&c);
+    let still = Motion {
+        amplitude: 0.0,
+        ..Motion::wiggle(1.667)
+    };
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (10.0, c.payload.basket_height),
+        &still,
+        (0.0, 5.0),
+        Some((&mut g, 0.05)),
+        0.5,
+    );
+    assert_eq!(e.informative_updates, 0, "{e:?}");
+    assert_eq!(e.mass, 0.5 * c.payload.max_mass);
+    assert_eq!(e.std, c.payload.identifier.prior_std);
+    assert!(!e.confident);
+    assert!(e.info_age_s.is_infinite());
+}
+
+/// A bag changed while driving (the load steps from 5 to 12 kg): the innovation test sees
+/// the data stop fitting, the variance goes back to the prior's, and the estimate is within
+/// 0.5 kg within 1 s of the change (0.14 s measured) and within 0.1 kg at the end.
+#[test]
+fn forgetting_follows_a_load_change() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let mut id = PayloadIdentifier::from_config(&c);
+    let m = Motion::wiggle(1.0);
+    let (e, _) = run(&c, &mut id, (5.0, z), &m, (0.0, 4.0), None, 0.05);
+    assert!((e.mass - 5.0).abs() < 0.02 && e.confident, "{e:?}");
+    let tf = c.payload.identifier.forgetting_time;
+    let (e2, within) = run(&c, &mut id, (12.0, z), &m, (4.0, 4.0 + 3.0 * tf), None, 0.5);
+    println!("after the change: {e2:?}, within 0.5 kg from {within:?} s");
+    assert!(within.is_some_and(|t| t <= 1.0), "{within:?}");
+    assert!((e2.mass - 12.0).abs() < 0.1 && e2.confident, "{e2:?}");
+    assert_eq!(id.changes(), 1);
+}
+
+/// Standing still for `standstill_forget`, the bag may change: back to the prior.
+#[test]
+fn standing_still_forgets_the_bag() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let mut id = PayloadIdentifier::from_config(&c);
+    // The wiggle ends where θ̇ = 0 (θ = its amplitude); the robot then stands leaning by it.
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (8.0, z),
+        &Motion::wiggle(1.0),
+        (0.0, 2.25),
+        None,
+        0.05,
+    );
+    assert!(e.confident, "{e:?}");
+    let stand = Motion {
+        amplitude: 0.0,
+        offset: 0.02,
+        ..Motion::wiggle(0.0)
+    };
+    let forget = c.payload.identifier.standstill_forget;
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (8.0, z),
+        &stand,
+        (2.25, 2.25 + 0.9 * forget),
+        None,
+        0.05,
+    );
+    assert!(e.confident, "not yet: {e:?}");
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (8.0, z),
+        &stand,
+        (0.0, 0.2 * forget),
+        None,
+        0.05,
+    );
+    assert!(!e.confident, "{e:?}");
+    assert_eq!(id.forgets(), 1);
+    // Leaning by 0.02 rad, the static torque m z g sin θ is informative (|ψ| = 0.09 N·m/kg):
+    // it learns again at once, but is not confident before min_updates samples.
+    assert!(
+        e.informative_updates < c.payload.identifier.min_updates,
+        "{e:?}"
+    );
+    // A wiggle while standing identifies it again (the forgetting is latched per standstill);
+    // it starts where the lean is (θ = amplitude, θ̇ = 0 at a quarter period).
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (8.0, z),
+        &Motion::wiggle(0.0),
+        (0.25, 1.75),
+        None,
+        0.05,
+    );
+    assert!((e.mass - 8.0).abs() < 0.05 && e.confident, "{e:?}");
+    assert_eq!(id.forgets(), 1);
+}
+
+/// A non-finite sample or step is ignored and counted; the estimate does not move.
+#[test]
+fn non_finite_input_is_ignored() {
+    let c = cfg();
+    let mut id = PayloadIdentifier::from_config(&c);
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (6.0, c.payload.basket_height),
+        &Motion::wiggle(1.0),
+        (0.0, 1.0),
+        None,
+        0.05,
+    );
+    for (dt, s) in [
+        (
+            DT,
+            RollSample {
+                tau: f64::NAN,
+                ..RollSample::default()
+            },
+        ),
+        (
+            DT,
+            RollSample {
+                theta: f64::INFINITY,
+                ..RollSample::default()
+            },
+        ),
+        (f64::NAN, RollSample::default()),
+        (0.0, RollSample::default()),
+    ] {
+        assert_eq!(id.update(dt, &s), e);
+    }
+    assert_eq!(id.ignored(), 4);
+}
+
+/// The bag 0.10 m higher than the basket the identifier assumes: the one-parameter fit makes
+/// the configured height's bag produce the same torque for the motion it saw, so the mass is
+/// over-estimated by the ratio of the regressors, here (z'² ω₀² + z' g) / (z² ω₀² + z g) at the
+/// wiggle's ω₀ = 2π rad/s (the gravity and inertia terms of a standing wiggle).
+#[test]
+fn a_higher_bag_is_over_estimated_by_the_regressor_ratio() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let zt = z + 0.10;
+    let mut id = PayloadIdentifier::from_config(&c);
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (10.0, zt),
+        &Motion::wiggle(0.0),
+        (0.0, 2.0),
+        None,
+        0.05,
+    );
+    let (w2, g) = (TAU * TAU, c.robot.g);
+    let ratio = (zt * zt * w2 + zt * g) / (z * z * w2 + z * g);
+    println!(
+        "bag at {zt} m, assumed {z} m: {:.3} kg (ratio {:.4})",
+        e.mass, ratio
+    );
+    assert!((e.mass - 10.0 * ratio).abs() < 0.02 * 10.0 * ratio, "{e:?}");
+}

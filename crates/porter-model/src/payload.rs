@@ -1,0 +1,151 @@
+//! A bag in the basket: a point mass on the upper body, and what it does to the paper's model.
+//!
+//! The upper body of Table I is a rigid body (M, its inertia J about its centre of gravity, h
+//! above the roll axis). A bag of mass m whose centre of gravity is z above the roll axis
+//! (on the roll plane's centre line) makes a heavier body:
+//!
+//! - M' = M + m, M'h' = M h + m z (the first moment), and J' + M'h'² = J + M h² + m z² (the
+//!   inertia about the roll axis): [`with_payload`], what the MPC's c1 … c6 (14) and the
+//!   ZMP (3) take.
+//! - The roll equation (27) is linear in three parameters, p = [J + M h², M h, M h²]: the
+//!   inertia about the axis, the gravity / lateral-acceleration moment and the yaw centrifugal
+//!   moment. A point mass adds exactly m·[z², z, z²] ([`RollParameters::with_bag`]), which the
+//!   combined rigid body of [`with_payload`] gets right in the first two and not in the third
+//!   (M'h'² = (M h + m z)² / (M + m) falls short by M m (z − h)² / (M + m): 0.14 kg·m² of 3.8
+//!   for 10 kg at z = 0.46 m). The simulated robot integrates the exact one.
+
+use porter_config::Robot;
+
+/// The upper body of `p` carrying a bag of `mass` [kg] whose centre of gravity is `height` [m]
+/// above the roll axis: the same first moment and inertia about the roll axis. `p` itself, bit
+/// for bit, when `mass` is 0.
+pub fn with_payload(p: &Robot, mass: f64, height: f64) -> Robot {
+    if mass == 0.0 {
+        return *p;
+    }
+    let m = p.m + mass;
+    let mh = p.m * p.h + mass * height;
+    let h = mh / m;
+    // J' = (J + M h² + m z²) − M' h'².
+    let j = p.j + p.m * p.h * p.h + mass * height * height - m * h * h;
+    Robot { m, j, h, ..*p }
+}
+
+/// The three parameters the roll equation (27) is linear in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RollParameters {
+    /// J + M h², the inertia about the roll axis [kg·m²].
+    pub i_axis: f64,
+    /// M h, the moment of gravity and the lateral acceleration [kg·m].
+    pub m_h: f64,
+    /// M h², the moment of the yaw centrifugal acceleration ω² h sin θ [kg·m²].
+    pub m_h2: f64,
+}
+
+impl RollParameters {
+    /// Of a rigid upper body, as (27) writes them.
+    pub fn of(p: &Robot) -> Self {
+        Self {
+            i_axis: p.j + p.m * p.h * p.h,
+            m_h: p.m * p.h,
+            m_h2: p.m * p.h * p.h,
+        }
+    }
+
+    /// With a point mass `mass` [kg] at `height` [m] above the roll axis added: + m·[z², z, z²].
+    pub fn with_bag(self, mass: f64, height: f64) -> Self {
+        Self {
+            i_axis: self.i_axis + mass * height * height,
+            m_h: self.m_h + mass * height,
+            m_h2: self.m_h2 + mass * height * height,
+        }
+    }
+
+    /// The regressor of (27) at one instant, φ = [θ̈, −(g sin θ + v ω cos θ), −ω² sin θ cos θ],
+    /// so that p·φ = τ − (roll friction) [N·m].
+    pub fn regressor(g: f64, v: f64, omega: f64, theta: f64, theta_ddot: f64) -> [f64; 3] {
+        let (s, c) = theta.sin_cos();
+        [theta_ddot, -(g * s + v * omega * c), -omega * omega * s * c]
+    }
+
+    /// p·φ.
+    pub fn dot(&self, phi: &[f64; 3]) -> f64 {
+        self.i_axis * phi[0] + self.m_h * phi[1] + self.m_h2 * phi[2]
+    }
+
+    /// θ̈ by (27) under the posture torque `tau` and the roll friction torque `friction`
+    /// (both [N·m]).
+    pub fn theta_ddot(
+        &self,
+        g: f64,
+        v: f64,
+        omega: f64,
+        theta: f64,
+        tau: f64,
+        friction: f64,
+    ) -> f64 {
+        let (s, c) = theta.sin_cos();
+        (tau - friction + self.m_h * (g * s + v * omega * c) + self.m_h2 * omega * omega * s * c)
+            / self.i_axis
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table1() -> Robot {
+        Robot {
+            m: 17.76,
+            j: 1.12,
+            h: 0.31,
+            r: 0.10,
+            g: 9.81,
+        }
+    }
+
+    #[test]
+    fn no_bag_is_the_robot_bit_for_bit() {
+        assert_eq!(with_payload(&table1(), 0.0, 0.46), table1());
+    }
+
+    /// 10 kg at 0.46 m, by hand: M' = 27.76; M'h' = 5.5056 + 4.6 = 10.1056, h' = 0.364 035 73;
+    /// J + M h² + m z² = 1.12 + 1.706 736 + 2.116 = 4.942 736; J' = that − 10.1056² / 27.76 = 1.263 948.
+    #[test]
+    fn ten_kilograms_by_hand() {
+        let r = with_payload(&table1(), 10.0, 0.46);
+        assert!((r.m - 27.76).abs() < 1e-12);
+        assert!((r.h - 10.1056 / 27.76).abs() < 1e-12, "{}", r.h);
+        let j = 4.942_736 - 10.1056 * 10.1056 / 27.76;
+        assert!((r.j - j).abs() < 1e-12, "{}", r.j);
+        assert!((r.j - 1.263_948).abs() < 1e-6, "{}", r.j);
+        let (a, b) = (
+            RollParameters::of(&r),
+            RollParameters::of(&table1()).with_bag(10.0, 0.46),
+        );
+        // Exact in the inertia about the axis and the first moment ...
+        assert!((a.i_axis - b.i_axis).abs() < 1e-12);
+        assert!((a.m_h - b.m_h).abs() < 1e-12);
+        // ... short by M m (z − h)² / (M + m) in the centrifugal one.
+        let short = 17.76 * 10.0 * 0.15 * 0.15 / 27.76;
+        assert!(
+            (b.m_h2 - a.m_h2 - short).abs() < 1e-12,
+            "{}",
+            b.m_h2 - a.m_h2
+        );
+    }
+
+    #[test]
+    fn the_regressor_reproduces_27() {
+        let p = RollParameters::of(&table1()).with_bag(7.0, 0.5);
+        let (g, v, w, th, tau, fr) = (9.81, 1.667, 1.2, -0.17, 3.4, 0.05);
+        let dd = p.theta_ddot(g, v, w, th, tau, fr);
+        let phi = RollParameters::regressor(g, v, w, th, dd);
+        assert!((p.dot(&phi) - (tau - fr)).abs() < 1e-12);
+        // And (27) of porter_model::tau_nonlinear for the rigid body.
+        let r = table1();
+        let pr = RollParameters::of(&r);
+        let dd = pr.theta_ddot(g, v, w, th, tau, 0.0);
+        assert!((crate::tau_nonlinear(&r, v, w, th, dd) - tau).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,281 @@
+//! Which bag the MPC plans with, and the roll wiggle that identifies it (docs/payload.md).
+//!
+//! `payload.design`:
+//! - **adaptive** (shipped): the estimator's bag once it is confident
+//!   (`estimate_valid::PAYLOAD_MASS`), clamped to [0, `max_mass`]; the heaviest bag allowed
+//!   (`max_mass`) until then and whenever the estimate is not confident (stale, implausible,
+//!   forgotten at a stop): the bounds then hold for any bag up to it;
+//! - **robust**: always `max_mass`; **nominal**: always the empty upper body (the paper's MPC).
+//!
+//! The planned mass moves toward its target at `slew_rate` (no step in the references when the
+//! estimate moves or appears). The MPC's model is the upper body carrying it at the basket's
+//! height (porter_model::with_payload).
+//!
+//! **The wiggle** (adaptive only): while the estimate is not confident and the robot is asked
+//! to go straight (ω_refc = 0 and the last ω_ref small), θ_ref is A·sin(2π f (t − t₀)) for whole
+//! periods: it ends at the end of a period once the estimate is confident, after `max_periods`
+//! at most (then a pause as long before the next), and at once when a turn is asked for. Pure:
+//! time in, no clock.
+
+use core::f64::consts::TAU;
+
+use porter_config::{Config, PayloadDesign, Robot};
+use porter_topics::{PayloadPlan, StateEstimate, estimate_valid};
+
+/// |ω_ref| [rad/s] below which the robot goes straight (the wiggle may run).
+const STRAIGHT_OMEGA: f64 = 0.02;
+
+/// The planner's state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PayloadPlanner {
+    design: PayloadDesign,
+    body: Robot,
+    max_mass: f64,
+    height: f64,
+    slew_rate: f64,
+    amplitude: f64,
+    frequency_hz: f64,
+    max_periods: u32,
+    /// The planned mass [kg] and where its target came from.
+    mass: f64,
+    plan: PayloadPlan,
+    /// The wiggle's start [ns], while it runs.
+    wiggle_from_ns: Option<u64>,
+    /// No new wiggle before this [ns].
+    pause_until_ns: u64,
+    wiggles: u64,
+}
+
+impl PayloadPlanner {
+    pub fn new(cfg: &Config) -> Self {
+        let p = &cfg.payload;
+        let (mass, plan) = match p.design {
+            PayloadDesign::Nominal => (0.0, PayloadPlan::Nominal),
+            PayloadDesign::Robust | PayloadDesign::Adaptive => (p.max_mass, PayloadPlan::Robust),
+        };
+        Self {
+            design: p.design,
+            body: cfg.robot,
+            max_mass: p.max_mass,
+            height: p.basket_height,
+            slew_rate: p.slew_rate,
+            amplitude: p.excitation.amplitude,
+            frequency_hz: p.excitation.frequency_hz,
+            max_periods: p.excitation.max_periods,
+            mass,
+            plan,
+            wiggle_from_ns: None,
+            pause_until_ns: 0,
+            wiggles: 0,
+        }
+    }
+
+    pub fn design(&self) -> PayloadDesign {
+        self.design
+    }
+
+    /// The planned bag [kg] and where it comes from.
+    pub fn mass(&self) -> f64 {
+        self.mass
+    }
+
+    pub fn plan(&self) -> PayloadPlan {
+        self.plan
+    }
+
+    /// The upper body the MPC's model carries now.
+    pub fn robot(&self) -> Robot {
+        porter_model::with_payload(&self.body, self.mass, self.height)
+    }
+
+    /// Wiggles started.
+    pub fn wiggles(&self) -> u64 {
+        self.wiggles
+    }
+
+    /// True while θ_ref carries the wiggle.
+    pub fn wiggling(&self) -> bool {
+        self.wiggle_from_ns.is_some()
+    }
+
+    /// The estimate's bag when it may be planned with.
+    fn confident(e: Option<&StateEstimate>) -> Option<f64> {
+        e.filter(|e| e.has(estimate_valid::PAYLOAD_MASS) && e.payload_mass.is_finite())
+            .map(|e| e.payload_mass)
+    }
+
+    /// One sample `dt` [s] after the last: moves the planned mass toward the design's target
+    /// for the estimate `e` (None: no usable estimate).
+    pub fn update(&mut self, dt: f64, e: Option<&StateEstimate>) {
+        let (target, plan) = match self.design {
+            PayloadDesign::Nominal => (0.0, PayloadPlan::Nominal),
+            PayloadDesign::Robust => (self.max_mass, PayloadPlan::Robust),
+            PayloadDesign::Adaptive => match Self::confident(e) {
+                Some(m) => (m.clamp(0.0, self.max_mass), PayloadPlan::Estimate),
+                None => (self.max_mass, PayloadPlan::Robust),
+            },
+        };
+        let step = self.slew_rate * dt;
+        self.mass += (target - self.mass).clamp(-step, step);
+        self.plan = plan;
+    }
+
+    /// The wiggle's θ_ref at the sample `now_ns` (None: no wiggle). `omega_refc` is what is
+    /// asked for, `omega_ref_prev` the last reference, `e` the estimate.
+    pub fn wiggle(
+        &mut self,
+        now_ns: u64,
+        omega_refc: f64,
+        omega_ref_prev: f64,
+        e: Option<&StateEstimate>,
+    ) -> Option<f64> {
+        let confident = Self::confident(e).is_some();
+        let straight = omega_refc == 0.0 && omega_ref_prev.abs() < STRAIGHT_OMEGA;
+        let period_ns = (1e9 / self.frequency_hz).round() as u64;
+        if let Some(t0) = self.wiggle_from_ns {
+            let elapsed = now_ns.saturating_sub(t0);
+            let periods = elapsed / period_ns;
+            let at_period_end = periods >= 1 && elapsed % period_ns < period_ns / 8;
+            let done = periods >= u64::from(self.max_periods) || (confident && at_period_end);
+            if !straight || done {
+                self.wiggle_from_ns = None;
+                if !confident {
+                    self.pause_until_ns = now_ns + elapsed;
+                }
+                return None;
+            }
+            let t = elapsed as f64 * 1e-9;
+            return Some(self.amplitude * (TAU * self.frequency_hz * t).sin());
+        }
+        let wanted = self.design == PayloadDesign::Adaptive && !confident && straight;
+        if wanted && e.is_some() && now_ns >= self.pause_until_ns {
+            self.wiggle_from_ns = Some(now_ns);
+            self.wiggles += 1;
+            return Some(0.0);
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> Config {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+        Config::load(std::path::Path::new(path)).unwrap()
+    }
+
+    fn estimate(mass: f64, confident: bool) -> StateEstimate {
+        StateEstimate {
+            payload_mass: mass,
+            validity: if confident {
+                estimate_valid::PAYLOAD_MASS
+            } else {
+                0
+            },
+            ..StateEstimate::default()
+        }
+    }
+
+    /// Robust until confident, then the estimate, reached at `slew_rate` (20 kg/s: 0.40 s
+    /// from 15 kg to 7 kg at Ts = 80 ms, 1.6 kg per step), back to robust when the confidence
+    /// goes; the nominal and robust designs ignore the estimate.
+    #[test]
+    fn the_planned_mass_follows_the_design() {
+        let c = cfg();
+        let ts = 0.08;
+        let mut p = PayloadPlanner::new(&c);
+        assert_eq!((p.mass(), p.plan()), (15.0, PayloadPlan::Robust));
+        p.update(ts, Some(&estimate(7.0, false)));
+        assert_eq!((p.mass(), p.plan()), (15.0, PayloadPlan::Robust));
+        let mut steps = 0;
+        while (p.mass() - 7.0).abs() > 1e-9 {
+            p.update(ts, Some(&estimate(7.0, true)));
+            steps += 1;
+            assert!(steps <= 5, "{}", p.mass());
+        }
+        assert_eq!(steps, 5);
+        assert_eq!(p.plan(), PayloadPlan::Estimate);
+        // Not confident (stale, forgotten): back toward the heaviest bag.
+        p.update(ts, Some(&estimate(7.0, false)));
+        assert!((p.mass() - 8.6).abs() < 1e-12, "{}", p.mass());
+        assert_eq!(p.plan(), PayloadPlan::Robust);
+        // An estimate beyond the maximum is clamped to it.
+        let mut q = PayloadPlanner::new(&c);
+        q.update(ts, Some(&estimate(40.0, true)));
+        assert_eq!(q.mass(), 15.0);
+        // The model carries it.
+        assert_eq!(q.robot(), porter_model::with_payload(&c.robot, 15.0, 0.46));
+        for (d, m, plan) in [
+            (PayloadDesign::Nominal, 0.0, PayloadPlan::Nominal),
+            (PayloadDesign::Robust, 15.0, PayloadPlan::Robust),
+        ] {
+            let mut c2 = c.clone();
+            c2.payload.design = d;
+            let mut p = PayloadPlanner::new(&c2);
+            for _ in 0..10 {
+                p.update(ts, Some(&estimate(7.0, true)));
+            }
+            assert_eq!((p.mass(), p.plan()), (m, plan));
+            assert_eq!(p.wiggle(0, 0.0, 0.0, Some(&estimate(7.0, false))), None);
+        }
+    }
+
+    /// The wiggle: A sin(2π f t) from its start while straight and not confident; at most
+    /// max_periods periods, then a pause as long; stopped at a period's end once confident;
+    /// at once by a turn.
+    #[test]
+    fn the_wiggle_runs_whole_periods_while_straight() {
+        let c = cfg();
+        let ts_ns = 80_000_000u64;
+        let (a, f) = (
+            c.payload.excitation.amplitude,
+            c.payload.excitation.frequency_hz,
+        );
+        let unsure = estimate(7.5, false);
+        let mut p = PayloadPlanner::new(&c);
+        assert_eq!(
+            p.wiggle(0, 0.0, 0.0, None),
+            None,
+            "no estimate: nothing to learn from"
+        );
+        let t0 = 1_000_000_000u64;
+        let mut last = None;
+        let mut n = 0;
+        for k in 0..40u64 {
+            let now = t0 + k * ts_ns;
+            match p.wiggle(now, 0.0, 0.0, Some(&unsure)) {
+                Some(th) => {
+                    let t = (k * ts_ns) as f64 * 1e-9;
+                    assert!((th - a * (TAU * f * t).sin()).abs() < 1e-12);
+                    n += 1;
+                    last = Some(k);
+                }
+                None => break,
+            }
+        }
+        // 2 periods of 1 s at 80 ms: samples 0 … 24 (1.92 s); the one at 2.00 s ends it.
+        assert_eq!((n, last), (25, Some(24)));
+        assert_eq!(p.wiggles(), 1);
+        // The pause: as long as the wiggle.
+        assert_eq!(p.wiggle(t0 + 26 * ts_ns, 0.0, 0.0, Some(&unsure)), None);
+        assert!(p.wiggle(t0 + 51 * ts_ns, 0.0, 0.0, Some(&unsure)).is_some());
+        // Confident: it ends at the end of the current period.
+        let sure = estimate(7.5, true);
+        let start = t0 + 51 * ts_ns;
+        let mut ended = None;
+        for k in 1..30u64 {
+            if p.wiggle(start + k * ts_ns, 0.0, 0.0, Some(&sure)).is_none() {
+                ended = Some(k);
+                break;
+            }
+        }
+        assert_eq!(ended, Some(13), "the first sample past 1 s");
+        // A turn ends it at once.
+        let mut q = PayloadPlanner::new(&c);
+        assert!(q.wiggle(t0, 0.0, 0.0, Some(&unsure)).is_some());
+        assert_eq!(q.wiggle(t0 + ts_ns, 1.766, 0.0, Some(&unsure)), None);
+        assert!(!q.wiggling());
+    }
+}
