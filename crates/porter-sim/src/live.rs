@@ -68,6 +68,22 @@ pub struct LiveRun {
     pub mpc_period_in_turn_ms: (f64, f64),
     /// The MPC's step time over the turn (its references' `step_time_ns`).
     pub mpc_step_in_turn: StepTimes,
+    /// What the robot knew of its bag when ω_refc stepped (None: the turn never started).
+    pub payload_at_turn: Option<PayloadAtTurn>,
+}
+
+/// The bag as the estimator and the MPC saw it at the turn's start (docs/payload.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PayloadAtTurn {
+    /// In the plant's basket (`plant.payload.mass`) [kg].
+    pub bag: f64,
+    /// The estimator's `payload_mass`, `payload_std` [kg], and whether it was confident.
+    pub estimate: f64,
+    pub std: f64,
+    pub confident: bool,
+    /// The reference in force: which design the MPC planned with, and the mass [kg].
+    pub plan: &'static str,
+    pub planned: f64,
 }
 
 /// A stretch of safety states of one level and reason during the turn.
@@ -142,6 +158,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     let mut last_progress_s = -1i64;
     let mut last_w = 0.0;
     let mut turn_start_ns: Option<u64> = None;
+    let mut payload_at_turn: Option<PayloadAtTurn> = None;
 
     let exit = run_waitset(&ws, |id| {
         if !id.has_event_from(&tick) {
@@ -279,6 +296,16 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                         }
                     }
                     let since_turn = (now as f64 - turn_ns as f64) * 1e-9;
+                    if since_turn >= 0.0 && payload_at_turn.is_none() {
+                        payload_at_turn = Some(PayloadAtTurn {
+                            bag: cfg.plant.payload.mass,
+                            estimate: estimate.payload_mass,
+                            std: estimate.payload_std,
+                            confident: estimate.has(porter_topics::estimate_valid::PAYLOAD_MASS),
+                            plan: in_force.payload_plan().map_or("?", |p| p.name()),
+                            planned: in_force.planned_payload_mass,
+                        });
+                    }
                     let s = since_turn.floor() as i64;
                     if s != last_progress_s {
                         last_progress_s = s;
@@ -393,6 +420,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
         safety_in_turn,
         mpc_period_in_turn_ms,
         mpc_step_in_turn,
+        payload_at_turn,
     })
 }
 

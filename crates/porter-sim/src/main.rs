@@ -538,6 +538,7 @@ fn run_live(
         "mpc_period_in_turn_ms": {"mean": run.mpc_period_in_turn_ms.0, "max": run.mpc_period_in_turn_ms.1},
         "mpc_preset": cfg.mpc.preset,
         "mpc_step_in_turn": run.mpc_step_in_turn,
+        "payload_at_turn": run.payload_at_turn,
         "recorded": run.recorded.iter().map(|(t, n, m)| serde_json::json!({"topic": t, "samples": n, "missed": m})).collect::<Vec<_>>(),
     });
     let run_path = out.join(format!("{}_run.json", scenario.name()));
@@ -566,6 +567,22 @@ fn run_live(
         st.steps,
         st.rounds_max
     );
+    if let Some(p) = run.payload_at_turn {
+        println!(
+            "{}: at the turn the bag ({} kg) was estimated {:.2} ± {:.2} kg ({}), the MPC planning with {:.2} kg ({})",
+            scenario.name(),
+            p.bag,
+            p.estimate,
+            p.std,
+            if p.confident {
+                "confident"
+            } else {
+                "not confident"
+            },
+            p.planned,
+            p.plan
+        );
+    }
     if run.safety_in_turn.is_empty() {
         println!("{}: safety OK throughout the turn", scenario.name());
     }

@@ -233,6 +233,18 @@ pub fn on_icount_rig() -> bool {
 /// MPC: measured in the instruction-count guest, the estimate came at 160 of 500 Hz and the
 /// robot tipped over standing); `preset` as the MPC's design.
 pub fn write_spec_config(dir: &Path, preset: Option<&str>) -> PathBuf {
+    write_spec_config_with(dir, preset, &[], "")
+}
+
+/// [`write_spec_config`] with `keys` (key, value) set, the first line `key = ...` of each
+/// replaced and commented with `why`: what the scenario changes (e.g. the plant's bag), not a
+/// deadline.
+pub fn write_spec_config_with(
+    dir: &Path,
+    preset: Option<&str>,
+    keys: &[(&str, &str)],
+    why: &str,
+) -> PathBuf {
     let shipped = shipped_text();
     let mut text = if in_guest() {
         set_keys(
@@ -245,6 +257,9 @@ pub fn write_spec_config(dir: &Path, preset: Option<&str>) -> PathBuf {
     };
     if let Some(p) = preset {
         text = with_preset(&text, p);
+    }
+    if !keys.is_empty() {
+        text = set_keys(&text, keys, why);
     }
     write_checked(dir, &text)
 }

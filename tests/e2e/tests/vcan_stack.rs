@@ -195,6 +195,9 @@ struct Turn {
     t90_in_process: Option<f64>,
     /// The MPC's Ts of the configuration [s].
     ts: f64,
+    /// The bag as the estimator and the MPC saw it at the turn's start
+    /// (porter_sim::live::PayloadAtTurn; null when the turn never started).
+    payload_at_turn: serde_json::Value,
     stdout: String,
 }
 
@@ -206,9 +209,15 @@ fn up(scenario: &str, tag: &str) -> Turn {
 
 /// [`up`] with another MPC preset.
 fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
-    let root = ScratchRoot::new(tag);
     let dir = logdir(tag);
     let cfg = porter_e2e::write_spec_config(&dir, preset);
+    up_config(scenario, tag, &dir, &cfg)
+}
+
+/// [`up`] with the configuration file `cfg` (written into `dir`).
+fn up_config(scenario: &str, tag: &str, dir: &Path, cfg: &Path) -> Turn {
+    let root = ScratchRoot::new(tag);
+    let dir = dir.to_owned();
     let out = dir.join("out");
     let mut p = Proc::spawn_as(
         "up",
@@ -264,7 +273,7 @@ fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
     let tipped = whole.iter().any(|r| r[col(&wh, "tipped")] != 0.0);
     // θ follows θ_ref as (6) does: the closed roll loop (6) driven by the recorded θ_ref
     // staircase, against the plant's θ.
-    let c = porter_config::Config::load(&cfg).unwrap();
+    let c = porter_config::Config::load(cfg).unwrap();
     // After the live run, never beside it: the rig has one core.
     let sc = porter_sim::paper::Scenario::ALL
         .into_iter()
@@ -309,6 +318,7 @@ fn up_with(scenario: &str, tag: &str, preset: Option<&str>) -> Turn {
         ),
         t90_in_process,
         ts: c.mpc.ts(),
+        payload_at_turn: run["payload_at_turn"].clone(),
         stdout,
     }
 }
@@ -432,6 +442,45 @@ fn fig7_fast_20ms_through_the_live_stack() {
     let fast = up_with("fig7", "fig7-fast-20ms", Some("fast-20ms"));
     report("fig7 (MPC, fast-20ms)", &fast);
     assert_turn_at_spec("fig7 fast-20ms", &fast);
+}
+
+/// Issue 12 through the real stack: fig7 carrying a 10 kg bag (`plant.payload.mass`, in the
+/// basket from power-on), the shipped adaptive design. The robot stands ready, the estimator
+/// forgets what it knew, the MPC wiggles θ_ref while the estimate is not confident (standing
+/// and in the approach), then plans the turn with the estimate. Judged as the live fig7
+/// ([`assert_turn_at_spec`], against the same configuration in simulated time), and the
+/// estimate at the turn within 0.5 kg of the bag with the MPC planning with it. (The bag put
+/// in while standing is the in-process baggage scenarios' event, crates/porter-sim/tests/
+/// baggage.rs: the simulated drives take the bag from the configuration only.)
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn fig7_carrying_a_10kg_bag_through_the_live_stack() {
+    println!("rig: {}", rig_name());
+    let tag = "fig7-bag-10kg";
+    let dir = logdir(tag);
+    let cfg = porter_e2e::write_spec_config_with(
+        &dir,
+        None,
+        &[("mass", "10.0")],
+        "plant.payload: a 10 kg bag in the basket (issue 12)",
+    );
+    let c = porter_config::Config::load(&cfg).unwrap();
+    assert_eq!(
+        c.plant.payload.mass, 10.0,
+        "the key set is [plant.payload] mass"
+    );
+    let bag = up_config("fig7", tag, &dir, &cfg);
+    report("fig7 carrying 10 kg (MPC, adaptive)", &bag);
+    println!("payload at the turn: {}", bag.payload_at_turn);
+    let p = &bag.payload_at_turn;
+    let estimate = p["estimate"].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        (estimate - 10.0).abs() <= 0.5,
+        "the estimate at the turn {estimate} kg against the bag's 10 kg: {p}"
+    );
+    assert_eq!(p["confident"].as_bool(), Some(true), "{p}");
+    assert_eq!(p["plan"].as_str(), Some("estimate"), "{p}");
+    assert_turn_at_spec("fig7 carrying 10 kg", &bag);
 }
 
 /// The spec of a live MPC turn: no tip-over, safety OK throughout the turn, t90 at most one
