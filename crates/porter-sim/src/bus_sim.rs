@@ -323,6 +323,7 @@ impl SimulatedRobot {
             wheel_torque: [u.wheel_left, u.wheel_right],
             yaw: s.yaw,
             distance: s.distance,
+            payload_mass: p.payload.0,
             plant_steps: self.counters.plant_steps,
             end_stop_hits: u32::try_from(p.end_stop_hits).unwrap_or(u32::MAX),
             tipped,

@@ -5,7 +5,9 @@
 //! devices queued. Once per control period (`can.control_rate_hz`, decimated from the wake-ups
 //! on the plant's clock) the plant's true state goes out on `porter/sim/truth`
 //! ([`porter_topics::registry::SIM_TRUTH`], node [`process::SIM`]); a tip-over is logged once,
-//! as a warning with its cause.
+//! as a warning with its cause. A bag the scenario player puts in or takes out
+//! (`porter/sim/payload`, [`porter_topics::registry::SIM_PAYLOAD`]) goes into the plant's basket
+//! at the next wake-up.
 //!
 //! The interface going down (`ip link set vcan0 down`) does not stop the simulation: the plant
 //! and the devices keep running (their frames are dropped and counted, and the drives notice
@@ -19,10 +21,10 @@ use anyhow::Context;
 use porter_canbus::{BusIoError, CanBus, Rx, Sent};
 use porter_canopen::{Axis, FrameBuf};
 use porter_model::plant::TipCause;
-use porter_topics::registry::SIM_TRUTH;
+use porter_topics::registry::{SIM_PAYLOAD, SIM_TRUTH};
 use porter_topics::{
-    CallbackProgression, Exit, Fd, IpcConfig, IpcNode, PlantTruth, Publisher, WaitSet,
-    monotonic_ns, process,
+    CallbackProgression, Exit, Fd, IpcConfig, IpcNode, PlantTruth, Publisher, SimPayload,
+    Subscriber, WaitSet, monotonic_ns, process,
 };
 
 use crate::bus_sim::{SimCounters, SimulatedRobot};
@@ -64,6 +66,9 @@ pub struct RunSummary {
     /// Samples published on `porter/sim/truth`, and publishes that failed.
     pub truth_published: u64,
     pub truth_errors: u64,
+    /// Bags put in from `porter/sim/payload`, and samples dropped (malformed, or a read error).
+    pub bags: u64,
+    pub bags_dropped: u64,
 }
 
 impl core::fmt::Display for RunSummary {
@@ -80,7 +85,7 @@ impl core::fmt::Display for RunSummary {
             "exit={why} elapsed_s={:.3} rx={} tx={} tx_dropped={} malformed={} foreign={} \
              error_frames={} bus_down={} reopened={} faults_fired={} end_stop_hits={} \
              plant_steps={} skipped_ms={} read_errors={} tx_overflow={} tip_overs={} \
-             truth_published={} truth_errors={}",
+             truth_published={} truth_errors={} bags={} bags_dropped={}",
             self.elapsed_ns as f64 * 1e-9,
             self.sim.frames_rx,
             self.frames_tx,
@@ -99,6 +104,8 @@ impl core::fmt::Display for RunSummary {
             self.sim.tip_overs,
             self.truth_published,
             self.truth_errors,
+            self.bags,
+            self.bags_dropped,
         )
     }
 }
@@ -129,6 +136,9 @@ pub fn run_with_ipc(
     let truth = node
         .publisher(SIM_TRUTH)
         .context("opening the porter/sim/truth publisher")?;
+    let bag = node
+        .subscriber(SIM_PAYLOAD)
+        .context("opening the porter/sim/payload subscriber")?;
     let ws = porter_topics::waitset().context("creating the WaitSet")?;
     let interval = ws.attach_interval(INTERVAL).map_err(|e| {
         anyhow::anyhow!("attaching the {INTERVAL:?} interval to the WaitSet: {e:?}")
@@ -171,6 +181,7 @@ pub fn run_with_ipc(
         down_since_ns: 0,
         dropped_at_down: 0,
         truth,
+        bag,
         truth_every: Every::new(truth_period_ns, 0),
         tips_logged: 0,
     };
@@ -218,6 +229,8 @@ struct Shell {
     down_since_ns: u64,
     dropped_at_down: u64,
     truth: Publisher<PlantTruth>,
+    /// The scenario player's bag.
+    bag: Subscriber<SimPayload>,
     /// The truth's decimation, on plant time.
     truth_every: Every,
     /// Tip-overs already logged.
@@ -371,6 +384,7 @@ impl Shell {
     }
 
     fn tick(&mut self, now: u64) {
+        self.take_bag(now);
         let rep = self.robot.tick(now, &mut self.out);
         self.publish_truth();
         self.log_tip_over(now);
@@ -382,6 +396,32 @@ impl Shell {
                 role = %f.target,
                 fault = %f.fault,
                 "injected fault"
+            );
+        }
+    }
+
+    /// A bag from `porter/sim/payload` into the basket (a malformed one counted and dropped).
+    fn take_bag(&mut self, now: u64) {
+        let mut bags: [Option<SimPayload>; 1] = [None];
+        let r = self.bag.drain(|b| {
+            if b.header.is_valid() && b.mass.is_finite() && b.mass >= 0.0 && b.height.is_finite() {
+                bags[0] = Some(*b);
+            } else {
+                self.sum.bags_dropped += 1;
+            }
+        });
+        if let Err(e) = r {
+            self.sum.bags_dropped += 1;
+            tracing::warn!(error = %e, "reading porter/sim/payload failed");
+        }
+        if let Some(b) = bags[0] {
+            self.robot.plant_mut().set_payload(b.mass, b.height);
+            self.sum.bags += 1;
+            tracing::info!(
+                t_s = format_args!("{:.3}", self.t_s(now)),
+                mass_kg = b.mass,
+                height_m = b.height,
+                "a bag into the basket"
             );
         }
     }

@@ -23,8 +23,8 @@ use porter_config::Config;
 use porter_topics::{
     ACTUATOR_COMMAND, CallbackProgression, DRIVE_STATUS, DriveStatus, Exit, IpcConfig, IpcNode,
     MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, PlantTruth, SAFETY_STATE,
-    SIM_TRUTH, STATE_ESTIMATE, SafetyLevel, StateEstimate, monotonic_ns, process,
-    run as run_waitset, waitset,
+    SIM_PAYLOAD, SIM_TRUTH, STATE_ESTIMATE, SafetyLevel, SimPayload, StateEstimate, monotonic_ns,
+    process, run as run_waitset, waitset,
 };
 
 use crate::paper::{SampleDiag, Trajectory};
@@ -115,6 +115,12 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
     std::fs::create_dir_all(&opt.out).with_context(|| format!("creating {}", opt.out.display()))?;
     let node = IpcNode::open(process::MOTION, ipc)?;
     let motion = node.publisher(MOTION_COMMAND)?;
+    // The bag of a baggage scenario, put in once, `profile.bag.0` after ready.
+    let bag_publisher = match profile.bag {
+        Some(_) => Some(node.publisher(SIM_PAYLOAD)?),
+        None => None,
+    };
+    let mut bag_sent = false;
     let status_sub = node.subscriber(DRIVE_STATUS)?;
     let estimate_sub = node.subscriber(STATE_ESTIMATE)?;
     let reference_sub = node.subscriber(MPC_REFERENCE)?;
@@ -291,14 +297,16 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                                 omega_ref: in_force.omega_ref,
                                 theta_ref: in_force.theta_ref,
                                 truth: t,
-                                bag: cfg.plant.payload.mass,
+                                bag: t.payload_mass,
                             });
                         }
                     }
                     let since_turn = (now as f64 - turn_ns as f64) * 1e-9;
                     if since_turn >= 0.0 && payload_at_turn.is_none() {
                         payload_at_turn = Some(PayloadAtTurn {
-                            bag: cfg.plant.payload.mass,
+                            bag: observations
+                                .last()
+                                .map_or(cfg.plant.payload.mass, |o| o.bag),
                             estimate: estimate.payload_mass,
                             std: estimate.payload_std,
                             confident: estimate.has(porter_topics::estimate_valid::PAYLOAD_MASS),
@@ -333,6 +341,24 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                 Phase::Running { ready_ns, .. } => profile.command((now - ready_ns) as f64 * 1e-9),
                 _ => (0.0, 0.0),
             };
+            if let (Phase::Running { ready_ns, .. }, Some((at, mass)), Some(p)) =
+                (&phase, profile.bag, &bag_publisher)
+                && !bag_sent
+                && (now - ready_ns) as f64 * 1e-9 >= at
+            {
+                let mut b = SimPayload {
+                    mass,
+                    height: cfg.plant.payload.height,
+                    ..Default::default()
+                };
+                b.header.set_valid(true);
+                p.publish_at(now, b)?;
+                bag_sent = true;
+                tracing::info!(
+                    mass_kg = mass,
+                    "scenario {name}: the bag goes into the basket"
+                );
+            }
             // At the motion rate, and at once when ω_refc steps.
             if now >= next_motion || w != last_w {
                 last_w = w;

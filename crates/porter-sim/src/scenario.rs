@@ -13,7 +13,8 @@ use porter_topics::{Generator, PlantTruth};
 use crate::paper::{Row, SampleDiag, Scenario, Trajectory};
 
 /// What a live run (`porter-sim scenario`, `porter-sim up --scenario`) plays: standing still,
-/// or one of the paper's turns.
+/// one of the paper's turns, or fig7 with a bag put in while the robot stands (docs/payload.md:
+/// the player sends it to the simulated robot on `porter/sim/payload`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum LiveScenario {
     /// v_ref = 0, ω_refc = 0 for `scenario.duration`: the robot balances on the spot.
@@ -24,6 +25,18 @@ pub enum LiveScenario {
     Fig8,
     /// Fig. 10: the conventional (5) (porter-mpc --generator conventional).
     Fig10,
+    /// Fig. 7 with a 5 kg bag put in while standing.
+    #[value(name = "baggage-5kg")]
+    Baggage5kg,
+    /// ... 10 kg.
+    #[value(name = "baggage-10kg")]
+    Baggage10kg,
+    /// ... 15 kg.
+    #[value(name = "baggage-15kg")]
+    Baggage15kg,
+    /// ... the heaviest bag the configuration allows (`payload.max_mass`).
+    #[value(name = "baggage-max")]
+    BaggageMax,
 }
 
 impl LiveScenario {
@@ -33,6 +46,10 @@ impl LiveScenario {
             LiveScenario::Fig7 => "fig7",
             LiveScenario::Fig8 => "fig8",
             LiveScenario::Fig10 => "fig10",
+            LiveScenario::Baggage5kg => "baggage-5kg",
+            LiveScenario::Baggage10kg => "baggage-10kg",
+            LiveScenario::Baggage15kg => "baggage-15kg",
+            LiveScenario::BaggageMax => "baggage-max",
         }
     }
 
@@ -43,6 +60,10 @@ impl LiveScenario {
             LiveScenario::Fig7 => Some(Scenario::Fig7),
             LiveScenario::Fig8 => Some(Scenario::Fig8),
             LiveScenario::Fig10 => Some(Scenario::Fig10),
+            LiveScenario::Baggage5kg => Some(Scenario::Baggage5kg),
+            LiveScenario::Baggage10kg => Some(Scenario::Baggage10kg),
+            LiveScenario::Baggage15kg => Some(Scenario::Baggage15kg),
+            LiveScenario::BaggageMax => Some(Scenario::BaggageMax),
         }
     }
 

@@ -79,8 +79,8 @@ pub use ports::{
 };
 pub use registry::{
     ACTUATOR_COMMAND, DRIVE_STATUS, MOTION_COMMAND, MPC_REFERENCE, Qos, Rate, Rates,
-    SAFETY_RESET_REQUEST, SAFETY_STATE, SENSOR_FRAME, SIM_TRUTH, STATE_ESTIMATE, TOPICS, Topic,
-    TopicSpec, TopicVisitor, find_topic, process, visit_topics,
+    SAFETY_RESET_REQUEST, SAFETY_STATE, SENSOR_FRAME, SIM_PAYLOAD, SIM_TRUTH, STATE_ESTIMATE,
+    TOPICS, Topic, TopicSpec, TopicVisitor, find_topic, process, visit_topics,
 };
 pub use wait::{
     Exit, Fd, LoopHook, WaitSet, install_termination_handler, run, run_for, set_loop_hook,

@@ -12,7 +12,7 @@ use core::time::Duration;
 use crate::Payload;
 use crate::payloads::{
     ActuatorCommand, DriveStatus, MotionCommand, MpcReference, PlantTruth, SafetyResetRequest,
-    SafetyState, SensorFrame, StateEstimate,
+    SafetyState, SensorFrame, SimPayload, StateEstimate,
 };
 
 /// Names of the porter processes, as iceoryx2 node names and as [`TopicSpec::publisher`].
@@ -367,7 +367,16 @@ registry! {
         rate: Rate::Control,
         stale_after_periods: Some(5),
         qos: Qos::STREAM,
-        description: "true v, omega, pitch, roll, q_y by (3), torques, tip-over (simulation only)",
+        description: "true v, omega, pitch, roll, q_y by (3), torques, bag, tip-over (simulation only)",
+    }
+    /// The scenario player's bag for the simulated robot (simulation only).
+    SIM_PAYLOAD: SimPayload {
+        name: "porter/sim/payload",
+        publisher: process::MOTION,
+        rate: Rate::OnDemand,
+        stale_after_periods: None,
+        qos: Qos::REQUEST,
+        description: "a bag put into the simulated robot's basket or taken out (simulation only)",
     }
 }
 
@@ -448,7 +457,7 @@ mod tests {
             );
             assert!(t.payload_size > 0 && t.payload_size.is_multiple_of(t.payload_align));
         }
-        assert_eq!(types.len(), 9);
+        assert_eq!(types.len(), 10);
     }
 
     #[test]

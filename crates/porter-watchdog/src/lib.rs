@@ -105,7 +105,7 @@ pub const RULES: [TopicRule; 6] = [
 
 /// Registry topics the policy does not watch, and why (a test checks every registry entry is
 /// in [`RULES`] or here).
-pub const UNWATCHED: [(&str, &str); 3] = [
+pub const UNWATCHED: [(&str, &str); 4] = [
     (
         "porter/safety_state",
         "the watchdog's own output (canio watches it)",
@@ -117,6 +117,10 @@ pub const UNWATCHED: [(&str, &str); 3] = [
     (
         "porter/sim/truth",
         "simulation only: a real robot has no such topic",
+    ),
+    (
+        "porter/sim/payload",
+        "simulation only, on demand: the scenario player's bag",
     ),
 ];
 

@@ -277,6 +277,7 @@ fn up_config(scenario: &str, tag: &str, dir: &Path, cfg: &Path) -> Turn {
     // After the live run, never beside it: the rig has one core.
     let sc = porter_sim::paper::Scenario::ALL
         .into_iter()
+        .chain(porter_sim::paper::Scenario::BAGGAGE)
         .find(|s| s.name() == scenario)
         .expect("a paper scenario");
     let in_process = porter_sim::full::run(&c, sc)
@@ -481,6 +482,35 @@ fn fig7_carrying_a_10kg_bag_through_the_live_stack() {
     assert_eq!(p["confident"].as_bool(), Some(true), "{p}");
     assert_eq!(p["plan"].as_str(), Some("estimate"), "{p}");
     assert_turn_at_spec("fig7 carrying 10 kg", &bag);
+}
+
+/// Issue 12's live baggage scenario: `porter-sim up --scenario baggage-10kg` with the shipped
+/// configuration (an empty basket at power-on). The player puts a 10 kg bag in 0.2 s after the
+/// stack is ready (`porter/sim/payload` to the simulated drives), the robot stands 3 s (the
+/// estimator forgets what it knew, the MPC wiggles θ_ref until the estimate is confident), then
+/// fig7's approach and turn. Judged as the live fig7 against the same scenario in simulated
+/// time, and the estimate at the turn within 0.5 kg of the bag, the MPC planning with it.
+#[test]
+#[ignore = "needs vcan: run through tests/vcan/run-tests"]
+fn baggage_10kg_put_in_while_standing_through_the_live_stack() {
+    println!("rig: {}", rig_name());
+    let bag = up("baggage-10kg", "baggage-10kg");
+    report("baggage-10kg (MPC, adaptive)", &bag);
+    println!("payload at the turn: {}", bag.payload_at_turn);
+    let p = &bag.payload_at_turn;
+    assert_eq!(
+        p["bag"].as_f64(),
+        Some(10.0),
+        "the bag reached the plant: {p}"
+    );
+    let estimate = p["estimate"].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        (estimate - 10.0).abs() <= 0.5,
+        "the estimate at the turn {estimate} kg against the bag's 10 kg: {p}"
+    );
+    assert_eq!(p["confident"].as_bool(), Some(true), "{p}");
+    assert_eq!(p["plan"].as_str(), Some("estimate"), "{p}");
+    assert_turn_at_spec("baggage-10kg", &bag);
 }
 
 /// The spec of a live MPC turn: no tip-over, safety OK throughout the turn, t90 at most one

@@ -28,7 +28,7 @@ pub use motion::MotionCommand;
 pub use mpc::{FallbackKind, Generator, MpcReference, PayloadPlan, SolvePath, SolverStatus};
 pub use safety::{REASON_TEXT_LEN, SafetyLevel, SafetyReason, SafetyResetRequest, SafetyState};
 pub use sensor::{Drive, DriveFeedback, ImuFeedback, SensorFrame, missing};
-pub use truth::PlantTruth;
+pub use truth::{PlantTruth, SimPayload};
 
 #[cfg(test)]
 mod tests {
@@ -83,7 +83,8 @@ mod tests {
         check::<MotionCommand>(40);
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);
-        check::<PlantTruth>(152);
+        check::<PlantTruth>(160);
+        check::<SimPayload>(40);
     }
 
     #[test]
@@ -100,6 +101,7 @@ mod tests {
         assert_eq!(offset_of!(SafetyState, header), 0);
         assert_eq!(offset_of!(SafetyResetRequest, header), 0);
         assert_eq!(offset_of!(PlantTruth, header), 0);
+        assert_eq!(offset_of!(SimPayload, header), 0);
         // A few inner offsets other languages (the DBC tooling, a recorder) would rely on.
         assert_eq!(offset_of!(SensorFrame, sync_counter), 24);
         assert_eq!(offset_of!(SensorFrame, wheel_left), 40);

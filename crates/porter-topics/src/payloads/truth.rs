@@ -1,6 +1,7 @@
 //! `PlantTruth`: the simulated robot's true state, published by `porter-sim drives` so the
 //! recorder and the end-to-end tests can judge the closed loop against the plant itself (not
-//! against the estimator's view of it). A real robot has no such topic.
+//! against the estimator's view of it). A real robot has no such topic. `SimPayload`: the
+//! scenario player's bag, put into the simulated robot's basket or taken out.
 
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -9,12 +10,12 @@ use crate::{Header, impl_payload};
 /// The plant's true state at `header.stamp_ns` (the simulator's plant time on the
 /// `CLOCK_MONOTONIC` axis), SI units, symbols as in the paper.
 ///
-/// Layout: 152 bytes, align 8.
+/// Layout: 160 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::PlantTruth::v1")]
+#[type_name("porter::PlantTruth::v2")]
 pub struct PlantTruth {
     /// Header. `valid` = 1 once the plant runs (the devices are powered).
     pub header: Header,
@@ -44,6 +45,10 @@ pub struct PlantTruth {
     pub yaw: f64,
     /// Distance travelled along the path, m.
     pub distance: f64,
+    /// Mass of the bag in the basket, kg (`plant.payload`, [`SimPayload`]; absent in a v1
+    /// recording, which had none: 0).
+    #[serde(default)]
+    pub payload_mass: f64,
     /// Plant steps integrated since power-on.
     pub plant_steps: u64,
     /// Times the roll joint ran into an end stop.
@@ -57,7 +62,7 @@ pub struct PlantTruth {
     #[serde(skip)]
     pub _reserved: [u8; 2],
 }
-impl_payload!(PlantTruth, "porter::PlantTruth::v1");
+impl_payload!(PlantTruth, "porter::PlantTruth::v2");
 
 impl PlantTruth {
     /// `tip_cause`: not tipped.
@@ -72,3 +77,22 @@ impl PlantTruth {
         self.tipped != 0
     }
 }
+
+/// A bag put into the simulated robot's basket (or taken out: `mass` 0), from the scenario
+/// player to `porter-sim drives` (simulation only: on a real robot a person does it).
+///
+/// Layout: 40 bytes, align 8.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
+)]
+#[repr(C)]
+#[type_name("porter::SimPayload::v1")]
+pub struct SimPayload {
+    /// Header (`valid` = 1: a request to act on).
+    pub header: Header,
+    /// The bag's mass, kg (0: the basket is emptied).
+    pub mass: f64,
+    /// Its centre of gravity above the roll axis, m.
+    pub height: f64,
+}
+impl_payload!(SimPayload, "porter::SimPayload::v1");
