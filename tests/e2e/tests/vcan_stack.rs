@@ -472,15 +472,7 @@ fn fig7_carrying_a_10kg_bag_through_the_live_stack() {
     );
     let bag = up_config("fig7", tag, &dir, &cfg);
     report("fig7 carrying 10 kg (MPC, adaptive)", &bag);
-    println!("payload at the turn: {}", bag.payload_at_turn);
-    let p = &bag.payload_at_turn;
-    let estimate = p["estimate"].as_f64().unwrap_or(f64::NAN);
-    assert!(
-        (estimate - 10.0).abs() <= 0.5,
-        "the estimate at the turn {estimate} kg against the bag's 10 kg: {p}"
-    );
-    assert_eq!(p["confident"].as_bool(), Some(true), "{p}");
-    assert_eq!(p["plan"].as_str(), Some("estimate"), "{p}");
+    assert_bag_identified_and_planned(&bag, 10.0);
     assert_turn_at_spec("fig7 carrying 10 kg", &bag);
 }
 
@@ -496,21 +488,23 @@ fn baggage_10kg_put_in_while_standing_through_the_live_stack() {
     println!("rig: {}", rig_name());
     let bag = up("baggage-10kg", "baggage-10kg");
     report("baggage-10kg (MPC, adaptive)", &bag);
-    println!("payload at the turn: {}", bag.payload_at_turn);
-    let p = &bag.payload_at_turn;
-    assert_eq!(
-        p["bag"].as_f64(),
-        Some(10.0),
-        "the bag reached the plant: {p}"
-    );
+    assert_bag_identified_and_planned(&bag, 10.0);
+    assert_turn_at_spec("baggage-10kg", &bag);
+}
+
+/// Issue 12 at the turn's start: the plant carried `mass` [kg], the estimator was confident of
+/// it within 0.5 kg (the in-process spec), and the MPC planned with the estimate.
+fn assert_bag_identified_and_planned(m: &Turn, mass: f64) {
+    let p = &m.payload_at_turn;
+    println!("payload at the turn: {p}");
+    assert_eq!(p["bag"].as_f64(), Some(mass), "the bag in the plant: {p}");
     let estimate = p["estimate"].as_f64().unwrap_or(f64::NAN);
     assert!(
-        (estimate - 10.0).abs() <= 0.5,
-        "the estimate at the turn {estimate} kg against the bag's 10 kg: {p}"
+        (estimate - mass).abs() <= 0.5,
+        "the estimate at the turn {estimate} kg against the bag's {mass} kg: {p}"
     );
     assert_eq!(p["confident"].as_bool(), Some(true), "{p}");
     assert_eq!(p["plan"].as_str(), Some("estimate"), "{p}");
-    assert_turn_at_spec("baggage-10kg", &bag);
 }
 
 /// The spec of a live MPC turn: no tip-over, safety OK throughout the turn, t90 at most one
