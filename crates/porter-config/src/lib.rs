@@ -1068,7 +1068,12 @@ impl Config {
         );
         v.check(
             &format!("{key}.constraint_intervals"),
-            p.np + p.constraint_intervals * p.constraint_substeps.saturating_sub(1) <= 5000,
+            // Saturating: the other checks do not stop this one, and a value near usize::MAX
+            // overflowed the product (found by the config_mutate fuzz target).
+            p.constraint_intervals
+                .saturating_mul(p.constraint_substeps.saturating_sub(1))
+                .saturating_add(p.np)
+                <= 5000,
             || "more than 5000 constraint points per output".into(),
         );
         let mkey = format!("{key}.q_y_margin");

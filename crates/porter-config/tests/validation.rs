@@ -337,3 +337,26 @@ fn realtime_settings_are_checked() {
     let ok = Config::from_toml_str(&table("\"rr\"", "10", "[0, 1]"), Path::new("t.toml")).unwrap();
     assert_eq!(ok.realtime.canio.cpus, vec![0, 1]);
 }
+
+/// A constraint-point count that overflows usize is a config error with its key, not a panic
+/// (the config_mutate fuzz target found the overflow: fuzz/corpus/config_mutate/
+/// regress-constraint-points-overflow).
+#[test]
+fn a_huge_constraint_interval_count_is_an_error_not_an_overflow() {
+    let text = shipped_text().replacen(
+        "constraint_intervals = 30",
+        &format!("constraint_intervals = {}", i64::MAX),
+        1,
+    );
+    assert_ne!(
+        text,
+        shipped_text(),
+        "robot-80ms has constraint_intervals = 30"
+    );
+    let e = err_of(&text);
+    assert!(
+        e.to_string()
+            .contains("mpc.presets.robot-80ms.constraint_intervals"),
+        "{e}"
+    );
+}
