@@ -326,7 +326,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     );
     let log = std::fs::File::create(&log_path)?;
     let (key, value) = root.env();
-    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+    let config = porter_config::SHIPPED_CONFIG;
     let t_spawn = Instant::now();
     let mut canio = Canio(
         Command::new(env!("CARGO_BIN_EXE_porter-canio"))

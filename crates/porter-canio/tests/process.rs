@@ -11,7 +11,7 @@ use porter_topics::{
 };
 
 const BIN: &str = env!("CARGO_BIN_EXE_porter-canio");
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 
 #[test]
 fn a_missing_interface_is_exit_1_with_a_clear_error() {

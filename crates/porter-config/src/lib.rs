@@ -19,6 +19,10 @@ use serde::Deserialize;
 pub const INSTALLED_CONFIG: &str = "/etc/porter/porter.toml";
 /// Where a checkout keeps it, relative to the workspace root.
 pub const CHECKOUT_CONFIG: &str = "config/porter.toml";
+/// The shipped configuration of the checkout this crate was built from, as an absolute path:
+/// the one file every test, bench and example of the workspace reads (a binary finds its
+/// configuration with [`default_config_path`] instead; an installed one has no checkout).
+pub const SHIPPED_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
 
 /// Why a configuration could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -685,6 +689,12 @@ pub struct ProcessRealtime {
 }
 
 impl Config {
+    /// The checkout's shipped configuration ([`SHIPPED_CONFIG`]): for tests, benches and
+    /// examples.
+    pub fn shipped() -> Result<Config, ConfigError> {
+        Config::load(Path::new(SHIPPED_CONFIG))
+    }
+
     /// Reads, parses and validates a file.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {

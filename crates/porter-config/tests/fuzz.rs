@@ -13,7 +13,7 @@ use porter_config::{Config, ConfigError};
 use proptest::prelude::*;
 
 fn shipped_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
+    PathBuf::from(porter_config::SHIPPED_CONFIG)
 }
 
 fn shipped() -> &'static str {

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use porter_config::{Config, ConfigError};
 
 fn shipped_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
+    PathBuf::from(porter_config::SHIPPED_CONFIG)
 }
 
 fn shipped_text() -> String {

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use porter_config::Config;
 
-pub const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+pub const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 
 pub fn cfg() -> Config {
     Config::load(Path::new(CONFIG)).expect("config/porter.toml")

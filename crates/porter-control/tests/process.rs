@@ -12,7 +12,7 @@ use porter_topics::{
 };
 
 const BIN: &str = env!("CARGO_BIN_EXE_porter-control");
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 const MS: u64 = 1_000_000;
 
 struct Kill(Child);

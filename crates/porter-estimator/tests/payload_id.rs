@@ -12,7 +12,7 @@ use porter_model::RollParameters;
 const DT: f64 = 0.002;
 
 fn cfg() -> Config {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+    let path = porter_config::SHIPPED_CONFIG;
     Config::load(Path::new(path)).unwrap()
 }
 

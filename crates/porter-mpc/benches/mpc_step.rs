@@ -176,7 +176,7 @@ fn measure(name: &str, p: &MpcParams, inputs: &[MpcInput], steps: usize) -> Row 
 fn main() {
     // `cargo bench` passes `--bench`; nothing else to parse.
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let cfg = Config::load(&root.join("config/porter.toml")).unwrap();
+    let cfg = Config::shipped().unwrap();
     let steps: usize = std::env::var("PORTER_BENCH_STEPS")
         .ok()
         .and_then(|s| s.parse().ok())

@@ -1,13 +1,11 @@
 //! Shared test fixtures: the shipped configuration.
 #![allow(dead_code)]
 
-use std::path::Path;
-
 use porter_config::Config;
 use porter_mpc::{Mpc, MpcParams};
 
 pub fn config() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")).unwrap()
+    Config::shipped().unwrap()
 }
 
 pub fn mpc() -> Mpc {

@@ -22,7 +22,7 @@ use porter_topics::{
 };
 
 const BIN: &str = env!("CARGO_BIN_EXE_porter-mpc");
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 const MS: u64 = 1_000_000;
 /// The rollouts start at t = 1 s on the monotonic clock (any time works; not 0).
 const T0: u64 = 1_000 * MS;

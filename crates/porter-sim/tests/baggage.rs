@@ -27,7 +27,7 @@ use porter_sim::paper::{Scenario, Summary};
 use porter_sim::report;
 
 fn cfg() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")).unwrap()
+    Config::shipped().unwrap()
 }
 
 /// What the spec looks at in one run.

@@ -1,11 +1,10 @@
 //! `porter-sim drives` from the outside: exit codes and messages a test harness relies on.
 //! (Running on a real vcan is the end-to-end tests' job; these need no CAN.)
 
-use std::path::Path;
 use std::process::{Command, Output};
 
 fn drives(args: &[&str]) -> Output {
-    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml");
+    let cfg = porter_config::SHIPPED_CONFIG;
     Command::new(env!("CARGO_BIN_EXE_porter-sim"))
         .arg("--config")
         .arg(cfg)

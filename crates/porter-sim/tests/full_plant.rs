@@ -3,17 +3,13 @@
 //! the inner loops) on a short fig7 — deterministic for a seed, different for another, and the
 //! quick turn happening with the bounds held.
 
-use std::path::Path;
-
 use porter_config::Config;
 use porter_sim::full;
 use porter_sim::paper::Scenario;
 
 /// The shipped configuration with a short approach and turn (the debug build is slow).
 fn short() -> Config {
-    let mut c =
-        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-            .unwrap();
+    let mut c = Config::shipped().unwrap();
     c.scenario.approach_accel = 2.0; // 1.667 m/s in 0.83 s
     c.scenario.approach_settle = 1.0;
     c.scenario.duration = 1.0;
@@ -77,8 +73,7 @@ fn the_whole_robot_is_deterministic_and_turns_inside_the_bounds() {
 /// — and the true ZMP (3) and the posture torque stay inside the MPC's bounds.
 #[test]
 fn the_mpc_dying_at_the_turn_start_falls_back_inside_the_bounds() {
-    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-        .unwrap();
+    let cfg = Config::shipped().unwrap();
     let started = std::time::Instant::now();
     let d = full::run_degraded(&cfg).unwrap();
     let r = &d.report;
@@ -159,11 +154,7 @@ fn the_mpc_dying_at_the_turn_start_falls_back_inside_the_bounds() {
 /// the switch to the conventional fallback keeps the bounds too.
 #[test]
 fn the_mpc_dying_mid_turn_falls_back_inside_the_bounds() {
-    let cfg = porter_config::Config::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../config/porter.toml"
-    )))
-    .unwrap();
+    let cfg = porter_config::Config::shipped().unwrap();
     for at in [0.1, 0.3, 1.0] {
         let d = full::run_degraded_at(&cfg, at).unwrap();
         let r = &d.report;
@@ -187,9 +178,7 @@ fn the_mpc_dying_mid_turn_falls_back_inside_the_bounds() {
 /// on the whole robot (the true ZMP and torque of the plant, the inner loops at 500 Hz).
 #[test]
 fn fast_10ms_turns_within_0_35_s_inside_every_bound_on_both_plants() {
-    let base =
-        Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-            .unwrap();
+    let base = Config::shipped().unwrap();
     let cfg = porter_sim::paper::with_preset(&base, "fast-10ms").unwrap();
     assert_eq!(cfg.mpc.ts(), 0.01);
     let ideal = porter_sim::paper::run(&cfg, Scenario::Fig7, None).unwrap();

@@ -4,7 +4,6 @@
 //! allocates meanwhile.
 
 use porter_topics::testing::CountingAlloc;
-use std::path::Path;
 
 use porter_canopen::config::from_config;
 use porter_canopen::master::Master;
@@ -36,8 +35,7 @@ fn step(master: &mut Master, robot: &mut SimulatedRobot, now: u64, cmd: &TorqueC
 
 #[test]
 fn one_second_of_simulation_allocates_nothing() {
-    let cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-        .unwrap();
+    let cfg = Config::shipped().unwrap();
     let (params, mcfg) = from_config(&cfg).unwrap();
     let specs: Vec<InjectSpec> = [
         "1.2:posture:tpdo-delay=1",

@@ -1,7 +1,6 @@
 //! The closed loop on the ideal plant against the paper's figures, and the artefacts the
 //! `porter-sim paper` command writes.
 
-use std::path::Path;
 use std::process::Command;
 
 use porter_config::Config;
@@ -9,8 +8,7 @@ use porter_sim::paper::{self, CSV_HEADER, Scenario, Summary};
 
 /// The shipped configuration with the paper's MPC active, as `porter-sim paper` runs it.
 fn cfg() -> Config {
-    let c = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-        .unwrap();
+    let c = Config::shipped().unwrap();
     paper::with_preset(&c, paper::IDEAL_PRESET).unwrap()
 }
 
@@ -184,11 +182,9 @@ fn a_bad_config_stops_the_command_with_the_key() {
     let dir = std::env::temp_dir().join(format!("porter-sim-badcfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("bad.toml");
-    let text = std::fs::read_to_string(
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"),
-    )
-    .unwrap()
-    .replacen("moves = [0, 1, 2, 3, 4]", "moves = [0, 1, 2, 3, 30]", 1);
+    let text = std::fs::read_to_string(porter_config::SHIPPED_CONFIG)
+        .unwrap()
+        .replacen("moves = [0, 1, 2, 3, 4]", "moves = [0, 1, 2, 3, 30]", 1);
     std::fs::write(&bad, text).unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_porter-sim"))
         .arg("--config")

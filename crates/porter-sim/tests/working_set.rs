@@ -5,8 +5,6 @@
 //! MPC; a fresh MPC of the same design steps them in order (its working set carries over as in
 //! the run), the reference solves each on its own.
 
-use std::path::Path;
-
 use porter_config::Config;
 use porter_mpc::{Mpc, MpcInput, MpcParams, SolvePath};
 use porter_sim::paper::{self, Scenario};
@@ -16,7 +14,7 @@ use porter_sim::paper::{self, Scenario};
 const AGREEMENT: f64 = 1e-6;
 
 fn config() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")).unwrap()
+    Config::shipped().unwrap()
 }
 
 fn tight(p: &MpcParams, tol: f64) -> MpcParams {

@@ -14,7 +14,7 @@ use porter_topics::{
 
 const STATUS: &str = env!("CARGO_BIN_EXE_porter-status");
 const PEER: &str = env!("CARGO_BIN_EXE_porter-status-peer");
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 
 const ESTIMATE_HZ: f64 = 200.0;
 const MOTION_HZ: f64 = 20.0;

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use porter_topics::{IpcNode, STATE_ESTIMATE, ScratchRoot, StateEstimate, process};
 
 const STATUS: &str = env!("CARGO_BIN_EXE_porter-status");
-const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 /// Generous: the machine may be loaded.
 const WAIT: Duration = Duration::from_secs(30);
 

@@ -2,8 +2,6 @@
 //! reason at its deadline, the recovery rules, the EMERGENCY latch and the reset, the
 //! watchdog's own stall, and no allocation per tick.
 
-use std::path::Path;
-
 use porter_config::Config;
 use porter_topics::testing::CountingAlloc;
 use porter_topics::{
@@ -22,8 +20,7 @@ const MS: u64 = 1_000_000;
 const T0: u64 = 1_000 * MS;
 
 fn cfg() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-        .expect("config/porter.toml")
+    Config::shipped().expect("config/porter.toml")
 }
 
 fn header(seq: u64, stamp_ns: u64) -> Header {

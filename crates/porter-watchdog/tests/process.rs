@@ -22,10 +22,7 @@ const BIN: &str = env!("CARGO_BIN_EXE_porter-watchdog");
 /// The shipped config with a deadline floor: this machine's scheduler stalls the test's
 /// publisher thread now and then (a real-time PC would not).
 fn config(dir: &std::path::Path) -> std::path::PathBuf {
-    let shipped = std::fs::read_to_string(
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"),
-    )
-    .unwrap();
+    let shipped = std::fs::read_to_string(porter_config::SHIPPED_CONFIG).unwrap();
     let text = shipped.replace("\ndeadline_floor = 0.0 ", "\ndeadline_floor = 0.3 ");
     assert_ne!(text, shipped);
     let p = dir.join("porter.toml");

@@ -52,7 +52,7 @@ pub fn bin(name: &str) -> PathBuf {
 
 /// The workspace's shipped configuration.
 pub fn config_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
+    PathBuf::from(porter_config::SHIPPED_CONFIG)
 }
 
 /// Timeouts the vcan suite runs with, widened from the shipped ones.

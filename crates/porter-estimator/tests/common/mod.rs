@@ -13,7 +13,7 @@ use porter_config::Config;
 use porter_estimator::Estimator;
 use porter_topics::{DriveFeedback, ImuFeedback, SensorFrame, StateEstimate};
 
-pub const CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/porter.toml");
+pub const CONFIG: &str = porter_config::SHIPPED_CONFIG;
 
 /// The shipped configuration with `estimator.hold_periods` = 0: these tests check each
 /// frame's validity on its own inputs (the hold has its own test).

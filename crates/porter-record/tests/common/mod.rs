@@ -10,7 +10,7 @@ use porter_topics::Payload;
 use serde_json::{Map, Value};
 
 pub fn config_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml")
+    PathBuf::from(porter_config::SHIPPED_CONFIG)
 }
 
 pub fn config() -> porter_config::Config {

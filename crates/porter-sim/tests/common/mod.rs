@@ -5,7 +5,6 @@
 #![allow(dead_code)]
 
 use std::collections::VecDeque;
-use std::path::Path;
 
 use porter_canopen::config::from_config;
 use porter_canopen::master::{Master, MasterEvent};
@@ -46,8 +45,7 @@ pub struct Rig {
 }
 
 pub fn config() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/porter.toml"))
-        .expect("the shipped configuration")
+    Config::shipped().expect("the shipped configuration")
 }
 
 /// `cfg` with ideal sensors: no noise, no bias (only the protocol's quantisation is left).
