@@ -237,6 +237,13 @@ impl WorkingSet {
         }
     }
 
+    /// Whether a row outside the set is violated at the last point checked.
+    fn violated_outside(&self) -> bool {
+        let mut top = [(0.0, usize::MAX); MAX_ADD];
+        self.worst_runs(|r| self.in_set[r], &mut top);
+        top[0].1 != usize::MAX
+    }
+
     /// Adds the worst runs of violated rows outside the set ([`WorkingSet::worst_runs`]).
     fn add_violated(&mut self) {
         let mut top = [(0.0, usize::MAX); MAX_ADD];
@@ -280,8 +287,20 @@ impl WorkingSet {
             // The polished point must hold every row.
             let mut violated = None;
             let mut judge_tol = self.tol;
-            if self.polish(qp, size, false) && self.check(qp, true, EXACT_TOL) == 0 {
+            let polished = self.polish(qp, size, false);
+            if polished && self.check(qp, true, EXACT_TOL) == 0 {
                 violated = Some(0);
+            } else if polished && self.violated_outside() {
+                // The point exact on clarabel's active rows breaks rows the set does not have:
+                // the set misses active rows (along a plateau of q_y points 1 ms apart the
+                // active one moves a point per round), not clarabel's accuracy. Add them and
+                // solve again; a tight solve of this set could not help (fast-20ms, fig7 on
+                // the live rig: three rounds each spent a tight solve, then the complete QP).
+                if rounds >= self.max_rounds {
+                    return report(Outcome::TooManyRounds, rounds, iterations);
+                }
+                self.add_violated();
+                continue;
             } else {
                 // clarabel's answer is accurate to its tolerance only, and along a set of rows
                 // 1 ms apart the QP is ill-conditioned: the same set again, at TIGHT_TOL.
@@ -808,8 +827,12 @@ impl Slots {
         let mut p = p_template.clone();
         p.nzval.copy_from_slice(p_nz);
         let cones = [NonnegativeConeT(m)];
-        let solver = DefaultSolver::new(&p, qp.q(), &a, &b, &cones, settings.clone())
+        let mut solver = DefaultSolver::new(&p, qp.q(), &a, &b, &cones, settings.clone())
             .map_err(|e| MpcError::Setup(e.to_string()))?;
+        // clarabel sizes some internal state in a solver's first solve: done here, so that no
+        // step allocates for the first use of a slot size (fast-10ms in tests/alloc.rs: one
+        // allocation more than its solves once a step used a size the warm-up had not).
+        solver.solve();
         Ok(Slots {
             k,
             solver,

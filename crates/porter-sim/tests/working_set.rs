@@ -3,7 +3,8 @@
 //! tolerances 1e-11 (1e-10 on a step where clarabel stalls at 1e-11), within 1e-6 of the
 //! largest |ΔU| of the run, with the same status. The inputs are the ones each run handed its
 //! MPC; a fresh MPC of the same design steps them in order (its working set carries over as in
-//! the run), the reference solves each on its own.
+//! the run), the reference solves each on its own. One run is recorded on the live rig
+//! (tests/data): on it the working set must also never give up for the complete QP.
 
 use porter_config::Config;
 use porter_mpc::{Mpc, MpcInput, MpcParams, SolvePath};
@@ -100,6 +101,45 @@ fn agreement(
     a
 }
 
+const LIVE_RIG_RUN: &str = "live rig fig7 fast-20ms";
+
+/// tests/vcan/run-tests' fig7 with the fast-20ms design (2026-12-23): the inputs of every
+/// solved step, as the live MPC planned them.
+const LIVE_RIG_FAST_20MS: &str = include_str!("data/live-rig-fig7-fast-20ms-mpc-inputs.csv");
+
+/// The inputs and upper bodies of a recorded run (the CSV of tests/data: x[5], u_prev[2],
+/// v_ref, ω_refc, then the body's m, j, h; `#` lines are comments).
+fn recorded_inputs(cfg: &Config, csv: &str) -> (Vec<MpcInput>, Vec<porter_config::Robot>) {
+    let mut inputs = Vec::new();
+    let mut robots = Vec::new();
+    for (n, line) in csv.lines().enumerate() {
+        if line.starts_with('#') || line.trim().is_empty() {
+            continue;
+        }
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|f| {
+                f.parse()
+                    .unwrap_or_else(|e| panic!("line {}: {f:?}: {e}", n + 1))
+            })
+            .collect();
+        assert_eq!(v.len(), 12, "line {}: {} fields", n + 1, v.len());
+        inputs.push(MpcInput {
+            x: [v[0], v[1], v[2], v[3], v[4]],
+            u_prev: [v[5], v[6]],
+            v_ref: v[7],
+            omega_refc: v[8],
+        });
+        robots.push(porter_config::Robot {
+            m: v[9],
+            j: v[10],
+            h: v[11],
+            ..cfg.robot
+        });
+    }
+    (inputs, robots)
+}
+
 /// 1e-11 solves of the complete QP on every step take 12 min in a debug build and 1 min
 /// optimised: tests/run-all runs this test with `--release`.
 #[test]
@@ -166,6 +206,16 @@ fn the_working_set_answers_as_the_complete_qp_on_every_step() {
             ));
         }
     }
+    // The live rig's fig7 with fast-20ms, as its MPC planned it (a step there took the working
+    // set 6 rounds, then the complete QP: 56 ms of the 20 ms period).
+    let cfg = paper::with_preset(&base, "fast-20ms").unwrap();
+    let (inputs, robots) = recorded_inputs(&cfg, LIVE_RIG_FAST_20MS);
+    runs.push((
+        LIVE_RIG_RUN.into(),
+        MpcParams::from_config(&cfg),
+        inputs,
+        robots,
+    ));
     println!(
         "{:<32} {:>5} {:>10} {:>8} {:>7} {:>9} {:>9}",
         "run", "steps", "max dev", "of |ΔU|", "rounds", "complete", "ref 1e-10"
@@ -182,10 +232,17 @@ fn the_working_set_answers_as_the_complete_qp_on_every_step() {
         if rel > AGREEMENT {
             failed.push(format!("{name}: {rel:.2e}"));
         }
+        // Giving up costs the complete QP: on the rig a step of 56 ms, late by two periods.
+        if name == LIVE_RIG_RUN && a.complete > 0 {
+            failed.push(format!(
+                "{name}: {} steps gave the working set up for the complete QP",
+                a.complete
+            ));
+        }
     }
     assert!(
         failed.is_empty(),
         "the working set differs from the complete QP by more than {AGREEMENT:e} of the \
-         largest |ΔU|: {failed:?}"
+         largest |ΔU|, or gave up on the recorded live run: {failed:?}"
     );
 }
