@@ -336,6 +336,8 @@ pub struct Controller {
     source: ReferenceSource,
     reason: &'static str,
     engaged: bool,
+    /// Control has sent its first enabled command ([`Controller::step`]).
+    armed: bool,
     /// `sensor_seq` of the estimate the last control step was computed from.
     stepped_sensor_seq: u64,
     last_sensor_seq: u64,
@@ -400,6 +402,7 @@ impl Controller {
             source: ReferenceSource::Disabled,
             reason: "no estimate yet",
             engaged: false,
+            armed: false,
             stepped_sensor_seq: 0,
             last_sensor_seq: 0,
             last_sensor_stamp_seen_ns: 0,
@@ -546,7 +549,25 @@ impl Controller {
         self.disabled(&e, "shutdown")
     }
 
-    /// One control step: one command per estimate.
+    /// One step as the control process runs it: [`Controller::on_estimate`]'s command, or
+    /// `None` while control is silent — until its first enabled command. canio gives enabled
+    /// drives 0 N·m until a first command arrives but latches a quick stop on a disabled one
+    /// (which then needs a reset), and control starts before the estimate settles, so its
+    /// first commands are disabled. The process, the in-process whole robot and the replay
+    /// step through this one rule.
+    pub fn step(&mut self, now_ns: u64, e: &StateEstimate) -> Option<ActuatorCommand> {
+        let cmd = self.on_estimate(now_ns, e);
+        self.armed |= cmd.is_enabled();
+        self.armed.then_some(cmd)
+    }
+
+    /// Whether control has sent its first enabled command: from then on every
+    /// [`Controller::step`] gives a command.
+    pub fn armed(&self) -> bool {
+        self.armed
+    }
+
+    /// One control step: one command per estimate (published or not: [`Controller::step`]).
     pub fn on_estimate(&mut self, now_ns: u64, e: &StateEstimate) -> ActuatorCommand {
         self.last_sensor_seq = e.sensor_seq;
         self.last_sensor_stamp_seen_ns = e.sensor_stamp_ns;

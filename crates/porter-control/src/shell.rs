@@ -55,10 +55,6 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
     // every few frames; the journal must not flood).
     let mut estimate_gaps = 0u64;
     let mut gap_logged_ns: Option<u64> = None;
-    // Silent until the first enabled command: canio gives enabled drives 0 N·m until a first
-    // command arrives, but latches a quick stop on a disabled one (which then needs a reset).
-    // Control starts before the estimate settles, so its first commands would be disabled.
-    let mut armed = false;
     let mut publish_trouble = Throttle::default();
     let mut receive_trouble = Throttle::default();
     let exit = run_waitset(&ws, |id| {
@@ -97,17 +93,18 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         }
         if id.has_event_from(&estimate_guard) {
             let r = ports.estimate.drain(|e| {
-                let cmd = core.on_estimate(monotonic_ns(), e);
+                // Silent until the first enabled command (Controller::step says why).
+                let was_armed = core.armed();
+                let cmd = core.step(monotonic_ns(), e);
                 // Ports open and the first input in: ready (systemd), armed or not.
                 porter_proc::sd::ready(format_args!(
                     "estimates arriving; reference source {}",
                     core.source().name()
                 ));
-                if !armed && cmd.is_enabled() {
-                    armed = true;
+                if core.armed() && !was_armed {
                     tracing::info!("first valid estimate: commanding the drives");
                 }
-                if armed
+                if let Some(cmd) = cmd
                     && let Err(err) = ports.command.publish(cmd)
                     && publish_trouble.hit()
                 {

@@ -130,7 +130,9 @@ fn one_command_per_estimate_then_a_clean_stop() {
         let s = est_pub.publish_at(stamp, e).unwrap();
         e.header.stamp_ns = stamp;
         e.header.seq = s;
-        let want = replica.on_estimate(stamp, &e);
+        let want = replica
+            .step(stamp, &e)
+            .expect("control is armed from the first valid estimate");
         let got = command_for(&cmd_sub, seq);
         assert_eq!(got.sensor_seq, seq);
         assert_eq!(got.sensor_stamp_ns, e.sensor_stamp_ns);

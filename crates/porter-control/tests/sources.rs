@@ -237,6 +237,48 @@ fn stopping_ramps_v_and_omega_to_zero() {
     assert_eq!(c.terms().theta_ref, 0.0);
 }
 
+/// Silent until the first enabled command, then a command for every estimate: the disabled
+/// ones at start-up would latch canio's quick stop (Controller::step).
+#[test]
+fn control_is_silent_until_its_first_enabled_command() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    c.on_motion(T0, &motion_command(T0, 0.0, 0.0));
+    let mut invalid = estimate(T0, 1);
+    invalid.header.valid = 0;
+    for k in 0..3 {
+        let now = T0 + 2 * MS * k;
+        let mut e = invalid;
+        e.sensor_seq = 1 + k;
+        assert_eq!(
+            c.step(now, &e),
+            None,
+            "estimate {k} (invalid) before arming"
+        );
+        assert!(!c.armed());
+    }
+    let now = T0 + 6 * MS;
+    let mut good = estimate(now, 4);
+    good.theta = 0.05;
+    let first = c
+        .step(now, &good)
+        .expect("the first enabled command goes out");
+    assert_eq!((first.enable, first.sensor_seq), (1, 4));
+    assert!(c.armed());
+    // From then on the disabled ones go out too: zero torque, not silence.
+    let now = now + 2 * MS;
+    let mut e = invalid;
+    e.sensor_seq = 5;
+    let cmd = c
+        .step(now, &e)
+        .expect("armed: every estimate gets a command");
+    assert_eq!(
+        (cmd.enable, cmd.posture_torque, cmd.sensor_seq),
+        (0, 0.0, 5)
+    );
+    assert!(c.armed());
+}
+
 #[test]
 fn a_bad_estimate_disables_with_zero_torque() {
     let cfg = common::cfg();

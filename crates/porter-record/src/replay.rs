@@ -671,7 +671,7 @@ fn replay_control(
     safety: &[SafetyState],
     commands: &Stream<ActuatorCommand>,
 ) -> ProcessReport {
-    let mut rep = ProcessReport::new("control", "porter_control::Controller::on_estimate");
+    let mut rep = ProcessReport::new("control", "porter_control::Controller::step");
     rep.excluded_fields = vec![
         "header.stamp_ns (the publish time)",
         "header.seq (the publisher's counter)",
@@ -690,7 +690,8 @@ fn replay_control(
         "the step's time is the command's stamp (later than the live one by the publish call): \
          an input exactly at its age limit could flip",
         "estimates before the first command are not replayed: control publishes nothing until \
-         its first enabled command, and a disabled step leaves no state behind",
+         its first enabled command (Controller::step, which the replay steps too), and a \
+         disabled step leaves no state behind",
     ];
     rep.recorded = commands.typed.len() as u64;
     let by_key: HashMap<(u64, u64), usize> = estimates
@@ -778,9 +779,11 @@ fn replay_control(
                     *n += k;
                 }
                 trial.deferrals += u32::from(ci > 0);
+                // As the process steps (silent until its first enabled command: a hypothesis
+                // that stays silent gives null, which reproduces no recorded command).
                 let out = match estimate {
-                    Some(e) if !shutdown => trial.controller.on_estimate(t, e),
-                    _ => trial.controller.final_command(),
+                    Some(e) if !shutdown => trial.controller.step(t, e),
+                    _ => Some(trial.controller.final_command()),
                 };
                 let out = to_value(&out);
                 if identical(&out, recorded, &PUBLISHER_FIELDS) {

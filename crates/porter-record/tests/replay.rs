@@ -167,7 +167,6 @@ fn live_run(twist: Twist) -> Run {
     let (mut c_ref, mut c_motion, mut c_safety) = (0, 0, 0);
     let mut mpc_motion = 0;
     let mut applied = PlantTorques::default();
-    let mut armed = false;
     let (mut commands, mut enabled) = (0, 0);
 
     while let Some(Reverse((now, ev))) = queue.pop() {
@@ -238,12 +237,10 @@ fn live_run(twist: Twist) -> Run {
                     control.on_reference(tc, &references[c_ref]);
                     c_ref += 1;
                 }
-                let cmd = control.on_estimate(tc, &e);
-                applied = torques(&cmd);
-                if !armed && cmd.is_enabled() {
-                    armed = true;
-                }
-                if armed {
+                // Silent until the first enabled command, as the process.
+                let cmd = control.step(tc, &e);
+                applied = cmd.as_ref().map_or_else(PlantTorques::default, torques);
+                if let Some(cmd) = cmd {
                     let cmd = p_cmd.publish(tc + 1_000, cmd);
                     let mut json = serde_json::to_value(cmd).unwrap();
                     if twist.tamper_command == Some(commands) {

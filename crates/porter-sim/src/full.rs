@@ -173,7 +173,6 @@ struct Stack {
     frames: Vec<porter_canopen::CanFrame>,
     frame_seq: u64,
     status_seq: u64,
-    armed: bool,
     mpc_alive: bool,
     /// Inside the tap's window.
     tapping: bool,
@@ -196,7 +195,6 @@ impl Stack {
             frames: Vec::with_capacity(64),
             frame_seq: 0,
             status_seq: 0,
-            armed: false,
             mpc_alive: true,
             tapping: false,
             tap: Vec::new(),
@@ -257,18 +255,15 @@ impl Stack {
         if self.mpc_alive {
             self.mpc.on_estimate(&e);
         }
-        let mut c = self.control.on_estimate(now, &e);
-        c.header.stamp_ns = now;
-        c.header.seq = self.frame_seq;
-        self.record(|| TapEvent::ActuatorCommand(c));
-        // Control stays silent until its first enabled command (see porter-control's shell):
-        // a disabled command at start-up would latch canio's quick stop.
-        self.armed |= c.is_enabled();
-        if self.armed {
+        // Silent until its first enabled command, as the process (Controller::step).
+        if let Some(mut c) = self.control.step(now, &e) {
+            c.header.stamp_ns = now;
+            c.header.seq = self.frame_seq;
+            self.record(|| TapEvent::ActuatorCommand(c));
             self.canio.on_command(now, &c);
+            self.command = c;
         }
         self.estimate = e;
-        self.command = c;
     }
 
     /// Frames from the robot to canio (and canio's sensor frames onward).
