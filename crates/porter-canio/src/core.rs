@@ -136,7 +136,7 @@ pub struct Summary {
     pub bus: BusState,
 }
 
-/// What happened, for the log (see [`crate::log_event`]).
+/// What happened, for the log (see [`crate::EventLog`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum CanioEvent {
     /// From the master.

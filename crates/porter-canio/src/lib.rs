@@ -5,7 +5,7 @@
 //!   counters → `DriveStatus`, `ActuatorCommand` → torque command / quick stop / fault reset,
 //!   the safety state → quick stop. Time is an input; nothing allocates after construction.
 //! - [`map`]: the pure value mappings (units, missing-PDO bits, states, reasons).
-//! - [`log_event`]: one fixed log line per event.
+//! - [`EventLog`]: one fixed log line per event.
 //! - [`sys`]: the SYNC timerfd and the interface's up flag.
 //!
 //! The process shell (`src/main.rs`, `src/shell.rs`) opens the ports and the socket and runs
@@ -20,4 +20,4 @@ pub mod sys;
 pub use crate::core::{
     CanioCore, CanioEvent, CoreConfig, CoreError, Flushed, SocketCounters, Summary, Tick, TxOutcome,
 };
-pub use crate::log::log_event;
+pub use crate::log::EventLog;

@@ -5,6 +5,8 @@
 use porter_canopen::master::{BootFailure, MasterEvent};
 use porter_canopen::{NodeId, ProtocolParams};
 
+use porter_proc::Throttle;
+
 use crate::core::CanioEvent;
 use crate::map::{master_reason_name, role_name};
 
@@ -21,8 +23,44 @@ fn role(params: &ProtocolParams, node: NodeId) -> &'static str {
     role_name(params.role_of(node))
 }
 
-/// Logs one event.
-pub fn log_event(ev: &CanioEvent, params: &ProtocolParams) {
+/// canio's log of its events: one fixed line per event, SYNC overruns at most once a second
+/// with how many there were and the worst (on a loaded machine they come in bursts, and a line
+/// per SYNC would add to the load that causes them; the counter in DriveStatus has every one).
+#[derive(Debug, Default)]
+pub struct EventLog {
+    overruns: Throttle,
+    overruns_pending: u64,
+    worst_late_ns: u64,
+}
+
+impl EventLog {
+    /// Logs one event.
+    pub fn log(&mut self, ev: &CanioEvent, params: &ProtocolParams) {
+        match *ev {
+            CanioEvent::Master(MasterEvent::SyncOverrun { late_ns }) => {
+                self.sync_overrun(late_ns, porter_topics::monotonic_ns())
+            }
+            _ => log_event(ev, params),
+        }
+    }
+
+    fn sync_overrun(&mut self, late_ns: u64, now_ns: u64) {
+        self.overruns_pending += 1;
+        self.worst_late_ns = self.worst_late_ns.max(late_ns);
+        if self.overruns.hit(now_ns).is_some() {
+            tracing::warn!(
+                overruns = self.overruns_pending,
+                worst_late_us = self.worst_late_ns / 1_000,
+                "SYNC overrun: ticks came later than a whole period (logged at most once a second)"
+            );
+            self.overruns_pending = 0;
+            self.worst_late_ns = 0;
+        }
+    }
+}
+
+/// One event's line ([`EventLog::log`] takes the SYNC overruns).
+fn log_event(ev: &CanioEvent, params: &ProtocolParams) {
     match *ev {
         CanioEvent::Master(e) => log_master_event(&e, params),
         CanioEvent::LinkDown => {
@@ -197,31 +235,7 @@ fn log_master_event(e: &MasterEvent, p: &ProtocolParams) {
         MasterEvent::BusOff => tracing::error!("bus-off: nothing is sent until the bus restarts"),
         MasterEvent::BusErrorPassive => tracing::warn!("CAN controller error passive"),
         MasterEvent::BusRestarted => tracing::info!("bus restarted: rebooting every node"),
-        MasterEvent::SyncOverrun { late_ns } => {
-            log_sync_overrun(late_ns, porter_topics::monotonic_ns())
-        }
-    }
-}
-
-/// SYNC overruns are logged at most once a second, with how many there were and the worst: on
-/// a loaded machine they come in bursts, and a log line per SYNC would add to the load that
-/// causes them (the counter in DriveStatus has every one).
-fn log_sync_overrun(late_ns: u64, now_ns: u64) {
-    use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
-    static PENDING: AtomicU64 = AtomicU64::new(0);
-    static WORST_NS: AtomicU64 = AtomicU64::new(0);
-    static LAST_LOG_NS: AtomicU64 = AtomicU64::new(0);
-    let pending = PENDING.fetch_add(1, Relaxed) + 1;
-    let worst = WORST_NS.fetch_max(late_ns, Relaxed).max(late_ns);
-    let last = LAST_LOG_NS.load(Relaxed);
-    if last == 0 || now_ns.saturating_sub(last) >= 1_000_000_000 {
-        tracing::warn!(
-            overruns = pending,
-            worst_late_us = worst / 1_000,
-            "SYNC overrun: ticks came later than a whole period (logged at most once a second)"
-        );
-        PENDING.store(0, Relaxed);
-        WORST_NS.store(0, Relaxed);
-        LAST_LOG_NS.store(now_ns, Relaxed);
+        // Counted and logged once a second by EventLog::log.
+        MasterEvent::SyncOverrun { .. } => {}
     }
 }

@@ -13,7 +13,7 @@ use anyhow::Context;
 use iceoryx2::waitset::WaitSetAttachmentError;
 use porter_canbus::{BusIoError, CanBus, Sent};
 use porter_canio::sys::{SyncTimer, iface_is_up};
-use porter_canio::{CanioCore, Flushed, TxOutcome, log_event};
+use porter_canio::{CanioCore, EventLog, Flushed, TxOutcome};
 use porter_proc::Throttle;
 use porter_topics::{
     ActuatorCommand, CallbackProgression, DriveStatus, Exit, Fd, Payload, Publisher, SafetyState,
@@ -37,6 +37,7 @@ struct Trouble {
     publish: Throttle,
     receive: Throttle,
     send: Throttle,
+    events: EventLog,
 }
 
 fn attach(what: &'static str) -> impl Fn(WaitSetAttachmentError) -> TopicsError {
@@ -131,7 +132,7 @@ pub fn run(
                     next_bus = Some(b);
                     stop = true;
                 }
-                drain_events(&mut core);
+                drain_events(&mut core, &mut trouble.events);
                 if stop {
                     CallbackProgression::Stop
                 } else {
@@ -155,9 +156,9 @@ pub fn run(
 
 fn publish<T: Payload>(p: &Publisher<T>, sample: T, trouble: &mut Throttle) {
     if let Err(e) = p.publish(sample)
-        && trouble.hit()
+        && let Some(held) = trouble.hit_now()
     {
-        tracing::error!(error = %e, "publishing (first of a run)");
+        tracing::error!(held_back = held, error = %e, "publishing");
     }
 }
 
@@ -167,8 +168,8 @@ fn send(bus: &CanBus, f: &porter_canopen::CanFrame, trouble: &mut Throttle) -> T
         Ok(Sent::QueueFull) => TxOutcome::QueueFull,
         Err(BusIoError::Down { .. }) => TxOutcome::Down,
         Err(e) => {
-            if trouble.hit() {
-                tracing::warn!(error = %e, frame = %f, "CAN send failed (first of a run)");
+            if let Some(held) = trouble.hit_now() {
+                tracing::warn!(held_back = held, error = %e, frame = %f, "CAN send failed");
             }
             TxOutcome::Error
         }
@@ -235,8 +236,8 @@ fn on_readable(
                 return Flushed::Down;
             }
             Err(e) => {
-                if trouble.receive.hit() {
-                    tracing::warn!(error = %e, "CAN receive failed (first of a run)");
+                if let Some(held) = trouble.receive.hit_now() {
+                    tracing::warn!(held_back = held, error = %e, "CAN receive failed");
                 }
                 break;
             }
@@ -265,9 +266,9 @@ fn try_open(iface: &str) -> Option<CanBus> {
     }
 }
 
-fn drain_events(core: &mut CanioCore) {
+fn drain_events(core: &mut CanioCore, log: &mut EventLog) {
     while let Some(ev) = core.pop_event() {
-        log_event(&ev, core.params());
+        log.log(&ev, core.params());
     }
 }
 
@@ -292,7 +293,7 @@ fn shutdown(mut core: CanioCore, ports: &Ports, bus: Option<CanBus>) -> anyhow::
     }
     let now = monotonic_ns();
     publish(&ports.status, core.drive_status(now), &mut trouble.publish);
-    drain_events(&mut core);
+    drain_events(&mut core, &mut trouble.events);
     tracing::info!("canio stopped");
     Ok(())
 }

@@ -54,25 +54,25 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
     // Missed estimate deadlines, logged at most once a second (a stalling machine misses one
     // every few frames; the journal must not flood).
     let mut estimate_gaps = 0u64;
-    let mut gap_logged_ns: Option<u64> = None;
+    let mut gap_log = Throttle::default();
     let mut publish_trouble = Throttle::default();
     let mut receive_trouble = Throttle::default();
     let exit = run_waitset(&ws, |id| {
         if id.has_event_from(&motion_guard) {
             let r = ports.motion.drain(|m| core.on_motion(monotonic_ns(), m));
             if let Err(e) = r
-                && receive_trouble.hit()
+                && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(error = %e, "reading porter/motion_command");
+                tracing::warn!(held_back = held, error = %e, "reading porter/motion_command");
             }
         }
         if id.has_event_from(&safety_guard) {
             let resets = core.fault_reset_request();
             let r = ports.safety.drain(|s| core.on_safety(monotonic_ns(), s));
             if let Err(e) = r
-                && receive_trouble.hit()
+                && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(error = %e, "reading porter/safety_state");
+                tracing::warn!(held_back = held, error = %e, "reading porter/safety_state");
             }
             if core.fault_reset_request() != resets {
                 tracing::warn!(
@@ -86,9 +86,9 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                 .reference
                 .drain(|m| core.on_reference(monotonic_ns(), m));
             if let Err(e) = r
-                && receive_trouble.hit()
+                && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(error = %e, "reading porter/mpc_reference");
+                tracing::warn!(held_back = held, error = %e, "reading porter/mpc_reference");
             }
         }
         if id.has_event_from(&estimate_guard) {
@@ -106,9 +106,9 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                 }
                 if let Some(cmd) = cmd
                     && let Err(err) = ports.command.publish(cmd)
-                    && publish_trouble.hit()
+                    && let Some(held) = publish_trouble.hit_now()
                 {
-                    tracing::error!(error = %err, "publishing porter/actuator_command");
+                    tracing::error!(held_back = held, error = %err, "publishing porter/actuator_command");
                 }
                 if core.source() != source {
                     tracing::info!(
@@ -126,18 +126,16 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                 }
             });
             if let Err(e) = r
-                && receive_trouble.hit()
+                && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(error = %e, "reading porter/state_estimate");
+                tracing::warn!(held_back = held, error = %e, "reading porter/state_estimate");
             }
             estimate_missing = false;
         } else if id.has_missed_deadline(&estimate_guard) && !estimate_missing {
             // canio quick-stops on its own when the commands stop (can.command_stale_cycles).
             estimate_missing = true;
             estimate_gaps += 1;
-            let now = monotonic_ns();
-            if gap_logged_ns.is_none_or(|t| now.saturating_sub(t) >= 1_000_000_000) {
-                gap_logged_ns = Some(now);
+            if gap_log.hit_now().is_some() {
                 tracing::warn!(
                     after_ms = stale.as_secs_f64() * 1e3,
                     gaps = estimate_gaps,

@@ -25,16 +25,14 @@ struct Watch {
     valid: bool,
     publish: Throttle,
     receive: Throttle,
-    /// Missed deadlines, and when one was last logged [ns]: a bus that stalls every few frames
-    /// (a loaded machine) must not flood the journal with a stopped / resumed pair each time.
+    /// Missed deadlines, and their log (one "stopped" line a second at most): a bus that
+    /// stalls every few frames (a loaded machine) must not flood the journal with a stopped /
+    /// resumed pair each time.
     gaps: u64,
-    gap_logged_ns: Option<u64>,
+    gap_log: Throttle,
     /// The last stop was logged, so its resumption is.
     stop_logged: bool,
 }
-
-/// At most one "sensor frames stopped" line per this long [ns].
-const GAP_LOG_EVERY_NS: u64 = 1_000_000_000;
 
 impl Watch {
     fn on_estimate(&mut self, est: &Estimator, e: &StateEstimate) {
@@ -99,9 +97,9 @@ pub fn run(
             let drained = ports.sensor.drain(|frame| {
                 let e = estimator.update(frame);
                 if let Err(err) = ports.estimate.publish(e)
-                    && watch.publish.hit()
+                    && let Some(held) = watch.publish.hit_now()
                 {
-                    tracing::error!(error = %err, "publishing porter/state_estimate (first of a run)");
+                    tracing::error!(held_back = held, error = %err, "publishing porter/state_estimate");
                 }
                 watch.on_estimate(&estimator, &e);
             });
@@ -114,8 +112,8 @@ pub fn run(
                     }
                 }
                 Err(err) => {
-                    if watch.receive.hit() {
-                        tracing::warn!(error = %err, "reading porter/sensor_frame (first of a run)");
+                    if let Some(held) = watch.receive.hit_now() {
+                        tracing::warn!(held_back = held, error = %err, "reading porter/sensor_frame");
                     }
                 }
             }
@@ -133,12 +131,7 @@ pub fn run(
         } else if id.has_missed_deadline(&guard) && watch.flowing {
             watch.flowing = false;
             watch.gaps += 1;
-            let now = porter_topics::monotonic_ns();
-            if watch
-                .gap_logged_ns
-                .is_none_or(|t| now.saturating_sub(t) >= GAP_LOG_EVERY_NS)
-            {
-                watch.gap_logged_ns = Some(now);
+            if watch.gap_log.hit_now().is_some() {
                 watch.stop_logged = true;
                 tracing::warn!(
                     stale_after_ms = stale_after.as_secs_f64() * 1e3,

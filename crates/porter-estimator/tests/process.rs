@@ -127,12 +127,21 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
     let mut shift_ns = 0;
     for burst in 0..BURSTS {
         if burst == PAUSE_AFTER {
-            proc.new_lines();
+            // A stall of this test's sender before the pause (a loaded machine) is a gap too,
+            // and one logged less than a second before holds the pause's line back (seen
+            // once with two builds beside the test).
+            let before = proc.new_lines();
+            let earlier_gap = count(&before, "sensor frames stopped") > 0;
             std::thread::sleep(Duration::from_nanos(pause_ns));
             shift_ns = pause_ns;
             let during = proc.new_lines();
-            // 30 deadlines passed; logged once.
-            assert_eq!(count(&during, "sensor frames stopped"), 1, "{during:?}");
+            // 30 deadlines passed; logged once (at most once after an earlier gap).
+            let stopped = count(&during, "sensor frames stopped");
+            if earlier_gap {
+                assert!(stopped <= 1, "{before:?} {during:?}");
+            } else {
+                assert_eq!(stopped, 1, "{during:?}");
+            }
             assert_eq!(count(&during, "resumed"), 0, "{during:?}");
         }
         for i in burst * BURST..(burst + 1) * BURST {

@@ -12,7 +12,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
-use porter_mpc::node::{ReferenceGenerator, Throttle};
+use porter_mpc::node::ReferenceGenerator;
+use porter_proc::Throttle;
 use porter_topics::{
     CallbackProgression, Exit, FallbackKind, Generator, IpcNode, MOTION_COMMAND, MPC_REFERENCE,
     STATE_ESTIMATE, TopicsError, monotonic_ns, process, run, waitset,
@@ -76,9 +77,9 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
         "mpc started"
     );
 
-    let mut solver_trouble = Throttle::new(1_000_000_000);
-    let mut io_trouble = Throttle::new(1_000_000_000);
-    let mut excess_trouble = Throttle::new(1_000_000_000);
+    let mut solver_trouble = Throttle::default();
+    let mut io_trouble = Throttle::default();
+    let mut excess_trouble = Throttle::default();
     let mut last_fallback = FallbackKind::None;
     let mut steps = 0u64;
     let mut have_estimate = false;

@@ -538,40 +538,6 @@ impl ReferenceGenerator {
     }
 }
 
-/// At most one log line per `interval_ns` for a recurring condition, counting what it held back.
-#[derive(Debug, Clone, Copy)]
-pub struct Throttle {
-    interval_ns: u64,
-    last_ns: Option<u64>,
-    suppressed: u64,
-}
-
-impl Throttle {
-    /// One line per `interval_ns` at most.
-    pub const fn new(interval_ns: u64) -> Self {
-        Self {
-            interval_ns,
-            last_ns: None,
-            suppressed: 0,
-        }
-    }
-
-    /// The condition happened at `now_ns`: `Some(suppressed since the last line)` when a line
-    /// may be logged now, `None` when it is held back.
-    pub fn hit(&mut self, now_ns: u64) -> Option<u64> {
-        match self.last_ns {
-            Some(t) if now_ns.saturating_sub(t) < self.interval_ns => {
-                self.suppressed += 1;
-                None
-            }
-            _ => {
-                self.last_ns = Some(now_ns);
-                Some(core::mem::take(&mut self.suppressed))
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -656,16 +622,6 @@ mod tests {
             "the turn was planned: ω_ref {}",
             a.u_prev()[1]
         );
-    }
-
-    #[test]
-    fn throttle_lets_one_line_per_interval_through() {
-        let mut t = Throttle::new(1_000);
-        assert_eq!(t.hit(10), Some(0));
-        assert_eq!(t.hit(500), None);
-        assert_eq!(t.hit(1_009), None);
-        assert_eq!(t.hit(1_010), Some(2));
-        assert_eq!(t.hit(5_000), Some(0));
     }
 
     #[test]

@@ -78,21 +78,63 @@ impl ProcessArgs {
     }
 }
 
-/// Logs the first of a run of recurring errors, then every 1000th: a main loop at 500 Hz that
-/// fails each turn must not flood the log. `if throttle.hit() { tracing::warn!(...) }`.
-#[derive(Debug, Default)]
-pub struct Throttle(u64);
+/// How often a [`Throttle::default`] lets a line through.
+pub const LOG_EVERY_NS: u64 = 1_000_000_000;
+
+/// At most one log line per interval for a recurring condition, counting what it held back: a
+/// main loop at 500 Hz that fails each turn must not flood the journal. The one rate limiter
+/// of every process: `if let Some(held) = throttle.hit_now() { tracing::warn!(held_back =
+/// held, ...) }`.
+#[derive(Debug, Clone, Copy)]
+pub struct Throttle {
+    interval_ns: u64,
+    last_ns: Option<u64>,
+    suppressed: u64,
+    count: u64,
+}
+
+impl Default for Throttle {
+    /// One line a second ([`LOG_EVERY_NS`]).
+    fn default() -> Self {
+        Self::new(LOG_EVERY_NS)
+    }
+}
 
 impl Throttle {
-    /// Counts one occurrence; true when this one should be logged.
-    pub fn hit(&mut self) -> bool {
-        self.0 += 1;
-        self.0 % 1000 == 1
+    /// One line per `interval_ns` at most.
+    pub const fn new(interval_ns: u64) -> Self {
+        Self {
+            interval_ns,
+            last_ns: None,
+            suppressed: 0,
+            count: 0,
+        }
     }
 
-    /// Occurrences so far.
+    /// The condition happened at `now_ns`: `Some(held back since the last line)` when a line
+    /// may be logged now, `None` when it is held back.
+    pub fn hit(&mut self, now_ns: u64) -> Option<u64> {
+        self.count += 1;
+        match self.last_ns {
+            Some(t) if now_ns.saturating_sub(t) < self.interval_ns => {
+                self.suppressed += 1;
+                None
+            }
+            _ => {
+                self.last_ns = Some(now_ns);
+                Some(core::mem::take(&mut self.suppressed))
+            }
+        }
+    }
+
+    /// [`Throttle::hit`] now (`CLOCK_MONOTONIC`).
+    pub fn hit_now(&mut self) -> Option<u64> {
+        self.hit(porter_topics::monotonic_ns())
+    }
+
+    /// Occurrences so far, logged or not.
     pub fn count(&self) -> u64 {
-        self.0
+        self.count
     }
 }
 
@@ -175,5 +217,21 @@ pub fn main(name: &str, run: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
             eprintln!("{name}: error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod throttle_tests {
+    use super::Throttle;
+
+    #[test]
+    fn one_line_per_interval_with_what_it_held_back() {
+        let mut t = Throttle::new(1_000);
+        assert_eq!(t.hit(10), Some(0));
+        assert_eq!(t.hit(500), None);
+        assert_eq!(t.hit(1_009), None);
+        assert_eq!(t.hit(1_010), Some(2));
+        assert_eq!(t.hit(5_000), Some(0));
+        assert_eq!(t.count(), 5);
     }
 }

@@ -352,9 +352,9 @@ fn run_motion(ipc: &porter_topics::IpcConfig, v_ref: f64, omega_refc: f64) -> an
     porter_topics::run(&ws, |id| {
         if id.has_event_from(&tick)
             && let Err(e) = out.publish(m)
-            && trouble.hit()
+            && let Some(held) = trouble.hit_now()
         {
-            tracing::error!(error = %e, "publishing porter/motion_command");
+            tracing::error!(held_back = held, error = %e, "publishing porter/motion_command");
         }
         CallbackProgression::Continue
     })?;

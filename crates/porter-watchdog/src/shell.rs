@@ -96,9 +96,9 @@ fn spawn_scanner(
 
 fn warn_read(t: &mut Throttle, what: &str, r: Result<porter_topics::Wake, TopicsError>) {
     if let Err(e) = r
-        && t.hit()
+        && let Some(held) = t.hit_now()
     {
-        tracing::warn!(error = %e, topic = what, "reading");
+        tracing::warn!(held_back = held, error = %e, topic = what, "reading");
     }
 }
 
@@ -206,9 +206,9 @@ pub fn run(
             }
         }
         if let Err(e) = ports.state.publish(state)
-            && publish_trouble.hit()
+            && let Some(held) = publish_trouble.hit_now()
         {
-            tracing::error!(error = %e, "publishing porter/safety_state");
+            tracing::error!(held_back = held, error = %e, "publishing porter/safety_state");
         }
         // Its input is the whole stack, which may not run yet: ready once the first state is
         // out (the start-up rule keeps it at SAFE_STOP or worse until everything is seen).
