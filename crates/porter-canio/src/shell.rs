@@ -58,10 +58,10 @@ pub fn run(
         .map_err(attach("the SYNC timer"))?;
     let command_guard = ws
         .attach_notification(&ports.command)
-        .map_err(attach("porter/actuator_command"))?;
+        .map_err(ports.command.attach_error())?;
     let safety_guard = ws
         .attach_notification(&ports.safety)
-        .map_err(attach("porter/safety_state"))?;
+        .map_err(ports.safety.attach_error())?;
 
     if let Some(b) = &bus
         && !iface_is_up(b.as_fd(), iface).unwrap_or(true)

@@ -9,8 +9,8 @@ use porter_control::{Controller, ReferenceSource};
 use porter_proc::Throttle;
 use porter_topics::{
     ActuatorCommand, CallbackProgression, Exit, MotionCommand, MpcReference, Publisher, Rates,
-    STATE_ESTIMATE, SafetyState, StateEstimate, Subscriber, TopicsError, monotonic_ns,
-    run as run_waitset, waitset,
+    STATE_ESTIMATE, SafetyState, StateEstimate, Subscriber, monotonic_ns, run as run_waitset,
+    waitset,
 };
 
 pub struct Ports {
@@ -21,15 +21,6 @@ pub struct Ports {
     pub command: Publisher<ActuatorCommand>,
 }
 
-macro_rules! attach {
-    ($what:literal) => {
-        |source| TopicsError::Attach {
-            what: $what,
-            source,
-        }
-    };
-}
-
 pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result<()> {
     let ws = waitset()?;
     let stale = STATE_ESTIMATE
@@ -38,16 +29,16 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         .unwrap_or(Duration::from_millis(10));
     let estimate_guard = ws
         .attach_deadline(&ports.estimate, stale)
-        .map_err(attach!("porter/state_estimate"))?;
+        .map_err(ports.estimate.attach_error())?;
     let reference_guard = ws
         .attach_notification(&ports.reference)
-        .map_err(attach!("porter/mpc_reference"))?;
+        .map_err(ports.reference.attach_error())?;
     let motion_guard = ws
         .attach_notification(&ports.motion)
-        .map_err(attach!("porter/motion_command"))?;
+        .map_err(ports.motion.attach_error())?;
     let safety_guard = ws
         .attach_notification(&ports.safety)
-        .map_err(attach!("porter/safety_state"))?;
+        .map_err(ports.safety.attach_error())?;
 
     let mut source = core.source();
     let mut estimate_missing = false;

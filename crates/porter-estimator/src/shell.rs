@@ -86,10 +86,7 @@ pub fn run(
     let ws = waitset()?;
     let guard = ws
         .attach_deadline(&ports.sensor, stale_after)
-        .map_err(|source| TopicsError::Attach {
-            what: "porter/sensor_frame",
-            source,
-        })?;
+        .map_err(ports.sensor.attach_error())?;
     let mut watch = Watch::default();
     let exit = run_waitset(&ws, |id| {
         if id.has_event_from(&guard) {

@@ -60,10 +60,10 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
     let attach = |what| move |source| TopicsError::Attach { what, source };
     let estimate_guard = ws
         .attach_notification(&estimate)
-        .map_err(attach("porter/state_estimate"))?;
+        .map_err(estimate.attach_error())?;
     let motion_guard = ws
         .attach_notification(&motion)
-        .map_err(attach("porter/motion_command"))?;
+        .map_err(motion.attach_error())?;
     let tick = ws
         .attach_interval(Duration::from_nanos(core.period_ns()))
         .map_err(attach("the Ts interval"))?;

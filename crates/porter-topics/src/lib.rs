@@ -31,13 +31,13 @@
 //!     let rates = Rates::new(500.0, 0.08); // from the config
 //!
 //!     let waitset = waitset()?;
-//!     let attach = |what| move |source| TopicsError::Attach { what, source };
+//!     // An attachment error names the topic (from the registry).
 //!     let estimate_guard = waitset
 //!         .attach_deadline(&estimate, STATE_ESTIMATE.spec().stale_after(&rates).unwrap())
-//!         .map_err(attach("porter/state_estimate"))?;
+//!         .map_err(estimate.attach_error())?;
 //!     let reference_guard = waitset
 //!         .attach_notification(&reference)
-//!         .map_err(attach("porter/mpc_reference"))?;
+//!         .map_err(reference.attach_error())?;
 //!
 //!     let exit = run(&waitset, |id| {
 //!         if id.has_event_from(&estimate_guard) {

@@ -383,6 +383,15 @@ impl<T: Payload> Subscriber<T> {
         self.topic
     }
 
+    /// The error of attaching this subscriber to a WaitSet, naming its topic (from the
+    /// registry, never retyped): `ws.attach_notification(&sub).map_err(sub.attach_error())?`.
+    pub fn attach_error(
+        &self,
+    ) -> impl Fn(iceoryx2::waitset::WaitSetAttachmentError) -> TopicsError + use<T> {
+        let what = self.topic.name();
+        move |source| TopicsError::Attach { what, source }
+    }
+
     fn note(&self, header: &Header) {
         let mut stats = self.stats.get();
         stats.note(header);

@@ -13,7 +13,7 @@
 //! let waitset = waitset()?;
 //! let estimate_guard = waitset
 //!     .attach_deadline(&estimate, STATE_ESTIMATE.spec().stale_after(&rates).unwrap())
-//!     .map_err(|source| TopicsError::Attach { what: "porter/state_estimate", source })?;
+//!     .map_err(estimate.attach_error())?;
 //!
 //! let exit = run(&waitset, |id| {
 //!     if id.has_event_from(&estimate_guard) {

@@ -107,19 +107,19 @@ pub const RULES: [TopicRule; 6] = [
 /// in [`RULES`] or here).
 pub const UNWATCHED: [(&str, &str); 4] = [
     (
-        "porter/safety_state",
+        porter_topics::SAFETY_STATE.name(),
         "the watchdog's own output (canio watches it)",
     ),
     (
-        "porter/safety_reset_request",
+        porter_topics::SAFETY_RESET_REQUEST.name(),
         "on demand: an operator's request, never stale",
     ),
     (
-        "porter/sim/truth",
+        porter_topics::SIM_TRUTH.name(),
         "simulation only: a real robot has no such topic",
     ),
     (
-        "porter/sim/payload",
+        porter_topics::SIM_PAYLOAD.name(),
         "simulation only, on demand: the scenario player's bag",
     ),
 ];

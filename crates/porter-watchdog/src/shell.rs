@@ -138,35 +138,35 @@ pub fn run(
         }
         let now = monotonic_ns();
         let r = ports.estimate.drain(|e| core.on_estimate(now, e));
-        warn_read(&mut read_trouble, "porter/state_estimate", r);
+        warn_read(&mut read_trouble, ports.estimate.topic().name(), r);
         let r = ports
             .command
             .drain(|c| core.on_header(now, i_cmd, &c.header));
-        warn_read(&mut read_trouble, "porter/actuator_command", r);
+        warn_read(&mut read_trouble, ports.command.topic().name(), r);
         let r = ports.sensor.drain(|f| {
             core.on_header(now, i_sensor, &f.header);
             core.on_sensor_frame(now, f);
         });
-        warn_read(&mut read_trouble, "porter/sensor_frame", r);
+        warn_read(&mut read_trouble, ports.sensor.topic().name(), r);
         let r = ports.drive.drain(|d| {
             core.on_header(now, i_drive, &d.header);
             core.on_drive_status(now, d);
         });
-        warn_read(&mut read_trouble, "porter/drive_status", r);
+        warn_read(&mut read_trouble, ports.drive.topic().name(), r);
         let r = ports
             .motion
             .drain(|m| core.on_header(now, i_motion, &m.header));
-        warn_read(&mut read_trouble, "porter/motion_command", r);
+        warn_read(&mut read_trouble, ports.motion.topic().name(), r);
         let r = ports.reference.drain(|m| {
             core.on_header(now, i_ref, &m.header);
             core.on_mpc_reference(now, m);
         });
-        warn_read(&mut read_trouble, "porter/mpc_reference", r);
+        warn_read(&mut read_trouble, ports.reference.topic().name(), r);
         let r = ports.reset.drain(|q| {
             tracing::info!(request_id = q.request_id, "reset requested");
             core.on_reset(now, q);
         });
-        warn_read(&mut read_trouble, "porter/safety_reset_request", r);
+        warn_read(&mut read_trouble, ports.reset.topic().name(), r);
         if let Ok(s) = scanned.try_lock()
             && s.count != seen_scans
         {

@@ -173,10 +173,7 @@ fn wait_loop(config: &IpcConfig, notification_only: bool) -> Result<(), TopicsEr
     let ipc = IpcNode::open("waiter", config)?;
     let frames = ipc.subscriber(SENSOR_FRAME)?;
     let waitset = waitset()?;
-    let attach = |source| TopicsError::Attach {
-        what: "porter/sensor_frame",
-        source,
-    };
+    let attach = frames.attach_error();
     let guard = if notification_only {
         waitset.attach_notification(&frames).map_err(attach)?
     } else {
