@@ -237,20 +237,15 @@ impl WorkingSet {
         }
     }
 
-    /// Whether a row outside the set is violated at the last point checked.
-    fn violated_outside(&self) -> bool {
-        let mut top = [(0.0, usize::MAX); MAX_ADD];
-        self.worst_runs(|r| self.in_set[r], &mut top);
-        top[0].1 != usize::MAX
-    }
-
-    /// Adds the worst runs of violated rows outside the set ([`WorkingSet::worst_runs`]).
-    fn add_violated(&mut self) {
+    /// Adds the worst runs of violated rows outside the set ([`WorkingSet::worst_runs`]);
+    /// false when no row outside the set is violated.
+    fn add_violated(&mut self) -> bool {
         let mut top = [(0.0, usize::MAX); MAX_ADD];
         self.worst_runs(|r| self.in_set[r], &mut top);
         for &(_, r) in top.iter().filter(|t| t.1 != usize::MAX) {
             self.add(r);
         }
+        top[0].1 != usize::MAX
     }
 
     /// Solves the last [`QpBuilder::build`] on a working set, starting from the carried rows.
@@ -290,16 +285,16 @@ impl WorkingSet {
             let polished = self.polish(qp, size, false);
             if polished && self.check(qp, true, EXACT_TOL) == 0 {
                 violated = Some(0);
-            } else if polished && self.violated_outside() {
+            } else if polished && self.add_violated() {
                 // The point exact on clarabel's active rows breaks rows the set does not have:
                 // the set misses active rows (along a plateau of q_y points 1 ms apart the
                 // active one moves a point per round), not clarabel's accuracy. Add them and
                 // solve again; a tight solve of this set could not help (fast-20ms, fig7 on
                 // the live rig: three rounds each spent a tight solve, then the complete QP).
+                // (Rows added past the cap are harmless: the next step builds its set anew.)
                 if rounds >= self.max_rounds {
                     return report(Outcome::TooManyRounds, rounds, iterations);
                 }
-                self.add_violated();
                 continue;
             } else {
                 // clarabel's answer is accurate to its tolerance only, and along a set of rows
