@@ -169,7 +169,6 @@ struct Stack {
     status: DriveStatus,
     estimate: StateEstimate,
     reference: MpcReference,
-    command: ActuatorCommand,
     frames: Vec<porter_canopen::CanFrame>,
     frame_seq: u64,
     status_seq: u64,
@@ -191,7 +190,6 @@ impl Stack {
             status: DriveStatus::default(),
             estimate: StateEstimate::default(),
             reference: MpcReference::default(),
-            command: ActuatorCommand::default(),
             frames: Vec::with_capacity(64),
             frame_seq: 0,
             status_seq: 0,
@@ -261,7 +259,6 @@ impl Stack {
             c.header.seq = self.frame_seq;
             self.record(|| TapEvent::ActuatorCommand(c));
             self.canio.on_command(now, &c);
-            self.command = c;
         }
         self.estimate = e;
     }
