@@ -53,7 +53,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         println!("{iface} {}", cfg.can.bitrate);
         return Ok(());
     }
-    let (cfg, path) = cli.common.start(process::CANIO)?;
+    let (cfg, path) = cli.common.load_config()?;
     let iface = cli.iface.unwrap_or_else(|| cfg.can.interface.clone());
     let core = CanioCore::from_config(&cfg, cli.require_safety_state)
         .with_context(|| format!("{}", path.display()))?;
@@ -69,6 +69,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         command: ipc.subscriber(ACTUATOR_COMMAND)?,
         safety: ipc.subscriber(SAFETY_STATE)?,
     };
+    // Real-time from here on: the start-up above ran at the normal scheduler.
+    porter_proc::realtime::enter(process::CANIO, &cfg);
     tracing::info!(
         iface = %iface,
         config = %path.display(),

@@ -30,7 +30,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.start(process::CONTROL)?;
+    let (cfg, path) = cli.common.load_config()?;
     let core = Controller::new(&cfg);
     let ipc = IpcNode::open(process::CONTROL, &cli.common.ipc()?)?;
     let ports = shell::Ports {
@@ -40,6 +40,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         safety: ipc.subscriber(SAFETY_STATE)?,
         command: ipc.publisher(ACTUATOR_COMMAND)?,
     };
+    // Real-time from here on: the start-up above ran at the normal scheduler.
+    porter_proc::realtime::enter(process::CONTROL, &cfg);
     let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
     let g = core.gains();
     tracing::info!(

@@ -28,7 +28,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.start(process::ESTIMATOR)?;
+    let (cfg, path) = cli.common.load_config()?;
     let estimator = Estimator::new(&cfg);
     let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
     let stale_after = SENSOR_FRAME
@@ -40,6 +40,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         sensor: ipc.subscriber(SENSOR_FRAME)?,
         estimate: ipc.publisher(STATE_ESTIMATE)?,
     };
+    // Real-time from here on: the start-up above ran at the normal scheduler.
+    porter_proc::realtime::enter(process::ESTIMATOR, &cfg);
     let e = &cfg.estimator;
     tracing::info!(
         config = %path.display(),

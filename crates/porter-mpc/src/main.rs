@@ -44,7 +44,7 @@ fn main() -> ExitCode {
 }
 
 fn run_mpc(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.start(process::MPC)?;
+    let (cfg, path) = cli.common.load_config()?;
     let generator = match cli.generator {
         GeneratorArg::Mpc => Generator::Mpc,
         GeneratorArg::Conventional => Generator::Conventional,
@@ -67,6 +67,8 @@ fn run_mpc(cli: Cli) -> anyhow::Result<()> {
     let tick = ws
         .attach_interval(Duration::from_nanos(core.period_ns()))
         .map_err(attach("the Ts interval"))?;
+    // Real-time from here on: the start-up above ran at the normal scheduler.
+    porter_proc::realtime::enter(process::MPC, &cfg);
     tracing::info!(
         generator = %generator,
         preset = %cfg.mpc.preset,

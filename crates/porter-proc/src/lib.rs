@@ -39,16 +39,6 @@ impl ProcessArgs {
         Ok((cfg, path))
     }
 
-    /// [`load_config`](Self::load_config), then the real-time scheduling of `process`
-    /// (`[realtime.<process>]`, [`realtime::apply`]) — what a porter process does first.
-    pub fn start(&self, process: &str) -> anyhow::Result<(Config, PathBuf)> {
-        let (cfg, path) = self.load_config()?;
-        if let Some(rt) = cfg.realtime.of(process) {
-            realtime::apply(process, rt);
-        }
-        Ok((cfg, path))
-    }
-
     /// The iceoryx2 root: `--iox2-root`, else `$PORTER_IOX2_ROOT`, else `ipc.root` of the
     /// configuration loaded before (`IpcConfig::resolve_or`).
     ///

@@ -7,6 +7,17 @@
 
 use porter_config::{ProcessRealtime, SchedPolicy};
 
+/// `[realtime.<process>]` of `cfg` applied ([`apply`]); `None` for a process without a
+/// table. A process calls it once, after its start-up (configuration, core, iceoryx2 ports,
+/// solver set-up) and just before its loop: start-up work at a real-time priority would
+/// starve the loops of lower-priority processes already running on the same CPU. Measured on
+/// the vcan rig (one emulated core): control's 59 ms start-up at FIFO 70 kept the watchdog
+/// (FIFO 60) from publishing its safety state past the state's deadline, and canio latched a
+/// quick stop (`safety-state-stale`) that nothing resets at start-up.
+pub fn enter(process: &str, cfg: &porter_config::Config) -> Option<Granted> {
+    cfg.realtime.of(process).map(|rt| apply(process, rt))
+}
+
 /// What the kernel granted, read back after applying.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Granted {

@@ -110,24 +110,16 @@ impl core::fmt::Display for RunSummary {
     }
 }
 
-/// Runs the simulator on `iface` until SIGTERM / SIGINT or until `duration` has passed, with
-/// the iceoryx2 root of `$PORTER_IOX2_ROOT` (else the default). Fails (before simulating
-/// anything) when the interface or the truth topic cannot be opened.
-pub fn run(
-    robot: SimulatedRobot,
-    iface: &str,
-    duration: Option<Duration>,
-) -> anyhow::Result<RunSummary> {
-    let ipc = IpcConfig::from_env().context("the iceoryx2 root")?;
-    run_with_ipc(robot, iface, duration, &ipc)
-}
-
-/// [`run`] with an explicit iceoryx2 configuration (`--iox2-root`).
+/// Runs the simulator on `iface` until SIGTERM / SIGINT or until `duration` has passed, on
+/// the iceoryx2 root of `ipc`. Fails (before simulating anything) when the interface or the
+/// truth topic cannot be opened. `realtime` (`[realtime.sim]`: the emulated hardware is
+/// scheduled as hardware) applies once everything is open, just before power-on.
 pub fn run_with_ipc(
     robot: SimulatedRobot,
     iface: &str,
     duration: Option<Duration>,
     ipc: &IpcConfig,
+    realtime: Option<&porter_config::ProcessRealtime>,
 ) -> anyhow::Result<RunSummary> {
     let bus =
         CanBus::open(iface).with_context(|| format!("cannot open CAN interface {iface:?}"))?;
@@ -185,6 +177,10 @@ pub fn run_with_ipc(
         truth_every: Every::new(truth_period_ns, 0),
         tips_logged: 0,
     };
+    // Start-up ran at the normal scheduler (see porter_proc::realtime::enter).
+    if let Some(rt) = realtime {
+        porter_proc::realtime::apply(process::SIM, rt);
+    }
     let now = monotonic_ns();
     sh.start_ns = now;
     // The plant's clock starts at power-on: samples on its control-period grid from there.

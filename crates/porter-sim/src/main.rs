@@ -193,8 +193,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Drives { iface, .. } => {
             let (specs, duration) = drives_args.unwrap_or_default();
-            // The emulated hardware is scheduled as hardware: [realtime.sim].
-            porter_proc::realtime::apply(porter_topics::process::SIM, &cfg.realtime.sim);
             run_drives(&cfg, iface, &specs, duration)
         }
         Command::Paper {
@@ -732,7 +730,7 @@ fn run_drives(
     let robot = SimulatedRobot::new(params, cfg.robot, cfg.plant, schedule);
     // $PORTER_IOX2_ROOT, else ipc.root of the configuration (the installed robot PC's).
     let ipc = porter_topics::IpcConfig::resolve_or(None, Some(&cfg.ipc.root))?;
-    let summary = drives::run_with_ipc(robot, &iface, duration, &ipc)?;
+    let summary = drives::run_with_ipc(robot, &iface, duration, &ipc, Some(&cfg.realtime.sim))?;
     tracing::info!(%summary, "porter-sim drives: done");
     println!("porter-sim drives: {summary}");
     Ok(())

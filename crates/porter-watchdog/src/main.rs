@@ -30,7 +30,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let (cfg, path) = cli.common.start(process::WATCHDOG)?;
+    let (cfg, path) = cli.common.load_config()?;
     let settings = Settings::from_config(&cfg);
     let ipc_cfg = cli.common.ipc()?;
     let ipc = IpcNode::open(process::WATCHDOG, &ipc_cfg)?;
@@ -44,6 +44,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         reset: ipc.subscriber(SAFETY_RESET_REQUEST)?,
         state: ipc.publisher(SAFETY_STATE)?,
     };
+    // Real-time from here on: the start-up above ran at the normal scheduler.
+    porter_proc::realtime::enter(process::WATCHDOG, &cfg);
     let deadlines_ms: Vec<String> = porter_watchdog::RULES
         .iter()
         .zip(settings.deadline_ns)

@@ -795,6 +795,26 @@ impl Stack {
         self.stop_in(&order)
     }
 
+    /// The quick stops canio latched while the stack ran (its log's "quick stop latched"
+    /// lines before its SIGTERM; the shutdown's own latch comes after). Coming up in any order
+    /// latches none: until its first safety state canio holds zero torque without a latch, and
+    /// every process starts up at the normal scheduler, so none starves the watchdog's safety
+    /// state past its deadline (porter_proc::realtime::enter).
+    pub fn canio_latches_while_running(&self) -> Vec<String> {
+        self.procs
+            .iter()
+            .filter(|p| p.name == "canio" || p.name.starts_with("canio-"))
+            .flat_map(|p| {
+                p.log_text()
+                    .lines()
+                    .take_while(|l| !l.contains("termination requested"))
+                    .filter(|l| l.contains("quick stop latched") || l.contains("missing or stale"))
+                    .map(str::to_owned)
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
     /// The last lines of every log.
     pub fn logs(&self) -> String {
         self.procs

@@ -86,6 +86,13 @@ fn the_robot_balances_standing_still_for_5_s_and_sigterm_leaves_nothing() {
     let (code, log) = play(&root, &dir, &cfg, "stand", &out);
     keep_artifacts(&dir, "stand");
     assert_eq!(code, 0, "porter-sim scenario stand:\n{log}\n{}", st.logs());
+    let latches = st.canio_latches_while_running();
+    assert!(
+        latches.is_empty(),
+        "canio latched a quick stop while the stack stood:\n{}\n{}",
+        latches.join("\n"),
+        st.logs()
+    );
     let (h, rows) = csv(&out.join("stand_whole.csv"));
     let (t, pitch, v, tipped) = (
         col(&h, "t"),
@@ -150,6 +157,13 @@ fn processes_started_in_a_shuffled_order_reach_enabled_commands() {
     assert!(
         enabled.is_some(),
         "no enabled actuator command within 60 s\n{}",
+        st.logs()
+    );
+    let latches = st.canio_latches_while_running();
+    assert!(
+        latches.is_empty(),
+        "canio latched a quick stop while the stack came up:\n{}\n{}",
+        latches.join("\n"),
         st.logs()
     );
     drop(sub);
