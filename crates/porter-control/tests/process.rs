@@ -77,7 +77,9 @@ fn one_command_per_estimate_then_a_clean_stop() {
     let motion = IpcNode::open(process::MOTION, root.config()).unwrap();
     let est_pub = estimator.publisher(STATE_ESTIMATE).unwrap();
     let mot_pub = motion.publisher(MOTION_COMMAND).unwrap();
-    let cmd_sub = estimator.subscriber(ACTUATOR_COMMAND).unwrap();
+    // The test reads control's output as canio does.
+    let canio = IpcNode::open(process::CANIO, root.config()).unwrap();
+    let cmd_sub = canio.subscriber(ACTUATOR_COMMAND).unwrap();
     wait_for("control's subscribers", || {
         assert!(child.0.try_wait().unwrap().is_none(), "control exited");
         est_pub.subscriber_count() >= 1 && mot_pub.subscriber_count() >= 1

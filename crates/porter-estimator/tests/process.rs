@@ -96,7 +96,9 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
 
     let ipc = IpcNode::open(process::CANIO, root.config()).unwrap();
     let frames = ipc.publisher(SENSOR_FRAME).unwrap();
-    let estimates = ipc.subscriber(STATE_ESTIMATE).unwrap();
+    // The test reads the estimator's output as control does.
+    let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
+    let estimates = control.subscriber(STATE_ESTIMATE).unwrap();
     let t = Instant::now();
     while frames.subscriber_count() < 1 || estimates.publisher_count() < 1 {
         assert!(proc.alive(), "estimator exited: {:?}", proc.new_lines());

@@ -22,7 +22,7 @@ use crate::RecordError;
 use crate::record::{Recorder, RecorderOptions, RecordingInfo, RecordingSummary};
 
 /// The recorder's iceoryx2 node name (it publishes nothing).
-pub const NODE_NAME: &str = "record";
+pub const NODE_NAME: &str = porter_topics::process::RECORD;
 
 /// How often the subscribers are drained.
 pub const WAKE: Duration = Duration::from_millis(5);

@@ -14,7 +14,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use porter_topics::{CallbackProgression, ROOT_ENV, run as run_waitset, waitset};
+use porter_topics::{
+    CallbackProgression, PROCESSES, ROOT_ENV, process, run as run_waitset, waitset,
+};
 
 /// One process of the stack.
 #[derive(Debug, Clone)]
@@ -25,47 +27,30 @@ pub struct ProcSpec {
     pub args: Vec<String>,
 }
 
-/// The stack in its default start order: the robot, then the bus, then the chain downstream.
-/// (Any order works — every process waits for its inputs — and a test checks it.)
+/// The stack: the process table's `in_stack` processes (`porter_topics::PROCESSES`), in its
+/// order (the robot, then the bus, then the chain downstream; any order works — every process
+/// waits for its inputs — and a test checks it), each with its table command, plus the
+/// interface (the simulated robot, canio) and the generator (the MPC).
 pub fn stack(iface: &str, generator: &str) -> Vec<ProcSpec> {
-    let s = |v: &[&str]| v.iter().map(|x| (*x).to_owned()).collect::<Vec<_>>();
-    vec![
-        ProcSpec {
-            name: "sim",
-            binary: "porter-sim",
-            args: s(&["drives", "--iface", iface]),
-        },
-        ProcSpec {
-            name: "canio",
-            binary: "porter-canio",
-            args: s(&[
-                "--iface",
-                iface,
-                "--wait-for-iface",
-                "--require-safety-state",
-            ]),
-        },
-        ProcSpec {
-            name: "estimator",
-            binary: "porter-estimator",
-            args: vec![],
-        },
-        ProcSpec {
-            name: "control",
-            binary: "porter-control",
-            args: vec![],
-        },
-        ProcSpec {
-            name: "mpc",
-            binary: "porter-mpc",
-            args: s(&["--generator", generator]),
-        },
-        ProcSpec {
-            name: "watchdog",
-            binary: "porter-watchdog",
-            args: vec![],
-        },
-    ]
+    PROCESSES
+        .iter()
+        .filter(|p| p.in_stack)
+        .map(|p| {
+            let command = p.command.expect("a stack process names its program");
+            let mut args: Vec<String> = command[1..].iter().map(|a| (*a).to_owned()).collect();
+            let extra: &[&str] = match p.name {
+                process::SIM | process::CANIO => &["--iface", iface],
+                process::MPC => &["--generator", generator],
+                _ => &[],
+            };
+            args.extend(extra.iter().map(|a| (*a).to_owned()));
+            ProcSpec {
+                name: p.name,
+                binary: command[0],
+                args,
+            }
+        })
+        .collect()
 }
 
 /// A started process.

@@ -239,7 +239,14 @@ fn snapshot_numbers() {
     assert!(p("status").this_tool);
     assert_eq!(p("estimator").state, ProcessState::Absent);
     assert!(!p("probe").registered);
-    assert_eq!(s.processes.len(), 9, "8 porter processes + the probe");
+    // Every process of the table is listed, absent ones too (the recorder is not running).
+    assert!(p("record").registered);
+    assert_eq!(p("record").state, ProcessState::Absent);
+    assert_eq!(
+        s.processes.len(),
+        porter_topics::PROCESSES.len() + 1,
+        "the table's processes + the probe"
+    );
 }
 
 #[test]

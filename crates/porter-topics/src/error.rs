@@ -108,6 +108,16 @@ pub enum TopicsError {
         /// The node that tried.
         process: String,
     },
+    /// The process table does not list the topic among those this process reads.
+    #[error(
+        "service {service:?}: process {process:?} does not read it in the process table (porter_topics::PROCESSES); add it to that process's `reads` if it should"
+    )]
+    NotAReader {
+        /// Service name.
+        service: &'static str,
+        /// The node that tried.
+        process: String,
+    },
     /// No sample memory could be loaned.
     #[error("service {service:?}: cannot loan a sample ({source})")]
     Loan {

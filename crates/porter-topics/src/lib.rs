@@ -62,6 +62,7 @@ mod header;
 mod node;
 pub mod payloads;
 mod ports;
+pub mod processes;
 pub mod registry;
 mod wait;
 
@@ -77,6 +78,7 @@ pub use ports::{
     AnySubscriber, Publisher, Service, Subscriber, SubscriberStats, Wake, event_id,
     open_all_subscribers, open_publisher, open_subscriber,
 };
+pub use processes::{PROCESSES, ProcessSpec, Reads, SYSTEM_UNITS, find_process};
 pub use registry::{
     ACTUATOR_COMMAND, DRIVE_STATUS, MOTION_COMMAND, MPC_REFERENCE, Qos, Rate, Rates,
     SAFETY_RESET_REQUEST, SAFETY_STATE, SENSOR_FRAME, SIM_PAYLOAD, SIM_TRUTH, STATE_ESTIMATE,

@@ -188,14 +188,31 @@ impl IpcNode {
         crate::open_publisher(&self.node, topic)
     }
 
-    /// A subscriber of `topic`.
+    /// A subscriber of `topic`; refused when this node is a process of the table
+    /// ([`crate::PROCESSES`]) that does not list the topic in its `reads`. A node outside the
+    /// table (a test's probe, a diagnostic peer) may read any topic.
     pub fn subscriber<T: Payload>(&self, topic: Topic<T>) -> Result<Subscriber<T>, TopicsError> {
+        self.may_read(topic.spec())?;
         crate::open_subscriber(&self.node, topic)
     }
 
-    /// A subscriber of every registry topic (watchdog, status CLI, recorder).
+    /// A subscriber of every registry topic (status CLI, recorder, the scenario players);
+    /// refused, naming the first topic, for a table process that does not read them all.
     pub fn all_subscribers(&self) -> Result<Vec<Box<dyn AnySubscriber>>, TopicsError> {
+        for t in crate::TOPICS {
+            self.may_read(t)?;
+        }
         crate::open_all_subscribers(&self.node)
+    }
+
+    fn may_read(&self, topic: &crate::TopicSpec) -> Result<(), TopicsError> {
+        match crate::find_process(&self.name) {
+            Some(p) if !p.reads.includes(topic) => Err(TopicsError::NotAReader {
+                service: topic.name,
+                process: self.name.clone(),
+            }),
+            _ => Ok(()),
+        }
     }
 
     /// Every node under this root.

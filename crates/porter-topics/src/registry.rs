@@ -34,10 +34,18 @@ pub mod process {
     pub const MOTION: &str = "motion";
     /// The simulator (drives and IMU on a vcan; publishes only the plant's true state).
     pub const SIM: &str = "sim";
-    /// Every process name.
-    pub const ALL: [&str; 8] = [
-        CANIO, ESTIMATOR, MPC, CONTROL, WATCHDOG, STATUS, MOTION, SIM,
-    ];
+    /// The recorder (porter-record: every topic into a file).
+    pub const RECORD: &str = "record";
+    /// Every process name, in the order of the process table ([`crate::PROCESSES`]).
+    pub const ALL: [&str; crate::PROCESSES.len()] = {
+        let mut out = [""; crate::PROCESSES.len()];
+        let mut i = 0;
+        while i < out.len() {
+            out[i] = crate::PROCESSES[i].name;
+            i += 1;
+        }
+        out
+    };
 }
 
 /// Nominal publishing rate of a topic.

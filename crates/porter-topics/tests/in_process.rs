@@ -52,7 +52,8 @@ fn publish_stamps_sequences_and_keeps_valid() {
     let root = ScratchRoot::new("stamp");
     let ipc = IpcNode::open(process::WATCHDOG, root.config()).unwrap();
     let publisher = ipc.publisher(SAFETY_STATE).unwrap();
-    let subscriber = ipc.subscriber(SAFETY_STATE).unwrap();
+    let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
+    let subscriber = control.subscriber(SAFETY_STATE).unwrap();
     let mut state = SafetyState::default();
     state.set_level(SafetyLevel::Degraded);
     state.set_reason(SafetyReason::MpcStale);
@@ -99,6 +100,31 @@ fn only_the_registered_process_may_publish_and_only_one_at_a_time() {
 }
 
 #[test]
+fn a_process_reads_only_the_topics_the_process_table_lists() {
+    let root = ScratchRoot::new("reads");
+    // control reads the estimate (the table says so), not the raw sensor frame.
+    let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
+    control.subscriber(STATE_ESTIMATE).unwrap();
+    let err = control.subscriber(SENSOR_FRAME).unwrap_err();
+    let text = err.to_string();
+    assert!(matches!(err, TopicsError::NotAReader { .. }), "{text}");
+    assert!(
+        text.contains("porter/sensor_frame") && text.contains("\"control\""),
+        "{text}"
+    );
+    // Every topic at once is for the processes that read every topic.
+    let Err(err) = control.all_subscribers() else {
+        panic!("control may not open every topic");
+    };
+    assert!(matches!(err, TopicsError::NotAReader { .. }), "{err}");
+    let record = IpcNode::open(process::RECORD, root.config()).unwrap();
+    assert_eq!(record.all_subscribers().unwrap().len(), TOPICS.len());
+    // A node outside the table (a test's probe) reads anything.
+    let probe = IpcNode::open("probe", root.config()).unwrap();
+    probe.subscriber(SENSOR_FRAME).unwrap();
+}
+
+#[test]
 fn a_different_payload_type_on_the_same_name_is_refused() {
     let root = ScratchRoot::new("types");
     let canio = IpcNode::open(process::CANIO, root.config()).unwrap();
@@ -116,8 +142,8 @@ fn a_different_payload_type_on_the_same_name_is_refused() {
 #[test]
 fn every_topic_at_once_through_the_type_erased_subscribers() {
     let root = ScratchRoot::new("all");
-    let watchdog = IpcNode::open(process::WATCHDOG, root.config()).unwrap();
-    let subscribers = watchdog.all_subscribers().unwrap();
+    let status = IpcNode::open(process::STATUS, root.config()).unwrap();
+    let subscribers = status.all_subscribers().unwrap();
     assert_eq!(subscribers.len(), TOPICS.len());
     for (sub, spec) in subscribers.iter().zip(TOPICS) {
         assert_eq!(sub.spec(), spec);
@@ -130,6 +156,7 @@ fn every_topic_at_once_through_the_type_erased_subscribers() {
 
     let mpc = IpcNode::open(process::MPC, root.config()).unwrap();
     let reference = mpc.publisher(MPC_REFERENCE).unwrap();
+    let watchdog = IpcNode::open(process::WATCHDOG, root.config()).unwrap();
     let safety = watchdog.publisher(SAFETY_STATE).unwrap();
     reference.publish(MpcReference::default()).unwrap();
     safety.publish(SafetyState::default()).unwrap();

@@ -118,7 +118,8 @@ fn waitset_wakeup_allocations_are_measured() {
     let root = ScratchRoot::new("noalloc-ws");
     let canio = IpcNode::open(process::CANIO, root.config()).unwrap();
     let publisher = canio.publisher(SENSOR_FRAME).unwrap();
-    let subscriber = canio.subscriber(SENSOR_FRAME).unwrap();
+    let estimator = IpcNode::open(process::ESTIMATOR, root.config()).unwrap();
+    let subscriber = estimator.subscriber(SENSOR_FRAME).unwrap();
     let waitset = waitset().unwrap();
     let guard = waitset.attach_notification(&subscriber).unwrap();
     let wake = || {

@@ -41,9 +41,10 @@ use core::fmt::Write as _;
 use porter_config::Config;
 use porter_topics::{
     ACTUATOR_COMMAND, BusState, Cia402State, DRIVE_STATUS, DriveStatus, Header, MOTION_COMMAND,
-    MPC_REFERENCE, MpcReference, NODE_COUNT, NodeRole, QuickStopReason, REASON_TEXT_LEN, Rates,
-    SAFETY_STATE, SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel, SafetyReason, SafetyResetRequest,
-    SafetyState, SensorFrame, StateEstimate, TopicSpec, estimate_valid, missing, process,
+    MPC_REFERENCE, MpcReference, NODE_COUNT, NodeRole, PROCESSES, QuickStopReason, REASON_TEXT_LEN,
+    Rates, SAFETY_STATE, SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel, SafetyReason,
+    SafetyResetRequest, SafetyState, SensorFrame, StateEstimate, TopicSpec, estimate_valid,
+    missing,
 };
 
 /// What the policy does when a watched topic is dead, stale or not valid.
@@ -132,15 +133,32 @@ pub fn rule_index(name: &str) -> Option<usize> {
     RULES.iter().position(|r| r.spec.name == name)
 }
 
-/// Processes whose death the policy acts on: name, level, in report order (upstream first, as
-/// [`RULES`]).
-pub const PROCESS_RULES: [(&str, SafetyLevel); 5] = [
-    (process::CANIO, SafetyLevel::Emergency),
-    (process::ESTIMATOR, SafetyLevel::Emergency),
-    (process::CONTROL, SafetyLevel::Emergency),
-    (process::MOTION, SafetyLevel::SafeStop),
-    (process::MPC, SafetyLevel::Degraded),
-];
+/// Processes whose death the policy acts on: name and level, from the process table
+/// (`porter_topics::PROCESSES`, its `on_death`), in its order (upstream first).
+pub const PROCESS_RULES: [(&str, SafetyLevel); watched_processes()] = {
+    let mut out = [("", SafetyLevel::Ok); watched_processes()];
+    let (mut i, mut n) = (0, 0);
+    while i < PROCESSES.len() {
+        if let Some(level) = PROCESSES[i].on_death {
+            out[n] = (PROCESSES[i].name, level);
+            n += 1;
+        }
+        i += 1;
+    }
+    out
+};
+
+/// How many processes of the table the watchdog watches.
+const fn watched_processes() -> usize {
+    let (mut i, mut n) = (0, 0);
+    while i < PROCESSES.len() {
+        if PROCESSES[i].on_death.is_some() {
+            n += 1;
+        }
+        i += 1;
+    }
+    n
+}
 
 /// One iceoryx2 node scan, counted per entry of [`PROCESS_RULES`] (the shell fills it).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

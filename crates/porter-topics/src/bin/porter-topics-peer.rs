@@ -4,6 +4,7 @@
 //!
 //! ```text
 //! porter-topics-peer topics                      print the registry as the docs table
+//! porter-topics-peer processes                   print the process table as the docs table
 //! porter-topics-peer nodes                       list the iceoryx2 nodes under the root
 //! porter-topics-peer cleanup                     remove the resources of dead nodes
 //! porter-topics-peer publish [--count N] [--period-us P] [--wait-subscribers K] [--hold]
@@ -69,6 +70,10 @@ fn real_main(args: &[String]) -> Result<(), String> {
             print!("{}", registry::markdown_table());
             Ok(())
         }
+        "processes" => {
+            print!("{}", porter_topics::processes::markdown_table());
+            Ok(())
+        }
         "nodes" => {
             for n in list_nodes(&config).map_err(|e| e.to_string())? {
                 println!(
@@ -95,7 +100,7 @@ fn real_main(args: &[String]) -> Result<(), String> {
         "wait" => wait(&config, args).map_err(|e| e.to_string()),
         "echo" => echo(&config, args),
         _ => Err(format!(
-            "unknown command {command:?}; one of topics, nodes, cleanup, publish, wait, echo"
+            "unknown command {command:?}; one of topics, processes, nodes, cleanup, publish, wait, echo"
         )),
     }
 }
