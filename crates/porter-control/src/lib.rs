@@ -293,6 +293,16 @@ pub struct Terms {
     pub yaw_integral: f64,
 }
 
+/// The last reference, motion command and safety state applied (`header.seq`; 0: none yet) and
+/// the safety state's arrival: what a command names of its step's inputs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct AppliedInputs {
+    reference_seq: u64,
+    motion_seq: u64,
+    safety_seq: u64,
+    safety_rx_ns: u64,
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Stamped<T> {
     stamp_ns: u64,
@@ -342,6 +352,8 @@ pub struct Controller {
     stepped_sensor_seq: u64,
     last_sensor_seq: u64,
     last_sensor_stamp_seen_ns: u64,
+    /// The inputs applied so far, as every command names them (ActuatorCommand).
+    inputs: AppliedInputs,
     v_ref: f64,
     omega_ref: f64,
     speed_integral: f64,
@@ -406,6 +418,7 @@ impl Controller {
             stepped_sensor_seq: 0,
             last_sensor_seq: 0,
             last_sensor_stamp_seen_ns: 0,
+            inputs: AppliedInputs::default(),
             v_ref: 0.0,
             omega_ref: 0.0,
             speed_integral: 0.0,
@@ -445,6 +458,7 @@ impl Controller {
     /// A new motion command (v_ref, ω_refc). An invalid or non-finite one is ignored (the last
     /// good one ages into "stale").
     pub fn on_motion(&mut self, _now_ns: u64, m: &MotionCommand) {
+        self.inputs.motion_seq = m.header.seq;
         if m.header.is_valid() && m.v_ref.is_finite() && m.omega_refc.is_finite() {
             self.motion = Some(Stamped {
                 stamp_ns: m.header.stamp_ns,
@@ -462,6 +476,7 @@ impl Controller {
     /// (this yaw loop is faster than Ts) brings the centripetal load a sample early, before the
     /// lean, and drives q_y and τ past the bounds the plan respected.
     pub fn on_reference(&mut self, _now_ns: u64, r: &MpcReference) {
+        self.inputs.reference_seq = r.header.seq;
         let ok = r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite();
         self.reference_valid = ok;
         let omega_prev = match self.omega_ref_prev_sample {
@@ -487,6 +502,8 @@ impl Controller {
     /// The watchdog's safety state. Its level applies while fresh (see the crate doc); a grown
     /// `reset_count` bumps `fault_reset_request` (the first state seen only sets the baseline).
     pub fn on_safety(&mut self, now_ns: u64, s: &SafetyState) {
+        self.inputs.safety_seq = s.header.seq;
+        self.inputs.safety_rx_ns = now_ns;
         self.safety = Some(Stamped {
             stamp_ns: now_ns,
             value: s.effective_level(),
@@ -540,13 +557,26 @@ impl Controller {
 
     /// The command to publish when the process stops: drives disabled, zero torque, tagged
     /// with the last estimate seen. Leaves the controller disengaged.
+    /// It is no step: its `step_ns` is 0.
     pub fn final_command(&mut self) -> ActuatorCommand {
         let e = StateEstimate {
             sensor_seq: self.last_sensor_seq,
             sensor_stamp_ns: self.last_sensor_stamp_seen_ns,
             ..StateEstimate::default()
         };
-        self.disabled(&e, "shutdown")
+        let cmd = self.disabled(&e, "shutdown");
+        self.naming_inputs(cmd, 0)
+    }
+
+    /// `cmd` with the inputs of its step named (ActuatorCommand's doc).
+    fn naming_inputs(&self, mut cmd: ActuatorCommand, step_ns: u64) -> ActuatorCommand {
+        let i = self.inputs;
+        cmd.step_ns = step_ns;
+        cmd.reference_seq = i.reference_seq;
+        cmd.motion_seq = i.motion_seq;
+        cmd.safety_seq = i.safety_seq;
+        cmd.safety_rx_ns = i.safety_rx_ns;
+        cmd
     }
 
     /// One step as the control process runs it: [`Controller::on_estimate`]'s command, or
@@ -567,8 +597,14 @@ impl Controller {
         self.armed
     }
 
-    /// One control step: one command per estimate (published or not: [`Controller::step`]).
+    /// One control step: one command per estimate (published or not: [`Controller::step`]),
+    /// naming the inputs it was computed from.
     pub fn on_estimate(&mut self, now_ns: u64, e: &StateEstimate) -> ActuatorCommand {
+        let cmd = self.control_step(now_ns, e);
+        self.naming_inputs(cmd, now_ns)
+    }
+
+    fn control_step(&mut self, now_ns: u64, e: &StateEstimate) -> ActuatorCommand {
         self.last_sensor_seq = e.sensor_seq;
         self.last_sensor_stamp_seen_ns = e.sensor_stamp_ns;
         if !e.header.is_valid() || !e.has(estimate_valid::REQUIRED) {

@@ -31,10 +31,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let (cfg, path) = cli.common.load_config()?;
     let estimator = Estimator::new(&cfg);
     let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
-    let stale_after = SENSOR_FRAME
-        .spec()
-        .stale_after(&rates)
-        .context("porter/sensor_frame has no stale-after deadline in the registry")?;
+    let stale_after = SENSOR_FRAME.spec().stale_after(&rates).with_context(|| {
+        format!(
+            "{} has no stale-after deadline in the registry",
+            SENSOR_FRAME.name()
+        )
+    })?;
     let ipc = IpcNode::open(process::ESTIMATOR, &cli.common.ipc()?)?;
     let ports = shell::Ports {
         sensor: ipc.subscriber(SENSOR_FRAME)?,

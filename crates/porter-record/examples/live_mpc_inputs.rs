@@ -17,7 +17,10 @@ use std::path::Path;
 
 use anyhow::{Context, bail};
 use porter_mpc::node::ReferenceGenerator;
-use porter_topics::{Generator, MotionCommand, MpcReference, SolvePath, StateEstimate};
+use porter_topics::{
+    Generator, MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, STATE_ESTIMATE,
+    SolvePath, StateEstimate,
+};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -32,17 +35,13 @@ fn main() -> anyhow::Result<()> {
             serde_json::from_str(line).with_context(|| format!("{jsonl}:{}", n + 1))?;
         let sample = v["sample"].clone();
         let at = || format!("{jsonl}:{}", n + 1);
-        match v["topic"].as_str() {
-            Some("porter/state_estimate") => {
-                estimates.push(serde_json::from_value::<StateEstimate>(sample).with_context(at)?)
-            }
-            Some("porter/motion_command") => {
-                motions.push(serde_json::from_value::<MotionCommand>(sample).with_context(at)?)
-            }
-            Some("porter/mpc_reference") => {
-                refs.push(serde_json::from_value::<MpcReference>(sample).with_context(at)?)
-            }
-            _ => {}
+        let topic = v["topic"].as_str().unwrap_or("");
+        if topic == STATE_ESTIMATE.name() {
+            estimates.push(serde_json::from_value::<StateEstimate>(sample).with_context(at)?);
+        } else if topic == MOTION_COMMAND.name() {
+            motions.push(serde_json::from_value::<MotionCommand>(sample).with_context(at)?);
+        } else if topic == MPC_REFERENCE.name() {
+            refs.push(serde_json::from_value::<MpcReference>(sample).with_context(at)?);
         }
     }
     refs.sort_by_key(|r| r.header.seq);

@@ -371,7 +371,6 @@ fn a_clean_run_replays_bit_for_bit() {
     assert_eq!(ctl.recorded as usize, run.commands);
     assert_eq!(ctl.compared, ctl.recorded);
     assert_eq!(ctl.identical, ctl.recorded, "{:#?}", ctl.first_difference);
-    assert_eq!(ctl.identical_after_reordering, 0);
     assert!(
         r.recording
             .channels
@@ -383,8 +382,11 @@ fn a_clean_run_replays_bit_for_bit() {
 }
 
 #[test]
-fn a_reference_handed_over_late_is_found_by_reordering() {
-    // Reference 25 lands in the turn (ω_refc steps at 1.5 s, Ts = 80 ms): θ_ref moves.
+fn a_reference_handed_over_late_replays_identically_by_the_seq_the_command_names() {
+    // Reference 25 lands in the turn (ω_refc steps at 1.5 s, Ts = 80 ms): θ_ref moves. Control
+    // gets it one step after its stamp order says (the WaitSet handed the estimate over first);
+    // the command of that step names the reference before it (reference_seq), so the replay
+    // applies what control had, not what the stamps suggest.
     let run = live_run(Twist {
         delay_reference: Some(25),
         ..Twist::default()
@@ -393,8 +395,7 @@ fn a_reference_handed_over_late_is_found_by_reordering() {
     let ctl = r.process("control").unwrap();
     assert_eq!(ctl.compared, ctl.recorded);
     assert_eq!(ctl.differing, 0, "{:#?}", ctl.first_difference);
-    assert_eq!(ctl.identical_after_reordering, 1, "{ctl:#?}");
-    assert_eq!(ctl.identical + 1, ctl.compared);
+    assert_eq!(ctl.identical, ctl.compared, "{ctl:#?}");
     // The other processes did not see it.
     let est = r.process("estimator").unwrap();
     assert_eq!(est.identical, est.recorded);
@@ -412,7 +413,7 @@ fn an_mpc_step_published_late_replays_all_the_same() {
     let mpc = r.process("mpc").unwrap();
     assert_eq!(mpc.identical, mpc.recorded, "{:#?}", mpc.first_difference);
     let ctl = r.process("control").unwrap();
-    assert_eq!(ctl.identical + ctl.identical_after_reordering, ctl.recorded);
+    assert_eq!(ctl.identical, ctl.recorded, "{:#?}", ctl.first_difference);
 }
 
 #[test]

@@ -330,7 +330,10 @@ fn run_motion(ipc: &porter_topics::IpcConfig, v_ref: f64, omega_refc: f64) -> an
     let node = porter_topics::IpcNode::open(porter_topics::process::MOTION, ipc)?;
     let out = node.publisher(MOTION_COMMAND)?;
     let Rate::Fixed(hz) = MOTION_COMMAND.spec().rate else {
-        anyhow::bail!("porter/motion_command has no fixed rate in the registry");
+        anyhow::bail!(
+            "{} has no fixed rate in the registry",
+            porter_topics::MOTION_COMMAND.name()
+        );
     };
     let ws = porter_topics::waitset()?;
     let tick = ws

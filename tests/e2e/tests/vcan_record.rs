@@ -49,13 +49,12 @@ const RIG_SHARE: f64 = 0.99;
 /// with the others.
 const GUEST_SHARE: f64 = 0.25;
 
-/// Control's outputs that must be reproduced bit for bit (in stamp order or after reordering
-/// its inputs), and the MPC's when the recorder missed one of its inputs: the rest is the
-/// stated non-determinism of control's replay (an arrival time at a staleness limit, a
-/// hypothesis dropped by the cap). The runs in the loaded guest reproduced control's 1935 + 17
-/// of 1952 and 10138 of 10138. The MPC's references name all their inputs: without a missed
-/// input they are all reproduced (asserted). Before they did, one CI run reproduced only 99 of
-/// 113: a motion command the MPC received a tick after its stamp, at the 250 ms staleness limit.
+/// The MPC's outputs that must be reproduced bit for bit when the recorder missed one of its
+/// inputs (up to the first missed one they are identical; after it the MPC's state may
+/// differ). Without a missed input every output of the MPC and of control is reproduced
+/// (asserted): their outputs name every input of their step. Before the MPC's references did,
+/// one CI run reproduced only 99 of 113: a motion command the MPC received a tick after its
+/// stamp, at the 250 ms staleness limit.
 const REPRODUCED_SHARE: f64 = 0.9;
 /// Largest difference allowed where a replayed MPC output differs (an input missed): the MPC
 /// is discontinuous in its inputs where the QP's active set changes (one CI run differed by
@@ -430,26 +429,36 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         }
     }
 
-    // Control: reproduced (in stamp order or after reordering its inputs).
+    // Control: every command names every input of its step (ActuatorCommand v2), so without
+    // one the recorder missed every compared command is reproduced bit for bit.
     let ctl = process("control");
     let compared = count(ctl, "compared");
-    let reproduced = count(ctl, "identical") + count(ctl, "identical_after_reordering");
     assert!(
         compared as f64 >= 0.5 * count(est, "recorded") as f64,
         "{ctl:#}"
     );
-    // On the rig every output: the recorder missed no input (asserted above). (Measured
-    // there: 2169 identical + 8 after reordering of 2177.)
-    let share = if on_icount_rig() {
-        1.0
-    } else {
-        REPRODUCED_SHARE
-    };
-    assert!(
-        reproduced as f64 >= share * compared as f64,
-        "control: {reproduced} of {compared} reproduced: {:#}",
-        ctl["first_difference"]
+    assert_eq!(
+        compared + count(ctl, "not_replayed"),
+        count(ctl, "recorded"),
+        "{ctl:#}"
     );
+    if count(ctl, "not_replayed") == 0 {
+        assert_eq!(
+            count(ctl, "identical"),
+            compared,
+            "the control replay is not bit-identical: {:#}",
+            ctl["first_difference"]
+        );
+    } else {
+        // An input the recorder missed (never on the rig: asserted above): the controller's
+        // state may differ after it.
+        let identical = count(ctl, "identical");
+        assert!(
+            identical as f64 >= REPRODUCED_SHARE * compared as f64,
+            "control: {identical} of {compared} reproduced: {:#}",
+            ctl["first_difference"]
+        );
+    }
     let torque_bound = CONTROL_TORQUE_SHARE_OF_LIMIT * cfg.control.wheel_torque_limit;
     for field in ["wheel_left_torque", "wheel_right_torque"] {
         let d = max_diff(ctl, field);
@@ -465,14 +474,13 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         "control posture_torque: max |diff| {d} > {posture_bound}"
     );
     println!(
-        "replay: estimator {}/{} identical; mpc {}/{} identical + {} after reordering; control {}/{} identical + {} after reordering",
+        "replay: estimator {}/{} identical; mpc {}/{} identical; control {}/{} identical ({} not replayed)",
         count(est, "identical"),
         count(est, "compared"),
         count(mpc, "identical"),
         count(mpc, "compared"),
-        count(mpc, "identical_after_reordering"),
         count(ctl, "identical"),
         count(ctl, "compared"),
-        count(ctl, "identical_after_reordering"),
+        count(ctl, "not_replayed"),
     );
 }

@@ -9,12 +9,17 @@ use crate::{Header, impl_payload};
 /// canio sends the latest one every SYNC cycle; when it is older than canio's limit, has
 /// `header.valid` = 0 or `enable` = 0, canio quick-stops the drives on its own.
 ///
-/// Layout: 72 bytes, align 8.
+/// Layout: 112 bytes, align 8.
+///
+/// It names every input of its step (as `MpcReference` does): the estimate by its sensor
+/// frame, the latest MPC reference, motion command and safety state control had applied by
+/// their `header.seq`, the safety state's arrival and the step's own time, so that a replay
+/// (porter-record) feeds the controller exactly what the process had.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::ActuatorCommand::v1")]
+#[type_name("porter::ActuatorCommand::v2")]
 pub struct ActuatorCommand {
     /// Header.
     pub header: Header,
@@ -28,6 +33,17 @@ pub struct ActuatorCommand {
     pub sensor_seq: u64,
     /// `header.stamp_ns` of that sensor frame, ns (sensor-to-command latency = own stamp − this).
     pub sensor_stamp_ns: u64,
+    /// The time control stepped at (the `now` of its step, before the publish stamps the
+    /// header), ns.
+    pub step_ns: u64,
+    /// `header.seq` of the last MPC reference control had applied (0: none yet).
+    pub reference_seq: u64,
+    /// `header.seq` of the last motion command control had applied (0: none yet).
+    pub motion_seq: u64,
+    /// `header.seq` of the last safety state control had applied (0: none yet).
+    pub safety_seq: u64,
+    /// When that safety state reached control, ns (its freshness counts from its arrival).
+    pub safety_rx_ns: u64,
     /// Fault-reset request counter: canio performs one fault reset (controlword bit 7 low, then
     /// high, then checks the statusword left Fault) each time this value changes.
     pub fault_reset_request: u32,
@@ -37,7 +53,7 @@ pub struct ActuatorCommand {
     #[serde(skip)]
     pub _reserved: [u8; 3],
 }
-impl_payload!(ActuatorCommand, "porter::ActuatorCommand::v1");
+impl_payload!(ActuatorCommand, "porter::ActuatorCommand::v2");
 
 impl ActuatorCommand {
     /// `enable` as a bool.

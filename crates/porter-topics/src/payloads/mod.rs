@@ -77,7 +77,7 @@ mod tests {
         assert_eq!(size_of::<BusCounters>(), 96);
         check::<SensorFrame>(192);
         check::<DriveStatus>(256);
-        check::<ActuatorCommand>(72);
+        check::<ActuatorCommand>(112);
         check::<StateEstimate>(144);
         check::<MpcReference>(152);
         check::<MotionCommand>(40);
