@@ -16,8 +16,9 @@ use porter_canio::sys::{SyncTimer, iface_is_up};
 use porter_canio::{CanioCore, EventLog, Flushed, TxOutcome};
 use porter_proc::Throttle;
 use porter_topics::{
-    ActuatorCommand, CallbackProgression, DriveStatus, Exit, Fd, Payload, Publisher, SafetyState,
-    SensorFrame, Subscriber, TopicsError, monotonic_ns, run as run_waitset, waitset,
+    ACTUATOR_COMMAND, ActuatorCommand, CallbackProgression, DriveStatus, Exit, Fd, Payload,
+    Publisher, SAFETY_STATE, SafetyState, SensorFrame, Subscriber, TopicsError, monotonic_ns,
+    run as run_waitset, waitset,
 };
 
 /// Reopen attempts while the interface is down (DESIGN: 100–200 ms).
@@ -116,13 +117,17 @@ pub fn run(
                     match ports.command.latest() {
                         Ok(Some(cmd)) => core.on_command(now, &cmd),
                         Ok(None) => {}
-                        Err(e) => tracing::warn!(error = %e, "reading porter/actuator_command"),
+                        Err(e) => {
+                            tracing::warn!(error = %e, topic = ACTUATOR_COMMAND.name(), "reading")
+                        }
                     }
                 } else if id.has_event_from(&safety_guard) {
                     match ports.safety.latest() {
                         Ok(Some(s)) => core.on_safety_state(now, &s),
                         Ok(None) => {}
-                        Err(e) => tracing::warn!(error = %e, "reading porter/safety_state"),
+                        Err(e) => {
+                            tracing::warn!(error = %e, topic = SAFETY_STATE.name(), "reading")
+                        }
                     }
                 } else if let Some(g) = &reopen_guard
                     && id.has_event_from(g)
@@ -158,7 +163,7 @@ fn publish<T: Payload>(p: &Publisher<T>, sample: T, trouble: &mut Throttle) {
     if let Err(e) = p.publish(sample)
         && let Some(held) = trouble.hit_now()
     {
-        tracing::error!(held_back = held, error = %e, "publishing");
+        tracing::error!(held_back = held, error = %e, topic = p.topic().name(), "publishing");
     }
 }
 

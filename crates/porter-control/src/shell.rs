@@ -8,9 +8,9 @@ use anyhow::Context;
 use porter_control::{Controller, ReferenceSource};
 use porter_proc::Throttle;
 use porter_topics::{
-    ActuatorCommand, CallbackProgression, Exit, MotionCommand, MpcReference, Publisher, Rates,
-    STATE_ESTIMATE, SafetyState, StateEstimate, Subscriber, monotonic_ns, run as run_waitset,
-    waitset,
+    ACTUATOR_COMMAND, ActuatorCommand, CallbackProgression, Exit, MOTION_COMMAND, MPC_REFERENCE,
+    MotionCommand, MpcReference, Publisher, Rates, SAFETY_STATE, STATE_ESTIMATE, SafetyState,
+    StateEstimate, Subscriber, monotonic_ns, run as run_waitset, waitset,
 };
 
 pub struct Ports {
@@ -54,7 +54,7 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             if let Err(e) = r
                 && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(held_back = held, error = %e, "reading porter/motion_command");
+                tracing::warn!(held_back = held, error = %e, topic = MOTION_COMMAND.name(), "reading");
             }
         }
         if id.has_event_from(&safety_guard) {
@@ -63,7 +63,7 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             if let Err(e) = r
                 && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(held_back = held, error = %e, "reading porter/safety_state");
+                tracing::warn!(held_back = held, error = %e, topic = SAFETY_STATE.name(), "reading");
             }
             if core.fault_reset_request() != resets {
                 tracing::warn!(
@@ -79,7 +79,7 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             if let Err(e) = r
                 && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(held_back = held, error = %e, "reading porter/mpc_reference");
+                tracing::warn!(held_back = held, error = %e, topic = MPC_REFERENCE.name(), "reading");
             }
         }
         if id.has_event_from(&estimate_guard) {
@@ -99,7 +99,7 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                     && let Err(err) = ports.command.publish(cmd)
                     && let Some(held) = publish_trouble.hit_now()
                 {
-                    tracing::error!(held_back = held, error = %err, "publishing porter/actuator_command");
+                    tracing::error!(held_back = held, error = %err, topic = ACTUATOR_COMMAND.name(), "publishing");
                 }
                 if core.source() != source {
                     tracing::info!(
@@ -119,7 +119,7 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             if let Err(e) = r
                 && let Some(held) = receive_trouble.hit_now()
             {
-                tracing::warn!(held_back = held, error = %e, "reading porter/state_estimate");
+                tracing::warn!(held_back = held, error = %e, topic = STATE_ESTIMATE.name(), "reading");
             }
             estimate_missing = false;
         } else if id.has_missed_deadline(&estimate_guard) && !estimate_missing {

@@ -6,8 +6,8 @@ use std::time::Duration;
 use porter_estimator::Estimator;
 use porter_proc::Throttle;
 use porter_topics::{
-    CallbackProgression, Exit, Publisher, SensorFrame, StateEstimate, Subscriber, TopicsError,
-    estimate_valid, run as run_waitset, waitset,
+    CallbackProgression, Exit, Publisher, SENSOR_FRAME, STATE_ESTIMATE, SensorFrame, StateEstimate,
+    Subscriber, TopicsError, estimate_valid, run as run_waitset, waitset,
 };
 
 pub struct Ports {
@@ -96,7 +96,7 @@ pub fn run(
                 if let Err(err) = ports.estimate.publish(e)
                     && let Some(held) = watch.publish.hit_now()
                 {
-                    tracing::error!(held_back = held, error = %err, "publishing porter/state_estimate");
+                    tracing::error!(held_back = held, error = %err, topic = STATE_ESTIMATE.name(), "publishing");
                 }
                 watch.on_estimate(&estimator, &e);
             });
@@ -110,7 +110,7 @@ pub fn run(
                 }
                 Err(err) => {
                     if let Some(held) = watch.receive.hit_now() {
-                        tracing::warn!(held_back = held, error = %err, "reading porter/sensor_frame");
+                        tracing::warn!(held_back = held, error = %err, topic = SENSOR_FRAME.name(), "reading");
                     }
                 }
             }

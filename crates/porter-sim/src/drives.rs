@@ -127,10 +127,10 @@ pub fn run_with_ipc(
         .with_context(|| format!("opening the iceoryx2 node {:?}", process::SIM))?;
     let truth = node
         .publisher(SIM_TRUTH)
-        .context("opening the porter/sim/truth publisher")?;
+        .with_context(|| format!("opening the {} publisher", SIM_TRUTH.name()))?;
     let bag = node
         .subscriber(SIM_PAYLOAD)
-        .context("opening the porter/sim/payload subscriber")?;
+        .with_context(|| format!("opening the {} subscriber", SIM_PAYLOAD.name()))?;
     let ws = porter_topics::waitset().context("creating the WaitSet")?;
     let interval = ws.attach_interval(INTERVAL).map_err(|e| {
         anyhow::anyhow!("attaching the {INTERVAL:?} interval to the WaitSet: {e:?}")
@@ -408,7 +408,7 @@ impl Shell {
         });
         if let Err(e) = r {
             self.sum.bags_dropped += 1;
-            tracing::warn!(error = %e, "reading porter/sim/payload failed");
+            tracing::warn!(error = %e, topic = SIM_PAYLOAD.name(), "reading failed");
         }
         if let Some(b) = bags[0] {
             self.robot.plant_mut().set_payload(b.mass, b.height);
@@ -434,7 +434,7 @@ impl Shell {
             Err(e) => {
                 self.sum.truth_errors += 1;
                 if self.sum.truth_errors == 1 {
-                    tracing::warn!(error = %e, "publishing porter/sim/truth failed");
+                    tracing::warn!(error = %e, topic = SIM_TRUTH.name(), "publishing failed");
                 }
             }
         }

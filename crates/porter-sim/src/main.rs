@@ -342,7 +342,7 @@ fn run_motion(ipc: &porter_topics::IpcConfig, v_ref: f64, omega_refc: f64) -> an
             what: "the motion interval",
             source,
         })?;
-    tracing::info!(v_ref, omega_refc, rate_hz = hz, root = %ipc.root(), "publishing porter/motion_command");
+    tracing::info!(v_ref, omega_refc, rate_hz = hz, root = %ipc.root(), topic = porter_topics::MOTION_COMMAND.name(), "publishing");
     let mut m = MotionCommand {
         v_ref,
         omega_refc,
@@ -355,7 +355,7 @@ fn run_motion(ipc: &porter_topics::IpcConfig, v_ref: f64, omega_refc: f64) -> an
             && let Err(e) = out.publish(m)
             && let Some(held) = trouble.hit_now()
         {
-            tracing::error!(held_back = held, error = %e, "publishing porter/motion_command");
+            tracing::error!(held_back = held, error = %e, topic = porter_topics::MOTION_COMMAND.name(), "publishing");
         }
         CallbackProgression::Continue
     })?;

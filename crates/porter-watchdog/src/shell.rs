@@ -11,8 +11,8 @@ use anyhow::Context;
 use porter_proc::Throttle;
 use porter_topics::{
     ActuatorCommand, CallbackProgression, DriveStatus, Exit, IpcConfig, MotionCommand,
-    MpcReference, NodeLiveness, Publisher, SafetyResetRequest, SafetyState, SensorFrame,
-    StateEstimate, Subscriber, TopicsError, monotonic_ns, run as run_waitset, waitset,
+    MpcReference, NodeLiveness, Publisher, SAFETY_STATE, SafetyResetRequest, SafetyState,
+    SensorFrame, StateEstimate, Subscriber, TopicsError, monotonic_ns, run as run_waitset, waitset,
 };
 use porter_watchdog::{ProcessScan, ResetOutcome, Watchdog, rule_index};
 
@@ -208,7 +208,7 @@ pub fn run(
         if let Err(e) = ports.state.publish(state)
             && let Some(held) = publish_trouble.hit_now()
         {
-            tracing::error!(held_back = held, error = %e, "publishing porter/safety_state");
+            tracing::error!(held_back = held, error = %e, topic = SAFETY_STATE.name(), "publishing");
         }
         // Its input is the whole stack, which may not run yet: ready once the first state is
         // out (the start-up rule keeps it at SAFE_STOP or worse until everything is seen).
