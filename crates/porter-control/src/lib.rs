@@ -76,6 +76,50 @@ impl ReferenceSource {
     }
 }
 
+/// A transition of the controller, for the shells to log (the core decides, the shell reports):
+/// [`Controller::pop_event`], [`log_event`]. What happened since the last pop; a source that
+/// changed twice in between is one change, from the first source to the last.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControlEvent {
+    /// The first enabled command: from here on every [`Controller::step`] gives a command.
+    Armed,
+    /// The reference source changed.
+    SourceChanged {
+        from: ReferenceSource,
+        to: ReferenceSource,
+        reason: &'static str,
+    },
+    /// The watchdog accepted a reset: the commands carry this new `fault_reset_request`.
+    ResetRequested { fault_reset_request: u32 },
+}
+
+/// The events not popped yet, one slot per kind (no allocation).
+#[derive(Debug, Clone, Copy, Default)]
+struct PendingEvents {
+    armed: bool,
+    source: Option<(ReferenceSource, ReferenceSource, &'static str)>,
+    reset: Option<u32>,
+}
+
+/// Logs a [`ControlEvent`] as the control process does (its shell and the in-process robot).
+pub fn log_event(e: &ControlEvent) {
+    match *e {
+        ControlEvent::Armed => tracing::info!("first valid estimate: commanding the drives"),
+        ControlEvent::SourceChanged { from, to, reason } => tracing::info!(
+            from = from.name(),
+            to = to.name(),
+            reason,
+            "reference source changed"
+        ),
+        ControlEvent::ResetRequested {
+            fault_reset_request,
+        } => tracing::warn!(
+            fault_reset_request,
+            "the watchdog accepted a reset: asking canio to clear its quick stop"
+        ),
+    }
+}
+
 /// All gains of the inner loops, SI units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gains {
@@ -354,6 +398,7 @@ pub struct Controller {
     last_sensor_stamp_seen_ns: u64,
     /// The inputs applied so far, as every command names them (ActuatorCommand).
     inputs: AppliedInputs,
+    events: PendingEvents,
     v_ref: f64,
     omega_ref: f64,
     speed_integral: f64,
@@ -419,6 +464,7 @@ impl Controller {
             last_sensor_seq: 0,
             last_sensor_stamp_seen_ns: 0,
             inputs: AppliedInputs::default(),
+            events: PendingEvents::default(),
             v_ref: 0.0,
             omega_ref: 0.0,
             speed_integral: 0.0,
@@ -515,6 +561,7 @@ impl Controller {
                 .is_some_and(|c| c != s.reset_count)
         {
             self.fault_reset_request = self.fault_reset_request.wrapping_add(1);
+            self.events.reset = Some(self.fault_reset_request);
         }
     }
 
@@ -564,8 +611,18 @@ impl Controller {
             sensor_stamp_ns: self.last_sensor_stamp_seen_ns,
             ..StateEstimate::default()
         };
+        let from = self.source;
         let cmd = self.disabled(&e, "shutdown");
+        self.note_source_change(from);
         self.naming_inputs(cmd, 0)
+    }
+
+    /// Records a change of the source since `from` for [`Controller::pop_event`].
+    fn note_source_change(&mut self, from: ReferenceSource) {
+        if self.source != from {
+            let first = self.events.source.map_or(from, |(f, _, _)| f);
+            self.events.source = Some((first, self.source, self.reason));
+        }
     }
 
     /// `cmd` with the inputs of its step named (ActuatorCommand's doc).
@@ -586,9 +643,33 @@ impl Controller {
     /// first commands are disabled. The process, the in-process whole robot and the replay
     /// step through this one rule.
     pub fn step(&mut self, now_ns: u64, e: &StateEstimate) -> Option<ActuatorCommand> {
+        let from = self.source;
         let cmd = self.on_estimate(now_ns, e);
-        self.armed |= cmd.is_enabled();
+        if !self.armed && cmd.is_enabled() {
+            self.armed = true;
+            self.events.armed = true;
+        }
+        self.note_source_change(from);
         self.armed.then_some(cmd)
+    }
+
+    /// The next transition since the last pop (armed first, then the source, then a reset).
+    pub fn pop_event(&mut self) -> Option<ControlEvent> {
+        let ev = &mut self.events;
+        if core::mem::take(&mut ev.armed) {
+            return Some(ControlEvent::Armed);
+        }
+        if let Some((from, to, reason)) = ev.source.take() {
+            // Back where it was since the last pop: nothing to report.
+            if from != to {
+                return Some(ControlEvent::SourceChanged { from, to, reason });
+            }
+        }
+        ev.reset
+            .take()
+            .map(|fault_reset_request| ControlEvent::ResetRequested {
+                fault_reset_request,
+            })
     }
 
     /// Whether control has sent its first enabled command: from then on every

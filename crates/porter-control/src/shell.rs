@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use porter_control::{Controller, ReferenceSource};
+use porter_control::{ControlEvent, Controller};
 use porter_proc::Throttle;
 use porter_topics::{
     ACTUATOR_COMMAND, ActuatorCommand, CallbackProgression, Exit, MOTION_COMMAND, MPC_REFERENCE,
@@ -40,7 +40,6 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         .attach_notification(&ports.safety)
         .map_err(ports.safety.attach_error())?;
 
-    let mut source = core.source();
     let mut estimate_missing = false;
     // Missed estimate deadlines, logged at most once a second (a stalling machine misses one
     // every few frames; the journal must not flood).
@@ -58,19 +57,13 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             }
         }
         if id.has_event_from(&safety_guard) {
-            let resets = core.fault_reset_request();
             let r = ports.safety.drain(|s| core.on_safety(monotonic_ns(), s));
             if let Err(e) = r
                 && let Some(held) = receive_trouble.hit_now()
             {
                 tracing::warn!(held_back = held, error = %e, topic = SAFETY_STATE.name(), "reading");
             }
-            if core.fault_reset_request() != resets {
-                tracing::warn!(
-                    fault_reset_request = core.fault_reset_request(),
-                    "the watchdog accepted a reset: asking canio to clear its quick stop"
-                );
-            }
+            report_events(&mut core);
         }
         if id.has_event_from(&reference_guard) {
             let r = ports
@@ -85,36 +78,19 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         if id.has_event_from(&estimate_guard) {
             let r = ports.estimate.drain(|e| {
                 // Silent until the first enabled command (Controller::step says why).
-                let was_armed = core.armed();
                 let cmd = core.step(monotonic_ns(), e);
                 // Ports open and the first input in: ready (systemd), armed or not.
                 porter_proc::sd::ready(format_args!(
                     "estimates arriving; reference source {}",
                     core.source().name()
                 ));
-                if core.armed() && !was_armed {
-                    tracing::info!("first valid estimate: commanding the drives");
-                }
                 if let Some(cmd) = cmd
                     && let Err(err) = ports.command.publish(cmd)
                     && let Some(held) = publish_trouble.hit_now()
                 {
                     tracing::error!(held_back = held, error = %err, topic = ACTUATOR_COMMAND.name(), "publishing");
                 }
-                if core.source() != source {
-                    tracing::info!(
-                        from = source.name(),
-                        to = core.source().name(),
-                        reason = core.reason(),
-                        "reference source changed"
-                    );
-                    porter_proc::sd::status(format_args!(
-                        "reference source {} ({})",
-                        core.source().name(),
-                        core.reason()
-                    ));
-                    source = core.source();
-                }
+                report_events(&mut core);
             });
             if let Err(e) = r
                 && let Some(held) = receive_trouble.hit_now()
@@ -148,13 +124,17 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         .command
         .publish(last)
         .context("publishing the final (disabled) actuator command")?;
-    if source != ReferenceSource::Disabled {
-        tracing::info!(
-            from = source.name(),
-            to = ReferenceSource::Disabled.name(),
-            reason = "shutdown",
-            "reference source changed"
-        );
-    }
+    report_events(&mut core);
     Ok(())
+}
+
+/// The core's transitions, logged (porter_control::log_event) and, for a source change, told
+/// to systemd.
+fn report_events(core: &mut Controller) {
+    while let Some(ev) = core.pop_event() {
+        porter_control::log_event(&ev);
+        if let ControlEvent::SourceChanged { to, reason, .. } = ev {
+            porter_proc::sd::status(format_args!("reference source {} ({reason})", to.name()));
+        }
+    }
 }

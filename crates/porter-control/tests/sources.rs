@@ -495,3 +495,99 @@ fn a_late_published_frame_does_not_advance_the_roll_reference_model() {
     eprintln!("largest posture-torque difference: {worst:.3e} N·m");
     assert!(worst < 1e-9, "{worst}");
 }
+
+/// The transitions come out of the core as events, once each and in order: armed at the first
+/// enabled command with the source it took, a source change per change, an accepted reset
+/// with its new counter, and the shutdown's change to disabled (what the shell logs).
+#[test]
+fn the_core_reports_its_transitions_as_events() {
+    use porter_control::ControlEvent as Ev;
+    use porter_topics::SafetyLevel as L;
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let mut invalid = estimate(T0, 1);
+    invalid.header.valid = 0;
+    assert_eq!(c.step(T0, &invalid), None);
+    assert_eq!(c.pop_event(), None, "disabled from the start: no change");
+    let now = T0 + 2 * MS;
+    c.on_motion(now, &motion_command(now, 1.0, 0.5));
+    c.on_reference(now, &mpc_reference(now, -0.05, 0.5));
+    c.on_safety(now, &safety(L::Ok, 0));
+    assert!(c.step(now, &estimate(now, 2)).is_some());
+    assert_eq!(c.pop_event(), Some(Ev::Armed));
+    assert_eq!(
+        c.pop_event(),
+        Some(Ev::SourceChanged {
+            from: ReferenceSource::Disabled,
+            to: ReferenceSource::Mpc,
+            reason: c.reason(),
+        })
+    );
+    assert_eq!(c.pop_event(), None);
+    // The same source again: nothing.
+    let now = now + 2 * MS;
+    c.on_reference(now, &mpc_reference(now, -0.05, 0.5));
+    c.step(now, &estimate(now, 3));
+    assert_eq!(c.pop_event(), None);
+    // DEGRADED, then the watchdog's reset (its count grows): one event each.
+    let now = now + 2 * MS;
+    c.on_safety(now, &safety(L::Degraded, 0));
+    c.step(now, &estimate(now, 4));
+    assert_eq!(
+        c.pop_event(),
+        Some(Ev::SourceChanged {
+            from: ReferenceSource::Mpc,
+            to: ReferenceSource::Conventional,
+            reason: "safety state DEGRADED",
+        })
+    );
+    c.on_safety(now, &safety(L::Degraded, 1));
+    assert_eq!(
+        c.pop_event(),
+        Some(Ev::ResetRequested {
+            fault_reset_request: 1
+        })
+    );
+    // Two changes between pops are one, from the first source to the last; a change and its
+    // undoing are none.
+    let now = now + 2 * MS;
+    c.on_safety(now, &safety(L::SafeStop, 1));
+    c.step(now, &estimate(now, 5));
+    let now = now + 2 * MS;
+    c.on_safety(now, &safety(L::Emergency, 1));
+    c.step(now, &estimate(now, 6));
+    assert_eq!(
+        c.pop_event(),
+        Some(Ev::SourceChanged {
+            from: ReferenceSource::Conventional,
+            to: ReferenceSource::Disabled,
+            reason: "safety state EMERGENCY",
+        })
+    );
+    let now = now + 2 * MS;
+    c.on_safety(now, &safety(L::Degraded, 1));
+    c.step(now, &estimate(now, 7));
+    c.on_safety(now, &safety(L::Emergency, 1));
+    c.step(now, &estimate(now, 8));
+    assert_eq!(c.pop_event(), None);
+    // Shutdown from a running source: the change to disabled.
+    let now = now + 2 * MS;
+    c.on_safety(now, &safety(L::Ok, 1));
+    c.step(now, &estimate(now, 9));
+    assert!(matches!(
+        c.pop_event(),
+        Some(Ev::SourceChanged {
+            to: ReferenceSource::Mpc,
+            ..
+        })
+    ));
+    c.final_command();
+    assert_eq!(
+        c.pop_event(),
+        Some(Ev::SourceChanged {
+            from: ReferenceSource::Mpc,
+            to: ReferenceSource::Disabled,
+            reason: "shutdown",
+        })
+    );
+}

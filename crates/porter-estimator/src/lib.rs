@@ -153,6 +153,75 @@ pub const USED_PDOS: u32 = missing::WHEEL_LEFT_TPDO2
     | missing::IMU_TPDO1_RATE
     | missing::IMU_TPDO2_ACCEL;
 
+/// A transition of the estimator, for the shells to log ([`Estimator::pop_event`],
+/// [`log_event`]): what happened since the last pop, the latest of each kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstimatorEvent {
+    /// The filters re-initialised from this frame (not the first frame's `Start`).
+    FiltersReset {
+        reason: ResetReason,
+        sensor_seq: u64,
+    },
+    /// `settle_frames` frames after a reset: the filtered groups count from here.
+    Settled {
+        sensor_seq: u64,
+        valid: bool,
+        validity: u32,
+    },
+    /// The estimate became valid, or not (`lost`: the required `estimate_valid` bits clear).
+    Validity {
+        valid: bool,
+        sensor_seq: u64,
+        lost: u32,
+    },
+}
+
+/// The events not popped yet, one slot per kind (no allocation).
+#[derive(Debug, Clone, Copy, Default)]
+struct PendingEvents {
+    reset: Option<(ResetReason, u64)>,
+    settled: Option<(u64, bool, u32)>,
+    validity: Option<(bool, u64, u32)>,
+}
+
+/// Logs an [`EstimatorEvent`] as the estimator process does. A validity change is DEBUG: a
+/// flaky PDO can toggle it every frame.
+pub fn log_event(e: &EstimatorEvent) {
+    match *e {
+        EstimatorEvent::FiltersReset { reason, sensor_seq } => {
+            tracing::info!(
+                reason = reason.name(),
+                sensor_seq,
+                "filters reset; settling"
+            )
+        }
+        EstimatorEvent::Settled {
+            sensor_seq,
+            valid,
+            validity,
+        } => tracing::info!(
+            sensor_seq,
+            valid,
+            validity = %format_args!("{validity:#04x}"),
+            "filters settled"
+        ),
+        EstimatorEvent::Validity {
+            valid: true,
+            sensor_seq,
+            ..
+        } => tracing::debug!(sensor_seq, "estimate valid"),
+        EstimatorEvent::Validity {
+            valid: false,
+            sensor_seq,
+            lost,
+        } => tracing::debug!(
+            sensor_seq,
+            lost = %format_args!("{lost:#04x}"),
+            "estimate not valid"
+        ),
+    }
+}
+
 /// Why the filters were (re)initialised.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ResetReason {
@@ -323,6 +392,9 @@ pub struct Estimator {
     since_reset: u32,
     seq: u64,
     resets: u64,
+    /// The last estimate's `header.valid`, and the transitions not popped yet.
+    was_valid: bool,
+    events: PendingEvents,
     last_reset: Option<ResetReason>,
     fresh: u32,
     last_out: StateEstimate,
@@ -372,6 +444,8 @@ impl Estimator {
             since_reset: 0,
             seq: 0,
             resets: 0,
+            was_valid: false,
+            events: PendingEvents::default(),
             last_reset: None,
             fresh: 0,
             last_out: StateEstimate {
@@ -426,8 +500,52 @@ impl Estimator {
         self.pending_reset = Some(ResetReason::Requested);
     }
 
-    /// One sensor frame in, one estimate out. See the crate docs.
+    /// One sensor frame in, one estimate out. See the crate docs. Its transitions (a reset, the
+    /// filters settled, the estimate's validity) wait in [`Estimator::pop_event`].
     pub fn update(&mut self, frame: &SensorFrame) -> StateEstimate {
+        let resets = self.resets;
+        let e = self.estimate(frame);
+        let ev = &mut self.events;
+        if self.resets != resets
+            && let Some(reason) = self.last_reset
+            && reason != ResetReason::Start
+        {
+            ev.reset = Some((reason, e.sensor_seq));
+        }
+        let valid = e.header.is_valid();
+        if self.since_reset == self.params.settle_frames.saturating_add(1) {
+            ev.settled = Some((e.sensor_seq, valid, e.validity));
+        }
+        if valid != self.was_valid {
+            self.was_valid = valid;
+            ev.validity = Some((valid, e.sensor_seq, estimate_valid::REQUIRED & !e.validity));
+        }
+        e
+    }
+
+    /// The next transition since the last pop (a reset, then the settling, then validity).
+    pub fn pop_event(&mut self) -> Option<EstimatorEvent> {
+        let ev = &mut self.events;
+        if let Some((reason, sensor_seq)) = ev.reset.take() {
+            return Some(EstimatorEvent::FiltersReset { reason, sensor_seq });
+        }
+        if let Some((sensor_seq, valid, validity)) = ev.settled.take() {
+            return Some(EstimatorEvent::Settled {
+                sensor_seq,
+                valid,
+                validity,
+            });
+        }
+        ev.validity
+            .take()
+            .map(|(valid, sensor_seq, lost)| EstimatorEvent::Validity {
+                valid,
+                sensor_seq,
+                lost,
+            })
+    }
+
+    fn estimate(&mut self, frame: &SensorFrame) -> StateEstimate {
         self.seq += 1;
         let stamp = frame.sync_stamp_ns;
         let (mut reset, elapsed) = match (self.pending_reset.take(), self.last_stamp_ns) {

@@ -7,7 +7,7 @@ use porter_estimator::Estimator;
 use porter_proc::Throttle;
 use porter_topics::{
     CallbackProgression, Exit, Publisher, SENSOR_FRAME, STATE_ESTIMATE, SensorFrame, StateEstimate,
-    Subscriber, TopicsError, estimate_valid, run as run_waitset, waitset,
+    Subscriber, TopicsError, run as run_waitset, waitset,
 };
 
 pub struct Ports {
@@ -21,8 +21,6 @@ struct Watch {
     /// Frames are arriving (false at start and after a missed deadline).
     flowing: bool,
     frames: u64,
-    resets: u64,
-    valid: bool,
     publish: Throttle,
     receive: Throttle,
     /// Missed deadlines, and their log (one "stopped" line a second at most): a bus that
@@ -35,44 +33,10 @@ struct Watch {
 }
 
 impl Watch {
-    fn on_estimate(&mut self, est: &Estimator, e: &StateEstimate) {
+    fn on_estimate(&mut self, est: &mut Estimator) {
         self.frames += 1;
-        if est.resets() != self.resets {
-            self.resets = est.resets();
-            if let Some(reason) = est.last_reset()
-                && self.frames > 1
-            {
-                tracing::info!(
-                    reason = reason.name(),
-                    sensor_seq = e.sensor_seq,
-                    "filters reset; settling"
-                );
-            }
-        }
-        let valid = e.header.is_valid();
-        if est.frames_since_reset() == est.params().settle_frames.saturating_add(1) {
-            // Once per reset, never a flood.
-            tracing::info!(
-                sensor_seq = e.sensor_seq,
-                valid,
-                validity = %format_args!("{:#04x}", e.validity),
-                "filters settled"
-            );
-        }
-        if valid != self.valid {
-            // A flaky PDO can toggle this every frame: debug only.
-            self.valid = valid;
-            if valid {
-                tracing::debug!(sensor_seq = e.sensor_seq, "estimate valid");
-            } else {
-                // Bits of estimate_valid that are required and clear (no allocation here).
-                let lost = estimate_valid::REQUIRED & !e.validity;
-                tracing::debug!(
-                    sensor_seq = e.sensor_seq,
-                    lost = %format_args!("{lost:#04x}"),
-                    "estimate not valid"
-                );
-            }
+        while let Some(ev) = est.pop_event() {
+            porter_estimator::log_event(&ev);
         }
     }
 }
@@ -98,7 +62,7 @@ pub fn run(
                 {
                     tracing::error!(held_back = held, error = %err, topic = STATE_ESTIMATE.name(), "publishing");
                 }
-                watch.on_estimate(&estimator, &e);
+                watch.on_estimate(&mut estimator);
             });
             match drained {
                 Ok(wake) => {

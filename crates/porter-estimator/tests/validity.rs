@@ -520,3 +520,70 @@ fn a_late_published_frame_steps_the_filters_by_its_sync() {
         assert_eq!(b, a, "frame {i}");
     }
 }
+
+/// The estimator's transitions come out of the core as events (what its shell logs): none for
+/// the first frame's start, the settling and the validity it brings, a reset with its reason
+/// and frame, the estimate's loss of validity and its return once settled again.
+#[test]
+fn the_core_reports_resets_settling_and_validity_as_events() {
+    use porter_estimator::EstimatorEvent as Ev;
+    let settle = config().estimator.settle_frames as u64;
+    let (mut est, mut synth, k) = settled(120);
+    let drain = |est: &mut Estimator| std::iter::from_fn(|| est.pop_event()).collect::<Vec<_>>();
+    let at_start = drain(&mut est);
+    let settled_seq = settle + 1;
+    assert_eq!(
+        at_start,
+        [
+            Ev::Settled {
+                sensor_seq: settled_seq,
+                valid: true,
+                validity: ev::REQUIRED,
+            },
+            Ev::Validity {
+                valid: true,
+                sensor_seq: settled_seq,
+                lost: 0,
+            },
+        ],
+        "the start (frame 1) is no reset to report"
+    );
+    // 11 periods without a frame: a gap, the filters reset, the estimate not valid.
+    let out = frames(&mut est, &mut synth, k + 10, 1, 0);
+    let seq = out[0].1.sensor_seq;
+    assert_eq!(
+        drain(&mut est),
+        [
+            Ev::FiltersReset {
+                reason: ResetReason::Gap,
+                sensor_seq: seq,
+            },
+            Ev::Validity {
+                valid: false,
+                sensor_seq: seq,
+                lost: ev::REQUIRED & !ev::TORQUE,
+            },
+        ]
+    );
+    // Settled again `settle` frames later: valid again, nothing in between.
+    let out = frames(&mut est, &mut synth, k + 11, settle - 1, 0);
+    assert!(out.iter().all(|(v, _)| *v == ev::TORQUE));
+    assert_eq!(drain(&mut est), []);
+    let out = frames(&mut est, &mut synth, k + 10 + settle, 1, 0);
+    let seq = out[0].1.sensor_seq;
+    assert_eq!(
+        drain(&mut est),
+        [
+            Ev::Settled {
+                sensor_seq: seq,
+                valid: true,
+                validity: ev::REQUIRED,
+            },
+            Ev::Validity {
+                valid: true,
+                sensor_seq: seq,
+                lost: 0,
+            },
+        ]
+    );
+}

@@ -81,9 +81,35 @@ pub fn fallback_kind(f: Option<Fallback>) -> FallbackKind {
     }
 }
 
+/// A transition of the reference generator, for the shells to log
+/// ([`ReferenceGenerator::pop_event`], [`log_event`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MpcEvent {
+    /// The reference's fallback changed (to `None`: back on the QP's solution), with the
+    /// solver's status at that step.
+    FallbackChanged {
+        from: FallbackKind,
+        to: FallbackKind,
+        status: SolverStatus,
+    },
+}
+
+/// Logs an [`MpcEvent`] as the MPC process does.
+pub fn log_event(e: &MpcEvent) {
+    let MpcEvent::FallbackChanged { from, to, status } = *e;
+    if to == FallbackKind::None {
+        tracing::info!(after = %from, "MPC back on the QP solution");
+    } else {
+        tracing::warn!(fallback = %to, before = %from, status = %status, "MPC fallback changed");
+    }
+}
+
 /// The reference generator's core: latest inputs in, one reference per [`step`](Self::step).
 pub struct ReferenceGenerator {
     generator: Generator,
+    /// The last step's fallback, and a change of it not popped yet ([`MpcEvent`]).
+    fallback: FallbackKind,
+    event: Option<MpcEvent>,
     /// The MPC (only for [`Generator::Mpc`]).
     mpc: Option<Box<Mpc>>,
     robot: Robot,
@@ -250,6 +276,8 @@ impl ReferenceGenerator {
             resyncs: 0,
             last_input: None,
             payload: PayloadPlanner::new(cfg),
+            fallback: FallbackKind::None,
+            event: None,
         })
     }
 
@@ -279,6 +307,8 @@ impl ReferenceGenerator {
             resyncs: self.resyncs,
             last_input: self.last_input,
             payload: self.payload,
+            fallback: self.fallback,
+            event: self.event,
         })
     }
 
@@ -380,6 +410,25 @@ impl ReferenceGenerator {
 
     /// One sample at `now_ns`: the reference to publish (`step_time_ns` 0: the shell's).
     pub fn step(&mut self, now_ns: u64) -> MpcReference {
+        let r = self.compute(now_ns);
+        let to = r.fallback().unwrap_or(FallbackKind::None);
+        if to != self.fallback {
+            let from = self
+                .event
+                .map_or(self.fallback, |MpcEvent::FallbackChanged { from, .. }| from);
+            let status = r.status().unwrap_or(SolverStatus::NotRun);
+            self.event = (from != to).then_some(MpcEvent::FallbackChanged { from, to, status });
+            self.fallback = to;
+        }
+        r
+    }
+
+    /// The change of fallback since the last pop, if any.
+    pub fn pop_event(&mut self) -> Option<MpcEvent> {
+        self.event.take()
+    }
+
+    fn compute(&mut self, now_ns: u64) -> MpcReference {
         let omega_refc = self.omega_refc_at(now_ns);
         let v_ref = self.v_ref;
         // What the step had, so a recording names every input (porter-record's replay).

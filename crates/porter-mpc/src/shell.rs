@@ -39,7 +39,6 @@ pub fn run_loop(
     let mut solver_trouble = Throttle::default();
     let mut io_trouble = Throttle::default();
     let mut excess_trouble = Throttle::default();
-    let mut last_fallback = FallbackKind::None;
     let mut steps = 0u64;
     let mut have_estimate = false;
     let exit = run(&ws, |id| {
@@ -124,17 +123,16 @@ pub fn run_loop(
                     "MPC plan beyond the q_y / tau bounds: no plan can hold them from this state"
                 );
             }
-            if fallback != last_fallback {
-                if fallback == FallbackKind::None {
-                    tracing::info!(after = %last_fallback, "MPC back on the QP solution");
+            if let Some(ev) = core.pop_event() {
+                porter_mpc::node::log_event(&ev);
+                let porter_mpc::node::MpcEvent::FallbackChanged { to, status, .. } = ev;
+                if to == FallbackKind::None {
                     porter_proc::sd::status(format_args!("{generator}: on the QP solution"));
                 } else {
-                    tracing::warn!(fallback = %fallback, before = %last_fallback, status = %status, "MPC fallback changed");
                     porter_proc::sd::status(format_args!(
-                        "{generator}: fallback {fallback} (solver {status})"
+                        "{generator}: fallback {to} (solver {status})"
                     ));
                 }
-                last_fallback = fallback;
             }
         } else if id.has_event_from(&estimate_guard) || id.has_event_from(&motion_guard) {
             take_latest(monotonic_ns(), &mut core);

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use nalgebra::Vector3;
 use porter_config::Config;
 use porter_model::RollLoopModel;
-use porter_mpc::node::ReferenceGenerator;
+use porter_mpc::node::{MpcEvent, ReferenceGenerator};
 use porter_mpc::{Mpc, MpcInput, MpcParams};
 use porter_topics::{
     FallbackKind, Generator, IpcNode, MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference,
@@ -212,6 +212,11 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
     let d0 = mpc.step(&MpcInput::at_rest(v, w_c));
     assert_eq!(r0.status(), Some(SolverStatus::Solved));
     assert_eq!((r0.theta_ref, r0.omega_ref), (d0.theta_ref, d0.omega_ref));
+    assert_eq!(
+        node.pop_event(),
+        None,
+        "on the QP from the start: no change"
+    );
     assert!(d0.omega_ref > 0.1, "the turn has started: {}", d0.omega_ref);
 
     // Steps 1 … 6: the same estimate, now older than 20 ms (1 ns over at step 1).
@@ -256,6 +261,27 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
         );
         assert!(r.theta_ref.is_finite() && r.omega_ref.is_finite());
         assert!(r.header.is_valid(), "a fallback is a usable reference");
+        // The core reports each change of fallback once (what the shell logs).
+        let before = if j == 0 {
+            FallbackKind::None
+        } else {
+            expected[j - 1]
+        };
+        let event = node.pop_event();
+        if *kind == before {
+            assert_eq!(event, None, "step {}", j + 1);
+        } else {
+            assert_eq!(
+                event,
+                Some(MpcEvent::FallbackChanged {
+                    from: before,
+                    to: *kind,
+                    status: SolverStatus::InvalidInput,
+                }),
+                "step {}",
+                j + 1
+            );
+        }
         u = [d.theta_ref, d.omega_ref];
     }
     // Holding: the last two steps repeat the same u.
@@ -277,6 +303,15 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
     let r = node.step(now);
     assert_eq!(r.status(), Some(SolverStatus::Solved));
     assert_eq!(r.estimate_seq, 10);
+    assert_eq!(
+        node.pop_event(),
+        Some(MpcEvent::FallbackChanged {
+            from: FallbackKind::Hold,
+            to: FallbackKind::None,
+            status: SolverStatus::Solved,
+        }),
+        "back on the QP's solution"
+    );
 }
 
 /// The motion command stops: ω_refc = 0 once it is older than 250 ms; v_ref is held.

@@ -261,6 +261,13 @@ impl Stack {
             self.canio.on_command(now, &c);
         }
         self.estimate = e;
+        // The cores' transitions, logged as their processes log them.
+        while let Some(ev) = self.estimator.pop_event() {
+            porter_estimator::log_event(&ev);
+        }
+        while let Some(ev) = self.control.pop_event() {
+            porter_control::log_event(&ev);
+        }
     }
 
     /// Frames from the robot to canio (and canio's sensor frames onward).
@@ -398,6 +405,9 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             let t0 = std::time::Instant::now();
             let mut r = st.mpc.step(now);
             step_us.push(t0.elapsed().as_secs_f64() * 1e6);
+            if let Some(ev) = st.mpc.pop_event() {
+                porter_mpc::node::log_event(&ev);
+            }
             if let Some(i) = st.mpc.last_input() {
                 mpc_inputs.push(*i);
                 if let Some(m) = st.mpc.mpc() {

@@ -150,6 +150,10 @@ pub(super) fn replay(cfg: &Config, s: &Streams) -> Result<ProcessReport, RecordE
                 }
             }
         };
+        // Its transitions, logged as the process logs them.
+        while let Some(ev) = ctl.pop_event() {
+            porter_control::log_event(&ev);
+        }
         if !complete {
             rep.not_replayed += 1;
             continue;

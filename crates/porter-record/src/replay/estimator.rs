@@ -51,6 +51,10 @@ pub(super) fn replay(cfg: &Config, s: &Streams) -> Result<ProcessReport, RecordE
             continue;
         };
         let out = estimator.update(&frames.typed[fi]);
+        // Its transitions, logged as the process logs them.
+        while let Some(ev) = estimator.pop_event() {
+            porter_estimator::log_event(&ev);
+        }
         let at = (i, e.header.stamp_ns);
         rep.judge(
             &mut cmp,

@@ -87,6 +87,9 @@ pub(super) fn replay(cfg: &Config, s: &Streams) -> Result<ProcessReport, RecordE
             },
         }
         let mut out = g.step(r.sample_ns);
+        if let Some(ev) = g.pop_event() {
+            porter_mpc::node::log_event(&ev);
+        }
         out.step_time_ns = r.step_time_ns;
         g.on_published(r.sample_ns.saturating_add(r.step_time_ns));
         if !complete {
