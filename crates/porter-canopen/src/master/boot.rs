@@ -1,0 +1,300 @@
+//! Boot: the SDO configuration each node gets ([`boot_sequence`]), its steps sent and
+//! answered, NMT start, and a reboot of the network.
+
+use super::*;
+
+/// One SDO transfer of the boot configuration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SdoStep {
+    /// Expedited download.
+    Write { addr: ObjAddr, data: SdoData },
+    /// Upload, and require `value & mask == expected` (checks the drive matches the config).
+    Check {
+        addr: ObjAddr,
+        expected: u32,
+        mask: u32,
+    },
+}
+
+impl SdoStep {
+    pub const fn addr(&self) -> ObjAddr {
+        match *self {
+            Self::Write { addr, .. } | Self::Check { addr, .. } => addr,
+        }
+    }
+}
+
+fn check(index: u16, sub: u8, expected: u32) -> SdoStep {
+    SdoStep::Check {
+        addr: ObjAddr::new(index, sub),
+        expected,
+        mask: u32::MAX,
+    }
+}
+
+fn write(index: u16, sub: u8, data: SdoData) -> SdoStep {
+    SdoStep::Write {
+        addr: ObjAddr::new(index, sub),
+        data,
+    }
+}
+
+fn check_map(steps: &mut Vec<SdoStep>, index: u16, map: &[u32]) {
+    steps.push(check(index, 0, map.len() as u32));
+    for (i, &e) in map.iter().enumerate() {
+        steps.push(check(index, i as u8 + 1, e));
+    }
+}
+
+/// The SDO transfers the master performs on a node after its boot-up, in order. The PDO
+/// mapping is checked, not written (see docs/can-protocol.md); the safety objects are
+/// written last, right before NMT start, so a drive is never started half-configured.
+pub fn boot_sequence(params: &ProtocolParams, role: NodeRole) -> Vec<SdoStep> {
+    let mut s = Vec::with_capacity(32);
+    match role {
+        NodeRole::Drive(axis) => {
+            let d = params.drive(axis);
+            s.push(SdoStep::Check {
+                addr: ObjAddr::new(od::DEVICE_TYPE, 0),
+                expected: 402,
+                mask: 0xFFFF,
+            });
+            s.push(check(od::RATED_TORQUE, 0, d.rated_torque_mnm));
+            s.push(check(od::POSITION_ENCODER_RESOLUTION, 1, d.counts_per_rev));
+            s.push(check(od::POSITION_ENCODER_RESOLUTION, 2, 1));
+            check_map(&mut s, od::TPDO1_MAP, &od::DRIVE_TPDO1_MAP);
+            check_map(&mut s, od::TPDO2_MAP, &od::DRIVE_TPDO2_MAP);
+            check_map(&mut s, od::RPDO1_MAP, &od::DRIVE_RPDO1_MAP);
+            s.push(check(
+                od::TPDO1_COMM,
+                2,
+                u32::from(od::TRANSMISSION_SYNC_EVERY),
+            ));
+            s.push(check(
+                od::TPDO2_COMM,
+                2,
+                u32::from(od::TRANSMISSION_SYNC_EVERY),
+            ));
+            s.push(check(
+                od::RPDO1_COMM,
+                2,
+                u32::from(od::TRANSMISSION_SYNC_EVERY),
+            ));
+            s.push(write(od::MODES_OF_OPERATION, 0, SdoData::i8(od::MODE_CST)));
+            s.push(SdoStep::Check {
+                addr: ObjAddr::new(od::MODES_OF_OPERATION_DISPLAY, 0),
+                expected: od::MODE_CST as u32,
+                mask: 0xFF,
+            });
+            s.push(write(
+                od::QUICK_STOP_OPTION,
+                0,
+                SdoData::i16(od::QUICK_STOP_TO_DISABLED),
+            ));
+            s.push(write(
+                od::ABORT_CONNECTION_OPTION,
+                0,
+                SdoData::i16(od::ABORT_CONNECTION_QUICK_STOP),
+            ));
+            s.push(write(
+                od::ERROR_BEHAVIOUR,
+                1,
+                SdoData::u8(od::ERROR_BEHAVIOUR_NO_CHANGE),
+            ));
+            s.push(write(
+                od::RPDO1_COMM,
+                5,
+                SdoData::u16(params.drive_rpdo_timeout_ms),
+            ));
+            let consumer = u32::from(params.master_node.get()) << 16
+                | u32::from(params.drive_heartbeat_consumer_ms);
+            s.push(write(
+                od::CONSUMER_HEARTBEAT_TIME,
+                1,
+                SdoData::u32(consumer),
+            ));
+            s.push(write(
+                od::PRODUCER_HEARTBEAT_TIME,
+                0,
+                SdoData::u16(params.node_heartbeat_ms),
+            ));
+        }
+        NodeRole::Imu => {
+            check_map(&mut s, od::TPDO1_MAP, &od::IMU_TPDO1_MAP);
+            check_map(&mut s, od::TPDO2_MAP, &od::IMU_TPDO2_MAP);
+            s.push(check(
+                od::TPDO1_COMM,
+                2,
+                u32::from(od::TRANSMISSION_SYNC_EVERY),
+            ));
+            s.push(check(
+                od::TPDO2_COMM,
+                2,
+                u32::from(od::TRANSMISSION_SYNC_EVERY),
+            ));
+            s.push(write(
+                od::PRODUCER_HEARTBEAT_TIME,
+                0,
+                SdoData::u16(params.node_heartbeat_ms),
+            ));
+        }
+        NodeRole::Master => {}
+    }
+    s
+}
+
+impl Master {
+    /// Restarts the boot of every node (NMT reset communication to all), e.g. after a
+    /// configuration failure was fixed. The quick-stop latch is not touched.
+    pub fn reboot(&mut self, now_ns: u64) {
+        self.broadcast_reset = true;
+        for n in &mut self.nodes {
+            n.phase = NodePhase::WaitingBootUp;
+            n.outstanding = None;
+            n.send_reset = false;
+            n.send_start = false;
+            n.last_reset_ns = Some(now_ns);
+            n.bootup_deadline_ns = now_ns.saturating_add(ms(self.cfg.bootup_wait_ms));
+            n.last_hb_ns = None;
+            n.hb_lost = false;
+            n.tpdo_lost = false;
+            n.missed_cycles = 0;
+        }
+    }
+
+    pub(super) fn on_sdo_response(
+        &mut self,
+        node: NodeId,
+        resp: SdoResponse,
+    ) -> Result<(), RxError> {
+        let addr = resp.addr();
+        let Some(i) = self.slot_of(node) else {
+            sat_inc(&mut self.counters.sdo_unexpected);
+            return Err(RxError::SdoUnexpected { node, addr });
+        };
+        let n = &mut self.nodes[i];
+        if n.phase != NodePhase::Configuring || n.outstanding != Some(addr) {
+            sat_inc(&mut self.counters.sdo_unexpected);
+            return Err(RxError::SdoUnexpected { node, addr });
+        }
+        let Some(&step) = n.steps.get(n.step) else {
+            sat_inc(&mut self.counters.sdo_unexpected);
+            return Err(RxError::SdoUnexpected { node, addr });
+        };
+        n.outstanding = None;
+        let failure = match (step, resp) {
+            (_, SdoResponse::Abort { code, .. }) => {
+                sat_inc(&mut n.sdo_aborts);
+                sat_inc(&mut self.counters.sdo_aborts);
+                Some(BootFailure::SdoAbort { addr, code })
+            }
+            (SdoStep::Write { .. }, SdoResponse::DownloadAck { .. }) => None,
+            (SdoStep::Check { expected, mask, .. }, SdoResponse::Upload { data, .. }) => {
+                let got = data.as_u32();
+                (got & mask != expected & mask).then_some(BootFailure::Mismatch {
+                    addr,
+                    expected,
+                    got,
+                })
+            }
+            _ => Some(BootFailure::Protocol { addr }),
+        };
+        let n = &mut self.nodes[i];
+        match failure {
+            None => {
+                n.step += 1;
+                n.attempts = 0;
+            }
+            Some(failure) => {
+                n.phase = NodePhase::Failed;
+                n.failure = Some(failure);
+                self.event(MasterEvent::BootFailed { node, failure });
+            }
+        }
+        Ok(())
+    }
+
+    pub(super) fn boot_tick<const N: usize>(
+        &mut self,
+        i: usize,
+        now_ns: u64,
+        out: &mut FrameBuf<N>,
+    ) {
+        let node = self.nodes[i].id;
+        match self.nodes[i].phase {
+            NodePhase::WaitingBootUp => {
+                let n = &mut self.nodes[i];
+                if n.send_reset || now_ns >= n.bootup_deadline_ns {
+                    n.send_reset = false;
+                    n.last_reset_ns = Some(now_ns);
+                    n.bootup_deadline_ns = now_ns.saturating_add(ms(self.cfg.bootup_wait_ms));
+                    sat_inc(&mut n.bootup_resets);
+                    self.push(out, encode_nmt(NmtCommand::ResetCommunication, Some(node)));
+                    self.event(MasterEvent::ResetCommunicationSent { node });
+                }
+            }
+            NodePhase::Configuring => {
+                let n = &mut self.nodes[i];
+                if let Some(addr) = n.outstanding {
+                    if now_ns < n.sdo_deadline_ns {
+                        return;
+                    }
+                    sat_inc(&mut self.counters.sdo_timeouts);
+                    if n.attempts < self.cfg.sdo_retries {
+                        n.attempts += 1;
+                        let attempt = n.attempts;
+                        sat_inc(&mut self.counters.sdo_retries);
+                        self.event(MasterEvent::SdoRetry {
+                            node,
+                            addr,
+                            attempt,
+                        });
+                        self.send_step(i, now_ns, out);
+                    } else {
+                        // The node went away mid-configuration: start its boot over.
+                        n.phase = NodePhase::WaitingBootUp;
+                        n.outstanding = None;
+                        n.send_reset = true;
+                        self.event(MasterEvent::SdoTimeout { node, addr });
+                    }
+                } else if n.step < n.steps.len() {
+                    self.send_step(i, now_ns, out);
+                } else {
+                    n.phase = NodePhase::Operational;
+                    n.started_ns = now_ns;
+                    // Heartbeat monitoring starts with the start: the producer was just configured.
+                    n.last_hb_ns = Some(now_ns);
+                    n.missed_cycles = 0;
+                    self.push(out, encode_nmt(NmtCommand::Start, Some(node)));
+                    self.event(MasterEvent::Started { node });
+                }
+            }
+            NodePhase::Operational => {
+                if core::mem::take(&mut self.nodes[i].send_start) {
+                    self.push(out, encode_nmt(NmtCommand::Start, Some(node)));
+                }
+            }
+            NodePhase::Failed => {}
+        }
+    }
+
+    pub(super) fn send_step<const N: usize>(
+        &mut self,
+        i: usize,
+        now_ns: u64,
+        out: &mut FrameBuf<N>,
+    ) {
+        let n = &mut self.nodes[i];
+        let Some(&step) = n.steps.get(n.step) else {
+            return;
+        };
+        let req = match step {
+            SdoStep::Write { addr, data } => SdoRequest::Download { addr, data },
+            SdoStep::Check { addr, .. } => SdoRequest::Upload { addr },
+        };
+        n.outstanding = Some(step.addr());
+        n.sdo_deadline_ns = now_ns.saturating_add(ms(self.cfg.sdo_timeout_ms));
+        let f = encode_sdo_request(n.id, &req);
+        self.push(out, f);
+    }
+}
