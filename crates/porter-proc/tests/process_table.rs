@@ -29,6 +29,14 @@ fn values<'a>(d: &'a [(String, String)], key: &str) -> Vec<&'a str> {
         .collect()
 }
 
+/// The units the process table names.
+fn table_units() -> BTreeSet<String> {
+    PROCESSES
+        .iter()
+        .filter_map(|p| p.unit.map(str::to_owned))
+        .collect()
+}
+
 #[test]
 fn every_unit_runs_a_table_process_and_every_table_unit_exists() {
     let mut seen = BTreeSet::new();
@@ -98,10 +106,7 @@ fn every_unit_runs_a_table_process_and_every_table_unit_exists() {
             assert!(limit.is_empty(), "{file}: LimitRTPRIO= on a normal process");
         }
     }
-    let table: BTreeSet<String> = PROCESSES
-        .iter()
-        .filter_map(|p| p.unit.map(str::to_owned))
-        .collect();
+    let table = table_units();
     assert_eq!(seen, table, "systemd/*.service against the table's units");
 }
 
@@ -114,10 +119,7 @@ fn the_targets_want_every_process_unit() {
             wanted.extend(w.split_whitespace().map(str::to_owned));
         }
     }
-    let table: BTreeSet<String> = PROCESSES
-        .iter()
-        .filter_map(|p| p.unit.map(str::to_owned))
-        .collect();
+    let table = table_units();
     assert_eq!(
         wanted, table,
         "Wants= of porter.target and porter-sim.target"

@@ -119,7 +119,7 @@ pub fn run_with_ipc(
     iface: &str,
     duration: Option<Duration>,
     ipc: &IpcConfig,
-    realtime: Option<&porter_config::ProcessRealtime>,
+    realtime: &porter_config::ProcessRealtime,
 ) -> anyhow::Result<RunSummary> {
     let bus =
         CanBus::open(iface).with_context(|| format!("cannot open CAN interface {iface:?}"))?;
@@ -178,9 +178,7 @@ pub fn run_with_ipc(
         tips_logged: 0,
     };
     // Start-up ran at the normal scheduler (see porter_proc::realtime::enter).
-    if let Some(rt) = realtime {
-        porter_proc::realtime::apply(process::SIM, rt);
-    }
+    porter_proc::realtime::apply(process::SIM, realtime);
     let now = monotonic_ns();
     sh.start_ns = now;
     // The plant's clock starts at power-on: samples on its control-period grid from there.

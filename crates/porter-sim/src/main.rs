@@ -13,7 +13,6 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use porter_sim::paper::Scenario;
 use porter_sim::scenario::LiveScenario;
 
 #[derive(Parser)]
@@ -60,35 +59,7 @@ impl PayloadDesignArg {
 #[derive(Subcommand)]
 enum Command {
     /// Reproduce Fig. 7, 8, 10 (and fig7 with the printed weights) offline.
-    Paper {
-        /// Output directory.
-        #[arg(long, default_value = "out/paper")]
-        out: PathBuf,
-        /// Scenarios to run (default: all).
-        #[arg(long = "scenario", value_enum)]
-        scenarios: Vec<Scenario>,
-        /// Plant model.
-        #[arg(long, value_enum, default_value = "ideal")]
-        plant: Plant,
-        /// With --plant full: also the DEGRADED run (fig7's command, the MPC dies at the turn
-        /// start, control falls back to the conventional (5)); on by default when no
-        /// --scenario is given.
-        #[arg(long)]
-        degraded: bool,
-        /// The MPC preset of fig7 and fig8 (a name of [mpc.presets.*]; default: `paper`, the
-        /// paper's MPC, on the ideal plant; the configuration's mpc.preset on the whole robot).
-        #[arg(long)]
-        preset: Option<String>,
-        /// fig7 with each of these presets, side by side: presets.png, presets.json and a
-        /// table (default when no --scenario is given: the plant's default preset, fast-20ms,
-        /// fast-10ms; `--compare none` skips it).
-        #[arg(long, value_delimiter = ',')]
-        compare: Vec<String>,
-        /// The bag the MPC and control plan with (default: payload.design of the
-        /// configuration; docs/payload.md).
-        #[arg(long, value_enum)]
-        payload_design: Option<PayloadDesignArg>,
-    },
+    Paper(commands::paper::PaperArgs),
     /// Emulate the three CiA 402 drives and the IMU on a CAN interface, with the plant
     /// (wheels + roll axis) integrated at plant.rate_hz behind them. Runs until SIGTERM /
     /// SIGINT or --duration; exits 0 with a one-line summary on stdout.
@@ -189,24 +160,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let (specs, duration) = drives_args.unwrap_or_default();
             commands::drives::run_drives(&cfg, iface, &specs, duration)
         }
-        Command::Paper {
-            out,
-            scenarios,
-            plant,
-            degraded,
-            preset,
-            compare,
-            payload_design,
-        } => commands::paper::run(
-            cfg,
-            out,
-            scenarios,
-            plant,
-            degraded,
-            preset,
-            compare,
-            payload_design,
-        ),
+        Command::Paper(args) => commands::paper::run(cfg, args),
         Command::Scenario {
             scenario,
             out,

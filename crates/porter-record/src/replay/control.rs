@@ -12,7 +12,7 @@ use porter_config::Config;
 use porter_control::Controller;
 use porter_topics::Header;
 
-use super::{PUBLISHER_FIELDS, ProcessReport, REPLAYERS, Streams};
+use super::{PUBLISHER_FIELDS, ProcessReport, Replayer, Streams};
 use crate::RecordError;
 use crate::compare::{Comparison, to_value};
 
@@ -61,8 +61,12 @@ impl Feed {
     }
 }
 
-pub(super) fn replay(cfg: &Config, s: &Streams) -> Result<ProcessReport, RecordError> {
-    let mut rep = ProcessReport::new(&REPLAYERS[2]);
+pub(super) fn replay(
+    replayer: &Replayer,
+    cfg: &Config,
+    s: &Streams,
+) -> Result<ProcessReport, RecordError> {
+    let mut rep = ProcessReport::new(replayer);
     rep.excluded_fields = vec![
         "header.stamp_ns (the publish time)",
         "header.seq (the publisher's counter)",

@@ -11,13 +11,17 @@ use std::collections::HashMap;
 use porter_config::Config;
 use porter_estimator::Estimator;
 
-use super::{PUBLISHER_FIELDS, ProcessReport, REPLAYERS, Streams};
+use super::{PUBLISHER_FIELDS, ProcessReport, Replayer, Streams};
 use crate::RecordError;
 use crate::compare::{Comparison, to_value};
 
-pub(super) fn replay(cfg: &Config, s: &Streams) -> Result<ProcessReport, RecordError> {
+pub(super) fn replay(
+    replayer: &Replayer,
+    cfg: &Config,
+    s: &Streams,
+) -> Result<ProcessReport, RecordError> {
     let (frames, estimates) = (&s.frames, &s.estimates);
-    let mut rep = ProcessReport::new(&REPLAYERS[0]);
+    let mut rep = ProcessReport::new(replayer);
     rep.excluded_fields = vec![
         "header.stamp_ns (the publish time; the library's is the frame's stamp)",
         "header.seq (the publisher's counter)",

@@ -55,7 +55,7 @@ pub struct Replayer {
     pub process: &'static str,
     /// The library entry point fed.
     pub library: &'static str,
-    replay: fn(&Config, &Streams) -> Result<ProcessReport, RecordError>,
+    replay: fn(&Replayer, &Config, &Streams) -> Result<ProcessReport, RecordError>,
 }
 
 /// The replayed processes, in the report's order.
@@ -334,7 +334,7 @@ pub fn replay(rec: &Recording, config: Option<&Config>) -> Result<ReplayReport, 
     };
     let processes = REPLAYERS
         .iter()
-        .map(|r| (r.replay)(&cfg, &streams))
+        .map(|r| (r.replay)(r, &cfg, &streams))
         .collect::<Result<Vec<_>, _>>()?;
     Ok(ReplayReport {
         recording: recording_report(rec, &cfg, config_source),

@@ -8,13 +8,17 @@ use porter_config::Config;
 use porter_mpc::node::ReferenceGenerator;
 use porter_topics::{Generator, StateEstimate};
 
-use super::{PUBLISHER_FIELDS, ProcessReport, REPLAYERS, Streams, last_at_or_before};
+use super::{PUBLISHER_FIELDS, ProcessReport, Replayer, Streams, last_at_or_before};
 use crate::RecordError;
 use crate::compare::{Comparison, to_value};
 
-pub(super) fn replay(cfg: &Config, s: &Streams) -> Result<ProcessReport, RecordError> {
+pub(super) fn replay(
+    replayer: &Replayer,
+    cfg: &Config,
+    s: &Streams,
+) -> Result<ProcessReport, RecordError> {
     let (estimates, motions, refs) = (&s.estimates.typed, &s.motions.typed, &s.references);
-    let mut rep = ProcessReport::new(&REPLAYERS[1]);
+    let mut rep = ProcessReport::new(replayer);
     rep.excluded_fields = vec![
         "header.stamp_ns (the publish time)",
         "header.seq (the publisher's counter)",

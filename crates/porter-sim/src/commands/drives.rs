@@ -43,7 +43,7 @@ pub fn run_drives(
     let robot = SimulatedRobot::new(params, cfg.robot, cfg.plant, schedule);
     // $PORTER_IOX2_ROOT, else ipc.root of the configuration (the installed robot PC's).
     let ipc = porter_topics::IpcConfig::resolve_or(None, Some(&cfg.ipc.root))?;
-    let summary = drives::run_with_ipc(robot, &iface, duration, &ipc, Some(&cfg.realtime.sim))?;
+    let summary = drives::run_with_ipc(robot, &iface, duration, &ipc, &cfg.realtime.sim)?;
     tracing::info!(%summary, "porter-sim drives: done");
     println!("porter-sim drives: {summary}");
     Ok(())

@@ -11,18 +11,49 @@ use porter_sim::report;
 use super::UsageError;
 use crate::{PayloadDesignArg, Plant};
 
+/// The command line of `porter-sim paper`.
+#[derive(clap::Args)]
+pub struct PaperArgs {
+    /// Output directory.
+    #[arg(long, default_value = "out/paper")]
+    pub out: PathBuf,
+    /// Scenarios to run (default: all).
+    #[arg(long = "scenario", value_enum)]
+    pub scenarios: Vec<Scenario>,
+    /// Plant model.
+    #[arg(long, value_enum, default_value = "ideal")]
+    pub plant: Plant,
+    /// With --plant full: also the DEGRADED run (fig7's command, the MPC dies at the turn
+    /// start, control falls back to the conventional (5)); on by default when no
+    /// --scenario is given.
+    #[arg(long)]
+    pub degraded: bool,
+    /// The MPC preset of fig7 and fig8 (a name of [mpc.presets.*]; default: `paper`, the
+    /// paper's MPC, on the ideal plant; the configuration's mpc.preset on the whole robot).
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// fig7 with each of these presets, side by side: presets.png, presets.json and a
+    /// table (default when no --scenario is given: the plant's default preset, fast-20ms,
+    /// fast-10ms; `--compare none` skips it).
+    #[arg(long, value_delimiter = ',')]
+    pub compare: Vec<String>,
+    /// The bag the MPC and control plan with (default: payload.design of the
+    /// configuration; docs/payload.md).
+    #[arg(long, value_enum)]
+    pub payload_design: Option<PayloadDesignArg>,
+}
+
 /// `porter-sim paper`: the figures offline, on the paper's ideal plant or the whole robot.
-#[allow(clippy::too_many_arguments)]
-pub fn run(
-    cfg: porter_config::Config,
-    out: PathBuf,
-    scenarios: Vec<Scenario>,
-    plant: Plant,
-    degraded: bool,
-    preset: Option<String>,
-    compare: Vec<String>,
-    payload_design: Option<PayloadDesignArg>,
-) -> anyhow::Result<()> {
+pub fn run(cfg: porter_config::Config, args: PaperArgs) -> anyhow::Result<()> {
+    let PaperArgs {
+        out,
+        scenarios,
+        plant,
+        degraded,
+        preset,
+        compare,
+        payload_design,
+    } = args;
     let mut cfg = cfg;
     if let Some(d) = payload_design {
         cfg.payload.design = d.design();
