@@ -4,7 +4,7 @@
 # Cargo resolves features per invocation: over the packages it selects, and with the
 # dev-dependencies only when a test or bench target is among them. Two invocations that select
 # differently rebuild every crate whose features come out different. Measured on a clean clone
-# (two cores): after `cargo test --release -p porter-sim --test working_set` (194 crates, 176 s),
+# (two cores): after `cargo test --release -p porter-simrobot --test working_set` (194 crates, 176 s),
 # the vcan step's `cargo build --release -p porter-canio -p porter-sim ...` rebuilt 140 crates
 # (252 s: syn, proc-macro2, bitflags, libc ... with other features, and all that depends on
 # them), `-p porter-e2e --no-run` 39 more (130 s), the perf gate's selections 86 more (160 s).
@@ -16,7 +16,7 @@
 #                                               (bin, test, bench) whose name matches
 
 # The integration tests of porter-e2e (the vcan and systemd suites run them from release
-# builds), the release-only test of porter-sim and the benchmarks of the perf gate.
+# builds), the release-only test of porter-simrobot and the benchmarks of the perf gate.
 porter_release_targets() {
     local root f
     root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -143,7 +143,7 @@ pub fn check_decoders(f: &CanFrame, p: &ProtocolParams) {
         Ok(Message::Sync) => assert!(codec::decode_sync(f).is_ok()),
         Ok(Message::Heartbeat { node, state }) => {
             assert_eq!(codec::decode_heartbeat(f), Ok((node, state)));
-            assert!(p.role_of(node).is_some());
+            assert!(p.kind_of(node).is_some());
         }
         Ok(Message::Emcy { node, emcy }) => assert_eq!(codec::decode_emcy(f), Ok((node, emcy))),
         Ok(Message::SdoRequest { node, req }) => {
@@ -172,7 +172,7 @@ pub fn check_decoders(f: &CanFrame, p: &ProtocolParams) {
             if let Some(n) = NodeId::new(node_byte)
                 && !matches!(kind, CobKind::Other | CobKind::Time)
             {
-                assert!(p.role_of(n).is_none(), "{f}: node {n} is known");
+                assert!(p.kind_of(n).is_none(), "{f}: node {n} is known");
             }
         }
         Err(_) => {}
@@ -454,7 +454,7 @@ impl Bus {
         );
         let _ = self.master.status(self.now);
         let _ = self.master.next_deadline_ns();
-        let _ = self.master.quick_stop_reason();
+        let _ = self.master.quick_stop_cause();
     }
 
     fn inject(&mut self, f: CanFrame) {

@@ -11,6 +11,7 @@
 //!
 //! `cargo bench -p porter-canio --bench latency [-- CYCLES]`
 
+use porter_topics::testing::print_percentiles;
 use std::time::Instant;
 
 use porter_canbus::{Rx, classify_frame};
@@ -25,19 +26,6 @@ use porter_topics::{
 };
 
 const WARMUP: usize = 1_000;
-
-fn percentiles(name: &str, samples_ns: &mut [u64]) {
-    samples_ns.sort_unstable();
-    let at = |q: f64| samples_ns[((samples_ns.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
-    println!(
-        "{name:<36} n={:<6} p50 {:>7.2} µs  p90 {:>7.2} µs  p99 {:>7.2} µs  max {:>8.1} µs",
-        samples_ns.len(),
-        at(0.50),
-        at(0.90),
-        at(0.99),
-        at(1.0)
-    );
-}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let cycles: usize = std::env::args()
@@ -155,8 +143,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "porter-canio in-process latency ({cycles} cycles after {WARMUP} warm-up, 8 TPDOs per cycle, \
          one in-process subscriber)"
     );
-    percentiles("last TPDO -> SensorFrame published", &mut last_tpdo);
-    percentiles("8 TPDOs -> SensorFrame published", &mut whole);
-    percentiles("SYNC tick (on_tick + flush)", &mut tick_ns);
+    print_percentiles("last TPDO -> SensorFrame published", &mut last_tpdo);
+    print_percentiles("8 TPDOs -> SensorFrame published", &mut whole);
+    print_percentiles("SYNC tick (on_tick + flush)", &mut tick_ns);
     Ok(())
 }

@@ -16,6 +16,7 @@
 //! `tests/vcan/with-vcan -- <bench binary> [CYCLES] [--flap]` (`--flap`: also `ip link set
 //! vcan0 down` / `up` for 0.5 s, needs root). Without vcan0 it prints "skipped" and exits 0.
 
+use porter_topics::testing::print_percentiles;
 use std::io::{BufRead, BufReader};
 use std::os::fd::AsFd;
 use std::process::{Child, Command, Stdio};
@@ -84,23 +85,6 @@ struct Side {
     last_frame: Option<SensorFrame>,
     last_status: Option<DriveStatus>,
     recording: bool,
-}
-
-fn percentiles(name: &str, samples_ns: &mut [u64]) {
-    if samples_ns.is_empty() {
-        println!("{name:<44} no samples");
-        return;
-    }
-    samples_ns.sort_unstable();
-    let at = |q: f64| samples_ns[((samples_ns.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
-    println!(
-        "{name:<44} n={:<6} p50 {:>8.1} µs  p90 {:>8.1} µs  p99 {:>8.1} µs  max {:>8.1} µs",
-        samples_ns.len(),
-        at(0.50),
-        at(0.90),
-        at(0.99),
-        at(1.0)
-    );
 }
 
 impl Side {
@@ -444,14 +428,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "canio up (first DriveStatus) {started_ms:.0} ms after spawn; drives enabled {enabled_ms:.0} ms after power-on"
     );
-    percentiles("last TPDO -> SensorFrame published", &mut side.lat_publish);
-    percentiles(
+    print_percentiles("last TPDO -> SensorFrame published", &mut side.lat_publish);
+    print_percentiles(
         "last TPDO -> SensorFrame received here",
         &mut side.lat_receive,
     );
-    percentiles("SYNC period (canio's SYNC stamps)", &mut canio_period_ns);
-    percentiles("SYNC period (arrival at the drives)", &mut period_ns);
-    percentiles("this side's 1 ms ticks (environment)", &mut side.tick_gaps);
+    print_percentiles("SYNC period (canio's SYNC stamps)", &mut canio_period_ns);
+    print_percentiles("SYNC period (arrival at the drives)", &mut period_ns);
+    print_percentiles("this side's 1 ms ticks (environment)", &mut side.tick_gaps);
     println!(
         "SYNC period mean {mean:.2} µs over {} consecutive cycles; {:.2} % within 1 % of 2000 µs",
         periods.len(),
@@ -575,7 +559,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         |_| false,
     );
     let last = side.last_status.expect("status");
-    let words: Vec<u16> = side.drives.iter().map(|d| d.status().controlword).collect();
+    let words: Vec<u16> = side
+        .drives
+        .iter()
+        .map(|d| d.snapshot().controlword)
+        .collect();
     let states: Vec<State> = side.drives.iter().map(|d| d.state()).collect();
     println!(
         "SIGTERM: exit {:?} after {:.0} ms; last DriveStatus phase {:?} reason {:?}; drives' last controlword {:x?}, states {:?}",

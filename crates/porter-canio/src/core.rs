@@ -762,7 +762,7 @@ impl CanioCore {
         }
         (0..NODE_COUNT).all(|i| {
             self.master
-                .node_status(i, now_ns)
+                .node_report(i, now_ns)
                 .is_some_and(|n| map::nodes_operational(core::slice::from_ref(&n)))
         })
     }
@@ -786,7 +786,7 @@ impl CanioCore {
     fn apply_causes(&mut self) {
         match self.causes.first() {
             Some(cause) => {
-                if self.master.quick_stop_reason().is_none() {
+                if self.master.quick_stop_cause().is_none() {
                     self.requested_cause = Some(cause);
                 }
                 self.master.request_quick_stop();

@@ -20,7 +20,7 @@ impl core::fmt::Display for Hex16 {
 }
 
 fn role(params: &ProtocolParams, node: NodeId) -> &'static str {
-    role_name(params.role_of(node))
+    role_name(params.kind_of(node))
 }
 
 /// canio's log of its events: one fixed line per event, SYNC overruns at most once a second

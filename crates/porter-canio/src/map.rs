@@ -3,8 +3,8 @@
 //! out, so the tests check them number by number.
 
 use porter_canopen::cia402::State;
-use porter_canopen::master::{IMU_SLOT, NODE_COUNT as MASTER_NODES, NodePhase, NodeStatus};
-use porter_canopen::{NmtState as CoNmt, NodeId, NodeRole as CoRole, QuickStopReason as CoReason};
+use porter_canopen::master::{IMU_SLOT, NODE_COUNT as MASTER_NODES, NodePhase, NodeReport};
+use porter_canopen::{NmtState as CoNmt, NodeId, NodeKind, QuickStopCause};
 use porter_canopen::{SensorCycle, TorqueCommand};
 use porter_topics::{
     ActuatorCommand, Cia402State, Drive, DriveFeedback, ImuFeedback, MasterPhase, NmtState,
@@ -108,8 +108,8 @@ pub fn cia402_state(s: Option<State>) -> Cia402State {
 }
 
 /// One node's status. `last_emcy_stamp_ns` is canio's (the master keeps no EMCY time).
-pub fn node_status(n: &NodeStatus, last_emcy_stamp_ns: u64) -> TopicNode {
-    let drive = matches!(n.role, CoRole::Drive(_));
+pub fn node_status(n: &NodeReport, last_emcy_stamp_ns: u64) -> TopicNode {
+    let drive = matches!(n.kind, NodeKind::Drive(_));
     let mut t = TopicNode {
         heartbeat_age_ns: n.heartbeat_age_ns.unwrap_or(u64::MAX),
         last_emcy_stamp_ns,
@@ -132,7 +132,7 @@ pub fn node_status(n: &NodeStatus, last_emcy_stamp_ns: u64) -> TopicNode {
 
 /// The master's quick-stop reason in the payload's terms. `imu` is the IMU's node id: anything
 /// that concerns the IMU is [`QuickStopReason::ImuLost`]. `requested` is what canio itself
-/// asked the quick stop for ([`CoReason::Requested`] does not say).
+/// asked the quick stop for ([`QuickStopCause::Requested`] does not say).
 ///
 /// - a drive in Fault, a drive that left Operation enabled by itself, a drive that rebooted or
 ///   reports pre-operational/stopped → `DriveFault` (the drive says it is not following);
@@ -140,7 +140,7 @@ pub fn node_status(n: &NodeStatus, last_emcy_stamp_ns: u64) -> TopicNode {
 /// - bus-off (and the interface going down, which canio reports to the master as bus-off) →
 ///   `BusDown`.
 pub fn quick_stop_reason(
-    r: CoReason,
+    r: QuickStopCause,
     imu: NodeId,
     requested: Option<QuickStopReason>,
 ) -> QuickStopReason {
@@ -148,20 +148,22 @@ pub fn quick_stop_reason(
         return QuickStopReason::ImuLost;
     }
     match r {
-        CoReason::CommandStale => QuickStopReason::CommandStale,
-        CoReason::DriveFault(_)
-        | CoReason::DriveStopped(_)
-        | CoReason::NodeRebooted(_)
-        | CoReason::NodeNotOperational(_) => QuickStopReason::DriveFault,
-        CoReason::HeartbeatLost(_) | CoReason::TpdoLost(_) => QuickStopReason::HeartbeatLost,
-        CoReason::BusOff => QuickStopReason::BusDown,
-        CoReason::Requested => requested.unwrap_or(QuickStopReason::SafetyState),
+        QuickStopCause::CommandStale => QuickStopReason::CommandStale,
+        QuickStopCause::DriveFault(_)
+        | QuickStopCause::DriveStopped(_)
+        | QuickStopCause::NodeRebooted(_)
+        | QuickStopCause::NodeNotOperational(_) => QuickStopReason::DriveFault,
+        QuickStopCause::HeartbeatLost(_) | QuickStopCause::TpdoLost(_) => {
+            QuickStopReason::HeartbeatLost
+        }
+        QuickStopCause::BusOff => QuickStopReason::BusDown,
+        QuickStopCause::Requested => requested.unwrap_or(QuickStopReason::SafetyState),
     }
 }
 
 /// Where the master is, from the nodes' boot phases (the bus-level phases `Recovering` and
 /// `Stopped` are canio's, see [`crate::CanioCore`]).
-pub fn boot_phase(nodes: &[NodeStatus]) -> MasterPhase {
+pub fn boot_phase(nodes: &[NodeReport]) -> MasterPhase {
     if nodes.iter().any(|n| n.phase == NodePhase::WaitingBootUp) {
         MasterPhase::Booting
     } else if nodes
@@ -175,34 +177,34 @@ pub fn boot_phase(nodes: &[NodeStatus]) -> MasterPhase {
 }
 
 /// Every node started, heard and delivering: the data on the bus can be trusted.
-pub fn nodes_operational(nodes: &[NodeStatus]) -> bool {
+pub fn nodes_operational(nodes: &[NodeReport]) -> bool {
     nodes
         .iter()
         .all(|n| n.phase == NodePhase::Operational && !n.heartbeat_lost && !n.tpdo_lost)
 }
 
 /// Short role name of a node for logs (`wheel_left`, …, `imu`, `master`).
-pub fn role_name(role: Option<CoRole>) -> &'static str {
+pub fn role_name(role: Option<NodeKind>) -> &'static str {
     match role {
-        Some(CoRole::Drive(a)) => Drive::ALL[a.index()].name(),
-        Some(CoRole::Imu) => "imu",
-        Some(CoRole::Master) => "master",
+        Some(NodeKind::Drive(a)) => Drive::ALL[a.index()].name(),
+        Some(NodeKind::Imu) => "imu",
+        Some(NodeKind::Master) => "master",
         None => "unknown",
     }
 }
 
 /// The same reason as a short text for logs (the payload's name, e.g. `heartbeat-lost`).
-pub fn master_reason_name(r: CoReason) -> &'static str {
+pub fn master_reason_name(r: QuickStopCause) -> &'static str {
     match r {
-        CoReason::CommandStale => "command-stale",
-        CoReason::DriveFault(_) => "drive-fault",
-        CoReason::DriveStopped(_) => "drive-stopped",
-        CoReason::HeartbeatLost(_) => "heartbeat-lost",
-        CoReason::TpdoLost(_) => "tpdo-lost",
-        CoReason::NodeRebooted(_) => "node-rebooted",
-        CoReason::NodeNotOperational(_) => "node-not-operational",
-        CoReason::BusOff => "bus-off",
-        CoReason::Requested => "requested",
+        QuickStopCause::CommandStale => "command-stale",
+        QuickStopCause::DriveFault(_) => "drive-fault",
+        QuickStopCause::DriveStopped(_) => "drive-stopped",
+        QuickStopCause::HeartbeatLost(_) => "heartbeat-lost",
+        QuickStopCause::TpdoLost(_) => "tpdo-lost",
+        QuickStopCause::NodeRebooted(_) => "node-rebooted",
+        QuickStopCause::NodeNotOperational(_) => "node-not-operational",
+        QuickStopCause::BusOff => "bus-off",
+        QuickStopCause::Requested => "requested",
     }
 }
 
@@ -278,27 +280,48 @@ mod tests {
         let n = NodeId::must;
         let imu = n(4);
         let m = |r| quick_stop_reason(r, imu, None);
-        assert_eq!(m(CoReason::CommandStale), QuickStopReason::CommandStale);
-        assert_eq!(m(CoReason::DriveFault(n(1))), QuickStopReason::DriveFault);
-        assert_eq!(m(CoReason::DriveStopped(n(2))), QuickStopReason::DriveFault);
-        assert_eq!(m(CoReason::NodeRebooted(n(3))), QuickStopReason::DriveFault);
         assert_eq!(
-            m(CoReason::NodeNotOperational(n(3))),
+            m(QuickStopCause::CommandStale),
+            QuickStopReason::CommandStale
+        );
+        assert_eq!(
+            m(QuickStopCause::DriveFault(n(1))),
             QuickStopReason::DriveFault
         );
         assert_eq!(
-            m(CoReason::HeartbeatLost(n(2))),
+            m(QuickStopCause::DriveStopped(n(2))),
+            QuickStopReason::DriveFault
+        );
+        assert_eq!(
+            m(QuickStopCause::NodeRebooted(n(3))),
+            QuickStopReason::DriveFault
+        );
+        assert_eq!(
+            m(QuickStopCause::NodeNotOperational(n(3))),
+            QuickStopReason::DriveFault
+        );
+        assert_eq!(
+            m(QuickStopCause::HeartbeatLost(n(2))),
             QuickStopReason::HeartbeatLost
         );
-        assert_eq!(m(CoReason::TpdoLost(n(1))), QuickStopReason::HeartbeatLost);
-        assert_eq!(m(CoReason::HeartbeatLost(imu)), QuickStopReason::ImuLost);
-        assert_eq!(m(CoReason::TpdoLost(imu)), QuickStopReason::ImuLost);
-        assert_eq!(m(CoReason::NodeRebooted(imu)), QuickStopReason::ImuLost);
-        assert_eq!(m(CoReason::BusOff), QuickStopReason::BusDown);
-        assert_eq!(m(CoReason::Requested), QuickStopReason::SafetyState);
+        assert_eq!(
+            m(QuickStopCause::TpdoLost(n(1))),
+            QuickStopReason::HeartbeatLost
+        );
+        assert_eq!(
+            m(QuickStopCause::HeartbeatLost(imu)),
+            QuickStopReason::ImuLost
+        );
+        assert_eq!(m(QuickStopCause::TpdoLost(imu)), QuickStopReason::ImuLost);
+        assert_eq!(
+            m(QuickStopCause::NodeRebooted(imu)),
+            QuickStopReason::ImuLost
+        );
+        assert_eq!(m(QuickStopCause::BusOff), QuickStopReason::BusDown);
+        assert_eq!(m(QuickStopCause::Requested), QuickStopReason::SafetyState);
         assert_eq!(
             quick_stop_reason(
-                CoReason::Requested,
+                QuickStopCause::Requested,
                 imu,
                 Some(QuickStopReason::CommandDisabled)
             ),

@@ -14,11 +14,10 @@ use iceoryx2::waitset::WaitSetAttachmentError;
 use porter_canbus::{BusIoError, CanBus, Sent};
 use porter_canio::sys::{SyncTimer, iface_is_up};
 use porter_canio::{CanioCore, EventLog, Flushed, TxOutcome};
-use porter_proc::Throttle;
+use porter_proc::{Input, Throttle};
 use porter_topics::{
-    ACTUATOR_COMMAND, ActuatorCommand, CallbackProgression, DriveStatus, Exit, Fd, Payload,
-    Publisher, SAFETY_STATE, SafetyState, SensorFrame, Subscriber, TopicsError, monotonic_ns,
-    run as run_waitset, waitset,
+    ActuatorCommand, CallbackProgression, DriveStatus, Exit, Fd, Payload, Publisher, SafetyState,
+    SensorFrame, Subscriber, TopicsError, monotonic_ns, run as run_waitset, waitset,
 };
 
 /// Reopen attempts while the interface is down (DESIGN: 100–200 ms).
@@ -57,12 +56,8 @@ pub fn run(
     let timer_guard = ws
         .attach_notification(&timer_fd)
         .map_err(attach("the SYNC timer"))?;
-    let command_guard = ws
-        .attach_notification(&ports.command)
-        .map_err(ports.command.attach_error())?;
-    let safety_guard = ws
-        .attach_notification(&ports.safety)
-        .map_err(ports.safety.attach_error())?;
+    let mut command_in = Input::attach(&ws, &ports.command)?;
+    let mut safety_in = Input::attach(&ws, &ports.safety)?;
 
     if let Some(b) = &bus
         && !iface_is_up(b.as_fd(), iface).unwrap_or(true)
@@ -113,21 +108,13 @@ pub fn run(
                     if on_readable(&mut core, ports, b, now, &mut trouble) == Flushed::Down {
                         (down, stop) = (true, true);
                     }
-                } else if id.has_event_from(&command_guard) {
-                    match ports.command.latest() {
-                        Ok(Some(cmd)) => core.on_command(now, &cmd),
-                        Ok(None) => {}
-                        Err(e) => {
-                            tracing::warn!(error = %e, topic = ACTUATOR_COMMAND.name(), "reading")
-                        }
+                } else if command_in.woke(&id) {
+                    if let Some(cmd) = command_in.latest() {
+                        core.on_command(now, &cmd);
                     }
-                } else if id.has_event_from(&safety_guard) {
-                    match ports.safety.latest() {
-                        Ok(Some(s)) => core.on_safety_state(now, &s),
-                        Ok(None) => {}
-                        Err(e) => {
-                            tracing::warn!(error = %e, topic = SAFETY_STATE.name(), "reading")
-                        }
+                } else if safety_in.woke(&id) {
+                    if let Some(s) = safety_in.latest() {
+                        core.on_safety_state(now, &s);
                     }
                 } else if let Some(g) = &reopen_guard
                     && id.has_event_from(g)

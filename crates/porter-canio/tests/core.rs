@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{MS, Rig, command};
+use common::{MS, Rig, Stepped, command};
 use porter_canbus::{BusErrorFrame, Rx};
 use porter_canio::{CanioEvent, CoreConfig};
 use porter_canopen::cia402::{State, cw};
@@ -280,7 +280,7 @@ fn a_non_finite_command_is_refused_counted_and_ages_into_stale() {
     r.boot();
     r.command = Some(command([1.0, 1.0, 1.0], 0));
     r.run_for(10 * MS);
-    let target = r.drives[2].status().target_torque;
+    let target = r.drives[2].snapshot().target_torque;
     assert_eq!(target, 50, "1 N·m on the 20 N·m posture drive = 50 ‰");
     r.command = Some(command([1.0, 1.0, f64::NAN], 0));
     for _ in 0..5 {
@@ -304,7 +304,7 @@ fn a_non_finite_command_is_refused_counted_and_ages_into_stale() {
         }
     ));
     assert_eq!(
-        r.drives[2].status().target_torque,
+        r.drives[2].snapshot().target_torque,
         50,
         "previous command kept"
     );
@@ -624,7 +624,7 @@ fn shutdown_sends_the_quick_stop_with_the_next_sync() {
     r.step();
     assert!(r.core.shutdown_done());
     for i in 0..3 {
-        assert_eq!(r.drives[i].status().controlword, cw::QUICK_STOP);
+        assert_eq!(r.drives[i].snapshot().controlword, cw::QUICK_STOP);
         assert!(matches!(
             r.drives[i].state(),
             State::QuickStopActive | State::SwitchOnDisabled
@@ -693,7 +693,7 @@ fn a_required_safety_state_holds_zero_torque_until_it_arrives_and_quick_stops_wh
     assert!(r.core.master().all_enabled());
     assert_eq!(reason(&r), QuickStopReason::None);
     for d in &r.drives {
-        assert_eq!(d.status().target_torque, 0, "held at zero");
+        assert_eq!(d.snapshot().target_torque, 0, "held at zero");
     }
     // The first safety state (OK): the torques pass.
     let ok = safety(SafetyLevel::Ok);
@@ -702,7 +702,7 @@ fn a_required_safety_state_holds_zero_torque_until_it_arrives_and_quick_stops_wh
         r.command = Some(command([1.5, -2.0, 3.0], 0));
         r.step();
     }
-    assert!(r.drives[0].status().target_torque > 0, "torque passes");
+    assert!(r.drives[0].snapshot().target_torque > 0, "torque passes");
     assert_eq!(reason(&r), QuickStopReason::None);
     // It goes stale: latched quick stop.
     r.run_for(60 * MS);

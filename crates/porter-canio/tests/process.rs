@@ -5,6 +5,7 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use porter_topics::testing::sigterm_and_wait;
 use porter_topics::{
     BusState, DRIVE_STATUS, DriveStatus, IpcNode, MasterPhase, QuickStopReason, SENSOR_FRAME,
     ScratchRoot, missing,
@@ -103,27 +104,13 @@ fn waiting_for_the_interface_it_reports_down_and_stops_on_sigterm() {
     // The subscriber buffers 32 samples; count what fits, at least: the rest were overwritten.
     assert!(n >= 30, "{n} frames ({hz:.0} Hz)");
 
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let t = Instant::now();
-    let code = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s.code();
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(5),
-            "no exit after SIGTERM"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    };
+    let (code, err) = sigterm_and_wait(child, Duration::from_secs(5));
     assert_eq!(code, Some(0));
     let mut final_status = None;
     status.drain(|s| final_status = Some(*s)).unwrap();
     let s = final_status.expect("a last DriveStatus");
     assert_eq!(s.phase(), Some(MasterPhase::Stopped));
     assert_eq!(s.quick_stop(), Some(QuickStopReason::Shutdown));
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
     assert!(err.contains("canio started"), "{err}");
     assert!(err.contains("waiting for it"), "{err}");
     assert!(err.contains("canio stopped"), "{err}");

@@ -9,7 +9,7 @@ use core::fmt;
 
 use crate::frame::{CanFrame, CobKind, NodeId, classify, cob, cob_id};
 use crate::pdo::{self, DriveRpdo1, DriveTpdo1, DriveTpdo2, ImuTpdo1, ImuTpdo2};
-use crate::scaling::{NodeRole, ProtocolParams};
+use crate::scaling::{NodeKind, ProtocolParams};
 use crate::sdo::{self, SdoRequest, SdoResponse};
 
 /// Which frame of the catalogue a decoder expected; used in error messages.
@@ -322,20 +322,20 @@ pub fn decode_message(f: &CanFrame, params: &ProtocolParams) -> Result<Message, 
         CobKind::Sync => decode_sync(f).map(|()| Message::Sync),
         CobKind::Time | CobKind::Other => Err(unknown),
         CobKind::Heartbeat(node) => {
-            params.role_of(node).ok_or(unknown)?;
+            params.kind_of(node).ok_or(unknown)?;
             decode_heartbeat(f).map(|(node, state)| Message::Heartbeat { node, state })
         }
-        CobKind::Emcy(node) => match params.role_of(node) {
+        CobKind::Emcy(node) => match params.kind_of(node) {
             None => Err(unknown),
-            Some(NodeRole::Master) => Err(DecodeError::UnexpectedFunction {
+            Some(NodeKind::Master) => Err(DecodeError::UnexpectedFunction {
                 cob_id: f.id(),
                 node,
             }),
             Some(_) => decode_emcy(f).map(|(node, emcy)| Message::Emcy { node, emcy }),
         },
-        CobKind::SdoRx(node) => match params.role_of(node) {
+        CobKind::SdoRx(node) => match params.kind_of(node) {
             None => Err(unknown),
-            Some(NodeRole::Master) => Err(DecodeError::UnexpectedFunction {
+            Some(NodeKind::Master) => Err(DecodeError::UnexpectedFunction {
                 cob_id: f.id(),
                 node,
             }),
@@ -343,9 +343,9 @@ pub fn decode_message(f: &CanFrame, params: &ProtocolParams) -> Result<Message, 
                 sdo::decode_sdo_request(f).map(|(node, req)| Message::SdoRequest { node, req })
             }
         },
-        CobKind::SdoTx(node) => match params.role_of(node) {
+        CobKind::SdoTx(node) => match params.kind_of(node) {
             None => Err(unknown),
-            Some(NodeRole::Master) => Err(DecodeError::UnexpectedFunction {
+            Some(NodeKind::Master) => Err(DecodeError::UnexpectedFunction {
                 cob_id: f.id(),
                 node,
             }),
@@ -354,26 +354,26 @@ pub fn decode_message(f: &CanFrame, params: &ProtocolParams) -> Result<Message, 
             }
         },
         CobKind::Tpdo(n, node) | CobKind::Rpdo(n, node) => {
-            let role = params.role_of(node).ok_or(unknown)?;
+            let kind = params.kind_of(node).ok_or(unknown)?;
             let tx = matches!(classify(f.id()), CobKind::Tpdo(..));
             let bad = DecodeError::UnexpectedFunction {
                 cob_id: f.id(),
                 node,
             };
-            match (role, tx, n) {
-                (NodeRole::Drive(_), true, 1) => {
+            match (kind, tx, n) {
+                (NodeKind::Drive(_), true, 1) => {
                     pdo::decode_drive_tpdo1(f).map(|(node, pdo)| Message::DriveTpdo1 { node, pdo })
                 }
-                (NodeRole::Drive(_), true, 2) => {
+                (NodeKind::Drive(_), true, 2) => {
                     pdo::decode_drive_tpdo2(f).map(|(node, pdo)| Message::DriveTpdo2 { node, pdo })
                 }
-                (NodeRole::Drive(_), false, 1) => {
+                (NodeKind::Drive(_), false, 1) => {
                     pdo::decode_drive_rpdo1(f).map(|(node, pdo)| Message::DriveRpdo1 { node, pdo })
                 }
-                (NodeRole::Imu, true, 1) => {
+                (NodeKind::Imu, true, 1) => {
                     pdo::decode_imu_tpdo1(f).map(|(node, pdo)| Message::ImuTpdo1 { node, pdo })
                 }
-                (NodeRole::Imu, true, 2) => {
+                (NodeKind::Imu, true, 2) => {
                     pdo::decode_imu_tpdo2(f).map(|(node, pdo)| Message::ImuTpdo2 { node, pdo })
                 }
                 _ => Err(bad),

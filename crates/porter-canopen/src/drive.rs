@@ -72,9 +72,10 @@ pub struct ActualValues {
     pub torque_nm: f64,
 }
 
-/// A snapshot for the simulator's status and for tests.
+/// The emulated drive's state, for the simulator's status and for tests (what the *device*
+/// holds; the master's view of the bus, published by canio, is `porter_topics::DriveStatus`).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DriveStatus {
+pub struct DriveSnapshot {
     pub nmt: DeviceNmt,
     pub state: State,
     pub statusword: u16,
@@ -329,8 +330,8 @@ impl Drive {
         self.app.statusword(&self.core.errors)
     }
 
-    pub fn status(&self) -> DriveStatus {
-        DriveStatus {
+    pub fn snapshot(&self) -> DriveSnapshot {
+        DriveSnapshot {
             nmt: self.core.nmt,
             state: self.app.state,
             statusword: self.statusword(),
@@ -854,7 +855,7 @@ mod tests {
         assert!(d.on_frame(7, &bad, &mut out).is_err());
         assert_eq!(out.as_slice()[0].id(), 0x081);
         assert_eq!(&out.as_slice()[0].data()[..2], &[0x10, 0x82]);
-        assert_eq!(d.status().counters.malformed, 1);
+        assert_eq!(d.snapshot().counters.malformed, 1);
     }
 
     #[test]
@@ -918,6 +919,6 @@ mod tests {
         rpdo(&mut d, 7, cw::DISABLE_VOLTAGE, 0);
         rpdo(&mut d, 8, cw::FAULT_RESET, 0);
         assert_eq!(d.state(), State::SwitchOnDisabled);
-        assert_eq!(d.status().fault_code, None);
+        assert_eq!(d.snapshot().fault_code, None);
     }
 }

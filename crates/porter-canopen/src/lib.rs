@@ -33,15 +33,17 @@ pub mod od;
 pub mod pdo;
 pub mod scaling;
 pub mod sdo;
+#[doc(hidden)]
+pub mod testing;
 
 pub use codec::{DecodeError, Emcy, Message, NmtCommand, NmtState, decode_message};
 pub use device::{DeviceCounters, DeviceNmt, TpdoFault};
-pub use drive::{ActualValues, Drive, DriveConfig, DriveStatus};
+pub use drive::{ActualValues, Drive, DriveConfig, DriveSnapshot};
 pub use frame::{CanFrame, CobKind, FrameBuf, FrameError, NodeId, TxBuf};
 pub use imu::{Imu, ImuConfig, ImuMeasurement};
 pub use master::{
     BootFailure, BusEvent, CommandError, Counters, DriveSample, ImuSample, Master, MasterConfig,
-    MasterEvent, MasterStatus, NodePhase, NodeStatus, QuickStopReason, ResetRefused, RxError,
+    MasterEvent, MasterStatus, NodePhase, NodeReport, QuickStopCause, ResetRefused, RxError,
     RxEvent, SdoStep, SensorCycle, TickOutput, TorqueCommand,
 };
-pub use scaling::{Axis, DriveParams, ImuParams, NodeRole, ParamsError, ProtocolParams};
+pub use scaling::{Axis, DriveParams, ImuParams, NodeKind, ParamsError, ProtocolParams};

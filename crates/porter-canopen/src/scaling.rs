@@ -33,9 +33,10 @@ impl Axis {
     }
 }
 
-/// What a node id is on this bus.
+/// What a node id is on this bus (a drive of an axis, the IMU, or canio itself). The topics
+/// index their four nodes by `porter_topics::NodeRole` instead, in the master's slot order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum NodeRole {
+pub enum NodeKind {
     Drive(Axis),
     Imu,
     /// canio itself (heartbeat producer only).
@@ -233,18 +234,18 @@ impl ProtocolParams {
         &self.drives[axis.index()]
     }
 
-    /// The role of a node id, `None` for a node not on this bus.
-    pub fn role_of(&self, node: NodeId) -> Option<NodeRole> {
+    /// What a node id is ([`NodeKind`]), `None` for a node not on this bus.
+    pub fn kind_of(&self, node: NodeId) -> Option<NodeKind> {
         if node == self.master_node {
-            return Some(NodeRole::Master);
+            return Some(NodeKind::Master);
         }
         if node == self.imu.node {
-            return Some(NodeRole::Imu);
+            return Some(NodeKind::Imu);
         }
         Axis::ALL
             .into_iter()
             .find(|a| self.drives[a.index()].node == node)
-            .map(NodeRole::Drive)
+            .map(NodeKind::Drive)
     }
 
     /// SYNC rate in Hz.
@@ -332,12 +333,12 @@ mod tests {
         assert_eq!(p.validate(), Ok(()));
         assert_eq!(p.sync_rate_hz(), 500.0);
         assert_eq!(
-            p.role_of(NodeId::must(3)),
-            Some(NodeRole::Drive(Axis::Posture))
+            p.kind_of(NodeId::must(3)),
+            Some(NodeKind::Drive(Axis::Posture))
         );
-        assert_eq!(p.role_of(NodeId::must(4)), Some(NodeRole::Imu));
-        assert_eq!(p.role_of(NodeId::must(127)), Some(NodeRole::Master));
-        assert_eq!(p.role_of(NodeId::must(5)), None);
+        assert_eq!(p.kind_of(NodeId::must(4)), Some(NodeKind::Imu));
+        assert_eq!(p.kind_of(NodeId::must(127)), Some(NodeKind::Master));
+        assert_eq!(p.kind_of(NodeId::must(5)), None);
         // The paper's τ bound fits the posture drive's range.
         assert!(p.drive(Axis::Posture).rated_torque_mnm as f64 / 1000.0 >= 12.06);
     }

@@ -2,10 +2,10 @@
 
 mod common;
 
-use common::{Bench, End, MS};
+use common::{Bench, End, MS, Stepped};
 use porter_canopen::cia402::{State, cw};
 use porter_canopen::master::{
-    BootFailure, MasterConfig, MasterEvent, NodePhase, QuickStopReason, ResetRefused,
+    BootFailure, MasterConfig, MasterEvent, NodePhase, QuickStopCause, ResetRefused,
 };
 use porter_canopen::od::{ObjAddr, emcy_code};
 use porter_canopen::{
@@ -36,7 +36,7 @@ fn boots_to_operation_enabled_within_boot_timeout() {
     // The whole boot is SDO-bound: ~20 transfers per drive, one per SYNC period.
     assert!(t < 100 * MS, "enabled after {} ms", t / MS);
     for d in &b.drives {
-        let s = d.status();
+        let s = d.snapshot();
         assert_eq!(s.nmt, DeviceNmt::Operational);
         assert_eq!(s.state, State::OperationEnabled);
         assert_eq!(s.mode_of_operation, 10);
@@ -175,8 +175,8 @@ fn drive_quick_stops_on_its_own_when_master_heartbeat_stops() {
     // The master sees a drive that stopped itself and quick-stops the others.
     b.run_for(10 * MS);
     assert!(matches!(
-        b.master.quick_stop_reason(),
-        Some(QuickStopReason::DriveStopped(_))
+        b.master.quick_stop_cause(),
+        Some(QuickStopCause::DriveStopped(_))
     ));
     assert!(is_stopped(&b.drives[2]));
 }
@@ -232,8 +232,8 @@ fn lost_drive_heartbeat_is_reported_and_others_quick_stop() {
     );
     assert!(b.has_event(|e| matches!(e, MasterEvent::HeartbeatLost { node, .. } if *node == n(2))));
     assert_eq!(
-        b.master.quick_stop_reason(),
-        Some(QuickStopReason::HeartbeatLost(n(2)))
+        b.master.quick_stop_cause(),
+        Some(QuickStopCause::HeartbeatLost(n(2)))
     );
     let st = b.master.status(b.now);
     assert!(st.nodes[1].heartbeat_lost && st.nodes[1].heartbeat_age_ns.unwrap() > timeout);
@@ -252,7 +252,7 @@ fn lost_drive_heartbeat_is_reported_and_others_quick_stop() {
     b.drives[1].set_heartbeat_muted(false);
     b.run_for(100 * MS);
     assert!(b.has_event(|e| *e == MasterEvent::HeartbeatRestored { node: n(2) }));
-    assert!(b.master.quick_stop_reason().is_some());
+    assert!(b.master.quick_stop_cause().is_some());
     assert!(is_stopped(&b.drives[0]));
     b.master.request_reset().unwrap();
     assert!(b.run_until(100 * MS, |b| b.master.all_enabled()).is_some());
@@ -280,8 +280,8 @@ fn emcy_reaches_master_and_fault_quick_stops_the_rest() {
         |e| matches!(e, MasterEvent::Emcy { node, emcy } if *node == n(1) && emcy.code == 0x2310)
     ));
     assert_eq!(
-        b.master.quick_stop_reason(),
-        Some(QuickStopReason::DriveFault(n(1)))
+        b.master.quick_stop_cause(),
+        Some(QuickStopCause::DriveFault(n(1)))
     );
     assert!(is_stopped(&b.drives[1]) && is_stopped(&b.drives[2]));
 }
@@ -349,7 +349,7 @@ fn fault_reset_uses_rising_edge_and_waits_for_fault_to_clear() {
     assert!(first_shutdown >= left_fault);
     assert!(t > first_shutdown);
     assert!(b.has_event(|e| *e == MasterEvent::ResetDone));
-    assert_eq!(b.drives[2].status().fault_code, None);
+    assert_eq!(b.drives[2].snapshot().fault_code, None);
 }
 
 #[test]
@@ -363,12 +363,12 @@ fn stale_command_quick_stops_and_blocks_reset() {
     b.command = None;
     let t0 = b.now;
     let t = b
-        .run_until(100 * MS, |b| b.master.quick_stop_reason().is_some())
+        .run_until(100 * MS, |b| b.master.quick_stop_cause().is_some())
         .unwrap();
     let cycles = (t - t0) / b.params.sync_period_ns();
     assert_eq!(
-        b.master.quick_stop_reason(),
-        Some(QuickStopReason::CommandStale)
+        b.master.quick_stop_cause(),
+        Some(QuickStopCause::CommandStale)
     );
     assert!((10..=12).contains(&cycles), "stale after {cycles} cycles");
     b.run_for(6 * MS);
@@ -420,7 +420,7 @@ fn canio_restart_rides_through() {
     b.run_for(100 * MS);
     for d in &b.drives {
         assert!(is_stopped(d));
-        assert!(d.status().heartbeat_consumer_expired);
+        assert!(d.snapshot().heartbeat_consumer_expired);
     }
     // A new canio finds nodes that are alive but sends no boot-up: it resets and reconfigures them.
     b.master = porter_canopen::Master::new(b.params, MasterConfig::default()).unwrap();
@@ -442,7 +442,7 @@ fn bus_off_latches_and_restart_reboots_the_nodes() {
     b.master.on_bus_event(b.now, BusEvent::BusOff);
     b.filter = Box::new(|_, _, _, _| false);
     b.run_for(200 * MS);
-    assert_eq!(b.master.quick_stop_reason(), Some(QuickStopReason::BusOff));
+    assert_eq!(b.master.quick_stop_cause(), Some(QuickStopCause::BusOff));
     assert!(b.master.status(b.now).bus_off);
     assert_eq!(b.master.request_reset(), Err(ResetRefused::BusOff));
     for d in &b.drives {
@@ -538,8 +538,8 @@ fn lost_or_late_tpdos() {
         .unwrap();
     assert!(t - t0 <= 6 * b.params.sync_period_ns());
     assert!(matches!(
-        b.master.quick_stop_reason(),
-        Some(QuickStopReason::TpdoLost(_))
+        b.master.quick_stop_cause(),
+        Some(QuickStopCause::TpdoLost(_))
     ));
 }
 
@@ -652,7 +652,7 @@ fn a_tpdo_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
     assert_eq!(b.master.counters().tpdo_losses, 1);
     // Long enough for every drive's configuration to finish: still no latch, nothing enabled.
     b.run_for(300 * MS);
-    assert_eq!(b.master.quick_stop_reason(), None);
+    assert_eq!(b.master.quick_stop_cause(), None);
     assert!(b.master.status(b.now).nodes[3].tpdo_lost);
     for d in &b.drives {
         assert_ne!(d.state(), State::OperationEnabled, "node {}", d.node());
@@ -673,16 +673,16 @@ fn a_tpdo_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
         (enabled - back) / 1000
     );
     assert!(enabled - back <= 8 * b.params.sync_period_ns());
-    assert_eq!(b.master.quick_stop_reason(), None);
+    assert_eq!(b.master.quick_stop_cause(), None);
     // Once the drives have been enabled, the same loss latches as before.
     b.command = Some(TorqueCommand::default());
     b.run_for(20 * MS);
     b.imu.set_tpdo_fault(TpdoFault::Drop);
-    b.run_until(100 * MS, |b| b.master.quick_stop_reason().is_some())
+    b.run_until(100 * MS, |b| b.master.quick_stop_cause().is_some())
         .expect("latched after the first enable");
     assert_eq!(
-        b.master.quick_stop_reason(),
-        Some(QuickStopReason::TpdoLost(imu))
+        b.master.quick_stop_cause(),
+        Some(QuickStopCause::TpdoLost(imu))
     );
 }
 
@@ -708,7 +708,7 @@ fn a_heartbeat_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
         b.has_event(|e| matches!(e, MasterEvent::HeartbeatLost { node, .. } if *node == drive))
     })
     .expect("the loss is reported");
-    assert_eq!(b.master.quick_stop_reason(), None);
+    assert_eq!(b.master.quick_stop_cause(), None);
     assert!(b.master.status(b.now).nodes[1].heartbeat_lost);
     b.imu.set_tpdo_fault(TpdoFault::Normal);
     b.run_for(50 * MS);
@@ -720,5 +720,5 @@ fn a_heartbeat_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
     b.run_until(2000 * MS, |b| b.master.all_enabled())
         .expect("enabled once the heartbeat is back");
     assert!(b.has_event(|e| *e == MasterEvent::HeartbeatRestored { node: drive }));
-    assert_eq!(b.master.quick_stop_reason(), None);
+    assert_eq!(b.master.quick_stop_cause(), None);
 }

@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{Bench, MS};
+use common::{Bench, MS, Stepped};
 use porter_canopen::codec::{self, Emcy, NmtCommand, NmtState};
 use porter_canopen::master::{Master, MasterConfig};
 use porter_canopen::od::ObjAddr;

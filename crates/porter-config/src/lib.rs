@@ -185,6 +185,18 @@ pub struct Robot {
     pub g: f64,
 }
 
+impl Robot {
+    /// The values of Table I as printed (what config/porter.toml ships), for the tests that
+    /// check the equations against the paper.
+    pub const TABLE_1: Robot = Robot {
+        m: 17.76,
+        j: 1.12,
+        h: 0.31,
+        r: 0.10,
+        g: 9.81,
+    };
+}
+
 /// The closed roll loop the MPC predicts with, (6): a 2nd-order pole pair times a 1st-order lag.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -6,11 +6,11 @@ use std::time::Duration;
 
 use anyhow::Context;
 use porter_control::{ControlEvent, Controller};
-use porter_proc::Throttle;
+use porter_proc::{Input, Throttle};
 use porter_topics::{
-    ACTUATOR_COMMAND, ActuatorCommand, CallbackProgression, Exit, MOTION_COMMAND, MPC_REFERENCE,
-    MotionCommand, MpcReference, Publisher, Rates, SAFETY_STATE, STATE_ESTIMATE, SafetyState,
-    StateEstimate, Subscriber, monotonic_ns, run as run_waitset, waitset,
+    ACTUATOR_COMMAND, ActuatorCommand, CallbackProgression, Exit, MotionCommand, MpcReference,
+    Publisher, Rates, STATE_ESTIMATE, SafetyState, StateEstimate, Subscriber, monotonic_ns,
+    run as run_waitset, waitset,
 };
 
 pub struct Ports {
@@ -27,18 +27,10 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         .spec()
         .stale_after(rates)
         .unwrap_or(Duration::from_millis(10));
-    let estimate_guard = ws
-        .attach_deadline(&ports.estimate, stale)
-        .map_err(ports.estimate.attach_error())?;
-    let reference_guard = ws
-        .attach_notification(&ports.reference)
-        .map_err(ports.reference.attach_error())?;
-    let motion_guard = ws
-        .attach_notification(&ports.motion)
-        .map_err(ports.motion.attach_error())?;
-    let safety_guard = ws
-        .attach_notification(&ports.safety)
-        .map_err(ports.safety.attach_error())?;
+    let mut estimate_in = Input::attach_with_deadline(&ws, &ports.estimate, stale)?;
+    let mut reference_in = Input::attach(&ws, &ports.reference)?;
+    let mut motion_in = Input::attach(&ws, &ports.motion)?;
+    let mut safety_in = Input::attach(&ws, &ports.safety)?;
 
     let mut estimate_missing = false;
     // Missed estimate deadlines, logged at most once a second (a stalling machine misses one
@@ -46,37 +38,19 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
     let mut estimate_gaps = 0u64;
     let mut gap_log = Throttle::default();
     let mut publish_trouble = Throttle::default();
-    let mut receive_trouble = Throttle::default();
     let exit = run_waitset(&ws, |id| {
-        if id.has_event_from(&motion_guard) {
-            let r = ports.motion.drain(|m| core.on_motion(monotonic_ns(), m));
-            if let Err(e) = r
-                && let Some(held) = receive_trouble.hit_now()
-            {
-                tracing::warn!(held_back = held, error = %e, topic = MOTION_COMMAND.name(), "reading");
-            }
+        if motion_in.woke(&id) {
+            motion_in.drain(|m| core.on_motion(monotonic_ns(), m));
         }
-        if id.has_event_from(&safety_guard) {
-            let r = ports.safety.drain(|s| core.on_safety(monotonic_ns(), s));
-            if let Err(e) = r
-                && let Some(held) = receive_trouble.hit_now()
-            {
-                tracing::warn!(held_back = held, error = %e, topic = SAFETY_STATE.name(), "reading");
-            }
+        if safety_in.woke(&id) {
+            safety_in.drain(|s| core.on_safety(monotonic_ns(), s));
             report_events(&mut core);
         }
-        if id.has_event_from(&reference_guard) {
-            let r = ports
-                .reference
-                .drain(|m| core.on_reference(monotonic_ns(), m));
-            if let Err(e) = r
-                && let Some(held) = receive_trouble.hit_now()
-            {
-                tracing::warn!(held_back = held, error = %e, topic = MPC_REFERENCE.name(), "reading");
-            }
+        if reference_in.woke(&id) {
+            reference_in.drain(|m| core.on_reference(monotonic_ns(), m));
         }
-        if id.has_event_from(&estimate_guard) {
-            let r = ports.estimate.drain(|e| {
+        if estimate_in.woke(&id) {
+            estimate_in.drain(|e| {
                 // Silent until the first enabled command (Controller::step says why).
                 let cmd = core.step(monotonic_ns(), e);
                 // Ports open and the first input in: ready (systemd), armed or not.
@@ -92,13 +66,8 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                 }
                 report_events(&mut core);
             });
-            if let Err(e) = r
-                && let Some(held) = receive_trouble.hit_now()
-            {
-                tracing::warn!(held_back = held, error = %e, topic = STATE_ESTIMATE.name(), "reading");
-            }
             estimate_missing = false;
-        } else if id.has_missed_deadline(&estimate_guard) && !estimate_missing {
+        } else if estimate_in.missed_deadline(&id) && !estimate_missing {
             // canio quick-stops on its own when the commands stop (can.command_stale_cycles).
             estimate_missing = true;
             estimate_gaps += 1;

@@ -86,7 +86,9 @@ pub struct ClosedLoop {
     pub last_command: ActuatorCommand,
 }
 
-fn torques(c: &ActuatorCommand) -> PlantTorques {
+/// The torques a command puts on the plant: its three torques when it is enabled, none when it
+/// is not (the drives are disabled).
+pub fn applied_torques(c: &ActuatorCommand) -> PlantTorques {
     if c.is_enabled() {
         PlantTorques {
             wheel_left: c.wheel_left_torque,
@@ -158,7 +160,7 @@ impl ClosedLoop {
         for _ in 0..self.plant_steps {
             self.plant.step(&self.applied, self.plant_dt);
         }
-        self.applied = torques(&cmd);
+        self.applied = applied_torques(&cmd);
         self.last_command = cmd;
         self.now_ns += self.control_ns;
     }

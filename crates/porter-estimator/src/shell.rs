@@ -4,10 +4,10 @@
 use std::time::Duration;
 
 use porter_estimator::Estimator;
-use porter_proc::Throttle;
+use porter_proc::{Input, Throttle};
 use porter_topics::{
-    CallbackProgression, Exit, Publisher, SENSOR_FRAME, STATE_ESTIMATE, SensorFrame, StateEstimate,
-    Subscriber, TopicsError, run as run_waitset, waitset,
+    CallbackProgression, Exit, Publisher, STATE_ESTIMATE, SensorFrame, StateEstimate, Subscriber,
+    TopicsError, run as run_waitset, waitset,
 };
 
 pub struct Ports {
@@ -22,7 +22,6 @@ struct Watch {
     flowing: bool,
     frames: u64,
     publish: Throttle,
-    receive: Throttle,
     /// Missed deadlines, and their log (one "stopped" line a second at most): a bus that
     /// stalls every few frames (a loaded machine) must not flood the journal with a stopped /
     /// resumed pair each time.
@@ -48,14 +47,12 @@ pub fn run(
     stale_after: Duration,
 ) -> Result<u64, TopicsError> {
     let ws = waitset()?;
-    let guard = ws
-        .attach_deadline(&ports.sensor, stale_after)
-        .map_err(ports.sensor.attach_error())?;
+    let mut sensor_in = Input::attach_with_deadline(&ws, &ports.sensor, stale_after)?;
     let mut watch = Watch::default();
     let exit = run_waitset(&ws, |id| {
-        if id.has_event_from(&guard) {
+        if sensor_in.woke(&id) {
             let before = watch.frames;
-            let drained = ports.sensor.drain(|frame| {
+            let drained = sensor_in.drain(|frame| {
                 let e = estimator.update(frame);
                 if let Err(err) = ports.estimate.publish(e)
                     && let Some(held) = watch.publish.hit_now()
@@ -64,18 +61,11 @@ pub fn run(
                 }
                 watch.on_estimate(&mut estimator);
             });
-            match drained {
-                Ok(wake) => {
-                    if wake.publisher_died {
-                        tracing::warn!("the sensor-frame publisher (canio) died");
-                    } else if wake.publisher_left {
-                        tracing::info!("the sensor-frame publisher (canio) left");
-                    }
-                }
-                Err(err) => {
-                    if let Some(held) = watch.receive.hit_now() {
-                        tracing::warn!(held_back = held, error = %err, topic = SENSOR_FRAME.name(), "reading");
-                    }
+            if let Some(wake) = drained {
+                if wake.publisher_died {
+                    tracing::warn!("the sensor-frame publisher (canio) died");
+                } else if wake.publisher_left {
+                    tracing::info!("the sensor-frame publisher (canio) left");
                 }
             }
             if watch.frames > before && !watch.flowing {
@@ -89,7 +79,7 @@ pub fn run(
                     porter_proc::sd::status(format_args!("estimating (sensor frames resumed)"));
                 }
             }
-        } else if id.has_missed_deadline(&guard) && watch.flowing {
+        } else if sensor_in.missed_deadline(&id) && watch.flowing {
             watch.flowing = false;
             watch.gaps += 1;
             if watch.gap_log.hit_now().is_some() {
@@ -108,6 +98,6 @@ pub fn run(
     if let Exit::Terminated { signal } = exit {
         tracing::info!(signal, "termination requested");
     }
-    drop(guard);
+    drop(sensor_in);
     Ok(watch.frames)
 }

@@ -95,13 +95,7 @@ mod tests {
     use super::*;
 
     fn table1() -> Robot {
-        Robot {
-            m: 17.76,
-            j: 1.12,
-            h: 0.31,
-            r: 0.10,
-            g: 9.81,
-        }
+        Robot::TABLE_1
     }
 
     #[test]

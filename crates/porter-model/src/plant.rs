@@ -518,13 +518,7 @@ mod tests {
     /// The shipped [robot] and [plant] values (config/porter.toml), roll friction off.
     fn plant() -> RobotPlant {
         RobotPlant::new(
-            Robot {
-                m: 17.76,
-                j: 1.12,
-                h: 0.31,
-                r: 0.10,
-                g: 9.81,
-            },
+            Robot::TABLE_1,
             Plant {
                 rate_hz: 1000.0,
                 wheel_inertia: 0.05,

@@ -5,13 +5,7 @@
 use nalgebra::Vector3;
 use porter_model::*;
 
-const P: Robot = Robot {
-    m: 17.76,
-    j: 1.12,
-    h: 0.31,
-    r: 0.10,
-    g: 9.81,
-};
+const P: Robot = Robot::TABLE_1;
 const LOOP: RollLoop = RollLoop {
     omega_r: 4.0 * std::f64::consts::PI,
     zeta_r: 0.95,

@@ -85,15 +85,7 @@ fn baseline(p: &MpcParams) -> MpcParams {
 /// 2.4e-6 off the optimum on fast-10ms's ill-conditioned rows 1 ms apart): what every
 /// variant's ΔU is compared with.
 fn tight(p: &MpcParams, tol: f64) -> MpcParams {
-    let mut p = p.clone();
-    p.solver.working_set = false;
-    p.solver.iterative_refinement = true;
-    p.solver.equilibrate = true;
-    p.solver.max_iter = 400;
-    p.solver.tol_gap_abs = tol;
-    p.solver.tol_gap_rel = tol;
-    p.solver.tol_feas = tol;
-    p
+    p.clone().complete_qp_reference(tol)
 }
 
 struct Row {

@@ -335,6 +335,20 @@ impl MpcParams {
         self
     }
 
+    /// The same design as a reference solve: the complete QP (no working set), iterative
+    /// refinement and equilibration on, up to 400 iterations, every tolerance at `tol`. What the
+    /// working set's answers are checked against (tests and benchmarks).
+    pub fn complete_qp_reference(mut self, tol: f64) -> Self {
+        self.solver.working_set = false;
+        self.solver.iterative_refinement = true;
+        self.solver.equilibrate = true;
+        self.solver.max_iter = 400;
+        self.solver.tol_gap_abs = tol;
+        self.solver.tol_gap_rel = tol;
+        self.solver.tol_feas = tol;
+        self
+    }
+
     /// N_m, the number of moves.
     pub fn n_moves(&self) -> usize {
         self.moves.len()

@@ -6,11 +6,10 @@
 use std::time::Duration;
 
 use porter_mpc::node::ReferenceGenerator;
-use porter_proc::Throttle;
+use porter_proc::{Input, Throttle};
 use porter_topics::{
-    CallbackProgression, Exit, FallbackKind, Generator, MOTION_COMMAND, MPC_REFERENCE,
-    MotionCommand, MpcReference, Publisher, STATE_ESTIMATE, StateEstimate, Subscriber, TopicsError,
-    monotonic_ns, run, waitset,
+    CallbackProgression, Exit, FallbackKind, Generator, MPC_REFERENCE, MotionCommand, MpcReference,
+    Publisher, StateEstimate, Subscriber, TopicsError, monotonic_ns, run, waitset,
 };
 
 pub struct Ports {
@@ -26,43 +25,29 @@ pub fn run_loop(
     generator: Generator,
 ) -> anyhow::Result<u64> {
     let ws = waitset()?;
-    let attach = |what| move |source| TopicsError::Attach { what, source };
-    let estimate_guard = ws
-        .attach_notification(&ports.estimate)
-        .map_err(ports.estimate.attach_error())?;
-    let motion_guard = ws
-        .attach_notification(&ports.motion)
-        .map_err(ports.motion.attach_error())?;
+    let mut estimate_in = Input::attach(&ws, &ports.estimate)?;
+    let mut motion_in = Input::attach(&ws, &ports.motion)?;
     let tick = ws
         .attach_interval(Duration::from_nanos(core.period_ns()))
-        .map_err(attach("the Ts interval"))?;
+        .map_err(|source| TopicsError::Attach {
+            what: "the Ts interval",
+            source,
+        })?;
     let mut solver_trouble = Throttle::default();
     let mut io_trouble = Throttle::default();
     let mut excess_trouble = Throttle::default();
     let mut steps = 0u64;
     let mut have_estimate = false;
     let exit = run(&ws, |id| {
+        let input_woke = estimate_in.woke(&id) || motion_in.woke(&id);
+        // The freshest inputs into the core (the older ones are consumed).
         let mut take_latest = |now: u64, core: &mut ReferenceGenerator| {
-            match ports.estimate.latest() {
-                Ok(Some(e)) => {
-                    have_estimate = true;
-                    core.on_estimate(&e);
-                }
-                Ok(None) => {}
-                Err(e) => {
-                    if let Some(n) = io_trouble.hit(now) {
-                        tracing::warn!(error = %e, suppressed = n, topic = STATE_ESTIMATE.name(), "reading");
-                    }
-                }
+            if let Some(e) = estimate_in.latest() {
+                have_estimate = true;
+                core.on_estimate(&e);
             }
-            match ports.motion.latest() {
-                Ok(Some(m)) => core.on_motion(now, &m),
-                Ok(None) => {}
-                Err(e) => {
-                    if let Some(n) = io_trouble.hit(now) {
-                        tracing::warn!(error = %e, suppressed = n, topic = MOTION_COMMAND.name(), "reading");
-                    }
-                }
+            if let Some(m) = motion_in.latest() {
+                core.on_motion(now, &m);
             }
         };
         if id.has_event_from(&tick) {
@@ -134,7 +119,7 @@ pub fn run_loop(
                     ));
                 }
             }
-        } else if id.has_event_from(&estimate_guard) || id.has_event_from(&motion_guard) {
+        } else if input_woke {
             take_latest(monotonic_ns(), &mut core);
         }
         CallbackProgression::Continue

@@ -16,6 +16,7 @@ use porter_config::Config;
 use porter_model::RollLoopModel;
 use porter_mpc::node::{MpcEvent, ReferenceGenerator};
 use porter_mpc::{Mpc, MpcInput, MpcParams};
+use porter_topics::testing::sigterm_and_wait;
 use porter_topics::{
     FallbackKind, Generator, IpcNode, MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference,
     STATE_ESTIMATE, ScratchRoot, SolverStatus, StateEstimate, estimate_valid, process,
@@ -64,7 +65,7 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
     (a.is_nan() && b.is_nan()) || (a - b).abs() <= tol
 }
 
-/// fig7 on the ideal plant (crates/porter-sim/src/paper.rs): the closed roll loop (6) on the
+/// fig7 on the ideal plant (crates/porter-simrobot/src/paper.rs): the closed roll loop (6) on the
 /// 1 ms grid, θ_ref held between samples. Estimates carry the plant's θ̈, θ̇, θ at k·Ts.
 #[test]
 fn fig7_references_equal_a_direct_mpc_rollout() {
@@ -486,25 +487,6 @@ fn spawn_mpc(root: &ScratchRoot, generator: &str) -> Child {
         .unwrap()
 }
 
-fn sigterm_and_wait(mut child: Child) -> (Option<i32>, String) {
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let t = Instant::now();
-    let code = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s.code();
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(10),
-            "no exit after SIGTERM"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    };
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
-    (code, err)
-}
-
 /// Every reference from seq 1 on, until `window` after the first one arrived: (references in
 /// order, how many arrived within the window, the window's measured length).
 fn collect(
@@ -545,7 +527,7 @@ fn the_binary_publishes_one_reference_per_ts_equal_to_the_core() {
     let (all, in_window, elapsed) = collect(&refs, &mut child, Duration::from_secs(3));
     let rate = in_window as f64 / elapsed.as_secs_f64();
     let stats = refs.stats();
-    let (code, err) = sigterm_and_wait(child);
+    let (code, err) = sigterm_and_wait(child, Duration::from_secs(10));
     stop.store(true, Ordering::Relaxed);
     let published = publishers.join().unwrap();
 
@@ -641,7 +623,7 @@ fn the_conventional_flag_publishes_equation_5() {
     let publishers = spawn_publishers(&root, stop.clone());
     let mut child = spawn_mpc(&root, "conventional");
     let (all, in_window, elapsed) = collect(&refs, &mut child, Duration::from_secs(1));
-    let (code, err) = sigterm_and_wait(child);
+    let (code, err) = sigterm_and_wait(child, Duration::from_secs(10));
     stop.store(true, Ordering::Relaxed);
     publishers.join().unwrap();
 

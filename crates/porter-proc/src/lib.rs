@@ -5,6 +5,7 @@
 //! SIGINT), 1 on a start-up or fatal error with the whole context chain on stderr, 2 on a bad
 //! command line (clap's own).
 
+mod input;
 pub mod privileges;
 pub mod realtime;
 pub mod sd;
@@ -12,6 +13,8 @@ pub mod sd;
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
+
+pub use input::{Input, drain_logged};
 
 use porter_config::Config;
 use porter_topics::IpcConfig;

@@ -10,7 +10,7 @@
 //!     target/e2e-artifacts/fig7-fast-20ms/out/fig7_topics.jsonl out.csv
 //! ```
 //!
-//! Made `crates/porter-sim/tests/data/live-rig-fig7-fast-20ms-mpc-inputs.csv`.
+//! Made `crates/porter-simrobot/tests/data/live-rig-fig7-fast-20ms-mpc-inputs.csv`.
 
 use std::fmt::Write as _;
 use std::path::Path;

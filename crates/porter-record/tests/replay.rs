@@ -17,9 +17,9 @@ use porter_model::plant::{PlantTorques, RobotPlant};
 use porter_mpc::node::ReferenceGenerator;
 use porter_record::{Recorder, RecorderOptions, ReplayReport, replay};
 use porter_topics::{
-    ACTUATOR_COMMAND, ActuatorCommand, DriveFeedback, Generator, Header, ImuFeedback,
-    MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, Payload, SAFETY_STATE,
-    SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel, SafetyState, SensorFrame, TOPICS, Topic,
+    ACTUATOR_COMMAND, DriveFeedback, Generator, Header, ImuFeedback, MOTION_COMMAND, MPC_REFERENCE,
+    MotionCommand, MpcReference, Payload, SAFETY_STATE, SENSOR_FRAME, STATE_ESTIMATE, SafetyLevel,
+    SafetyState, SensorFrame, TOPICS, Topic,
 };
 
 const BASE_NS: u64 = 10_000_000_000;
@@ -85,18 +85,6 @@ struct Run {
     /// The references as published.
     refs: Vec<MpcReference>,
     upright: bool,
-}
-
-fn torques(c: &ActuatorCommand) -> PlantTorques {
-    if c.is_enabled() {
-        PlantTorques {
-            wheel_left: c.wheel_left_torque,
-            wheel_right: c.wheel_right_torque,
-            posture: c.posture_torque,
-        }
-    } else {
-        PlantTorques::default()
-    }
 }
 
 fn live_run(twist: Twist) -> Run {
@@ -239,7 +227,10 @@ fn live_run(twist: Twist) -> Run {
                 }
                 // Silent until the first enabled command, as the process.
                 let cmd = control.step(tc, &e);
-                applied = cmd.as_ref().map_or_else(PlantTorques::default, torques);
+                applied = cmd.as_ref().map_or_else(
+                    PlantTorques::default,
+                    porter_control::tuning::applied_torques,
+                );
                 if let Some(cmd) = cmd {
                     let cmd = p_cmd.publish(tc + 1_000, cmd);
                     let mut json = serde_json::to_value(cmd).unwrap();

@@ -27,7 +27,7 @@ use porter_topics::{
     Subscriber, WaitSet, monotonic_ns, process,
 };
 
-use crate::bus_sim::{SimCounters, SimulatedRobot};
+use porter_simrobot::bus_sim::{SimCounters, SimulatedRobot};
 
 /// Wake-up period of the shell (the plant's steps are fixed by `plant.rate_hz`, whatever the
 /// wake-up jitter).

@@ -3,7 +3,7 @@
 //! and records every topic of the run.
 //!
 //! It waits until the stack is ready (every drive in Operation enabled, the estimate valid:
-//! [`crate::full::stack_ready`]), then plays the scenario's [`MotionProfile`], and writes:
+//! [`porter_simrobot::full::stack_ready`]), then plays the scenario's [`MotionProfile`], and writes:
 //! - `<name>_topics.jsonl`: every sample of every registry topic, one JSON object per line
 //!   (`{"topic", "rx_ns", "sample"}`), in the order received;
 //! - `<name>_samples.csv`, `<name>_fine.csv`, `<name>.png`: the paper's columns and plot, from
@@ -27,8 +27,8 @@ use porter_topics::{
     process, run as run_waitset, waitset,
 };
 
-use crate::paper::{SampleDiag, Trajectory};
-use crate::scenario::{LiveScenario, MotionProfile, Observation, tip_over, trajectory};
+use porter_simrobot::paper::{SampleDiag, Trajectory};
+use porter_simrobot::scenario::{LiveScenario, MotionProfile, Observation, tip_over, trajectory};
 
 /// How `porter-sim scenario` runs.
 #[derive(Debug, Clone)]
@@ -235,7 +235,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
 
             match phase {
                 Phase::WaitingReady => {
-                    if crate::full::stack_ready(&status, &estimate) {
+                    if porter_simrobot::full::stack_ready(&status, &estimate) {
                         let turn_ns = now + (profile.turn_start() * 1e9).round() as u64;
                         ready_after_s = (now - started_ns) as f64 * 1e-9;
                         tracing::info!(
@@ -256,7 +256,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                              porter-canio and porter-estimator running on this root?",
                             opt.ready_timeout.as_secs_f64(),
                             status.phase().map_or("?", |p| p.name()),
-                            crate::full::drives_text(&status),
+                            porter_simrobot::full::drives_text(&status),
                             estimate.header.is_valid(),
                             estimate.validity
                         );

@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use porter_sim::scenario::LiveScenario;
+use porter_simrobot::scenario::LiveScenario;
 
 #[derive(Parser)]
 #[command(version, about = "porter's simulated robot")]

@@ -7,7 +7,7 @@ use plotters::prelude::*;
 use plotters::style::FontStyle;
 use porter_config::Bounds;
 
-use crate::paper::Trajectory;
+use porter_simrobot::paper::Trajectory;
 
 const FONT: &str = "sans-serif";
 
@@ -36,7 +36,7 @@ struct Series<'a> {
 /// ZOH steps of a per-sample reference, drawn as a staircase.
 fn staircase(
     tr: &Trajectory,
-    f: impl Fn(&crate::paper::Row) -> f64,
+    f: impl Fn(&porter_simrobot::paper::Row) -> f64,
     t_end: f64,
 ) -> Vec<(f64, f64)> {
     let mut pts = Vec::new();
@@ -71,8 +71,9 @@ pub fn write_png(
     .map_err(|e| err(&e))?;
     let panels = body.split_evenly((2, 2));
 
-    let fine =
-        |f: fn(&crate::paper::Row) -> f64| tr.fine.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>();
+    let fine = |f: fn(&porter_simrobot::paper::Row) -> f64| {
+        tr.fine.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>()
+    };
     let hline = |y: f64| vec![(0.0, y), (t_end, y)];
     let blue = RGBColor(31, 119, 180);
     let red = RGBColor(214, 39, 40);
@@ -376,7 +377,7 @@ pub fn write_compare_png(
         RGBColor(255, 127, 14),
     ];
     let grey = RGBColor(90, 90, 90);
-    type Pick = fn(&crate::paper::Row) -> f64;
+    type Pick = fn(&porter_simrobot::paper::Row) -> f64;
     type Panel<'a> = (&'a str, &'a str, Pick, Option<(f64, f64)>);
     let specs: [Panel; 4] = [
         (
@@ -488,9 +489,9 @@ pub fn write_compare_png(
 /// shaded. The turn itself is in `<scenario>.png` (the four panels of Fig. 7).
 pub fn write_payload_png(
     cfg: &porter_config::Config,
-    sc: crate::paper::Scenario,
+    sc: porter_simrobot::paper::Scenario,
     _tr: &Trajectory,
-    obs: &[crate::scenario::PayloadObservation],
+    obs: &[porter_simrobot::scenario::PayloadObservation],
     path: &Path,
 ) -> Result<(), PlotError> {
     register_font();
@@ -556,7 +557,7 @@ pub fn write_payload_png(
         .legend(move |(x, y)| {
             Rectangle::new([(x, y - 5), (x + 20, y + 5)], band.mix(0.25).filled())
         });
-    type Pick = fn(&crate::scenario::PayloadObservation) -> f64;
+    type Pick = fn(&porter_simrobot::scenario::PayloadObservation) -> f64;
     let series: [(&str, RGBColor, Pick); 3] = [
         ("true bag", RGBColor(20, 20, 20), |p| p.bag),
         ("estimate", band, |p| p.estimate),

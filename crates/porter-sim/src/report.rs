@@ -6,8 +6,9 @@ use std::path::Path;
 
 use anyhow::Context;
 use porter_config::Config;
+use porter_simrobot::full::{DEGRADED_NAME, DEGRADED_TITLE, DegradedRun, FullRun};
 
-use crate::paper::{CSV_HEADER, Peak, Row, Summary, Trajectory};
+use porter_simrobot::paper::{CSV_HEADER, Peak, Row, Summary, Trajectory};
 
 pub fn write_csv(rows: &[Row], path: &Path) -> anyhow::Result<()> {
     let file =
@@ -274,8 +275,8 @@ pub struct PayloadReport {
 /// it is confident, what the MPC planned with) and `<scenario>_payload.json`.
 pub fn write_payload(
     cfg: &Config,
-    sc: crate::paper::Scenario,
-    run: &crate::full::FullRun,
+    sc: porter_simrobot::paper::Scenario,
+    run: &FullRun,
     dir: &Path,
 ) -> anyhow::Result<PayloadReport> {
     let path = dir.join(format!("{}_payload.csv", sc.name()));
@@ -319,7 +320,7 @@ pub fn write_payload(
 }
 
 /// The peak |τ| control asked for over the turn (t in [0, duration]) [N·m].
-pub fn peak_tau_demand_turn(cfg: &Config, run: &crate::full::FullRun) -> f64 {
+pub fn peak_tau_demand_turn(cfg: &Config, run: &FullRun) -> f64 {
     tau_demand_peak(cfg, run).demand.abs()
 }
 
@@ -341,7 +342,7 @@ pub struct TauDemandPeak {
 }
 
 /// The peak of [`peak_tau_demand_turn`] with its parts.
-pub fn tau_demand_peak(cfg: &Config, run: &crate::full::FullRun) -> TauDemandPeak {
+pub fn tau_demand_peak(cfg: &Config, run: &FullRun) -> TauDemandPeak {
     let mut best: Option<TauDemandPeak> = None;
     for (i, (o, c)) in run.observations.iter().zip(&run.control).enumerate() {
         if o.t < -1e-9 || o.t > cfg.scenario.duration + 1e-9 {
@@ -384,8 +385,8 @@ impl std::fmt::Display for TauDemandPeak {
 /// The figures of [`PayloadReport`] from a run's payload observations.
 pub fn payload_report(
     cfg: &Config,
-    sc: crate::paper::Scenario,
-    obs: &[crate::scenario::PayloadObservation],
+    sc: porter_simrobot::paper::Scenario,
+    obs: &[porter_simrobot::scenario::PayloadObservation],
 ) -> PayloadReport {
     let bag = sc.bag(cfg).unwrap_or(cfg.plant.payload.mass);
     let bag_in = obs.iter().position(|p| p.bag == bag && bag > 0.0);
@@ -443,4 +444,53 @@ pub fn payload_report(
         peak_tau_demand_turn: f64::NAN,
         line,
     }
+}
+
+/// Writes control's side of every period of `run` to `path`: its source, references, the
+/// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, and the
+/// plant's true ω, θ, q_y and τ.
+pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
+    let mut text = String::from(
+        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta\n",
+    );
+    for (o, c) in run.observations.iter().zip(&run.control) {
+        text += &format!(
+            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            o.t,
+            c.source.name(),
+            c.omega_ref,
+            c.theta_ref,
+            c.posture_demand,
+            o.truth.omega,
+            o.truth.q_y,
+            o.truth.tau,
+            c.tau_ff,
+            c.tau_fb,
+            c.theta_d,
+            o.truth.theta
+        );
+    }
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes `degraded_samples.csv`, `degraded_fine.csv`, `degraded.png` (the figures' columns and
+/// panels; ω_ref, θ_ref are control's), `degraded_whole.csv` (the whole run),
+/// `degraded_control.csv` (control's source and references every period) and `degraded.json`.
+pub fn write_degraded(cfg: &Config, d: &DegradedRun, dir: &Path) -> anyhow::Result<()> {
+    let tr = &d.run.trajectory;
+    let name = DEGRADED_NAME;
+    write_csv(&tr.samples, &dir.join(format!("{name}_samples.csv")))?;
+    write_csv(&tr.fine, &dir.join(format!("{name}_fine.csv")))?;
+    crate::plot::write_png(
+        tr,
+        &cfg.mpc.bounds,
+        DEGRADED_TITLE,
+        &dir.join(format!("{name}.png")),
+    )?;
+    crate::live::write_whole(&d.run.observations, &dir.join(format!("{name}_whole.csv")))?;
+    write_control_csv(&d.run, &dir.join(format!("{name}_control.csv")))?;
+    let path = dir.join(format!("{name}.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&d.report)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
 }

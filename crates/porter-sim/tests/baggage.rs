@@ -22,9 +22,9 @@
 use std::path::Path;
 
 use porter_config::{Config, PayloadDesign};
-use porter_sim::full;
-use porter_sim::paper::{Scenario, Summary};
 use porter_sim::report;
+use porter_simrobot::full;
+use porter_simrobot::paper::{Scenario, Summary};
 
 fn cfg() -> Config {
     Config::shipped().unwrap()

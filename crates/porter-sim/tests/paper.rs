@@ -4,7 +4,7 @@
 use std::process::Command;
 
 use porter_config::Config;
-use porter_sim::paper::{self, CSV_HEADER, Scenario, Summary};
+use porter_simrobot::paper::{self, CSV_HEADER, Scenario, Summary};
 
 /// The shipped configuration with the paper's MPC active, as `porter-sim paper` runs it.
 fn cfg() -> Config {

@@ -10,6 +10,7 @@
 //!
 //! `cargo bench -p porter-topics --bench roundtrip [-- SAMPLES]`
 
+use porter_topics::testing::print_percentiles;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -28,19 +29,6 @@ impl Drop for Echo {
         unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
         let _ = self.0.wait();
     }
-}
-
-fn percentiles(name: &str, samples_ns: &mut [u64]) {
-    samples_ns.sort_unstable();
-    let at = |q: f64| samples_ns[((samples_ns.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
-    println!(
-        "{name:<34} n={:<6} p50 {:>7.1} µs  p90 {:>7.1} µs  p99 {:>7.1} µs  max {:>8.1} µs",
-        samples_ns.len(),
-        at(0.50),
-        at(0.90),
-        at(0.99),
-        at(1.0)
-    );
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -147,9 +135,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .map(|n| n.get())
             .unwrap_or(0)
     );
-    percentiles("one hop (publish → peer receive)", &mut one_hop);
-    percentiles("round trip (two processes)", &mut round_trip);
-    percentiles("same process (publish → wake)", &mut same_process);
+    print_percentiles("one hop (publish → peer receive)", &mut one_hop);
+    print_percentiles("round trip (two processes)", &mut round_trip);
+    print_percentiles("same process (publish → wake)", &mut same_process);
     drop(echo);
     Ok(())
 }

@@ -186,6 +186,49 @@ pub mod testing {
         frame.header.set_valid(true);
         frame
     }
+
+    /// Prints one benchmark line: `name`, the count and the p50 / p90 / p99 / max of
+    /// `samples_ns` in µs (sorts them). The bench binaries' one format.
+    pub fn print_percentiles(name: &str, samples_ns: &mut [u64]) {
+        if samples_ns.is_empty() {
+            println!("{name:<44} no samples");
+            return;
+        }
+        samples_ns.sort_unstable();
+        let at =
+            |q: f64| samples_ns[((samples_ns.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
+        println!(
+            "{name:<44} n={:<6} p50 {:>8.1} µs  p90 {:>8.1} µs  p99 {:>8.1} µs  max {:>8.1} µs",
+            samples_ns.len(),
+            at(0.50),
+            at(0.90),
+            at(0.99),
+            at(1.0)
+        );
+    }
+
+    /// Sends SIGTERM to `child` (a process the test started, its stderr piped) and waits up to
+    /// `timeout` for it to exit (panics past it): its exit code and what it wrote to stderr.
+    pub fn sigterm_and_wait(
+        mut child: std::process::Child,
+        timeout: core::time::Duration,
+    ) -> (Option<i32>, String) {
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        let t = std::time::Instant::now();
+        let code = loop {
+            if let Some(s) = child.try_wait().expect("waiting for the child") {
+                break s.code();
+            }
+            assert!(t.elapsed() < timeout, "no exit {timeout:?} after SIGTERM");
+            std::thread::sleep(core::time::Duration::from_millis(5));
+        };
+        let mut err = String::new();
+        if let Some(mut stderr) = child.stderr.take() {
+            std::io::Read::read_to_string(&mut stderr, &mut err).expect("reading its stderr");
+        }
+        (code, err)
+    }
 }
 
 #[cfg(test)]

@@ -11,6 +11,17 @@ use common::Peer;
 use porter_topics::testing::sensor_frame_for;
 use porter_topics::*;
 
+/// The peer publishes 5 frames 1 ms apart once one subscriber is there.
+const PUBLISH_5: [&str; 7] = [
+    "publish",
+    "--count",
+    "5",
+    "--period-us",
+    "1000",
+    "--wait-subscribers",
+    "1",
+];
+
 const LONG: Duration = Duration::from_secs(20);
 
 fn node_of(nodes: &[NodeInfo], pid: i32) -> Option<&NodeInfo> {
@@ -187,19 +198,7 @@ fn sigkilled_publisher_is_cleaned_up_and_a_restart_rejoins() {
     };
 
     // First life: 5 frames, then it holds, alive, in its WaitSet.
-    let mut first = Peer::spawn(
-        &root,
-        &[
-            "publish",
-            "--count",
-            "5",
-            "--period-us",
-            "1000",
-            "--wait-subscribers",
-            "1",
-            "--hold",
-        ],
-    );
+    let mut first = Peer::spawn(&root, &[&PUBLISH_5[..], &["--hold"]].concat());
     first.expect("ready", LONG);
     let mut received = Vec::new();
     let mut died = false;
@@ -235,18 +234,7 @@ fn sigkilled_publisher_is_cleaned_up_and_a_restart_rejoins() {
     );
 
     // Second life: a new publisher on the same service; our subscriber keeps receiving.
-    let mut second = Peer::spawn(
-        &root,
-        &[
-            "publish",
-            "--count",
-            "5",
-            "--period-us",
-            "1000",
-            "--wait-subscribers",
-            "1",
-        ],
-    );
+    let mut second = Peer::spawn(&root, &PUBLISH_5);
     second.expect("ready", LONG);
     collect(10, &mut received, &mut died);
     assert!(second.wait(LONG).success());

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context;
-use porter_proc::Throttle;
+use porter_proc::{Throttle, drain_logged};
 use porter_topics::{
     ActuatorCommand, CallbackProgression, DriveStatus, Exit, IpcConfig, MotionCommand,
     MpcReference, NodeLiveness, Publisher, SAFETY_STATE, SafetyResetRequest, SafetyState,
@@ -94,14 +94,6 @@ fn spawn_scanner(
         })
 }
 
-fn warn_read(t: &mut Throttle, what: &str, r: Result<porter_topics::Wake, TopicsError>) {
-    if let Err(e) = r
-        && let Some(held) = t.hit_now()
-    {
-        tracing::warn!(held_back = held, error = %e, topic = what, "reading");
-    }
-}
-
 pub fn run(
     mut core: Watchdog,
     ports: &Ports,
@@ -137,36 +129,28 @@ pub fn run(
             return CallbackProgression::Continue;
         }
         let now = monotonic_ns();
-        let r = ports.estimate.drain(|e| core.on_estimate(now, e));
-        warn_read(&mut read_trouble, ports.estimate.topic().name(), r);
-        let r = ports
-            .command
-            .drain(|c| core.on_header(now, i_cmd, &c.header));
-        warn_read(&mut read_trouble, ports.command.topic().name(), r);
-        let r = ports.sensor.drain(|f| {
+        let t = &mut read_trouble;
+        drain_logged(t, &ports.estimate, |e| core.on_estimate(now, e));
+        drain_logged(t, &ports.command, |c| core.on_header(now, i_cmd, &c.header));
+        drain_logged(t, &ports.sensor, |f| {
             core.on_header(now, i_sensor, &f.header);
             core.on_sensor_frame(now, f);
         });
-        warn_read(&mut read_trouble, ports.sensor.topic().name(), r);
-        let r = ports.drive.drain(|d| {
+        drain_logged(t, &ports.drive, |d| {
             core.on_header(now, i_drive, &d.header);
             core.on_drive_status(now, d);
         });
-        warn_read(&mut read_trouble, ports.drive.topic().name(), r);
-        let r = ports
-            .motion
-            .drain(|m| core.on_header(now, i_motion, &m.header));
-        warn_read(&mut read_trouble, ports.motion.topic().name(), r);
-        let r = ports.reference.drain(|m| {
+        drain_logged(t, &ports.motion, |m| {
+            core.on_header(now, i_motion, &m.header)
+        });
+        drain_logged(t, &ports.reference, |m| {
             core.on_header(now, i_ref, &m.header);
             core.on_mpc_reference(now, m);
         });
-        warn_read(&mut read_trouble, ports.reference.topic().name(), r);
-        let r = ports.reset.drain(|q| {
+        drain_logged(t, &ports.reset, |q| {
             tracing::info!(request_id = q.request_id, "reset requested");
             core.on_reset(now, q);
         });
-        warn_read(&mut read_trouble, ports.reset.topic().name(), r);
         if let Ok(s) = scanned.try_lock()
             && s.count != seen_scans
         {

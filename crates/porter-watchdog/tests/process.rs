@@ -4,12 +4,13 @@
 //! EMERGENCY on a lost estimate, the reset refused while the cause lasts and accepted through
 //! `porter_status::reset` (what `porter-status reset` runs) once it is gone; SIGTERM → exit 0.
 
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use porter_status::reset::{ResetReport, reset};
+use porter_topics::testing::sigterm_and_wait;
 use porter_topics::{
     ACTUATOR_COMMAND, ActuatorCommand, Cia402State, DRIVE_STATUS, DriveStatus, FallbackKind,
     IpcNode, MOTION_COMMAND, MPC_REFERENCE, MotionCommand, MpcReference, NodeRole, SAFETY_STATE,
@@ -133,25 +134,6 @@ impl Watch {
     }
 }
 
-fn sigterm_and_wait(mut child: Child) -> (Option<i32>, String) {
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let t = Instant::now();
-    let code = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s.code();
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(10),
-            "no exit after SIGTERM"
-        );
-        std::thread::sleep(Duration::from_millis(5));
-    };
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
-    (code, err)
-}
-
 #[test]
 fn the_watchdog_process_decides_and_the_reset_path_works_end_to_end() {
     let root = ScratchRoot::new("watchdog-process");
@@ -258,7 +240,7 @@ fn the_watchdog_process_decides_and_the_reset_path_works_end_to_end() {
     let outcome = run();
     knobs.stop.store(true, Ordering::Relaxed);
     publishers.join().unwrap();
-    let (code, log) = sigterm_and_wait(child);
+    let (code, log) = sigterm_and_wait(child, Duration::from_secs(10));
     if let Err(e) = outcome {
         panic!("{e}\n--- watchdog log ---\n{log}");
     }

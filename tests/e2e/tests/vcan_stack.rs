@@ -204,7 +204,7 @@ struct Turn {
     mpc_period_over_ts: f64,
     /// The MPC's step time in the turn: p50, p99, max [µs].
     mpc_step_us: (f64, f64, f64),
-    /// The same scenario and configuration in simulated time (porter_sim::full: the same cores
+    /// The same scenario and configuration in simulated time (porter_simrobot::full: the same cores
     /// on the same plant, every process on time): its t90 [s].
     t90_in_process: Option<f64>,
     /// The MPC's Ts of the configuration [s].
@@ -289,14 +289,14 @@ fn up_config(scenario: &str, tag: &str, dir: &Path, cfg: &Path) -> Turn {
     // staircase, against the plant's θ.
     let c = porter_config::Config::load(cfg).unwrap();
     // After the live run, never beside it: the rig has one core.
-    let sc = porter_sim::paper::Scenario::ALL
+    let sc = porter_simrobot::paper::Scenario::ALL
         .into_iter()
-        .chain(porter_sim::paper::Scenario::BAGGAGE)
+        .chain(porter_simrobot::paper::Scenario::BAGGAGE)
         .find(|s| s.name() == scenario)
         .expect("a paper scenario");
-    let in_process = porter_sim::full::run(&c, sc)
+    let in_process = porter_simrobot::full::run(&c, sc)
         .unwrap_or_else(|e| panic!("{scenario} in simulated time: {e}"));
-    let t90_in_process = porter_sim::paper::Summary::of(&c, &in_process.trajectory).t90;
+    let t90_in_process = porter_simrobot::paper::Summary::of(&c, &in_process.trajectory).t90;
     let pairs: Vec<(f64, f64, f64)> = rows
         .iter()
         .map(|r| (r[0], r[theta], r[theta_ref]))
@@ -359,7 +359,7 @@ fn theta_track_max(c: &porter_config::Config, rows: &[(f64, f64, f64)]) -> f64 {
 #[test]
 fn theta_track_passes_the_working_roll_loop_and_fails_a_late_or_slow_one() {
     let c = porter_config::Config::load(&porter_e2e::config_path()).unwrap();
-    let run = porter_sim::full::run(&c, porter_sim::paper::Scenario::Fig7).unwrap();
+    let run = porter_simrobot::full::run(&c, porter_simrobot::paper::Scenario::Fig7).unwrap();
     let rows: Vec<(f64, f64, f64)> = run
         .trajectory
         .fine

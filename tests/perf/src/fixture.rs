@@ -1,6 +1,6 @@
 //! The benchmarks' fixed inputs: the bus traffic and the messages between the processes
 //! around the start of the fig7 quick turn, recorded once from the whole-robot simulation
-//! (`porter_sim::full`, the shipped configuration and rates) and committed under
+//! (`porter_simrobot::full`, the shipped configuration and rates) and committed under
 //! `tests/perf/fixtures/`:
 //!
 //! - `fig7_turn.candump`: every frame on the bus, `candump -L` format;
@@ -20,8 +20,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use porter_canopen::CanFrame;
 use porter_config::Config;
-use porter_sim::full::{self, TapEvent};
-use porter_sim::paper::Scenario;
+use porter_simrobot::full::{self, TapEvent};
+use porter_simrobot::paper::Scenario;
 use serde::{Deserialize, Serialize};
 
 use crate::candump::{self, Logged};

@@ -19,7 +19,7 @@ use porter_config::Config;
 use porter_control::Controller;
 use porter_estimator::Estimator;
 use porter_mpc::{Mpc, MpcInput, MpcParams, QpBuilder};
-use porter_sim::full::TapEvent;
+use porter_simrobot::full::TapEvent;
 use porter_topics::{ActuatorCommand, MasterPhase, SafetyLevel, SensorFrame};
 use porter_watchdog::{PROCESS_RULES, ProcessScan, Settings, Watchdog, rule_index};
 
@@ -297,7 +297,7 @@ fn run_cycle(core: &mut CanioCore, c: &Cycle) -> u32 {
 
 impl CanioBench {
     pub fn new(cfg: &Config, fixture: &Fixture) -> anyhow::Result<CanioBench> {
-        let (mut core, _ready_ns) = porter_sim::full::ready_canio(cfg)?;
+        let (mut core, _ready_ns) = porter_simrobot::full::ready_canio(cfg)?;
         let master = cfg.can.master_node_id;
         let syncs: Vec<u64> = fixture
             .frames

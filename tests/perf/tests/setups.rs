@@ -17,9 +17,9 @@ fn the_fixture_holds_the_turn_s_start_at_the_shipped_rate() {
     let f = Fixture::load(&fixture::dir()).unwrap();
     assert_eq!(f.meta.control_rate_hz, cfg.can.control_rate_hz);
     let (warm, turn) = f.split_topics();
-    let frames = |e: &[porter_sim::full::TapEvent]| {
+    let frames = |e: &[porter_simrobot::full::TapEvent]| {
         e.iter()
-            .filter(|e| matches!(e, porter_sim::full::TapEvent::SensorFrame(_)))
+            .filter(|e| matches!(e, porter_simrobot::full::TapEvent::SensorFrame(_)))
             .count()
     };
     // 0.2 s on each side of the ω_refc step at 500 Hz.

@@ -13,6 +13,8 @@ use porter_canopen::{
 };
 use porter_topics::{ActuatorCommand, DriveStatus, SensorFrame};
 
+pub use porter_canopen::testing::Stepped;
+
 pub const MS: u64 = 1_000_000;
 
 pub type Filter = Box<dyn FnMut(&CanFrame) -> bool>;
@@ -186,25 +188,6 @@ impl Rig {
         self.drain_events();
     }
 
-    pub fn run_for(&mut self, ns: u64) {
-        let end = self.now + ns;
-        while self.now < end {
-            self.step();
-        }
-    }
-
-    /// Steps until `cond`; the time it first held, or None after `max_ns`.
-    pub fn run_until(&mut self, max_ns: u64, mut cond: impl FnMut(&Self) -> bool) -> Option<u64> {
-        let end = self.now + max_ns;
-        while self.now < end {
-            self.step();
-            if cond(self) {
-                return Some(self.now);
-            }
-        }
-        None
-    }
-
     /// Powers on, runs until every drive is in Operation enabled (returns how long it took),
     /// then sends zero-torque enabled commands every tick.
     pub fn boot(&mut self) -> u64 {
@@ -242,5 +225,15 @@ impl Rig {
 
     pub fn has_event(&self, pred: impl Fn(&CanioEvent) -> bool) -> bool {
         self.events.iter().any(|(_, e)| pred(e))
+    }
+}
+
+impl Stepped for Rig {
+    fn now_ns(&self) -> u64 {
+        self.now
+    }
+
+    fn step(&mut self) {
+        Rig::step(self)
     }
 }

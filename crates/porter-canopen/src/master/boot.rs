@@ -46,13 +46,21 @@ fn check_map(steps: &mut Vec<SdoStep>, index: u16, map: &[u32]) {
     }
 }
 
+/// Checks that each PDO's transmission type (sub 2 of its communication parameter) is
+/// "synchronous, every SYNC".
+fn check_sync_every(steps: &mut Vec<SdoStep>, comm_indices: &[u16]) {
+    for &index in comm_indices {
+        steps.push(check(index, 2, u32::from(od::TRANSMISSION_SYNC_EVERY)));
+    }
+}
+
 /// The SDO transfers the master performs on a node after its boot-up, in order. The PDO
 /// mapping is checked, not written (see docs/can-protocol.md); the safety objects are
 /// written last, right before NMT start, so a drive is never started half-configured.
-pub fn boot_sequence(params: &ProtocolParams, role: NodeRole) -> Vec<SdoStep> {
+pub fn boot_sequence(params: &ProtocolParams, kind: NodeKind) -> Vec<SdoStep> {
     let mut s = Vec::with_capacity(32);
-    match role {
-        NodeRole::Drive(axis) => {
+    match kind {
+        NodeKind::Drive(axis) => {
             let d = params.drive(axis);
             s.push(SdoStep::Check {
                 addr: ObjAddr::new(od::DEVICE_TYPE, 0),
@@ -65,21 +73,7 @@ pub fn boot_sequence(params: &ProtocolParams, role: NodeRole) -> Vec<SdoStep> {
             check_map(&mut s, od::TPDO1_MAP, &od::DRIVE_TPDO1_MAP);
             check_map(&mut s, od::TPDO2_MAP, &od::DRIVE_TPDO2_MAP);
             check_map(&mut s, od::RPDO1_MAP, &od::DRIVE_RPDO1_MAP);
-            s.push(check(
-                od::TPDO1_COMM,
-                2,
-                u32::from(od::TRANSMISSION_SYNC_EVERY),
-            ));
-            s.push(check(
-                od::TPDO2_COMM,
-                2,
-                u32::from(od::TRANSMISSION_SYNC_EVERY),
-            ));
-            s.push(check(
-                od::RPDO1_COMM,
-                2,
-                u32::from(od::TRANSMISSION_SYNC_EVERY),
-            ));
+            check_sync_every(&mut s, &[od::TPDO1_COMM, od::TPDO2_COMM, od::RPDO1_COMM]);
             s.push(write(od::MODES_OF_OPERATION, 0, SdoData::i8(od::MODE_CST)));
             s.push(SdoStep::Check {
                 addr: ObjAddr::new(od::MODES_OF_OPERATION_DISPLAY, 0),
@@ -119,26 +113,17 @@ pub fn boot_sequence(params: &ProtocolParams, role: NodeRole) -> Vec<SdoStep> {
                 SdoData::u16(params.node_heartbeat_ms),
             ));
         }
-        NodeRole::Imu => {
+        NodeKind::Imu => {
             check_map(&mut s, od::TPDO1_MAP, &od::IMU_TPDO1_MAP);
             check_map(&mut s, od::TPDO2_MAP, &od::IMU_TPDO2_MAP);
-            s.push(check(
-                od::TPDO1_COMM,
-                2,
-                u32::from(od::TRANSMISSION_SYNC_EVERY),
-            ));
-            s.push(check(
-                od::TPDO2_COMM,
-                2,
-                u32::from(od::TRANSMISSION_SYNC_EVERY),
-            ));
+            check_sync_every(&mut s, &[od::TPDO1_COMM, od::TPDO2_COMM]);
             s.push(write(
                 od::PRODUCER_HEARTBEAT_TIME,
                 0,
                 SdoData::u16(params.node_heartbeat_ms),
             ));
         }
-        NodeRole::Master => {}
+        NodeKind::Master => {}
     }
     s
 }

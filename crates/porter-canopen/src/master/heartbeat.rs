@@ -24,7 +24,7 @@ impl Master {
             match prev {
                 NodePhase::Operational => {
                     self.event(MasterEvent::UnexpectedBootUp { node });
-                    self.latch_liveness(QuickStopReason::NodeRebooted(node));
+                    self.latch_liveness(QuickStopCause::NodeRebooted(node));
                 }
                 NodePhase::Configuring => self.event(MasterEvent::UnexpectedBootUp { node }),
                 NodePhase::WaitingBootUp | NodePhase::Failed => {}
@@ -45,7 +45,7 @@ impl Master {
             {
                 n.send_start = true;
                 self.event(MasterEvent::NotOperational { node, state });
-                self.latch(QuickStopReason::NodeNotOperational(node));
+                self.latch(QuickStopCause::NodeNotOperational(node));
             }
             _ => {}
         }
@@ -75,7 +75,7 @@ impl Master {
                 let node = n.id;
                 sat_inc(&mut self.counters.heartbeat_losses);
                 self.event(MasterEvent::HeartbeatLost { node, silent_ns });
-                self.latch_liveness(QuickStopReason::HeartbeatLost(node));
+                self.latch_liveness(QuickStopCause::HeartbeatLost(node));
             }
         }
     }

@@ -30,7 +30,7 @@ use crate::codec::{
 use crate::frame::{CanFrame, FrameBuf, NodeId};
 use crate::od::{self, ObjAddr};
 use crate::pdo::{DriveRpdo1, DriveTpdo1, DriveTpdo2, ImuTpdo1, ImuTpdo2, encode_drive_rpdo1};
-use crate::scaling::{Axis, NodeRole, ParamsError, ProtocolParams};
+use crate::scaling::{Axis, NodeKind, ParamsError, ProtocolParams};
 use crate::sdo::{AbortCode, SdoData, SdoRequest, SdoResponse, encode_sdo_request};
 
 mod boot;
@@ -102,7 +102,7 @@ enum FaultReset {
 #[derive(Debug, Clone)]
 struct NodeCtx {
     id: NodeId,
-    role: NodeRole,
+    kind: NodeKind,
     phase: NodePhase,
     steps: Vec<SdoStep>,
     step: usize,
@@ -132,10 +132,10 @@ struct NodeCtx {
 }
 
 impl NodeCtx {
-    fn new(id: NodeId, role: NodeRole, steps: Vec<SdoStep>) -> Self {
+    fn new(id: NodeId, kind: NodeKind, steps: Vec<SdoStep>) -> Self {
         Self {
             id,
-            role,
+            kind,
             phase: NodePhase::WaitingBootUp,
             steps,
             step: 0,
@@ -166,13 +166,13 @@ impl NodeCtx {
     }
 
     fn is_drive(&self) -> bool {
-        matches!(self.role, NodeRole::Drive(_))
+        matches!(self.kind, NodeKind::Drive(_))
     }
 
-    fn status(&self, now_ns: u64) -> NodeStatus {
-        NodeStatus {
+    fn status(&self, now_ns: u64) -> NodeReport {
+        NodeReport {
             node: self.id,
-            role: self.role,
+            kind: self.kind,
             phase: self.phase,
             nmt: self.nmt,
             heartbeat_age_ns: self.last_hb_ns.map(|t| now_ns.saturating_sub(t)),
@@ -250,7 +250,7 @@ pub struct Master {
     cycle_reported: bool,
     command: [i16; 3],
     command_age: Option<u32>,
-    qs_first: Option<QuickStopReason>,
+    qs_first: Option<QuickStopCause>,
     qs_mask: u16,
     quick_stop_requested: bool,
     reset_pending: bool,
@@ -276,12 +276,12 @@ impl Master {
     pub fn new(params: ProtocolParams, cfg: MasterConfig) -> Result<Self, ParamsError> {
         params.validate()?;
         let node =
-            |role: NodeRole, id: NodeId| NodeCtx::new(id, role, boot_sequence(&params, role));
+            |kind: NodeKind, id: NodeId| NodeCtx::new(id, kind, boot_sequence(&params, kind));
         let nodes = [
-            node(NodeRole::Drive(Axis::WheelLeft), params.drives[0].node),
-            node(NodeRole::Drive(Axis::WheelRight), params.drives[1].node),
-            node(NodeRole::Drive(Axis::Posture), params.drives[2].node),
-            node(NodeRole::Imu, params.imu.node),
+            node(NodeKind::Drive(Axis::WheelLeft), params.drives[0].node),
+            node(NodeKind::Drive(Axis::WheelRight), params.drives[1].node),
+            node(NodeKind::Drive(Axis::Posture), params.drives[2].node),
+            node(NodeKind::Imu, params.imu.node),
         ];
         Ok(Self {
             params,
@@ -345,7 +345,7 @@ impl Master {
         &self.counters
     }
 
-    pub fn quick_stop_reason(&self) -> Option<QuickStopReason> {
+    pub fn quick_stop_cause(&self) -> Option<QuickStopCause> {
         self.qs_first
     }
 
@@ -354,7 +354,7 @@ impl Master {
         self.all_enabled
     }
 
-    pub fn node_status(&self, slot: usize, now_ns: u64) -> Option<NodeStatus> {
+    pub fn node_report(&self, slot: usize, now_ns: u64) -> Option<NodeReport> {
         self.nodes.get(slot).map(|n| n.status(now_ns))
     }
 

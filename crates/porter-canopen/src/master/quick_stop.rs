@@ -11,13 +11,13 @@ impl Master {
     /// is busiest (SDO configuration) and a node's first PDOs the least regular, and a latch
     /// there left the stack never ready (seen on the instruction-count rig: the IMU's TPDOs
     /// missing for 5 cycles 44–52 ms after its start, during the drives' configuration).
-    pub(super) fn latch_liveness(&mut self, reason: QuickStopReason) {
+    pub(super) fn latch_liveness(&mut self, reason: QuickStopCause) {
         if self.enabled_at_ns.is_some() {
             self.latch(reason);
         }
     }
 
-    pub(super) fn latch(&mut self, reason: QuickStopReason) {
+    pub(super) fn latch(&mut self, reason: QuickStopCause) {
         let bit = 1u16 << reason.code();
         if self.qs_first.is_none() {
             self.qs_first = Some(reason);
@@ -38,7 +38,7 @@ impl Master {
     /// a reset).
     pub fn request_quick_stop(&mut self) {
         self.quick_stop_requested = true;
-        self.latch(QuickStopReason::Requested);
+        self.latch(QuickStopCause::Requested);
     }
 
     pub fn clear_quick_stop_request(&mut self) {
@@ -87,10 +87,10 @@ impl Master {
             *age = age.saturating_add(1);
         }
         if self.command_stale() {
-            self.latch(QuickStopReason::CommandStale);
+            self.latch(QuickStopCause::CommandStale);
         }
         if self.quick_stop_requested {
-            self.latch(QuickStopReason::Requested);
+            self.latch(QuickStopCause::Requested);
         }
         for i in 0..NODE_COUNT {
             let n = &mut self.nodes[i];
@@ -104,7 +104,7 @@ impl Master {
                     n.tpdo_lost = true;
                     sat_inc(&mut self.counters.tpdo_losses);
                     self.event(MasterEvent::TpdoLost { node });
-                    self.latch_liveness(QuickStopReason::TpdoLost(node));
+                    self.latch_liveness(QuickStopCause::TpdoLost(node));
                 }
             }
             let n = &self.nodes[i];
@@ -112,13 +112,13 @@ impl Master {
                 continue;
             }
             match n.state {
-                Some(s) if s.is_fault() => self.latch(QuickStopReason::DriveFault(node)),
+                Some(s) if s.is_fault() => self.latch(QuickStopCause::DriveFault(node)),
                 Some(s)
                     if n.enabled_seen
                         && s != State::OperationEnabled
                         && self.qs_first.is_none() =>
                 {
-                    self.latch(QuickStopReason::DriveStopped(node));
+                    self.latch(QuickStopCause::DriveStopped(node));
                 }
                 _ => {}
             }

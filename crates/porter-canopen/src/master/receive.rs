@@ -16,7 +16,7 @@ impl Master {
                 sat_inc(&mut self.counters.bus_off);
                 self.bus_off = true;
                 self.event(MasterEvent::BusOff);
-                self.latch(QuickStopReason::BusOff);
+                self.latch(QuickStopCause::BusOff);
             }
             BusEvent::Restarted => {
                 self.bus_off = false;
@@ -113,7 +113,7 @@ impl Master {
     }
 
     pub(super) fn on_drive_tpdo1(&mut self, node: NodeId, pdo: DriveTpdo1) -> RxEvent {
-        let Some(NodeRole::Drive(axis)) = self.params.role_of(node) else {
+        let Some(NodeKind::Drive(axis)) = self.params.kind_of(node) else {
             return RxEvent::None;
         };
         let i = axis.index();
@@ -143,7 +143,7 @@ impl Master {
     }
 
     pub(super) fn on_drive_tpdo2(&mut self, node: NodeId, pdo: DriveTpdo2) -> RxEvent {
-        let Some(NodeRole::Drive(axis)) = self.params.role_of(node) else {
+        let Some(NodeKind::Drive(axis)) = self.params.kind_of(node) else {
             return RxEvent::None;
         };
         let i = axis.index();

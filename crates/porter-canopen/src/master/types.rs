@@ -37,9 +37,12 @@ pub enum BootFailure {
     },
 }
 
-/// Why the master quick-stopped the drives.
+/// Why the master quick-stopped the drives, with the node concerned: the protocol core's own
+/// cause. canio publishes it in `DriveStatus` as `porter_topics::QuickStopReason`, a one-byte
+/// code beside its own reasons (the safety state, a disabled command, shutdown); the one
+/// conversion is `porter_canio::map::quick_stop_reason`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum QuickStopReason {
+pub enum QuickStopCause {
     CommandStale,
     DriveFault(NodeId),
     /// A drive left Operation enabled without being told to (it stopped itself).
@@ -55,7 +58,7 @@ pub enum QuickStopReason {
     Requested,
 }
 
-impl QuickStopReason {
+impl QuickStopCause {
     /// A stable small code for publishing (one bit per kind in [`MasterStatus::quick_stop_mask`]).
     pub const fn code(self) -> u8 {
         match self {
@@ -144,7 +147,7 @@ pub enum MasterEvent {
     },
     /// The quick-stop latch got a new kind of reason (the first one is the latch's reason).
     QuickStop {
-        reason: QuickStopReason,
+        reason: QuickStopCause,
     },
     /// The latch was cleared by a reset; the walk re-enables the drives.
     ResetDone,
@@ -209,11 +212,13 @@ pub struct Counters {
     pub tx_overflow: u32,
 }
 
-/// Per-node status canio publishes.
+/// What the master knows of one node (its boot, heartbeat, statusword, EMCYs). canio publishes
+/// a part of it as `porter_topics::NodeStatus` (`porter_canio::map::node_status`, the one
+/// conversion).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NodeStatus {
+pub struct NodeReport {
     pub node: NodeId,
-    pub role: NodeRole,
+    pub kind: NodeKind,
     pub phase: NodePhase,
     /// Last NMT state the node's heartbeat reported.
     pub nmt: Option<NmtState>,
@@ -237,10 +242,10 @@ pub struct NodeStatus {
 /// Whole-bus status.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MasterStatus {
-    pub nodes: [NodeStatus; NODE_COUNT],
+    pub nodes: [NodeReport; NODE_COUNT],
     /// The first reason of the active quick-stop latch.
-    pub quick_stop: Option<QuickStopReason>,
-    /// One bit per [`QuickStopReason::code`] that is latched.
+    pub quick_stop: Option<QuickStopCause>,
+    /// One bit per [`QuickStopCause::code`] that is latched.
     pub quick_stop_mask: u16,
     pub reset_pending: bool,
     pub all_enabled: bool,

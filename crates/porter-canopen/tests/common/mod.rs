@@ -11,6 +11,8 @@ use porter_canopen::{
     ProtocolParams, RxEvent, TorqueCommand, TxBuf,
 };
 
+pub use porter_canopen::testing::Stepped;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum End {
     Master,
@@ -169,25 +171,6 @@ impl Bench {
         }
     }
 
-    /// Steps until `cond` holds; returns the time it first held, or None after `max_ns`.
-    pub fn run_until(&mut self, max_ns: u64, mut cond: impl FnMut(&Self) -> bool) -> Option<u64> {
-        let end = self.now + max_ns;
-        while self.now < end {
-            self.step();
-            if cond(self) {
-                return Some(self.now);
-            }
-        }
-        None
-    }
-
-    pub fn run_for(&mut self, ns: u64) {
-        let end = self.now + ns;
-        while self.now < end {
-            self.step();
-        }
-    }
-
     /// Powers on, boots, and returns the time all drives reached Operation enabled.
     pub fn boot(&mut self) -> u64 {
         self.power_on();
@@ -214,5 +197,15 @@ impl Bench {
             .filter(|(_, src, f)| *src == End::Master && f.id() == id)
             .map(|(t, _, f)| (*t, u16::from_le_bytes([f.data()[0], f.data()[1]])))
             .collect()
+    }
+}
+
+impl Stepped for Bench {
+    fn now_ns(&self) -> u64 {
+        self.now
+    }
+
+    fn step(&mut self) {
+        Bench::step(self)
     }
 }

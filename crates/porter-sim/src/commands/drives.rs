@@ -3,9 +3,9 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use porter_sim::bus_sim::SimulatedRobot;
 use porter_sim::drives;
-use porter_sim::inject::{self, InjectSpec};
+use porter_simrobot::bus_sim::SimulatedRobot;
+use porter_simrobot::inject::{self, InjectSpec};
 
 use super::UsageError;
 

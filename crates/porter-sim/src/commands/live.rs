@@ -3,9 +3,9 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use porter_sim::paper::Summary;
 use porter_sim::report;
-use porter_sim::scenario::{LiveScenario, MotionProfile};
+use porter_simrobot::paper::Summary;
+use porter_simrobot::scenario::{LiveScenario, MotionProfile};
 
 use super::UsageError;
 

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use porter_sim::paper::{self, Scenario, Summary};
 use porter_sim::report;
+use porter_simrobot::paper::{self, Scenario, Summary};
 
 use super::UsageError;
 use crate::{PayloadDesignArg, Plant};
@@ -116,8 +116,8 @@ pub fn run(cfg: porter_config::Config, args: PaperArgs) -> anyhow::Result<()> {
     report::write_summary(&summaries, &out.join("summary.json"))?;
     if degraded {
         eprintln!("porter-sim: degraded (the MPC dies at the turn start) on the whole robot ...");
-        let d = porter_sim::full::run_degraded(&cfg)?;
-        porter_sim::full::write_degraded(&cfg, &d, &out)?;
+        let d = porter_simrobot::full::run_degraded(&cfg)?;
+        porter_sim::report::write_degraded(&cfg, &d, &out)?;
         print!("{}", d.report.table(&cfg));
     }
     if !compare.is_empty() {
@@ -148,7 +148,7 @@ fn run_compare(
         eprintln!("porter-sim: fig7 with preset {name} ({plant_name} plant) ...");
         let tr = match plant {
             Plant::Ideal => paper::run(&c, Scenario::Fig7, None)?,
-            Plant::Full => porter_sim::full::run(&c, Scenario::Fig7)?.trajectory,
+            Plant::Full => porter_simrobot::full::run(&c, Scenario::Fig7)?.trajectory,
         };
         runs.push((c, tr));
     }
@@ -193,13 +193,13 @@ fn run_full(
             "porter-sim: {} on the whole robot (in-process stack) ...",
             sc.name()
         );
-        let run = porter_sim::full::run(cfg, sc)?;
+        let run = porter_simrobot::full::run(cfg, sc)?;
         porter_sim::live::write_whole(
             &run.observations,
             &out.join(format!("{}_whole.csv", sc.name())),
         )?;
         if sc.bag(cfg).is_some() {
-            porter_sim::full::write_control_csv(
+            porter_sim::report::write_control_csv(
                 &run,
                 &out.join(format!("{}_control.csv", sc.name())),
             )?;

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use porter_sim::scenario::{LiveScenario, MotionProfile};
+use porter_simrobot::scenario::{LiveScenario, MotionProfile};
 
 use super::UsageError;
 use super::live::run_live;

@@ -4,8 +4,8 @@
 //! quick turn happening with the bounds held.
 
 use porter_config::Config;
-use porter_sim::full;
-use porter_sim::paper::Scenario;
+use porter_simrobot::full;
+use porter_simrobot::paper::Scenario;
 
 /// The shipped configuration with a short approach and turn (the debug build is slow).
 fn short() -> Config {
@@ -179,13 +179,13 @@ fn the_mpc_dying_mid_turn_falls_back_inside_the_bounds() {
 #[test]
 fn fast_10ms_turns_within_0_35_s_inside_every_bound_on_both_plants() {
     let base = Config::shipped().unwrap();
-    let cfg = porter_sim::paper::with_preset(&base, "fast-10ms").unwrap();
+    let cfg = porter_simrobot::paper::with_preset(&base, "fast-10ms").unwrap();
     assert_eq!(cfg.mpc.ts(), 0.01);
-    let ideal = porter_sim::paper::run(&cfg, Scenario::Fig7, None).unwrap();
+    let ideal = porter_simrobot::paper::run(&cfg, Scenario::Fig7, None).unwrap();
     let whole = full::run(&cfg, Scenario::Fig7).unwrap();
     assert!(whole.tipped.is_none(), "{:?}", whole.tipped);
     for (plant, tr) in [("ideal", &ideal), ("whole robot", &whole.trajectory)] {
-        let s = porter_sim::paper::Summary::of(&cfg, tr);
+        let s = porter_simrobot::paper::Summary::of(&cfg, tr);
         println!(
             "fast-10ms fig7, {plant}: t50 {:?} t90 {:?} (≥ 90 % from {:?}), q_y {:.4} / {:.4} m, τ {:.2} / {:.2} N·m, θ_ref {:.4} rad",
             s.t50,

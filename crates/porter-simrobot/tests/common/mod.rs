@@ -10,8 +10,10 @@ use porter_canopen::config::from_config;
 use porter_canopen::master::{Master, MasterEvent};
 use porter_canopen::{CanFrame, ProtocolParams, RxEvent, TorqueCommand, TxBuf};
 use porter_config::Config;
-use porter_sim::bus_sim::SimulatedRobot;
-use porter_sim::inject::{InjectSpec, schedule};
+use porter_simrobot::bus_sim::SimulatedRobot;
+use porter_simrobot::inject::{InjectSpec, schedule};
+
+pub use porter_canopen::testing::Stepped;
 
 pub const MS: u64 = 1_000_000;
 /// The clock does not start at zero (CLOCK_MONOTONIC never does).
@@ -152,30 +154,12 @@ impl Rig {
         }
     }
 
-    pub fn run_for(&mut self, ns: u64) {
-        let end = self.now + ns;
-        while self.now < end {
-            self.step();
-        }
-    }
-
     /// Runs until `t` seconds after power-on.
     pub fn run_to(&mut self, t_s: f64) {
         let end = T0 + (t_s * 1e9).round() as u64;
         while self.now < end {
             self.step();
         }
-    }
-
-    pub fn run_until(&mut self, max_ns: u64, mut cond: impl FnMut(&Self) -> bool) -> Option<u64> {
-        let end = self.now + max_ns;
-        while self.now < end {
-            self.step();
-            if cond(self) {
-                return Some(self.now);
-            }
-        }
-        None
     }
 
     /// Powers on and runs until the master has every drive in Operation enabled; from then on
@@ -208,5 +192,15 @@ impl Rig {
             .into_iter()
             .map(|(t, f)| (t, u16::from_le_bytes([f.data()[0], f.data()[1]])))
             .collect()
+    }
+}
+
+impl Stepped for Rig {
+    fn now_ns(&self) -> u64 {
+        self.now
+    }
+
+    fn step(&mut self) {
+        Rig::step(self)
     }
 }

@@ -426,7 +426,7 @@ mod tests {
         assert!(out.iter().all(|f| f.data() == [0x00]));
         for a in Axis::ALL {
             assert_eq!(r.drive(a).state(), State::SwitchOnDisabled);
-            assert_eq!(r.drive(a).status().nmt, DeviceNmt::PreOperational);
+            assert_eq!(r.drive(a).snapshot().nmt, DeviceNmt::PreOperational);
         }
         assert_eq!(r.imu().nmt(), DeviceNmt::PreOperational);
         assert_eq!(r.step_ns(), MS);

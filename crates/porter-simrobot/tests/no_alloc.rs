@@ -9,8 +9,8 @@ use porter_canopen::config::from_config;
 use porter_canopen::master::Master;
 use porter_canopen::{FrameBuf, TorqueCommand};
 use porter_config::Config;
-use porter_sim::bus_sim::SimulatedRobot;
-use porter_sim::inject::{InjectSpec, schedule};
+use porter_simrobot::bus_sim::SimulatedRobot;
+use porter_simrobot::inject::{InjectSpec, schedule};
 
 #[global_allocator]
 static GLOBAL: CountingAlloc = CountingAlloc::new();

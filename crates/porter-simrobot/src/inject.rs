@@ -15,7 +15,7 @@
 use core::fmt;
 use std::str::FromStr;
 
-use porter_canopen::{Axis, NodeId, NodeRole, ProtocolParams};
+use porter_canopen::{Axis, NodeId, NodeKind, ProtocolParams};
 
 /// A simulated device by its role on the bus.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -212,10 +212,10 @@ impl InjectSpec {
     pub fn resolve(&self, p: &ProtocolParams) -> Result<ScheduledFault, SpecError> {
         let target = match self.node {
             NodeRef::Role(t) => t,
-            NodeRef::Id(id) => match p.role_of(id) {
-                Some(NodeRole::Drive(a)) => Target::Drive(a),
-                Some(NodeRole::Imu) => Target::Imu,
-                Some(NodeRole::Master) => {
+            NodeRef::Id(id) => match p.kind_of(id) {
+                Some(NodeKind::Drive(a)) => Target::Drive(a),
+                Some(NodeKind::Imu) => Target::Imu,
+                Some(NodeKind::Master) => {
                     return Err(self.node_error(
                         id,
                         format!("node {id} is the master (canio), not a simulated device"),

@@ -8,7 +8,7 @@
 
 use porter_config::Config;
 use porter_mpc::{Mpc, MpcInput, MpcParams, SolvePath};
-use porter_sim::paper::{self, Scenario};
+use porter_simrobot::paper::{self, Scenario};
 
 /// The working set must agree with the complete QP to this, relative to the run's largest
 /// |ΔU| (issue 10).
@@ -19,15 +19,7 @@ fn config() -> Config {
 }
 
 fn tight(p: &MpcParams, tol: f64) -> MpcParams {
-    let mut p = p.clone();
-    p.solver.working_set = false;
-    p.solver.iterative_refinement = true;
-    p.solver.equilibrate = true;
-    p.solver.max_iter = 400;
-    p.solver.tol_gap_abs = tol;
-    p.solver.tol_gap_rel = tol;
-    p.solver.tol_feas = tol;
-    p
+    p.clone().complete_qp_reference(tol)
 }
 
 struct Agreement {
@@ -187,7 +179,7 @@ fn the_working_set_answers_as_the_complete_qp_on_every_step() {
     ] {
         let cfg = paper::with_preset(&base, preset).unwrap();
         for &sc in scenarios {
-            let run = porter_sim::full::run(&cfg, sc).unwrap();
+            let run = porter_simrobot::full::run(&cfg, sc).unwrap();
             let mut params = MpcParams::from_config(&cfg);
             if sc == Scenario::Fig10 {
                 // The conventional generator's ω_ref: its shadow MPC, the paper's QP.

@@ -4,9 +4,9 @@
 
 mod common;
 
-use common::{End, MS, Rig, T0};
+use common::{End, MS, Rig, Stepped, T0};
 use porter_canopen::cia402::State;
-use porter_canopen::master::{MasterEvent, QuickStopReason};
+use porter_canopen::master::{MasterEvent, QuickStopCause};
 use porter_canopen::od::emcy_code;
 use porter_canopen::{Axis, DeviceNmt, NodeId, TorqueCommand};
 
@@ -25,7 +25,7 @@ fn boots_to_operation_enabled_and_cycles_at_the_sync_rate() {
     eprintln!("all drives Operation enabled {} ms after power-on", t / MS);
     assert!(t < 100 * MS, "enabled after {} ms", t / MS);
     for a in Axis::ALL {
-        let s = r.robot.drive(a).status();
+        let s = r.robot.drive(a).snapshot();
         assert_eq!(s.nmt, DeviceNmt::Operational, "{a:?}");
         assert_eq!(s.state, State::OperationEnabled, "{a:?}");
         assert_eq!(s.mode_of_operation, 10, "{a:?} in CST");
@@ -58,7 +58,7 @@ fn boots_to_operation_enabled_and_cycles_at_the_sync_rate() {
     assert_eq!((c.malformed, c.unknown_id, c.sdo_aborts), (0, 0, 0));
     assert_eq!(c.incomplete_cycles, inc0);
     assert_eq!(r.robot.counters().malformed, 0);
-    assert_eq!(r.master.quick_stop_reason(), None);
+    assert_eq!(r.master.quick_stop_cause(), None);
     // Standing still (upright: pitch 0 is an equilibrium without torque), ideal sensors: the IMU
     // reads g on z, the drives read zero.
     let cy = r.master.cycle();
@@ -137,7 +137,7 @@ fn differential_wheel_torque_spins_the_robot_in_place_to_torque_over_damping() {
         "turning on the spot, v·ω = 0: the roll stays upright"
     );
     assert_eq!(r.robot.truth().tipped, 0);
-    assert_eq!(r.master.quick_stop_reason(), None);
+    assert_eq!(r.master.quick_stop_cause(), None);
 }
 
 #[test]
@@ -369,7 +369,7 @@ fn injected_emcy_faults_the_drive_until_cleared_and_reset() {
     let d = r.robot.drive(Axis::WheelLeft);
     assert_eq!(d.state(), State::Fault);
     assert_eq!(d.applied_torque_nm(), 0.0);
-    assert_eq!(d.status().fault_code, Some(0x2310));
+    assert_eq!(d.snapshot().fault_code, Some(0x2310));
     let emcy = r.frames(0x081);
     let (t, f) = emcy.last().unwrap();
     assert_eq!(*t, tf);
@@ -377,8 +377,8 @@ fn injected_emcy_faults_the_drive_until_cleared_and_reset() {
     assert_eq!(f.data(), &[0x10, 0x23, 0x03, 0, 0, 0, 0, 0]);
     r.run_for(10 * MS);
     assert_eq!(
-        r.master.quick_stop_reason(),
-        Some(QuickStopReason::DriveFault(n(1)))
+        r.master.quick_stop_cause(),
+        Some(QuickStopCause::DriveFault(n(1)))
     );
     assert_eq!(
         r.master.status(r.now).nodes[0].last_emcy.map(|e| e.code),
@@ -406,8 +406,8 @@ fn injected_emcy_faults_the_drive_until_cleared_and_reset() {
         .expect("re-enabled after the reset");
     assert!(t_ok - (T0 + 550 * MS) < 50 * MS, "{} ms", (t_ok - T0) / MS);
     assert!(r.event_time(|e| *e == MasterEvent::ResetDone).is_some());
-    assert_eq!(r.robot.drive(Axis::WheelLeft).status().fault_code, None);
-    assert_eq!(r.master.quick_stop_reason(), None);
+    assert_eq!(r.robot.drive(Axis::WheelLeft).snapshot().fault_code, None);
+    assert_eq!(r.master.quick_stop_cause(), None);
     // The drive said "error reset" (EMCY 0x0000) when the fault went.
     assert!(r.emcys(1).iter().any(|&(t, c)| t > T0 + 550 * MS && c == 0));
 }
@@ -441,7 +441,7 @@ fn heartbeat_stop_is_seen_by_the_master_and_resume_restores_it() {
     );
     assert!(matches!(
         r.master.status(t_lost).quick_stop,
-        Some(QuickStopReason::HeartbeatLost(x)) if x == n(2)
+        Some(QuickStopCause::HeartbeatLost(x)) if x == n(2)
     ));
     // Heartbeats again within one producer period of the resume.
     let t_back = hb
@@ -456,7 +456,7 @@ fn heartbeat_stop_is_seen_by_the_master_and_resume_restores_it() {
     );
     // The drive itself kept working.
     assert_eq!(
-        r.robot.drive(Axis::WheelRight).status().nmt,
+        r.robot.drive(Axis::WheelRight).snapshot().nmt,
         DeviceNmt::Operational
     );
 }
@@ -490,8 +490,8 @@ fn tpdo_drop_starves_the_master_of_that_node() {
         after / MS
     );
     assert_eq!(
-        r.master.quick_stop_reason(),
-        Some(QuickStopReason::TpdoLost(n(4)))
+        r.master.quick_stop_cause(),
+        Some(QuickStopCause::TpdoLost(n(4)))
     );
     // Back after tpdo-normal.
     let back = r
@@ -537,7 +537,7 @@ fn tpdo_delay_shifts_the_tpdos_behind_the_sync() {
     // 1 ms late still completes every 2 ms cycle: nothing lost, no quick stop.
     assert_eq!(r.complete_cycles - c0, 200);
     assert_eq!(r.master.counters().incomplete_cycles, inc0);
-    assert_eq!(r.master.quick_stop_reason(), None);
+    assert_eq!(r.master.quick_stop_cause(), None);
     assert!(r.master.all_enabled());
 }
 
@@ -642,7 +642,7 @@ fn drives_quick_stop_on_their_own_when_only_the_master_heartbeat_stops() {
     );
     r.run_for(10 * MS);
     assert!(matches!(
-        r.master.quick_stop_reason(),
-        Some(QuickStopReason::DriveStopped(_))
+        r.master.quick_stop_cause(),
+        Some(QuickStopCause::DriveStopped(_))
     ));
 }

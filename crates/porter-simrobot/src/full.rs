@@ -14,9 +14,6 @@
 //! `control.reference_stale_samples` × Ts, then falls back to the conventional (5) with the
 //! rate-limited ω_ref of [`porter_control::FallbackLimits`]) under fig7's motion command.
 
-use std::path::Path;
-
-use anyhow::Context;
 use porter_canbus::Rx;
 use porter_canio::{CanioCore, TxOutcome};
 use porter_config::Config;
@@ -694,53 +691,4 @@ impl DegradedReport {
         );
         o
     }
-}
-
-/// Writes control's side of every period of `run` to `path`: its source, references, the
-/// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, and the
-/// plant's true ω, θ, q_y and τ.
-pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
-    let mut text = String::from(
-        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta\n",
-    );
-    for (o, c) in run.observations.iter().zip(&run.control) {
-        text += &format!(
-            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
-            o.t,
-            c.source.name(),
-            c.omega_ref,
-            c.theta_ref,
-            c.posture_demand,
-            o.truth.omega,
-            o.truth.q_y,
-            o.truth.tau,
-            c.tau_ff,
-            c.tau_fb,
-            c.theta_d,
-            o.truth.theta
-        );
-    }
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
-}
-
-/// Writes `degraded_samples.csv`, `degraded_fine.csv`, `degraded.png` (the figures' columns and
-/// panels; ω_ref, θ_ref are control's), `degraded_whole.csv` (the whole run),
-/// `degraded_control.csv` (control's source and references every period) and `degraded.json`.
-pub fn write_degraded(cfg: &Config, d: &DegradedRun, dir: &Path) -> anyhow::Result<()> {
-    let tr = &d.run.trajectory;
-    let name = DEGRADED_NAME;
-    crate::report::write_csv(&tr.samples, &dir.join(format!("{name}_samples.csv")))?;
-    crate::report::write_csv(&tr.fine, &dir.join(format!("{name}_fine.csv")))?;
-    crate::plot::write_png(
-        tr,
-        &cfg.mpc.bounds,
-        DEGRADED_TITLE,
-        &dir.join(format!("{name}.png")),
-    )?;
-    crate::live::write_whole(&d.run.observations, &dir.join(format!("{name}_whole.csv")))?;
-    write_control_csv(&d.run, &dir.join(format!("{name}_control.csv")))?;
-    let path = dir.join(format!("{name}.json"));
-    std::fs::write(&path, serde_json::to_string_pretty(&d.report)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
 }
