@@ -38,8 +38,9 @@ VM_TIMEOUT=${VM_TIMEOUT:-1200}
 VM_VERBOSE=${VM_VERBOSE:-0}
 VM_APPEND=${VM_APPEND:-${PORTER_VM_APPEND:-}}
 VM_KERNEL_PACKAGE=${VM_KERNEL_PACKAGE:-${PORTER_VM_KERNEL_PACKAGE:-}}
+# can_bcm: the broadcast manager, which python-can's periodic sends use (tests/canopen).
 if [[ -z ${VM_MODULES+x} ]]; then
-    VM_MODULES=(virtio_pci virtio_console virtiofs overlay can can_raw vcan)
+    VM_MODULES=(virtio_pci virtio_console virtiofs overlay can can_raw can_bcm vcan)
 fi
 
 # Filled in by the functions below (VM_KDIR, VM_KVER, VM_INITRD, VM_JOB are for the runners).

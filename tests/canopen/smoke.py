@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
-"""Hand check of `porter-sim drives` on a real vcan, playing a minimal CANopen master with
-python's AF_CAN socket. Not part of `cargo test` (the end-to-end tests live elsewhere); run it
-where vcan0 exists, e.g.
+"""`porter-sim drives` on a real vcan against a minimal CANopen master on python's AF_CAN
+socket, its frames packed by hand (no porter code). tests/canopen/run runs it (a step of
+tests/run-all); by hand, where vcan0 exists:
 
-    cargo build -p porter-sim
-    tests/vcan/with-vcan -- /usr/bin/python3 crates/porter-sim/tests/vcan/smoke.py target/debug/porter-sim
+    tests/vcan/with-vcan -- /usr/bin/python3 tests/canopen/smoke.py target/release/porter-sim
 
 It checks: boot-ups, SDO upload/download, NMT start, TPDOs on SYNC, the CiA 402 walk by RPDO
 with a wheel torque that spins the plant's wheel, a malformed frame counted, an injected EMCY
 fault (drive in Fault), the heartbeat producer, `ip link set vcan0 down/up` ridden through,
-SIGTERM → exit 0 with the summary line, and a missing interface → exit 1.
+SIGTERM → exit 0 with the summary line, and a missing interface → exit 1. The simulator runs
+the shipped configuration with ideal sensors (rig.py), so the values are exact.
 """
 
 import math
@@ -22,7 +22,12 @@ import sys
 import time
 
 IFACE = "vcan0"
-CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../../../config/porter.toml")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from rig import ideal_sensor_config, scratch_env  # noqa: E402
+
+# The shipped configuration with ideal sensors: the checks below are exact.
+CONFIG = ideal_sensor_config()
+ENV = scratch_env()
 FMT = "=IB3x8s"
 LOG = []  # every frame received: (monotonic time, cob, data)
 
@@ -98,7 +103,7 @@ def main(exe):
         [exe, "--config", CONFIG, "drives", "--iface", IFACE, "--duration", "8",
          "--inject", "4.0:wheel_right:emcy=0x2310", "--inject", "0.2:imu:heartbeat-stop"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env=dict(os.environ, RUST_LOG="info"),
+        env=dict(ENV, RUST_LOG="info"),
     )
     SIM = sim
     t0 = time.monotonic()
@@ -189,7 +194,7 @@ def main(exe):
 
     # Interface down and up, then SIGTERM.
     sim = subprocess.Popen([exe, "--config", CONFIG, "drives", "--iface", IFACE], stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True, env=dict(os.environ, RUST_LOG="info"))
+                           stderr=subprocess.PIPE, text=True, env=dict(ENV, RUST_LOG="info"))
     SIM = sim
     time.sleep(1.0)
     subprocess.run(["ip", "link", "set", IFACE, "down"], check=True)
@@ -211,7 +216,7 @@ def main(exe):
     SIM = None
 
     r = subprocess.run([exe, "--config", CONFIG, "drives", "--iface", "vcan9", "--duration", "1"],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, env=ENV)
     if r.returncode != 1 or '"vcan9"' not in r.stderr:
         fail(f"missing iface: exit {r.returncode}: {r.stderr}")
     ok(f"missing interface: exit 1: {r.stderr.strip().splitlines()[-1]}")
@@ -219,4 +224,4 @@ def main(exe):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "target/debug/porter-sim")
+    main(sys.argv[1] if len(sys.argv) > 1 else "target/release/porter-sim")

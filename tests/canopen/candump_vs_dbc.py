@@ -1,0 +1,279 @@
+#!/usr/bin/env python3
+"""A live run's bus traffic, recorded by can-utils' `candump -L`, decoded with
+config/porter.dbc under cantools (a DBC parser and decoder that shares no code with porter).
+
+    tests/canopen/candump_vs_dbc.py PORTER_SIM OUT_DIR [CONFIG]
+    tests/canopen/candump_vs_dbc.py --log OUT_DIR/candump.log [CONFIG]   (the checks only, on a
+                                                                         log of an earlier run)
+
+Run it where vcan0 exists (tests/canopen/run brings up a guest for it). It starts
+`candump -L vcan0`, runs the whole stack and the simulated robot on vcan0
+(`porter-sim up --scenario stand`, at the rates the vcan suite runs the stack at in a guest:
+`control_rate_hz = 250`, `rate_hz = 500`, porter-e2e's GUEST_RATES: one emulated core does not
+carry the shipped 500 Hz loop and the MPC), stops candump, and checks, with cantools:
+
+  - candump dropped no frame (its -d drop count), every other line of the log is a frame, every frame's id is a message of the DBC and decodes
+    with its length (none unknown, none that fails);
+  - the frames of every kind the stack uses are there: NMT, SYNC, the TPDOs and heartbeats of
+    the four nodes, the RPDOs of the three drives, canio's SDO requests and the answers;
+  - every SYNC while a node is operational (NMT start to any other NMT command) is answered
+    by its TPDO1 and TPDO2, exactly;
+  - every drive's statusword (TPDO1) reaches Operation enabled;
+  - the decoded physical values make sense for a robot standing: the IMU's z acceleration is
+    g plus its simulated bias on average, the wheels slower than 1 rad/s, the target torques
+    within the drives' rating;
+  - a drive's torque actual (TPDO1) is the target torque (RPDO1) it applied when it sampled,
+    with the simulated sensor's noise: mean 0, the spread of [plant.sensors] torque_noise and
+    the LSB's rounding (or, when the simulator ran late, the target of two SYNCs before: at most
+    5 % of them).
+
+Prints `candump-check: ok: ...` per check, `candump-check: FAIL: ...` and exits 1 on the first
+that fails. The log and the stack's output stay in OUT_DIR.
+"""
+
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tomllib
+
+import cantools
+
+sys.path.insert(0, HERE := os.path.dirname(os.path.abspath(__file__)))
+from rig import scratch_env  # noqa: E402
+
+IFACE = "vcan0"
+ROOT = os.path.normpath(os.path.join(HERE, "../.."))
+# porter-e2e GUEST_RATES (tests/e2e/src/lib.rs): the stack's rates in an emulated guest.
+GUEST_RATES = {"control_rate_hz": "250.0", "rate_hz": "500.0"}
+RCVBUF_BYTES = 64 << 20
+QUIET_MS = 5000
+STAND_WHEEL_MAX = 1.0  # rad/s: 0.1 m/s at r = 0.1 m, for a robot balancing on the spot
+LATE_MAX = 0.05  # of the TPDO1s, carrying the target of two SYNCs before (the torque check)
+DROPS = re.compile(r"^DROPCOUNT: dropped (\d+) CAN frames? on '(\S+)' socket \(total drops (\d+)\)$")
+LINE = re.compile(r"^\((\d+\.\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]*)$")
+DRIVES = ("WheelL", "WheelR", "Posture")
+NODES = (*DRIVES, "Imu")
+
+
+def fail(msg):
+    print(f"candump-check: FAIL: {msg}", flush=True)
+    sys.exit(1)
+
+
+def ok(msg):
+    print(f"candump-check: ok: {msg}", flush=True)
+
+
+def guest_config(config_path, out_dir):
+    """The shipped configuration with GUEST_RATES, each changed line commented."""
+    text = open(config_path).read()
+    for key, value in GUEST_RATES.items():
+        pat = re.compile(rf"^{key} = .*$", re.M)
+        if not pat.search(text):
+            fail(f"{config_path}: no line `{key} = ...`")
+        text = pat.sub(f"{key} = {value}  # the emulated guest's rate (candump_vs_dbc.py)", text, count=1)
+    path = os.path.join(out_dir, "porter.toml")
+    with open(path, "w") as f:
+        f.write(text)
+    return path
+
+
+def record(exe, config_path, out_dir):
+    log_path = os.path.join(out_dir, "candump.log")
+    with open(log_path, "w") as log:
+        # -d: candump reports the frames its socket dropped (a DROPCOUNT line). -r: a receive
+        # buffer for the whole run: measured in the guest with the default one, candump (not
+        # real-time) dropped 2237 of ~24000 frames while the stack's SCHED_FIFO processes ran.
+        # -T: it lags behind the bus, so it is not stopped but left to drain its buffer and end
+        # after QUIET_MS of silence once the stack has stopped (a SIGINT cut off the last frames).
+        dump = subprocess.Popen(["candump", "-L", "-d", "-r", str(RCVBUF_BYTES), "-T", str(QUIET_MS), IFACE],
+                                stdout=log, stderr=subprocess.PIPE, text=True)
+        try:
+            up = subprocess.run(
+                [exe, "--config", config_path, "up", "--iface", IFACE, "--scenario", "stand",
+                 "--out", os.path.join(out_dir, "up")],
+                capture_output=True, text=True, timeout=300, env=scratch_env(),
+            )
+            _, dump_err = dump.communicate(timeout=QUIET_MS / 1000 + 60)
+        finally:
+            if dump.poll() is None:
+                dump.kill()
+                fail(f"candump did not end {QUIET_MS} ms after the bus went quiet")
+    with open(os.path.join(out_dir, "up.log"), "w") as f:
+        f.write(up.stdout + up.stderr)
+    if up.returncode != 0:
+        fail(f"porter-sim up --scenario stand: exit {up.returncode}\n{up.stdout}\n{up.stderr}")
+    if dump.returncode != 0:
+        fail(f"candump exit {dump.returncode}: {dump_err}")
+    ok(f"porter-sim up --scenario stand on {IFACE} recorded by candump -L: {log_path}")
+    return log_path
+
+
+def main(exe, out_dir, config_path, log_path=None):
+    with open(config_path, "rb") as f:
+        cfg = tomllib.load(f)
+    db = cantools.database.load_file(os.path.join(ROOT, "config/porter.dbc"))
+    if log_path is None:
+        os.makedirs(out_dir, exist_ok=True)
+        log_path = record(exe, guest_config(config_path, out_dir), out_dir)
+
+    frames = []  # (t, name, decoded)
+    bad_lines, unknown, undecodable, drops = [], {}, [], 0
+    with open(log_path) as f:
+        for n, line in enumerate(f, 1):
+            m = LINE.match(line.rstrip("\n"))
+            d = DROPS.match(line.rstrip("\n")) if m is None else None
+            if d is not None:
+                drops = int(d[3])
+                continue
+            if m is None:
+                bad_lines.append((n, line))
+                continue
+            t, _iface, cob, data = float(m[1]), m[2], int(m[3], 16), bytes.fromhex(m[4])
+            try:
+                msg = db.get_message_by_frame_id(cob)
+            except KeyError:
+                unknown[cob] = unknown.get(cob, 0) + 1
+                continue
+            try:
+                frames.append((t, msg.name, msg.decode(data, decode_choices=False)))
+            except Exception as e:  # cantools raises several types for a bad payload
+                undecodable.append((n, msg.name, line.strip(), e))
+    if drops:
+        fail(f"candump dropped {drops} frames (its socket's receive buffer, {RCVBUF_BYTES} bytes "
+             "asked): the log is not the whole run")
+    if bad_lines:
+        fail(f"{len(bad_lines)} lines that are not frames, first {bad_lines[0]!r}")
+    if unknown:
+        fail(f"frames whose id is no message of the DBC: { {hex(k): v for k, v in unknown.items()} }")
+    if undecodable:
+        fail(f"{len(undecodable)} frames that do not decode, first {undecodable[0]!r}")
+    # candump writes the frames in the order its socket received them. On vcan with two CPUs that
+    # is not always the bus order: the loopback delivers a frame to each socket in turn, and the
+    # answers of a node that got it first can reach candump before it does (seen: a SYNC logged
+    # after the TPDOs answering it). The kernel's time stamps, taken once per frame when it enters
+    # the interface, are the bus order.
+    late = sum(1 for a, b in zip(frames, frames[1:]) if b[0] < a[0])
+    frames.sort(key=lambda f: f[0])
+    counts = {}
+    for _, name, _ in frames:
+        counts[name] = counts.get(name, 0) + 1
+    ok(f"{len(frames)} frames, every one a message of config/porter.dbc that decodes ({len(counts)} kinds; "
+       f"{late} logged after a later one, put in time-stamp order)")
+
+    need = ["NMT", "SYNC"]
+    need += [f"{k}_{n}" for n in NODES for k in ("TPDO1", "TPDO2", "HB", "SDO_Req", "SDO_Resp")]
+    need += [f"RPDO1_{n}" for n in DRIVES]
+    missing = [k for k in need if k not in counts]
+    if missing:
+        fail(f"no frames of {missing}; seen {counts}")
+    ok("NMT, SYNC, TPDO1/2, heartbeat and SDO of every node and RPDO1 of every drive seen")
+
+    # Every SYNC while a node is operational (from an NMT start addressed to it or to all, to
+    # any other NMT command) is answered by its two TPDOs: the log is lossless and in bus order.
+    node_ids = {n: cfg["can"][k]["node_id"] for n, k in
+                zip(NODES, ("wheel_left", "wheel_right", "posture", "imu"))}
+    operational = {n: False for n in NODES}
+    syncs = {n: 0 for n in NODES}
+    for _, name, s in frames:
+        if name == "NMT":
+            for n, nid in node_ids.items():
+                if s["NMT_NodeId"] in (0, nid):
+                    operational[n] = s["NMT_Command"] == 0x01
+        elif name == "SYNC":
+            for n in NODES:
+                syncs[n] += operational[n]
+    off = {f"{k}_{n}": (counts[f"{k}_{n}"], syncs[n]) for n in NODES for k in ("TPDO1", "TPDO2")
+           if counts[f"{k}_{n}"] != syncs[n]}
+    if off:
+        fail(f"TPDOs against the SYNCs their node saw operational (TPDOs, SYNCs): {off}")
+    ok(f"{counts['SYNC']} SYNC; each answered by the TPDO1 and TPDO2 of every operational node "
+       f"(SYNCs seen operational: {syncs})")
+
+    for d in DRIVES:
+        sws = [s["Statusword"] for _, name, s in frames if name == f"TPDO1_{d}"]
+        if not any(sw & 0x6F == 0x27 for sw in sws):
+            fail(f"{d}: statusword never Operation enabled: {sorted({hex(s) for s in sws})}")
+    ok("every drive's statusword reaches Operation enabled")
+
+    # Standing: the IMU's z axis reads g plus its simulated bias (the noise averages out; the
+    # robot's small pitch and roll change it by well under 0.01 m/s²), and the wheels (relative
+    # to the base) turn slower than STAND_WHEEL_MAX.
+    g = cfg["robot"]["g"]
+    want_z = g + cfg["plant"]["sensors"]["imu_accel_bias"][2]
+    acc_z = [s["AccelZ"] for _, name, s in frames if name == "TPDO2_Imu"]
+    mean_z = statistics.fmean(acc_z)
+    if abs(mean_z - want_z) > 0.02:
+        fail(f"IMU AccelZ mean {mean_z:.4f} m/s², expected g + bias = {want_z:.4f} m/s²")
+    wheel_v = [abs(s["VelocityActual"]) for _, name, s in frames if name in ("TPDO2_WheelL", "TPDO2_WheelR")]
+    if max(wheel_v) > STAND_WHEEL_MAX:
+        fail(f"a wheel turned at {max(wheel_v):.2f} rad/s standing (at most {STAND_WHEEL_MAX} rad/s)")
+    rated = {"WheelL": cfg["can"]["wheel_left"]["rated_torque_nm"],
+             "WheelR": cfg["can"]["wheel_right"]["rated_torque_nm"],
+             "Posture": cfg["can"]["posture"]["rated_torque_nm"]}
+    for d in DRIVES:
+        tq = [abs(s["TargetTorque"]) for _, name, s in frames if name == f"RPDO1_{d}"]
+        if max(tq) > rated[d] + 1e-9:
+            fail(f"{d}: target torque {max(tq)} N·m above its rating {rated[d]} N·m")
+    ok(f"IMU AccelZ mean {mean_z:.4f} m/s² (g + bias = {want_z:.4f}), wheels ≤ {max(wheel_v):.3f} "
+       f"rad/s (at most {STAND_WHEEL_MAX}), target torques within the ratings")
+
+    # Torque actual against the target: the emulated drive latches the last RPDO1 before a SYNC
+    # at that SYNC and applies it until the next; the TPDO1 sent at a SYNC carries the torque
+    # sampled at the plant's last step, plus the simulated sensor's noise ([plant.sensors]
+    # torque_noise) and the LSB's rounding. When a plant step lies between two SYNCs, the sample
+    # is the target latched one SYNC before. When the simulator ran late and handled two SYNCs
+    # in one plant step, it is the target latched two SYNCs before (seen in the guest: 0.2-0.3 %
+    # of the TPDO1s, after a stall). Every TPDO1 must be one of the two within 4 standard
+    # deviations of the sensor, at most LATE_MAX of them the second; the first give the
+    # statistics.
+    noise = cfg["plant"]["sensors"]["torque_noise"]
+    for d in DRIVES:
+        lsb = db.get_message_by_name(f"RPDO1_{d}").get_signal_by_name("TargetTorque").scale
+        want_sd = (noise**2 + lsb**2 / 12) ** 0.5
+        pending, latched, enabled, err, late, bad = None, [], False, [], 0, []
+        for t, name, s in frames:
+            if name == f"RPDO1_{d}":
+                pending = s["TargetTorque"]
+            elif name == "SYNC":
+                latched.append(pending)
+            elif name == f"TPDO1_{d}":
+                was, enabled = enabled, s["Statusword"] & 0x6F == 0x27
+                if not (was and enabled) or len(latched) < 3 or None in latched[-3:-1]:
+                    continue
+                e1, e2 = s["TorqueActual"] - latched[-2], s["TorqueActual"] - latched[-3]
+                if abs(e1) <= 4 * want_sd:
+                    err.append(e1)
+                elif abs(e2) <= 4 * want_sd:
+                    late += 1
+                else:
+                    bad.append((t, s["TorqueActual"], latched[-2], latched[-3]))
+        n = len(err) + late + len(bad)
+        if bad:
+            fail(f"{d}: {len(bad)} of {n} TPDO1 carry neither the target latched one nor two SYNCs "
+                 f"before (time, actual, one before, two before): {bad[:5]}")
+        if n < 100 or late > LATE_MAX * n:
+            fail(f"{d}: of {n} TPDO1 in Operation enabled, {late} carry the target of two SYNCs "
+                 f"before (at most {LATE_MAX:.0%})")
+        mean, sd = statistics.fmean(err), statistics.pstdev(err)
+        # The mean of n samples of that spread: within 4 standard errors of 0.
+        if abs(mean) > 4 * want_sd / len(err) ** 0.5 or not (0.8 * want_sd <= sd <= 1.2 * want_sd):
+            fail(f"{d}: torque actual - target latched one SYNC before, over {len(err)} TPDO1: "
+                 f"mean {mean:+.4f} N·m, sd {sd:.4f} N·m; the sensor model gives mean 0, sd {want_sd:.4f}")
+        ok(f"{d}: torque actual - target latched one SYNC before, over {len(err)} TPDO1: mean "
+           f"{mean:+.4f} N·m, sd {sd:.4f} N·m (noise {noise} N·m and the {lsb} N·m LSB: "
+           f"{want_sd:.4f}); {late} ({late / n:.1%}) the target of two SYNCs before")
+    print("candump-check: all checks passed", flush=True)
+
+
+if __name__ == "__main__":
+    default_config = os.path.join(ROOT, "config/porter.toml")
+    if len(sys.argv) >= 3 and sys.argv[1] == "--log":
+        main(None, None, sys.argv[3] if len(sys.argv) > 3 else default_config, log_path=sys.argv[2])
+    elif len(sys.argv) >= 3:
+        main(sys.argv[1], sys.argv[2], sys.argv[3] if len(sys.argv) > 3 else default_config)
+    else:
+        print(__doc__, file=sys.stderr)
+        sys.exit(2)

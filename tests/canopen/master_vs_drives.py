@@ -1,0 +1,366 @@
+#!/usr/bin/env python3
+"""python-canopen as the CANopen master against `porter-sim drives` on vcan0: a master that
+shares no code with porter (its SDO client, NMT, SYNC producer, heartbeat and EMCY consumers are
+python-canopen's) checks what porter's emulated drives and IMU do on the bus.
+
+    tests/canopen/master_vs_drives.py PORTER_SIM [CONFIG]
+
+CONFIG (config/porter.toml by default) is run with ideal sensors (rig.py: the noise
+and biases of [plant.sensors] set to 0), so the values compared below are exact.
+
+Run it where vcan0 exists (tests/canopen/run brings up a guest for it). Python in the emulated
+guest is slow, so the SYNC runs at 50 Hz instead of the shipped 500 Hz. Every check prints one
+`canopen-check: ok: ...` line; the first that fails prints `canopen-check: FAIL: ...` with the
+simulator's output and exits 1.
+
+Checked, with the values from the configuration (config/porter.toml, read with tomllib):
+  - a boot-up (heartbeat 0x00) from each of the four nodes;
+  - SDO uploads: device type 0x1000 (CiA 402 servo drive / IMU), rated torque 0x6076 and
+    encoder resolution 0x608F:01 per drive, and each node's PDO mapping (0x1600, 0x1A00,
+    0x1A01) as docs/can-protocol.md documents it;
+  - an SDO upload of an object that does not exist aborts with 0x06020000, a download to a
+    read-only one with 0x06010002;
+  - SDO download of the mode of operation 0x6060 = 10 (CST) and its display 0x6061 read back;
+  - NMT start: each node's heartbeat says operational;
+  - SYNC at 50 Hz: every SYNC answered by the 8 TPDOs, the IMU's z acceleration = g;
+  - the CiA 402 walk of wheel_left by RPDO1 (shutdown, switch on, enable operation), each state
+    read from the statusword in its TPDO1; in Operation enabled the torque actual equals the
+    commanded torque to the LSB (per mille of 0x6076);
+  - quick stop (controlword 0x0002): the drive leaves Operation enabled;
+  - SDO download of the heartbeat producer time 0x1017 = 100 ms: 8 to 12 heartbeats a second;
+  - an injected over-current EMCY on wheel_right reaches python-canopen's EMCY consumer with
+    code 0x2310 and the drive reports Fault; a fault reset (a rising edge on controlword bit 7)
+    leaves it in Fault while the cause persists, and after the cause is cleared brings it to
+    Switch on disabled with an EMCY 0x0000 (error reset);
+  - SIGTERM: the simulator exits 0.
+"""
+
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+
+import canopen
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from rig import ideal_sensor_config, scratch_env  # noqa: E402
+
+IFACE = "vcan0"
+HERE = os.path.dirname(os.path.abspath(__file__))
+SYNC_PERIOD_S = 0.02  # 50 Hz: python in the emulated guest (see the module doc)
+EMCY_AT_S = 6.0       # the injected over-current on wheel_right, seconds after the start
+CLEAR_AT_S = 12.0     # ... and its cause gone (clear-fault)
+HEARTBEAT_MS = 100    # written to every node's 0x1017
+
+DRIVES = ("wheel_left", "wheel_right", "posture")
+DEVICE_TYPE_SERVO = 0x00020192
+DEVICE_TYPE_IMU = 0x00000000
+
+
+def entry(index, sub, bits):
+    return index << 16 | sub << 8 | bits
+
+
+# docs/can-protocol.md, "PDO mapping".
+DRIVE_MAPS = {
+    0x1A00: [entry(0x6041, 0, 16), entry(0x6077, 0, 16)],  # TPDO1: statusword, torque actual
+    0x1A01: [entry(0x6064, 0, 32), entry(0x606C, 0, 32)],  # TPDO2: position, velocity actual
+    0x1600: [entry(0x6040, 0, 16), entry(0x6071, 0, 16)],  # RPDO1: controlword, target torque
+}
+IMU_MAPS = {
+    0x1A00: [entry(0x2100, s, 16) for s in (1, 2, 3)],  # TPDO1: angular rate x, y, z
+    0x1A01: [entry(0x2101, s, 16) for s in (1, 2, 3)],  # TPDO2: acceleration x, y, z
+}
+
+# CiA 402 statusword: (mask, value) of each state.
+STATES = {
+    "switch-on-disabled": (0x4F, 0x40),
+    "ready-to-switch-on": (0x6F, 0x21),
+    "switched-on": (0x6F, 0x23),
+    "operation-enabled": (0x6F, 0x27),
+    "quick-stop-active": (0x6F, 0x07),
+    "fault": (0x4F, 0x08),
+}
+
+SIM = None
+
+
+def fail(msg):
+    print(f"canopen-check: FAIL: {msg}", flush=True)
+    if SIM is not None:
+        if SIM.poll() is None:
+            SIM.kill()
+        out, err = SIM.communicate()
+        print(f"simulator exit {SIM.returncode}\nstdout:\n{out}\nstderr:\n{err}", flush=True)
+    sys.exit(1)
+
+
+def ok(msg):
+    print(f"canopen-check: ok: {msg}", flush=True)
+
+
+class Bus:
+    """The frames python-canopen's network hands us: the last payload and a count per COB-ID."""
+
+    def __init__(self, network):
+        self.lock = threading.Lock()
+        self.last = {}
+        self.count = {}
+        self.network = network
+
+    def watch(self, cob):
+        self.network.subscribe(cob, self._on)
+
+    def _on(self, cob, data, _timestamp):
+        with self.lock:
+            self.last[cob] = bytes(data)
+            self.count[cob] = self.count.get(cob, 0) + 1
+
+    def get(self, cob):
+        with self.lock:
+            return self.last.get(cob), self.count.get(cob, 0)
+
+
+def upload_u32(node, index, sub):
+    data = node.sdo.upload(index, sub)
+    return int.from_bytes(data, "little")
+
+
+def expect_abort(node, what, code, op):
+    try:
+        op()
+    except canopen.SdoAbortedError as e:
+        if e.code != code:
+            fail(f"{what}: abort {e.code:#010x}, expected {code:#010x}")
+        return
+    fail(f"{what}: no abort (expected {code:#010x})")
+
+
+def statusword(bus, node_id):
+    data, _ = bus.get(0x180 + node_id)
+    return None if data is None else struct.unpack_from("<H", data)[0]
+
+
+def wait_state(bus, node_id, state, timeout_s=3.0):
+    mask, value = STATES[state]
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        sw = statusword(bus, node_id)
+        if sw is not None and sw & mask == value:
+            return sw
+        time.sleep(SYNC_PERIOD_S)
+    fail(f"node {node_id}: statusword {statusword(bus, node_id)!r}, not {state} after {timeout_s} s")
+
+
+def main(exe, config_path):
+    global SIM
+    config_path = ideal_sensor_config(config_path)
+    with open(config_path, "rb") as f:
+        cfg = tomllib.load(f)
+    can = cfg["can"]
+    ids = {name: can[name]["node_id"] for name in (*DRIVES, "imu")}
+
+    network = canopen.Network()
+    network.connect(interface="socketcan", channel=IFACE)
+    bus = Bus(network)
+    for node_id in ids.values():
+        for cob in (0x700, 0x180, 0x280, 0x080):
+            bus.watch(cob + node_id)
+
+    SIM = subprocess.Popen(
+        [exe, "--config", config_path, "drives", "--iface", IFACE,
+         "--inject", f"{EMCY_AT_S}:wheel_right:emcy=0x2310",
+         "--inject", f"{CLEAR_AT_S}:wheel_right:clear-fault"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(scratch_env(), RUST_LOG="info"),
+    )
+    t0 = time.monotonic()
+
+    # Boot-up: a heartbeat with state 0x00 from every node.
+    end = t0 + 10.0
+    while time.monotonic() < end:
+        boots = [n for n in ids.values() if bus.get(0x700 + n)[1] > 0]
+        if len(boots) == len(ids):
+            break
+        time.sleep(0.05)
+    missing = [name for name, n in ids.items() if bus.get(0x700 + n)[1] == 0]
+    if missing:
+        fail(f"no boot-up from {missing}")
+    ok(f"boot-up of nodes {sorted(ids.values())}")
+
+    nodes = {}
+    for name, node_id in ids.items():
+        node = canopen.RemoteNode(node_id, canopen.ObjectDictionary())
+        network.add_node(node)
+        nodes[name] = node
+
+    # Object dictionaries, by SDO.
+    for name in DRIVES:
+        node, d = nodes[name], can[name]
+        dt = upload_u32(node, 0x1000, 0)
+        if dt != DEVICE_TYPE_SERVO:
+            fail(f"{name} 0x1000 = {dt:#010x}, expected {DEVICE_TYPE_SERVO:#010x}")
+        rated = upload_u32(node, 0x6076, 0)
+        if rated != round(d["rated_torque_nm"] * 1000):
+            fail(f"{name} 0x6076 = {rated} mN·m, the configuration says {d['rated_torque_nm']} N·m")
+        cpr = upload_u32(node, 0x608F, 1)
+        if cpr != d["counts_per_rev"]:
+            fail(f"{name} 0x608F:01 = {cpr}, the configuration says {d['counts_per_rev']}")
+    dt = upload_u32(nodes["imu"], 0x1000, 0)
+    if dt != DEVICE_TYPE_IMU:
+        fail(f"imu 0x1000 = {dt:#010x}")
+    ok("SDO upload: 0x1000 of the drives and the IMU, 0x6076 and 0x608F:01 as configured")
+
+    for name in (*DRIVES, "imu"):
+        maps = IMU_MAPS if name == "imu" else DRIVE_MAPS
+        for index, want in maps.items():
+            n = upload_u32(nodes[name], index, 0)
+            got = [upload_u32(nodes[name], index, s) for s in range(1, n + 1)]
+            if got != want:
+                fail(f"{name} {index:#06x}: {[hex(e) for e in got]}, expected {[hex(e) for e in want]}")
+    ok("SDO upload: the PDO mapping of every node is the documented one")
+
+    expect_abort(nodes["wheel_left"], "upload of 0x5FFF", 0x06020000,
+                 lambda: nodes["wheel_left"].sdo.upload(0x5FFF, 0))
+    expect_abort(nodes["wheel_left"], "download to 0x6041 (read-only)", 0x06010002,
+                 lambda: nodes["wheel_left"].sdo.download(0x6041, 0, b"\x00\x00"))
+    ok("SDO aborts: 0x06020000 for a missing object, 0x06010002 for a read-only one")
+
+    for name in DRIVES:
+        nodes[name].sdo.download(0x6060, 0, struct.pack("<b", 10))
+        mode = struct.unpack("<b", nodes[name].sdo.upload(0x6061, 0)[:1])[0]
+        if mode != 10:
+            fail(f"{name} 0x6061 = {mode} after 0x6060 = 10")
+    ok("SDO download: 0x6060 = 10 (CST) on every drive, 0x6061 reads 10")
+
+    for name, node in nodes.items():
+        node.sdo.download(0x1017, 0, struct.pack("<H", HEARTBEAT_MS))
+        if upload_u32(node, 0x1017, 0) != HEARTBEAT_MS:
+            fail(f"{name} 0x1017 after writing {HEARTBEAT_MS}")
+    before = {name: bus.get(0x700 + ids[name])[1] for name in nodes}
+    time.sleep(1.0)
+    beats = {name: bus.get(0x700 + ids[name])[1] - before[name] for name in nodes}
+    if any(not (8 <= b <= 12) for b in beats.values()):
+        fail(f"heartbeats in 1 s with 0x1017 = {HEARTBEAT_MS} ms: {beats}")
+    ok(f"SDO download: 0x1017 = {HEARTBEAT_MS} ms on every node, heartbeats in 1 s: {beats}")
+
+    # NMT start (broadcast), then each node's heartbeat says operational.
+    network.nmt.send_command(0x01)
+    for name, node in nodes.items():
+        try:
+            state = node.nmt.wait_for_heartbeat(timeout=2.0)
+        except canopen.nmt.NmtError as e:
+            fail(f"{name}: {e}")
+        if state != "OPERATIONAL":
+            # The first heartbeat seen may predate the start: wait for the next.
+            state = node.nmt.wait_for_heartbeat(timeout=2.0)
+        if state != "OPERATIONAL":
+            fail(f"{name}: heartbeat says {state} after NMT start")
+    ok("NMT start: every node's heartbeat says OPERATIONAL")
+
+    # SYNC at 50 Hz; every SYNC answered by 8 TPDOs.
+    tpdos = [c + n for n in ids.values() for c in (0x180, 0x280)]
+    before = {c: bus.get(c)[1] for c in tpdos}
+    network.sync.start(SYNC_PERIOD_S)
+    time.sleep(1.0)
+    after = {c: bus.get(c)[1] for c in tpdos}
+    counts = {hex(c): after[c] - before[c] for c in tpdos}
+    if min(counts.values()) < 0.5 / SYNC_PERIOD_S:
+        fail(f"TPDOs in 1 s of SYNC at {1 / SYNC_PERIOD_S:.0f} Hz: {counts}")
+    if max(counts.values()) - min(counts.values()) > 2:
+        fail(f"TPDO counts differ between nodes: {counts}")
+    accel, _ = bus.get(0x280 + ids["imu"])
+    acc_z = struct.unpack("<3h", accel)[2] * cfg["can"]["imu"]["accel_lsb_m_s2"]
+    if abs(acc_z - cfg["robot"]["g"]) > 2 * cfg["can"]["imu"]["accel_lsb_m_s2"] + 0.05:
+        fail(f"IMU z acceleration {acc_z} m/s², expected about g = {cfg['robot']['g']}")
+    ok(f"SYNC at {1 / SYNC_PERIOD_S:.0f} Hz: the 8 TPDOs answer each ({min(counts.values())}"
+       f"-{max(counts.values())} in 1 s), the IMU reads {acc_z:.3f} m/s² on z")
+
+    # CiA 402 walk of wheel_left by RPDO1 (controlword, target torque in per mille of 0x6076).
+    wl = ids["wheel_left"]
+    per_mille = 50
+    rpdo = network.send_periodic(0x200 + wl, struct.pack("<Hh", 0x0006, 0), SYNC_PERIOD_S)
+    wait_state(bus, wl, "ready-to-switch-on")
+    rpdo.update(struct.pack("<Hh", 0x0007, 0))
+    wait_state(bus, wl, "switched-on")
+    rpdo.update(struct.pack("<Hh", 0x000F, per_mille))
+    sw = wait_state(bus, wl, "operation-enabled")
+    ok(f"CiA 402 walk by RPDO: wheel_left in Operation enabled (statusword {sw:#06x})")
+
+    # The wheel's motion is smoke.py's check: without a balance controller the simulated robot
+    # tips over about 3 s after power-on and its plant freezes (the drives keep answering).
+    time.sleep(0.5)
+    tp1, _ = bus.get(0x180 + wl)
+    torque = struct.unpack("<Hh", tp1)[1]
+    if torque != per_mille:
+        fail(f"torque actual {torque} ‰, commanded {per_mille} ‰")
+    ok(f"torque actual = command ({torque} ‰ of 0x6076)")
+
+    rpdo.update(struct.pack("<Hh", 0x0002, 0))
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        sw = statusword(bus, wl)
+        if sw & STATES["operation-enabled"][0] != STATES["operation-enabled"][1]:
+            break
+        time.sleep(SYNC_PERIOD_S)
+    else:
+        fail(f"quick stop: wheel_left still in Operation enabled ({sw:#06x})")
+    ok(f"quick stop by controlword 0x0002: wheel_left left Operation enabled (statusword {sw:#06x})")
+    rpdo.stop()
+
+    # The injected EMCY on wheel_right, through python-canopen's EMCY consumer (its log, in case
+    # it came while the checks above ran).
+    wr = ids["wheel_right"]
+    emcy = next((e for e in nodes["wheel_right"].emcy.log if e.code == 0x2310), None)
+    if emcy is None:
+        left = max(0.5, EMCY_AT_S + 3.0 - (time.monotonic() - t0))
+        emcy = nodes["wheel_right"].emcy.wait(0x2310, timeout=left)
+    if emcy is None:
+        fail(f"no EMCY 0x2310 from wheel_right within {EMCY_AT_S + 3.0} s of the start")
+    sw = wait_state(bus, wr, "fault")
+    ok(f"EMCY {emcy.code:#06x} (register {emcy.register:#04x}) from wheel_right; statusword {sw:#06x} (Fault)")
+
+    # A fault reset while the cause persists leaves the drive in Fault; after clear-fault it
+    # brings it to Switch on disabled, and the drive says "error reset" (EMCY 0x0000).
+    def fault_reset():
+        task = network.send_periodic(0x200 + wr, struct.pack("<Hh", 0x0000, 0), SYNC_PERIOD_S)
+        time.sleep(3 * SYNC_PERIOD_S)
+        task.update(struct.pack("<Hh", 0x0080, 0))
+        time.sleep(0.5)
+        task.stop()
+
+    if time.monotonic() - t0 > CLEAR_AT_S - 1.0:
+        fail(f"the checks took {time.monotonic() - t0:.1f} s: no time left before clear-fault at {CLEAR_AT_S} s")
+    fault_reset()
+    sw = statusword(bus, wr)
+    if sw & STATES["fault"][0] != STATES["fault"][1]:
+        fail(f"fault reset with the cause present: statusword {sw:#06x}, expected Fault")
+    ok(f"fault reset while the over-current persists: wheel_right stays in Fault ({sw:#06x})")
+    time.sleep(max(0.0, CLEAR_AT_S + 0.5 - (time.monotonic() - t0)))
+    fault_reset()
+    sw = wait_state(bus, wr, "switch-on-disabled")
+    if not any(e.code == 0x0000 for e in nodes["wheel_right"].emcy.log):
+        fail(f"no EMCY 0x0000 (error reset) from wheel_right: {nodes['wheel_right'].emcy.log}")
+    ok(f"fault reset (a rising edge on controlword bit 7) after clear-fault: wheel_right in Switch on "
+       f"disabled ({sw:#06x}), EMCY 0x0000 (error reset)")
+
+    network.sync.stop()
+    SIM.send_signal(signal.SIGTERM)
+    out, err = SIM.communicate(timeout=20)
+    if SIM.returncode != 0 or "exit=SIGTERM" not in out:
+        fail(f"SIGTERM: exit {SIM.returncode}: {out!r}")
+    ok(f"SIGTERM: exit 0, {out.strip()}")
+    SIM = None
+    network.disconnect()
+    print("canopen-check: all checks passed", flush=True)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        print(__doc__, file=sys.stderr)
+        sys.exit(2)
+    main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else os.path.join(HERE, "../../config/porter.toml"))

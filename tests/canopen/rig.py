@@ -1,0 +1,54 @@
+"""What tests/canopen's checks run porter with. Standard library only (smoke.py runs on Debian's
+python3 without the venv).
+
+- ideal_sensor_config(): the shipped file with the simulated sensors' noise and biases of
+  `[plant.sensors]` set to 0, so that what a TPDO carries is exactly what the drive applies or
+  the plant does (a torque actual equal to the command to the LSB, the IMU's z acceleration g),
+  for the protocol checks; candump_vs_dbc.py checks the noise itself, on the shipped file.
+- scratch_env(): the environment with an iceoryx2 root of its own (`PORTER_IOX2_ROOT`), so
+  that a simulator killed by a failing check leaves nothing under the default root that a
+  later run (`porter-sim up` checks that it leaves none) would find."""
+
+import atexit
+import os
+import re
+import shutil
+import tempfile
+
+SHIPPED = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../config/porter.toml"))
+
+
+def ideal_sensor_config(src=SHIPPED):
+    """Writes `src` with every `*_noise` and `*_bias` key of [plant.sensors] set to 0 into a
+    temporary file (removed at exit) and returns its path; raises ValueError when the section
+    has none."""
+    text = open(src).read()
+    m = re.search(r"^\[plant\.sensors\]\n(.*?)(?=^\[|\Z)", text, re.M | re.S)
+    if m is None:
+        raise ValueError(f"{src}: no [plant.sensors] section")
+    section, n = m[1], 0
+
+    def zero(line):
+        nonlocal n
+        k = re.match(r"^(\w+_(noise|bias))\s*=\s*(\[[^\]]*\]|[^#\s]+)", line)
+        if k is None:
+            return line
+        n += 1
+        value = "[0.0, 0.0, 0.0]" if k[3].startswith("[") else "0.0"
+        return f"{k[1]} = {value}  # ideal sensors (tests/canopen/rig.py)"
+
+    section = "\n".join(zero(line) for line in section.split("\n"))
+    if n == 0:
+        raise ValueError(f"{src}: no *_noise or *_bias key in [plant.sensors]")
+    fd, path = tempfile.mkstemp(prefix="porter-ideal-sensors-", suffix=".toml")
+    with os.fdopen(fd, "w") as f:
+        f.write(text[: m.start(1)] + section + text[m.end(1):])
+    atexit.register(os.remove, path)
+    return path
+
+
+def scratch_env():
+    """os.environ with PORTER_IOX2_ROOT a fresh temporary directory (removed at exit)."""
+    root = tempfile.mkdtemp(prefix="porter-canopen-iox2-")
+    atexit.register(shutil.rmtree, root, True)
+    return dict(os.environ, PORTER_IOX2_ROOT=root + "/")
