@@ -16,6 +16,9 @@ carry the shipped 500 Hz loop and the MPC), stops candump, and checks, with cant
     with its length (none unknown, none that fails);
   - the frames of every kind the stack uses are there: NMT, SYNC, the TPDOs and heartbeats of
     the four nodes, the RPDOs of the three drives, canio's SDO requests and the answers;
+  - canio's SDO requests to each node after its last boot-up are, in order, the boot sequence
+    docs/can-protocol.md documents (the PDO mapping written by the CiA 301 procedure and read
+    back, the mode, the safety objects), written out in this script, and none is aborted;
   - every SYNC while a node is operational (NMT start to any other NMT command) is answered
     by its TPDO1 and TPDO2, exactly;
   - every drive's statusword (TPDO1) reaches Operation enabled;
@@ -80,6 +83,42 @@ def guest_config(config_path, out_dir):
     return path
 
 
+# SDO command bytes: upload request, expedited download of 1, 2, 4 bytes.
+UPLOAD, DL1, DL2, DL4 = 0x40, 0x2F, 0x2B, 0x23
+
+
+def boot_sdos(node, nid, c):
+    """The SDO requests of canio's boot of `node` (docs/can-protocol.md, "Boot", "write"):
+    (command, index, sub, value or None for an upload)."""
+    def entry(index, sub, bits):
+        return index << 16 | sub << 8 | bits
+
+    if node == "Imu":
+        pdos = [(0x1800, 0x1A00, 0x180, [entry(0x2100, k, 16) for k in (1, 2, 3)]),
+                (0x1801, 0x1A01, 0x280, [entry(0x2101, k, 16) for k in (1, 2, 3)])]
+    else:
+        pdos = [(0x1800, 0x1A00, 0x180, [entry(0x6041, 0, 16), entry(0x6077, 0, 16)]),
+                (0x1801, 0x1A01, 0x280, [entry(0x6064, 0, 32), entry(0x606C, 0, 32)]),
+                (0x1400, 0x1600, 0x200, [entry(0x6040, 0, 16), entry(0x6071, 0, 16)])]
+    seq = []
+    if node != "Imu":
+        seq += [(UPLOAD, 0x1000, 0, None), (UPLOAD, 0x6076, 0, None),
+                (UPLOAD, 0x608F, 1, None), (UPLOAD, 0x608F, 2, None)]
+    for comm, mp, base, entries in pdos:
+        seq += [(DL4, comm, 1, 0x8000_0000 | base + nid), (DL1, mp, 0, 0)]
+        seq += [(DL4, mp, i + 1, e) for i, e in enumerate(entries)]
+        seq += [(DL1, mp, 0, len(entries)), (DL1, comm, 2, 1), (DL4, comm, 1, base + nid)]
+    for comm, mp, _, entries in pdos:
+        seq += [(UPLOAD, mp, k, None) for k in range(len(entries) + 1)]
+        seq += [(UPLOAD, comm, 2, None), (UPLOAD, comm, 1, None)]
+    if node != "Imu":
+        seq += [(DL1, 0x6060, 0, 10), (UPLOAD, 0x6061, 0, None), (DL2, 0x605A, 0, 2),
+                (DL2, 0x6007, 0, 3), (DL1, 0x1029, 1, 1), (DL2, 0x1400, 5, c["drive_rpdo_timeout_ms"]),
+                (DL4, 0x1016, 1, c["master_node_id"] << 16 | c["drive_heartbeat_consumer_ms"])]
+    seq += [(DL2, 0x1017, 0, c["node_heartbeat_ms"])]
+    return seq
+
+
 def record(exe, config_path, out_dir):
     log_path = os.path.join(out_dir, "candump.log")
     with open(log_path, "w") as log:
@@ -115,6 +154,8 @@ def main(exe, out_dir, config_path, log_path=None):
     with open(config_path, "rb") as f:
         cfg = tomllib.load(f)
     db = cantools.database.load_file(os.path.join(ROOT, "config/porter.dbc"))
+    node_ids = {n: cfg["can"][k]["node_id"] for n, k in
+                zip(NODES, ("wheel_left", "wheel_right", "posture", "imu"))}
     if log_path is None:
         os.makedirs(out_dir, exist_ok=True)
         log_path = record(exe, guest_config(config_path, out_dir), out_dir)
@@ -171,10 +212,37 @@ def main(exe, out_dir, config_path, log_path=None):
         fail(f"no frames of {missing}; seen {counts}")
     ok("NMT, SYNC, TPDO1/2, heartbeat and SDO of every node and RPDO1 of every drive seen")
 
+    # canio's boot, as the SDO frames on the bus show it (decoded by the DBC), against the
+    # sequence docs/can-protocol.md ("Boot") documents for can.configure = "write", written out
+    # here from that page, not from porter's code.
+    c = cfg["can"]
+    for n in NODES:
+        nid = node_ids[n]
+        want = boot_sdos(n, nid, c)
+        got, aborts = [], []
+        for _, name, s in frames:
+            if name == f"HB_{n}" and s["NMT_State"] == 0:
+                got = []  # a boot-up: the boot starts over
+            elif name == f"SDO_Req_{n}":
+                req = (s["SDO_Command"], s["SDO_Index"], s["SDO_SubIndex"],
+                       None if s["SDO_Command"] == 0x40 else s["SDO_Data"])
+                if not got or got[-1] != req:  # a retry repeats the request
+                    got.append(req)
+            elif name == f"SDO_Resp_{n}" and s["SDO_Command"] == 0x80:
+                aborts.append((hex(s["SDO_Index"]), s["SDO_SubIndex"], hex(s["SDO_Data"])))
+        if aborts:
+            fail(f"{n}: SDO aborts {aborts}")
+        if got != want:
+            first = next((i for i, (a, b) in enumerate(zip(got, want)) if a != b), min(len(got), len(want)))
+            fmt = lambda r: None if r is None else f"{r[0]:#04x} {r[1]:#06x}:{r[2]:02x} {r[3] if r[3] is None else hex(r[3])}"
+            fail(f"{n}: canio's SDO #{first + 1} after the last boot-up is "
+                 f"{fmt(got[first]) if first < len(got) else 'missing'}, the documented one "
+                 f"{fmt(want[first]) if first < len(want) else 'none'} ({len(got)} sent, {len(want)} documented)")
+    ok("canio's SDO requests to each node after its boot-up are the documented boot sequence, "
+       f"in order, none aborted ({', '.join(f'{n} {len(boot_sdos(n, node_ids[n], c))}' for n in NODES)})")
+
     # Every SYNC while a node is operational (from an NMT start addressed to it or to all, to
     # any other NMT command) is answered by its two TPDOs: the log is lossless and in bus order.
-    node_ids = {n: cfg["can"][k]["node_id"] for n, k in
-                zip(NODES, ("wheel_left", "wheel_right", "posture", "imu"))}
     operational = {n: False for n in NODES}
     syncs = {n: 0 for n in NODES}
     for _, name, s in frames:

@@ -18,6 +18,10 @@ Checked, with the values from the configuration (config/porter.toml, read with t
   - SDO uploads: device type 0x1000 (CiA 402 servo drive / IMU), rated torque 0x6076 and
     encoder resolution 0x608F:01 per drive, and each node's PDO mapping (0x1600, 0x1A00,
     0x1A01) as docs/can-protocol.md documents it;
+  - remapping posture's TPDO1 by the CiA 301 procedure (statusword + mode display), the
+    refusals with their abort codes (0x06010000 while valid or sub 0 not 0, 0x06040041 not
+    mappable or wrong length, 0x06040042 over 64 bits, 0x06090030 validating an empty mapping),
+    the mapping read back, and the TPDO carrying the new layout after NMT start;
   - an SDO upload of an object that does not exist aborts with 0x06020000, a download to a
     read-only one with 0x06010002;
   - SDO download of the mode of operation 0x6060 = 10 (CST) and its display 0x6061 read back;
@@ -224,6 +228,36 @@ def main(exe, config_path):
                 fail(f"{name} {index:#06x}: {[hex(e) for e in got]}, expected {[hex(e) for e in want]}")
     ok("SDO upload: the PDO mapping of every node is the documented one")
 
+    # Remapping by the CiA 301 procedure, through python-canopen's SDO client: posture's TPDO1
+    # becomes statusword + mode display (3 bytes); the refusals carry CiA 301's abort codes.
+    po = nodes["posture"]
+    po_cob = 0x180 + ids["posture"]
+    u8, u32 = (lambda v: struct.pack("<B", v)), (lambda v: struct.pack("<I", v))
+    expect_abort(po, "0x1A00:00 while TPDO1 is valid", 0x06010000, lambda: po.sdo.download(0x1A00, 0, u8(0)))
+    po.sdo.download(0x1800, 1, u32(0x8000_0000 | po_cob))
+    expect_abort(po, "0x1A00:01 while sub 0 is not 0", 0x06010000,
+                 lambda: po.sdo.download(0x1A00, 1, u32(entry(0x6041, 0, 16))))
+    po.sdo.download(0x1A00, 0, u8(0))
+    expect_abort(po, "the controlword into a TPDO", 0x06040041,
+                 lambda: po.sdo.download(0x1A00, 1, u32(entry(0x6040, 0, 16))))
+    expect_abort(po, "the statusword as 32 bits", 0x06040041,
+                 lambda: po.sdo.download(0x1A00, 1, u32(entry(0x6041, 0, 32))))
+    for k in (1, 2, 3):
+        po.sdo.download(0x1A00, k, u32(entry(0x6064, 0, 32)))
+    expect_abort(po, "96 bits in one PDO", 0x06040042, lambda: po.sdo.download(0x1A00, 0, u8(3)))
+    expect_abort(po, "validating an empty mapping", 0x06090030, lambda: po.sdo.download(0x1800, 1, u32(po_cob)))
+    po.sdo.download(0x1A00, 1, u32(entry(0x6041, 0, 16)))
+    po.sdo.download(0x1A00, 2, u32(entry(0x6061, 0, 8)))
+    po.sdo.download(0x1A00, 0, u8(2))
+    po.sdo.download(0x1800, 2, u8(1))
+    po.sdo.download(0x1800, 1, u32(po_cob))
+    got = [upload_u32(po, 0x1A00, k) for k in (0, 1, 2)] + [upload_u32(po, 0x1800, 1)]
+    if got != [2, entry(0x6041, 0, 16), entry(0x6061, 0, 8), po_cob]:
+        fail(f"posture TPDO1 after remapping: {[hex(v) for v in got]}")
+    ok("remapping by the CiA 301 procedure: posture TPDO1 = statusword + mode display; refused "
+       "with 0x06010000 (PDO valid, sub 0 not 0), 0x06040041 (not mappable, wrong length), "
+       "0x06040042 (96 bits), 0x06090030 (empty mapping validated)")
+
     expect_abort(nodes["wheel_left"], "upload of 0x5FFF", 0x06020000,
                  lambda: nodes["wheel_left"].sdo.upload(0x5FFF, 0))
     expect_abort(nodes["wheel_left"], "download to 0x6041 (read-only)", 0x06010002,
@@ -273,12 +307,16 @@ def main(exe, config_path):
         fail(f"TPDOs in 1 s of SYNC at {1 / SYNC_PERIOD_S:.0f} Hz: {counts}")
     if max(counts.values()) - min(counts.values()) > 2:
         fail(f"TPDO counts differ between nodes: {counts}")
+    tp1, _ = bus.get(po_cob)
+    if tp1 is None or len(tp1) != 3 or tp1[2] != 10:
+        fail(f"posture TPDO1 with the remapped layout: {tp1!r}, expected 3 bytes, mode display 10")
     accel, _ = bus.get(0x280 + ids["imu"])
     acc_z = struct.unpack("<3h", accel)[2] * cfg["can"]["imu"]["accel_lsb_m_s2"]
     if abs(acc_z - cfg["robot"]["g"]) > 2 * cfg["can"]["imu"]["accel_lsb_m_s2"] + 0.05:
         fail(f"IMU z acceleration {acc_z} m/s², expected about g = {cfg['robot']['g']}")
     ok(f"SYNC at {1 / SYNC_PERIOD_S:.0f} Hz: the 8 TPDOs answer each ({min(counts.values())}"
-       f"-{max(counts.values())} in 1 s), the IMU reads {acc_z:.3f} m/s² on z")
+       f"-{max(counts.values())} in 1 s), the IMU reads {acc_z:.3f} m/s² on z, posture's remapped "
+       f"TPDO1 is {tp1.hex()} (statusword, mode 10)")
 
     # CiA 402 walk of wheel_left by RPDO1 (controlword, target torque in per mille of 0x6076).
     wl = ids["wheel_left"]

@@ -49,6 +49,7 @@ def ideal_sensor_config(src=SHIPPED):
 
 def scratch_env():
     """os.environ with PORTER_IOX2_ROOT a fresh temporary directory (removed at exit)."""
-    root = tempfile.mkdtemp(prefix="porter-canopen-iox2-")
+    # Short: the root plus its event sockets' names must fit a unix socket path (44 bytes).
+    root = tempfile.mkdtemp(prefix="iox2-")
     atexit.register(shutil.rmtree, root, True)
     return dict(os.environ, PORTER_IOX2_ROOT=root + "/")

@@ -77,6 +77,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         sync_hz = cfg.can.control_rate_hz,
         status_every_cycles = core.config().status_every_cycles,
         require_safety_state = cli.require_safety_state,
+        configure = cfg.can.configure.name(),
         "canio started"
     );
     shell::run(core, &ports, bus, &iface)

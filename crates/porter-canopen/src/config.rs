@@ -63,6 +63,7 @@ pub fn from_config(cfg: &Config) -> Result<(ProtocolParams, MasterConfig), FromC
         command_stale_cycles: c.command_stale_cycles,
         tpdo_missing_cycles: c.tpdo_missing_cycles,
         fault_reset_timeout_cycles: c.fault_reset_timeout_cycles,
+        configure: c.configure,
     };
     Ok((p, m))
 }

@@ -9,6 +9,7 @@ use crate::codec::{
     DecodeError, Emcy, NmtCommand, NmtState, encode_bootup, encode_emcy, encode_heartbeat,
 };
 use crate::frame::{CanFrame, FrameBuf, NodeId, cob};
+use crate::mapping::{Direction, PdoParams};
 use crate::od::{self, ObjAddr, error_register};
 use crate::sdo::{AbortCode, SdoData, SdoRequest, SdoResponse, encode_sdo_response};
 
@@ -109,12 +110,32 @@ pub(crate) const fn register_bits_for(code: u16) -> u8 {
     }
 }
 
-/// Static description of a device's PDOs for the SDO server of 0x14xx/0x16xx/0x18xx/0x1Axx.
+/// A device's PDOs at power-on and after reset communication (0x14xx/0x16xx/0x18xx/0x1Axx),
+/// and which of its objects a master may map.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct PdoLayout {
     pub tpdo_maps: [&'static [u32]; 2],
     /// `None` for a device without RPDO (the IMU).
     pub rpdo1_map: Option<&'static [u32]>,
+    /// The length in bits of an object that may be mapped in a direction, `None` otherwise.
+    pub object_bits: fn(ObjAddr, Direction) -> Option<u8>,
+    /// The mapping is fixed (`--locked-mapping`): writes of other values are refused as
+    /// read only, as a drive configured once and locked does.
+    pub locked: bool,
+}
+
+impl PdoLayout {
+    fn tpdos(&self, id: NodeId) -> [PdoParams; 2] {
+        [
+            PdoParams::new(cob::TPDO1 + u16::from(id.get()), self.tpdo_maps[0]),
+            PdoParams::new(cob::TPDO2 + u16::from(id.get()), self.tpdo_maps[1]),
+        ]
+    }
+
+    fn rpdo1(&self, id: NodeId) -> Option<PdoParams> {
+        self.rpdo1_map
+            .map(|m| PdoParams::new(cob::RPDO1 + u16::from(id.get()), m))
+    }
 }
 
 /// Communication-profile part of a device.
@@ -125,6 +146,11 @@ pub(crate) struct DeviceCore {
     pub device_type: u32,
     pub vendor_id: u32,
     pub layout: PdoLayout,
+    /// TPDO1, TPDO2 as they are now (the layout's after reset communication, then as the
+    /// master configured them).
+    pub tpdo: [PdoParams; 2],
+    /// RPDO1 as it is now; `None` for a device without RPDO.
+    pub rpdo1: Option<PdoParams>,
     /// 0x1017 value after reset communication.
     pub default_heartbeat_ms: u16,
     pub hb_producer_ms: u16,
@@ -154,6 +180,8 @@ impl DeviceCore {
             nmt: DeviceNmt::Off,
             device_type,
             vendor_id: 0,
+            tpdo: layout.tpdos(id),
+            rpdo1: layout.rpdo1(id),
             layout,
             default_heartbeat_ms,
             hb_producer_ms: default_heartbeat_ms,
@@ -174,6 +202,8 @@ impl DeviceCore {
 
     /// Resets the communication objects to their defaults and sends the boot-up message.
     pub fn reset_communication<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        self.tpdo = self.layout.tpdos(self.id);
+        self.rpdo1 = self.layout.rpdo1(self.id);
         self.hb_producer_ms = self.default_heartbeat_ms;
         self.consumer_entry = 0;
         self.consumer_last_ns = None;
@@ -348,6 +378,21 @@ impl DeviceCore {
         }
     }
 
+    /// This SYNC's TPDOs: each valid one packed from its mapping, the objects read by
+    /// `value`.
+    pub fn tpdo_frames(&self, value: impl Fn(ObjAddr) -> Option<SdoData>) -> FrameBuf<2> {
+        let mut frames = FrameBuf::new();
+        for p in self.tpdo.iter().filter(|p| p.valid()) {
+            let mut buf = [0; 8];
+            let n = p.pack(&mut buf, &value);
+            // The mapping holds at most 64 bits, so the frame always builds.
+            if let Ok(f) = CanFrame::new(p.can_id(), &buf[..n]) {
+                frames.push(f);
+            }
+        }
+        frames
+    }
+
     /// Sends one cycle's TPDOs, subject to fault injection.
     pub fn send_tpdos<const N: usize>(
         &mut self,
@@ -400,7 +445,6 @@ impl DeviceCore {
 
     /// Serves the communication-profile objects; `None` when the object is not one of them.
     pub fn read_comm(&self, addr: ObjAddr) -> Option<Result<SdoData, AbortCode>> {
-        let id = u32::from(self.id.get());
         let r = match (addr.index, addr.sub) {
             (od::DEVICE_TYPE, 0) => Ok(SdoData::u32(self.device_type)),
             (od::ERROR_REGISTER, 0) => Ok(SdoData::u8(self.errors.register())),
@@ -411,31 +455,27 @@ impl DeviceCore {
             (od::IDENTITY, 1) => Ok(SdoData::u32(self.vendor_id)),
             (od::ERROR_BEHAVIOUR, 0) => Ok(SdoData::u8(1)),
             (od::ERROR_BEHAVIOUR, 1) => Ok(SdoData::u8(self.error_behaviour)),
-            (od::RPDO1_COMM, s) if self.layout.rpdo1_map.is_some() => match s {
+            (od::RPDO1_COMM, s) if self.rpdo1.is_some() => match s {
                 0 => Ok(SdoData::u8(5)),
-                1 => Ok(SdoData::u32(u32::from(cob::RPDO1) + id)),
-                2 => Ok(SdoData::u8(od::TRANSMISSION_SYNC_EVERY)),
                 5 => Ok(SdoData::u16(self.rpdo_timer_ms)),
-                _ => Err(AbortCode::NO_SUBINDEX),
+                s => self
+                    .rpdo1
+                    .and_then(|p| p.read_comm(s))
+                    .ok_or(AbortCode::NO_SUBINDEX),
             },
             (od::TPDO1_COMM | od::TPDO2_COMM, s) => match s {
                 0 => Ok(SdoData::u8(2)),
-                1 => {
-                    let base = if addr.index == od::TPDO1_COMM {
-                        cob::TPDO1
-                    } else {
-                        cob::TPDO2
-                    };
-                    Ok(SdoData::u32(u32::from(base) + id))
-                }
-                2 => Ok(SdoData::u8(od::TRANSMISSION_SYNC_EVERY)),
-                _ => Err(AbortCode::NO_SUBINDEX),
+                s => self.tpdo[usize::from(addr.index - od::TPDO1_COMM)]
+                    .read_comm(s)
+                    .ok_or(AbortCode::NO_SUBINDEX),
             },
-            (od::RPDO1_MAP, s) if self.layout.rpdo1_map.is_some() => {
-                map_read(self.layout.rpdo1_map.unwrap_or(&[]), s)
+            (od::RPDO1_MAP, s) => match &self.rpdo1 {
+                Some(p) => p.read_map(s),
+                None => return None,
+            },
+            (od::TPDO1_MAP | od::TPDO2_MAP, s) => {
+                self.tpdo[usize::from(addr.index - od::TPDO1_MAP)].read_map(s)
             }
-            (od::TPDO1_MAP, s) => map_read(self.layout.tpdo_maps[0], s),
-            (od::TPDO2_MAP, s) => map_read(self.layout.tpdo_maps[1], s),
             (od::DEVICE_TYPE | od::ERROR_REGISTER | od::PRODUCER_HEARTBEAT_TIME, _)
             | (od::CONSUMER_HEARTBEAT_TIME | od::IDENTITY | od::ERROR_BEHAVIOUR, _) => {
                 Err(AbortCode::NO_SUBINDEX)
@@ -446,8 +486,9 @@ impl DeviceCore {
     }
 
     /// Writes the communication-profile objects; `None` when the object is not one of them.
-    /// Read-only objects accept a write of their current value (a master that "configures"
-    /// the static mapping succeeds), anything else is refused with 0x06010002.
+    /// The PDO parameters follow the rules of [`crate::mapping`] (unless the layout is
+    /// locked). Read-only objects accept a write of their current value (a master that
+    /// "configures" a locked mapping succeeds), anything else is refused with 0x06010002.
     pub fn write_comm(
         &mut self,
         addr: ObjAddr,
@@ -477,11 +518,32 @@ impl DeviceCore {
                 self.error_behaviour = v;
                 Ok(())
             }),
-            (od::RPDO1_COMM, 5) if self.layout.rpdo1_map.is_some() => len_is(data, 2).map(|()| {
+            (od::RPDO1_COMM, 5) if self.rpdo1.is_some() => len_is(data, 2).map(|()| {
                 self.rpdo_timer_ms = data.as_u32() as u16;
                 self.rpdo_last_ns = None;
                 self.errors.rpdo = false;
             }),
+            (od::RPDO1_COMM, s @ (1 | 2)) if !self.layout.locked => {
+                self.rpdo1.as_mut()?.write_comm(s, data)
+            }
+            (od::TPDO1_COMM | od::TPDO2_COMM, s @ (1 | 2)) if !self.layout.locked => {
+                self.tpdo[usize::from(addr.index - od::TPDO1_COMM)].write_comm(s, data)
+            }
+            (od::RPDO1_MAP, s) if !self.layout.locked => {
+                let bits = self.layout.object_bits;
+                self.rpdo1
+                    .as_mut()?
+                    .write_map(s, data, Direction::Receive, bits)
+            }
+            (od::TPDO1_MAP | od::TPDO2_MAP, s) if !self.layout.locked => {
+                let bits = self.layout.object_bits;
+                self.tpdo[usize::from(addr.index - od::TPDO1_MAP)].write_map(
+                    s,
+                    data,
+                    Direction::Transmit,
+                    bits,
+                )
+            }
             _ => match self.read_comm(addr)? {
                 Err(e) => Err(e),
                 Ok(cur) if cur.len() == data.len() && cur.as_u32() == data.as_u32() => Ok(()),
@@ -560,16 +622,6 @@ impl DeviceCore {
 pub(crate) trait AppObjects {
     fn read(&self, addr: ObjAddr) -> Result<SdoData, AbortCode>;
     fn write(&mut self, addr: ObjAddr, data: SdoData, now_ns: u64) -> Result<(), AbortCode>;
-}
-
-fn map_read(map: &[u32], sub: u8) -> Result<SdoData, AbortCode> {
-    match sub {
-        0 => Ok(SdoData::u8(map.len() as u8)),
-        s => map
-            .get(usize::from(s) - 1)
-            .map(|&e| SdoData::u32(e))
-            .ok_or(AbortCode::NO_SUBINDEX),
-    }
 }
 
 /// An expedited write must carry exactly the object's size.

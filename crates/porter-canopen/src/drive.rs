@@ -14,16 +14,14 @@
 //!   5..8; a fault needs a rising edge of controlword bit 7 and a gone cause to reset.
 
 use crate::cia402::{self, Command, State, cw, sw};
-use crate::codec::{DecodeError, NmtCommand, decode_heartbeat, decode_nmt, decode_sync};
+use crate::codec::{DecodeError, FrameKind, NmtCommand, decode_heartbeat, decode_nmt, decode_sync};
 use crate::device::{
     ActiveErrors, AppObjects, DeviceCore, DeviceCounters, DeviceNmt, NmtEffect, PdoLayout,
     TpdoFault, len_is,
 };
 use crate::frame::{CanFrame, CobKind, FrameBuf, NodeId, classify};
+use crate::mapping::Direction;
 use crate::od::{self, ObjAddr, emcy_code};
-use crate::pdo::{
-    DriveRpdo1, DriveTpdo1, DriveTpdo2, decode_drive_rpdo1, encode_drive_tpdo1, encode_drive_tpdo2,
-};
 use crate::scaling::{Axis, DriveParams, ProtocolParams};
 use crate::sdo::{AbortCode, SdoData, SdoResponse, decode_sdo_request, encode_sdo_response};
 
@@ -45,6 +43,42 @@ pub struct DriveConfig {
     pub quick_stop_max_torque_nm: f64,
     /// Below this speed quick stop applies no torque (standstill).
     pub standstill_rad_s: f64,
+    /// The PDO mapping at power-on and after reset communication.
+    pub power_on_mapping: PowerOnMapping,
+    /// The mapping cannot be changed (a drive configured once and locked): a master must find
+    /// it as it is (`can.configure = "verify"`).
+    pub locked_mapping: bool,
+}
+
+/// A drive's PDO mapping at power-on (its factory setting).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PowerOnMapping {
+    pub tpdo1: &'static [u32],
+    pub tpdo2: &'static [u32],
+    pub rpdo1: &'static [u32],
+}
+
+impl PowerOnMapping {
+    /// porter's layout (docs/can-protocol.md, "PDO mapping").
+    pub const PORTER: Self = Self {
+        tpdo1: &od::DRIVE_TPDO1_MAP,
+        tpdo2: &od::DRIVE_TPDO2_MAP,
+        rpdo1: &od::DRIVE_RPDO1_MAP,
+    };
+    /// Another vendor's factory mapping, as a drive comes out of its box: TPDO1 only the
+    /// statusword and the mode display, TPDO2 position and torque, RPDO1 only the controlword.
+    /// canio must write porter's layout before it can run such a drive.
+    pub const VENDOR: Self = Self {
+        tpdo1: &[
+            od::map_entry(od::STATUSWORD, 0, 16),
+            od::map_entry(od::MODES_OF_OPERATION_DISPLAY, 0, 8),
+        ],
+        tpdo2: &[
+            od::map_entry(od::POSITION_ACTUAL, 0, 32),
+            od::map_entry(od::TORQUE_ACTUAL, 0, 16),
+        ],
+        rpdo1: &[od::map_entry(od::CONTROLWORD, 0, 16)],
+    };
 }
 
 impl DriveConfig {
@@ -60,6 +94,8 @@ impl DriveConfig {
             quick_stop_damping_nm_per_rad_s: 1.0,
             quick_stop_max_torque_nm: 0.3 * f64::from(d.rated_torque_mnm) / 1000.0,
             standstill_rad_s: 0.05,
+            power_on_mapping: PowerOnMapping::PORTER,
+            locked_mapping: false,
         }
     }
 }
@@ -100,13 +136,31 @@ pub struct Drive {
     app: DriveApp,
 }
 
+/// The objects of an RPDO received since the last SYNC (those its mapping holds).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+struct PendingRpdo {
+    controlword: Option<u16>,
+    target_torque: Option<i16>,
+}
+
+/// The objects a master may map into this drive's PDOs, with their lengths in bits.
+fn drive_object_bits(a: ObjAddr, dir: Direction) -> Option<u8> {
+    match (a.index, a.sub, dir) {
+        (od::STATUSWORD | od::TORQUE_ACTUAL, 0, Direction::Transmit) => Some(16),
+        (od::POSITION_ACTUAL | od::VELOCITY_ACTUAL, 0, Direction::Transmit) => Some(32),
+        (od::MODES_OF_OPERATION_DISPLAY, 0, Direction::Transmit) => Some(8),
+        (od::CONTROLWORD | od::TARGET_TORQUE, 0, Direction::Receive) => Some(16),
+        _ => None,
+    }
+}
+
 /// Application (CiA 402) part, split from the core so the SDO server can borrow both.
 #[derive(Debug, Clone)]
 struct DriveApp {
     state: State,
     controlword: u16,
     target_torque: i16,
-    pending_rpdo: Option<DriveRpdo1>,
+    pending_rpdo: Option<PendingRpdo>,
     mode: i8,
     abort_connection: i16,
     quick_stop_option: i16,
@@ -261,9 +315,12 @@ impl Drive {
             rated_torque_mnm: cfg.rated_torque_mnm.max(1),
             counts_per_rev: cfg.counts_per_rev.max(1),
         };
+        let m = cfg.power_on_mapping;
         let layout = PdoLayout {
-            tpdo_maps: [&od::DRIVE_TPDO1_MAP, &od::DRIVE_TPDO2_MAP],
-            rpdo1_map: Some(&od::DRIVE_RPDO1_MAP),
+            tpdo_maps: [m.tpdo1, m.tpdo2],
+            rpdo1_map: Some(m.rpdo1),
+            object_bits: drive_object_bits,
+            locked: cfg.locked_mapping,
         };
         Self {
             core: DeviceCore::new(cfg.node, cfg.device_type, cfg.default_heartbeat_ms, layout),
@@ -514,23 +571,21 @@ impl Drive {
 
     fn on_sync<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
         if let Some(r) = self.app.pending_rpdo.take() {
-            self.apply_controlword(r.controlword, out);
-            self.app.target_torque = r.target_torque;
+            if let Some(word) = r.controlword {
+                self.apply_controlword(word, out);
+            }
+            if let Some(t) = r.target_torque {
+                self.app.target_torque = t;
+            }
         }
-        let a = &self.app;
-        let t1 = DriveTpdo1 {
-            statusword: self.statusword(),
-            torque_actual: self.scale.nm_to_permille(a.actual.torque_nm),
-        };
-        let t2 = DriveTpdo2 {
-            position_actual: self.scale.rad_to_counts(a.actual.position_rad),
-            velocity_actual: self.scale.rad_s_to_counts_s(a.actual.velocity_rad_s),
-        };
-        let frames = [
-            encode_drive_tpdo1(self.core.id, &t1),
-            encode_drive_tpdo2(self.core.id, &t2),
-        ];
-        self.core.send_tpdos(now_ns, &frames, out);
+        // The statusword with the communication errors (the warning bit), which the
+        // application part cannot see.
+        let statusword = self.statusword();
+        let frames = self.core.tpdo_frames(|a| match a.index {
+            od::STATUSWORD => Some(SdoData::u16(statusword)),
+            _ => self.app.read(a).ok(),
+        });
+        self.core.send_tpdos(now_ns, frames.as_slice(), out);
     }
 
     fn apply_controlword<const N: usize>(&mut self, word: u16, out: &mut FrameBuf<N>) {
@@ -569,15 +624,33 @@ impl Drive {
             self.core.count_ignored();
             return Ok(());
         }
-        match decode_drive_rpdo1(f) {
-            Ok((_, pdo)) => {
+        let Some(rpdo1) = self.core.rpdo1.filter(|p| p.valid()) else {
+            self.core.count_ignored();
+            return Ok(());
+        };
+        match rpdo1.unpack(f.data()) {
+            Some(objects) => {
+                let mut pdo = PendingRpdo::default();
+                for (a, d) in objects {
+                    match a.index {
+                        od::CONTROLWORD => pdo.controlword = Some(d.as_u32() as u16),
+                        od::TARGET_TORQUE => pdo.target_torque = Some(d.as_i32() as i16),
+                        _ => {}
+                    }
+                }
                 self.app.pending_rpdo = Some(pdo);
                 if self.core.on_rpdo(now_ns) {
                     self.core.emcy_if_clear(out);
                 }
                 Ok(())
             }
-            Err(e) => {
+            None => {
+                let e = DecodeError::WrongDlc {
+                    kind: FrameKind::DriveRpdo1,
+                    cob_id: f.id(),
+                    expected: rpdo1.len() as u8,
+                    got: f.len(),
+                };
                 // CiA 301: a PDO of the wrong length is not processed, and EMCY 0x8210 tells why
                 // (once, until a good one arrives).
                 if !self.core.errors.pdo_length {
@@ -641,6 +714,7 @@ mod tests {
         Message, NmtState, decode_message, encode_heartbeat, encode_nmt, encode_sync,
     };
     use crate::frame::TxBuf;
+    use crate::pdo::DriveRpdo1;
     use crate::pdo::encode_drive_rpdo1;
     use crate::sdo::{SdoRequest, encode_sdo_request};
 
@@ -773,7 +847,7 @@ mod tests {
                 code: AbortCode::READ_ONLY
             }
         );
-        // The static mapping accepts a write of its own value.
+        // A mapping entry while the PDO is valid (CiA 301: invalidate it first).
         let r = sdo(
             &mut d,
             1,
@@ -784,8 +858,9 @@ mod tests {
         );
         assert_eq!(
             r,
-            SdoResponse::DownloadAck {
-                addr: ObjAddr::new(0x1600, 1)
+            SdoResponse::Abort {
+                addr: ObjAddr::new(0x1600, 1),
+                code: AbortCode::UNSUPPORTED_ACCESS
             }
         );
         // 402 walk by SDO.
@@ -814,6 +889,178 @@ mod tests {
                 data: SdoData::u16(0x0237)
             }
         );
+    }
+
+    fn download(d: &mut Drive, index: u16, sub: u8, data: SdoData) -> SdoResponse {
+        sdo(
+            d,
+            0,
+            SdoRequest::Download {
+                addr: ObjAddr::new(index, sub),
+                data,
+            },
+        )
+    }
+
+    fn ack(d: &mut Drive, index: u16, sub: u8, data: SdoData) {
+        assert_eq!(
+            download(d, index, sub, data),
+            SdoResponse::DownloadAck {
+                addr: ObjAddr::new(index, sub)
+            },
+            "{index:#06x}:{sub}"
+        );
+    }
+
+    /// The CiA 301 procedure canio's boot follows (crate::mapping).
+    fn remap(d: &mut Drive, comm: u16, map: u16, cob: u32, entries: &[u32]) {
+        ack(
+            d,
+            comm,
+            1,
+            SdoData::u32(cob | crate::mapping::COB_ID_INVALID),
+        );
+        ack(d, map, 0, SdoData::u8(0));
+        for (i, &e) in entries.iter().enumerate() {
+            ack(d, map, i as u8 + 1, SdoData::u32(e));
+        }
+        ack(d, map, 0, SdoData::u8(entries.len() as u8));
+        ack(d, comm, 2, SdoData::u8(od::TRANSMISSION_SYNC_EVERY));
+        ack(d, comm, 1, SdoData::u32(cob));
+    }
+
+    fn sync_frames(d: &mut Drive, now: u64) -> Vec<CanFrame> {
+        let mut out = TxBuf::new();
+        d.on_frame(now, &encode_sync(), &mut out).unwrap();
+        out.as_slice().to_vec()
+    }
+
+    #[test]
+    fn a_vendor_mapping_is_remapped_to_porters_and_the_pdos_follow_it() {
+        let p = ProtocolParams::default();
+        let mut cfg = DriveConfig::from_params(&p, Axis::WheelLeft);
+        cfg.power_on_mapping = PowerOnMapping::VENDOR;
+        let mut d = Drive::new(cfg);
+        let mut out = TxBuf::new();
+        d.power_on(0, &mut out);
+        d.on_frame(1, &encode_nmt(NmtCommand::Start, None), &mut out)
+            .unwrap();
+        // The factory mapping: TPDO1 = statusword (0x0250, Switch on disabled, voltage
+        // enabled) + mode display (0).
+        let f = sync_frames(&mut d, 2);
+        assert_eq!(f[0].id(), 0x181);
+        assert_eq!(f[0].data(), &[0x50, 0x02, 0x00]);
+        assert_eq!(f[1].data().len(), 6);
+        // porter's 4-byte RPDO1 is the wrong length for a controlword-only mapping.
+        let mut out = TxBuf::new();
+        let porter_rpdo = encode_drive_rpdo1(
+            d.node(),
+            &DriveRpdo1 {
+                controlword: cw::SHUTDOWN,
+                target_torque: 0,
+            },
+        );
+        assert!(d.on_frame(3, &porter_rpdo, &mut out).is_err());
+        // A mapping change needs the PDO invalid; then porter's layout goes in.
+        d.on_frame(
+            4,
+            &encode_nmt(NmtCommand::EnterPreOperational, None),
+            &mut out,
+        )
+        .unwrap();
+        remap(
+            &mut d,
+            od::TPDO1_COMM,
+            od::TPDO1_MAP,
+            0x181,
+            &od::DRIVE_TPDO1_MAP,
+        );
+        remap(
+            &mut d,
+            od::TPDO2_COMM,
+            od::TPDO2_MAP,
+            0x281,
+            &od::DRIVE_TPDO2_MAP,
+        );
+        remap(
+            &mut d,
+            od::RPDO1_COMM,
+            od::RPDO1_MAP,
+            0x201,
+            &od::DRIVE_RPDO1_MAP,
+        );
+        ack(&mut d, od::MODES_OF_OPERATION, 0, SdoData::i8(od::MODE_CST));
+        d.on_frame(5, &encode_nmt(NmtCommand::Start, None), &mut out)
+            .unwrap();
+        rpdo(&mut d, 6, cw::SHUTDOWN, 0);
+        rpdo(&mut d, 7, cw::SWITCH_ON, 0);
+        rpdo(&mut d, 8, cw::ENABLE_OPERATION, 250);
+        assert_eq!(d.state(), State::OperationEnabled);
+        assert_eq!(d.applied_torque_nm(), 2.5);
+        d.set_actual(ActualValues {
+            position_rad: 0.0,
+            velocity_rad_s: 0.0,
+            torque_nm: 2.5,
+        });
+        let f = sync_frames(&mut d, 9);
+        let (_, t1) = crate::pdo::decode_drive_tpdo1(&f[0]).unwrap();
+        assert_eq!((t1.statusword & 0x6F, t1.torque_actual), (0x27, 250));
+        crate::pdo::decode_drive_tpdo2(&f[1]).unwrap();
+        // Reset communication brings the factory mapping back (CiA 301: not stored).
+        d.on_frame(
+            10,
+            &encode_nmt(NmtCommand::ResetCommunication, None),
+            &mut out,
+        )
+        .unwrap();
+        let r = sdo(
+            &mut d,
+            11,
+            SdoRequest::Upload {
+                addr: ObjAddr::new(od::RPDO1_MAP, 0),
+            },
+        );
+        assert_eq!(
+            r,
+            SdoResponse::Upload {
+                addr: ObjAddr::new(od::RPDO1_MAP, 0),
+                data: SdoData::u8(1)
+            }
+        );
+    }
+
+    #[test]
+    fn a_locked_mapping_takes_only_its_own_values() {
+        let p = ProtocolParams::default();
+        let mut cfg = DriveConfig::from_params(&p, Axis::WheelLeft);
+        cfg.locked_mapping = true;
+        let mut d = Drive::new(cfg);
+        let mut out = TxBuf::new();
+        d.power_on(0, &mut out);
+        ack(
+            &mut d,
+            od::RPDO1_MAP,
+            1,
+            SdoData::u32(od::DRIVE_RPDO1_MAP[0]),
+        );
+        ack(&mut d, od::TPDO1_COMM, 1, SdoData::u32(0x181));
+        for (index, sub, data) in [
+            (
+                od::TPDO1_COMM,
+                1,
+                SdoData::u32(0x181 | crate::mapping::COB_ID_INVALID),
+            ),
+            (od::TPDO1_MAP, 0, SdoData::u8(0)),
+            (od::RPDO1_MAP, 1, SdoData::u32(od::DRIVE_RPDO1_MAP[1])),
+        ] {
+            assert_eq!(
+                download(&mut d, index, sub, data),
+                SdoResponse::Abort {
+                    addr: ObjAddr::new(index, sub),
+                    code: AbortCode::READ_ONLY
+                }
+            );
+        }
     }
 
     #[test]

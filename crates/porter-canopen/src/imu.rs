@@ -1,15 +1,16 @@
 //! An emulated IMU: a CiA 301 node (no device profile) that answers every SYNC with angular
 //! rate and acceleration, for the simulator.
 //!
-//! Objects: 0x1000/0x1001/0x1017/0x1018/0x1029, the static TPDO mapping (0x1800/0x1801,
-//! 0x1A00/0x1A01), and the measurements 0x2100:01..03 (rate) and 0x2101:01..03 (acceleration),
+//! Objects: 0x1000/0x1001/0x1017/0x1018/0x1029, the TPDO parameters (0x1800/0x1801,
+//! 0x1A00/0x1A01: remappable per CiA 301 with the measurements, [`crate::mapping`], unless
+//! locked), and the measurements 0x2100:01..03 (rate) and 0x2101:01..03 (acceleration),
 //! read-only. It has no heartbeat consumer: it drives nothing, so it needs no safe stop.
 
 use crate::codec::{DecodeError, decode_nmt, decode_sync};
 use crate::device::{AppObjects, DeviceCore, DeviceCounters, DeviceNmt, PdoLayout, TpdoFault};
 use crate::frame::{CanFrame, CobKind, FrameBuf, NodeId, classify};
+use crate::mapping::Direction;
 use crate::od::{self, ObjAddr};
-use crate::pdo::{ImuTpdo1, ImuTpdo2, encode_imu_tpdo1, encode_imu_tpdo2};
 use crate::scaling::{ImuParams, ProtocolParams};
 use crate::sdo::{AbortCode, SdoData, decode_sdo_request, encode_sdo_response};
 
@@ -20,6 +21,8 @@ pub struct ImuConfig {
     pub device_type: u32,
     /// 0x1017 after reset.
     pub default_heartbeat_ms: u16,
+    /// The mapping cannot be changed (see [`crate::drive::DriveConfig::locked_mapping`]).
+    pub locked_mapping: bool,
 }
 
 impl ImuConfig {
@@ -28,6 +31,7 @@ impl ImuConfig {
             params: p.imu,
             device_type: od::DEVICE_TYPE_IMU,
             default_heartbeat_ms: 0,
+            locked_mapping: false,
         }
     }
 }
@@ -51,6 +55,14 @@ impl ImuApp {
             self.meas.rate_rad_s.map(|v| self.params.rate_to_raw(v)),
             self.meas.accel_m_s2.map(|v| self.params.accel_to_raw(v)),
         )
+    }
+}
+
+/// The objects a master may map into the IMU's TPDOs: the measurements, 16 bits each.
+fn imu_object_bits(a: ObjAddr, dir: Direction) -> Option<u8> {
+    match (a.index, a.sub, dir) {
+        (od::IMU_ANGULAR_RATE | od::IMU_ACCELERATION, 1..=3, Direction::Transmit) => Some(16),
+        _ => None,
     }
 }
 
@@ -86,6 +98,8 @@ impl Imu {
         let layout = PdoLayout {
             tpdo_maps: [&od::IMU_TPDO1_MAP, &od::IMU_TPDO2_MAP],
             rpdo1_map: None,
+            object_bits: imu_object_bits,
+            locked: cfg.locked_mapping,
         };
         Self {
             core: DeviceCore::new(
@@ -158,12 +172,8 @@ impl Imu {
             }),
             CobKind::Sync => decode_sync(f).map(|()| {
                 if self.core.nmt == DeviceNmt::Operational {
-                    let (rate, accel) = self.app.raw();
-                    let frames = [
-                        encode_imu_tpdo1(me, &ImuTpdo1 { rate }),
-                        encode_imu_tpdo2(me, &ImuTpdo2 { accel }),
-                    ];
-                    self.core.send_tpdos(now_ns, &frames, out);
+                    let frames = self.core.tpdo_frames(|a| self.app.read(a).ok());
+                    self.core.send_tpdos(now_ns, frames.as_slice(), out);
                 }
             }),
             CobKind::SdoRx(node) if node == me => {

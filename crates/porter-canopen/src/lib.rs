@@ -15,7 +15,8 @@
 //! - [`scaling`]: [`ProtocolParams`] and SI ↔ raw conversions.
 //! - [`cia402`]: statusword states, controlword commands, transitions.
 //! - [`od`]: object dictionary indices and the fixed PDO mapping.
-//! - [`drive`], [`imu`], [`device`]: emulated devices for the simulator.
+//! - [`drive`], [`imu`], [`device`]: emulated devices for the simulator; [`mapping`]: their
+//!   PDO parameters, remappable by the CiA 301 procedure.
 //! - [`master`]: the bus master for canio.
 //! - [`busload`]: bus load of the catalogue; [`dbc`]: the DBC generator.
 
@@ -28,6 +29,7 @@ pub mod device;
 pub mod drive;
 pub mod frame;
 pub mod imu;
+pub mod mapping;
 pub mod master;
 pub mod od;
 pub mod pdo;
@@ -38,7 +40,7 @@ pub mod testing;
 
 pub use codec::{DecodeError, Emcy, Message, NmtCommand, NmtState, decode_message};
 pub use device::{DeviceCounters, DeviceNmt, TpdoFault};
-pub use drive::{ActualValues, Drive, DriveConfig, DriveSnapshot};
+pub use drive::{ActualValues, Drive, DriveConfig, DriveSnapshot, PowerOnMapping};
 pub use frame::{CanFrame, CobKind, FrameBuf, FrameError, NodeId, TxBuf};
 pub use imu::{Imu, ImuConfig, ImuMeasurement};
 pub use master::{

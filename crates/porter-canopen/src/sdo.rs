@@ -92,6 +92,7 @@ impl AbortCode {
     pub const READ_ONLY: Self = Self(0x0601_0002);
     pub const NO_OBJECT: Self = Self(0x0602_0000);
     pub const CANNOT_MAP: Self = Self(0x0604_0041);
+    pub const MAPPING_LENGTH: Self = Self(0x0604_0042);
     pub const LENGTH_MISMATCH: Self = Self(0x0607_0010);
     pub const NO_SUBINDEX: Self = Self(0x0609_0011);
     pub const VALUE_RANGE: Self = Self(0x0609_0030);
@@ -108,6 +109,9 @@ impl AbortCode {
             0x0601_0002 => "attempt to write a read only object",
             0x0602_0000 => "object does not exist in the object dictionary",
             0x0604_0041 => "object cannot be mapped to the PDO",
+            0x0604_0042 => {
+                "the number and length of the objects to be mapped would exceed PDO length"
+            }
             0x0607_0010 => "data type does not match, length of service parameter does not match",
             0x0609_0011 => "sub-index does not exist",
             0x0609_0030 => "invalid value for parameter",

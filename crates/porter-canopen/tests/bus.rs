@@ -5,12 +5,13 @@ mod common;
 use common::{Bench, End, MS, Stepped};
 use porter_canopen::cia402::{State, cw};
 use porter_canopen::master::{
-    BootFailure, MasterConfig, MasterEvent, NodePhase, QuickStopCause, ResetRefused,
+    BootFailure, ConfigureMode, MasterConfig, MasterEvent, NodePhase, QuickStopCause, ResetRefused,
 };
-use porter_canopen::od::{ObjAddr, emcy_code};
+use porter_canopen::od::{self, ObjAddr, emcy_code};
+use porter_canopen::sdo::{AbortCode, SdoRequest, decode_sdo_request};
 use porter_canopen::{
-    Axis, BusEvent, CanFrame, DeviceNmt, Drive, DriveConfig, NodeId, ProtocolParams, TorqueCommand,
-    TpdoFault,
+    Axis, BusEvent, CanFrame, DeviceNmt, Drive, DriveConfig, NodeId, PowerOnMapping,
+    ProtocolParams, TorqueCommand, TpdoFault,
 };
 
 fn n(x: u8) -> NodeId {
@@ -513,6 +514,122 @@ fn wrong_drive_is_refused_at_boot() {
     for d in &b.drives {
         assert_ne!(d.state(), State::OperationEnabled);
     }
+}
+
+/// Three drives out of their box: another vendor's factory mapping (PowerOnMapping::VENDOR),
+/// remappable, or locked.
+fn drives_with(mapping: PowerOnMapping, locked: bool) -> Vec<Drive> {
+    let p = ProtocolParams::default();
+    Axis::ALL
+        .iter()
+        .map(|&a| {
+            let mut c = DriveConfig::from_params(&p, a);
+            c.power_on_mapping = mapping;
+            c.locked_mapping = locked;
+            Drive::new(c)
+        })
+        .collect()
+}
+
+/// A bench whose master boots in `mode` and whose drives are [`drives_with`].
+fn bench(mode: ConfigureMode, mapping: PowerOnMapping, locked: bool) -> Bench {
+    let cfg = MasterConfig {
+        configure: mode,
+        ..MasterConfig::default()
+    };
+    Bench::with_devices(ProtocolParams::default(), cfg, drives_with(mapping, locked))
+}
+
+/// The SDO downloads the master sent to `node`, in order: (index, sub, value).
+fn downloads(b: &Bench, node: u8) -> Vec<(u16, u8, u32)> {
+    b.log
+        .iter()
+        .filter(|(_, src, f)| *src == End::Master && f.id() == 0x600 + u16::from(node))
+        .filter_map(|(_, _, f)| match decode_sdo_request(f) {
+            Ok((_, SdoRequest::Download { addr, data })) => {
+                Some((addr.index, addr.sub, data.as_u32()))
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn write_mode_configures_a_vendor_mapping_by_the_cia301_procedure() {
+    assert_eq!(MasterConfig::default().configure, ConfigureMode::Write);
+    let mut b = bench(ConfigureMode::Write, PowerOnMapping::VENDOR, false);
+    let t = b.boot();
+    eprintln!(
+        "vendor-mapped drives configured and enabled at {} µs",
+        t / 1000
+    );
+    // Running: every cycle complete (the TPDOs decode with porter's layout).
+    let (complete, incomplete) = (b.complete_cycles, b.incomplete_cycles);
+    b.run_for(20 * MS);
+    assert_eq!(b.incomplete_cycles, incomplete);
+    assert_eq!(b.complete_cycles - complete, 10);
+    assert_eq!(b.master.counters().malformed, 0);
+    // TPDO1 of wheel_left, exactly the procedure, in order.
+    let w = downloads(&b, 1);
+    let tpdo1: Vec<_> = w
+        .iter()
+        .copied()
+        .filter(|&(i, _, _)| i == od::TPDO1_COMM || i == od::TPDO1_MAP)
+        .collect();
+    assert_eq!(
+        tpdo1,
+        [
+            (od::TPDO1_COMM, 1, 0x8000_0181),
+            (od::TPDO1_MAP, 0, 0),
+            (od::TPDO1_MAP, 1, od::DRIVE_TPDO1_MAP[0]),
+            (od::TPDO1_MAP, 2, od::DRIVE_TPDO1_MAP[1]),
+            (od::TPDO1_MAP, 0, 2),
+            (od::TPDO1_COMM, 2, u32::from(od::TRANSMISSION_SYNC_EVERY)),
+            (od::TPDO1_COMM, 1, 0x181),
+        ]
+    );
+    // The PDOs are written before the mode and the safety objects.
+    let at = |index| w.iter().position(|&(i, _, _)| i == index).unwrap();
+    assert!(at(od::RPDO1_MAP) < at(od::MODES_OF_OPERATION));
+    assert!(at(od::MODES_OF_OPERATION) < at(od::PRODUCER_HEARTBEAT_TIME));
+    assert_eq!(b.master.counters().sdo_aborts, 0);
+}
+
+#[test]
+fn verify_mode_refuses_a_vendor_mapping_with_the_object_and_both_values() {
+    let mut b = bench(ConfigureMode::Verify, PowerOnMapping::VENDOR, false);
+    b.power_on();
+    b.run_for(300 * MS);
+    let st = b.master.status(b.now);
+    // TPDO1's second entry: the mode display (8 bits) where porter maps the torque actual.
+    assert_eq!(
+        st.nodes[0].failure,
+        Some(BootFailure::Mismatch {
+            addr: ObjAddr::new(od::TPDO1_MAP, 2),
+            expected: od::DRIVE_TPDO1_MAP[1],
+            got: od::map_entry(od::MODES_OF_OPERATION_DISPLAY, 0, 8),
+        })
+    );
+    assert!(downloads(&b, 1).iter().all(|&(i, _, _)| i != od::TPDO1_MAP));
+    assert!(!st.all_enabled);
+}
+
+#[test]
+fn a_locked_drive_boots_in_verify_mode_and_is_refused_in_write_mode() {
+    bench(ConfigureMode::Verify, PowerOnMapping::PORTER, true).boot();
+    // Write mode: the first write, invalidating TPDO1, is refused as read only, and the boot
+    // says which object.
+    let mut b = bench(ConfigureMode::Write, PowerOnMapping::PORTER, true);
+    b.power_on();
+    b.run_for(300 * MS);
+    let st = b.master.status(b.now);
+    assert_eq!(
+        st.nodes[0].failure,
+        Some(BootFailure::SdoAbort {
+            addr: ObjAddr::new(od::TPDO1_COMM, 1),
+            code: AbortCode::READ_ONLY,
+        })
+    );
 }
 
 #[test]

@@ -436,10 +436,33 @@ pub struct Can {
     pub boot_timeout_ms: u32,
     /// Cycles a drive may stay in Fault after a reset edge before the reset counts as failed.
     pub fault_reset_timeout_cycles: u32,
+    /// What canio's boot does with each node's PDO parameters ("write" as shipped).
+    pub configure: ConfigureMode,
     pub wheel_left: CanDrive,
     pub wheel_right: CanDrive,
     pub posture: CanDrive,
     pub imu: CanImu,
+}
+
+/// What canio's boot does with each node's PDO communication and mapping parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConfigureMode {
+    /// Write porter's layout by the CiA 301 procedure, then read every object back (a drive
+    /// out of its box, with its vendor's mapping, works).
+    Write,
+    /// Only read and compare (a drive configured once and locked): a node whose mapping
+    /// differs is refused at boot with the object and both values.
+    Verify,
+}
+
+impl ConfigureMode {
+    pub const fn name(self) -> &'static str {
+        match self {
+            ConfigureMode::Write => "write",
+            ConfigureMode::Verify => "verify",
+        }
+    }
 }
 
 /// A CiA 402 drive on the bus.

@@ -360,3 +360,22 @@ fn a_huge_constraint_interval_count_is_an_error_not_an_overflow() {
         "{e}"
     );
 }
+
+#[test]
+fn can_configure_is_write_or_verify() {
+    let cfg = Config::load(&shipped_path()).unwrap();
+    assert_eq!(cfg.can.configure, porter_config::ConfigureMode::Write);
+    let verify = Config::from_toml_str(
+        &with_line("configure =", "configure = \"verify\""),
+        Path::new("test.toml"),
+    )
+    .unwrap();
+    assert_eq!(verify.can.configure, porter_config::ConfigureMode::Verify);
+    // Required, like every key: no silent default.
+    let e = err_of(&with_line("configure =", ""));
+    assert_eq!(e.key(), "can");
+    assert!(e.to_string().contains("missing field `configure`"), "{e}");
+    let e = err_of(&with_line("configure =", "configure = \"check\""));
+    assert_eq!(e.key(), "can.configure");
+    assert!(e.to_string().contains("unknown variant `check`"), "{e}");
+}

@@ -76,6 +76,14 @@ enum Command {
         /// Stop after this many seconds (default: run until SIGTERM / SIGINT).
         #[arg(long, value_name = "SECONDS")]
         duration: Option<f64>,
+        /// The drives' PDO mapping at power-on: porter's layout, or another vendor's factory
+        /// mapping that canio must rewrite (can.configure = "write").
+        #[arg(long, value_enum, default_value = "porter")]
+        power_on_mapping: commands::drives::PowerOnMappingArg,
+        /// The drives and the IMU refuse any change of their PDO mapping (configured once and
+        /// locked; canio needs can.configure = "verify").
+        #[arg(long)]
+        locked_mapping: bool,
     },
     /// Stand in for the "follow the human" layer: publish a constant motion command (v_ref,
     /// ω_refc) at its registry rate until SIGTERM / SIGINT. `porter-sim motion` holds the
@@ -156,9 +164,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let (cfg, path) = porter_config::load(cli.config.as_deref())?;
     tracing::info!(config = %path.display(), "configuration loaded");
     match cli.command {
-        Command::Drives { iface, .. } => {
+        Command::Drives {
+            iface,
+            power_on_mapping,
+            locked_mapping,
+            ..
+        } => {
             let (specs, duration) = drives_args.unwrap_or_default();
-            commands::drives::run_drives(&cfg, iface, &specs, duration)
+            let mapping = commands::drives::MappingOptions {
+                power_on: power_on_mapping,
+                locked: locked_mapping,
+            };
+            commands::drives::run_drives(&cfg, iface, &specs, duration, mapping)
         }
         Command::Paper(args) => commands::paper::run(cfg, args),
         Command::Scenario {

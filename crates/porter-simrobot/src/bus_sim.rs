@@ -25,7 +25,7 @@ use porter_canopen::config::{FromConfigError, from_config};
 use porter_canopen::od::emcy_code;
 use porter_canopen::{
     ActualValues, Axis, CanFrame, DecodeError, Drive, DriveConfig, FrameBuf, Imu, ImuConfig,
-    ImuMeasurement, ProtocolParams, TpdoFault,
+    ImuMeasurement, PowerOnMapping, ProtocolParams, TpdoFault,
 };
 use porter_config::{Config, Plant, Robot};
 use porter_model::plant::{PlantTorques, RobotPlant, TipCause, TipOver};
@@ -118,6 +118,24 @@ impl SimulatedRobot {
             next_fault: 0,
             counters: SimCounters::default(),
         }
+    }
+
+    /// The drives with `power_on` as their factory PDO mapping, and the drives and the IMU
+    /// refusing any mapping change when `locked` (`porter-sim drives --power-on-mapping`,
+    /// `--locked-mapping`). Call before powering on: the devices are rebuilt.
+    pub fn with_mapping(mut self, power_on: PowerOnMapping, locked: bool) -> Self {
+        let p = &self.params;
+        let d = |a| {
+            let mut c = DriveConfig::from_params(p, a);
+            c.power_on_mapping = power_on;
+            c.locked_mapping = locked;
+            Drive::new(c)
+        };
+        self.drives = [d(Axis::WheelLeft), d(Axis::WheelRight), d(Axis::Posture)];
+        let mut imu = ImuConfig::from_params(p);
+        imu.locked_mapping = locked;
+        self.imu = Imu::new(imu);
+        self
     }
 
     /// The robot `[can]`, `[robot]` and `[plant]` of the configuration describe.

@@ -2,6 +2,8 @@
 //! answered, NMT start, and a reboot of the network.
 
 use super::*;
+use crate::frame::cob;
+use crate::mapping;
 
 /// One SDO transfer of the boot configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -46,19 +48,115 @@ fn check_map(steps: &mut Vec<SdoStep>, index: u16, map: &[u32]) {
     }
 }
 
-/// Checks that each PDO's transmission type (sub 2 of its communication parameter) is
-/// "synchronous, every SYNC".
-fn check_sync_every(steps: &mut Vec<SdoStep>, comm_indices: &[u16]) {
-    for &index in comm_indices {
-        steps.push(check(index, 2, u32::from(od::TRANSMISSION_SYNC_EVERY)));
+/// One PDO of porter's layout: its communication and mapping parameter objects, COB-ID and
+/// entries.
+struct Pdo<'a> {
+    comm: u16,
+    map: u16,
+    cob_id: u16,
+    entries: &'a [u32],
+}
+
+/// The CiA 301 procedure (7.3.3.3; crate::mapping has the device's side): invalidate the
+/// PDO, disable its mapping, write the entries, enable the mapping with their count, set the
+/// transmission type, validate the PDO on its COB-ID.
+fn write_pdo(steps: &mut Vec<SdoStep>, p: &Pdo) {
+    let cob = u32::from(p.cob_id);
+    steps.push(write(
+        p.comm,
+        1,
+        SdoData::u32(cob | mapping::COB_ID_INVALID),
+    ));
+    steps.push(write(p.map, 0, SdoData::u8(0)));
+    for (i, &e) in p.entries.iter().enumerate() {
+        steps.push(write(p.map, i as u8 + 1, SdoData::u32(e)));
+    }
+    steps.push(write(p.map, 0, SdoData::u8(p.entries.len() as u8)));
+    steps.push(write(p.comm, 2, SdoData::u8(od::TRANSMISSION_SYNC_EVERY)));
+    steps.push(write(p.comm, 1, SdoData::u32(cob)));
+}
+
+/// Reads a PDO's parameters back: the mapping, the transmission type "synchronous, every
+/// SYNC", and the COB-ID valid on porter's id (bit 30, "no RTR", is the drive's choice).
+fn check_pdo(steps: &mut Vec<SdoStep>, p: &Pdo) {
+    check_map(steps, p.map, p.entries);
+    steps.push(check(p.comm, 2, u32::from(od::TRANSMISSION_SYNC_EVERY)));
+    steps.push(SdoStep::Check {
+        addr: ObjAddr::new(p.comm, 1),
+        expected: u32::from(p.cob_id),
+        mask: mapping::COB_ID_INVALID | 0x7FF,
+    });
+}
+
+/// porter's layout of a node's PDOs (docs/can-protocol.md, "PDO mapping").
+fn pdos(kind: NodeKind, node: NodeId) -> [Option<Pdo<'static>>; 3] {
+    let id = u16::from(node.get());
+    let pdo = |comm, map, base: u16, entries| Pdo {
+        comm,
+        map,
+        cob_id: base + id,
+        entries,
+    };
+    match kind {
+        NodeKind::Drive(_) => [
+            Some(pdo(
+                od::TPDO1_COMM,
+                od::TPDO1_MAP,
+                cob::TPDO1,
+                &od::DRIVE_TPDO1_MAP,
+            )),
+            Some(pdo(
+                od::TPDO2_COMM,
+                od::TPDO2_MAP,
+                cob::TPDO2,
+                &od::DRIVE_TPDO2_MAP,
+            )),
+            Some(pdo(
+                od::RPDO1_COMM,
+                od::RPDO1_MAP,
+                cob::RPDO1,
+                &od::DRIVE_RPDO1_MAP,
+            )),
+        ],
+        NodeKind::Imu => [
+            Some(pdo(
+                od::TPDO1_COMM,
+                od::TPDO1_MAP,
+                cob::TPDO1,
+                &od::IMU_TPDO1_MAP,
+            )),
+            Some(pdo(
+                od::TPDO2_COMM,
+                od::TPDO2_MAP,
+                cob::TPDO2,
+                &od::IMU_TPDO2_MAP,
+            )),
+            None,
+        ],
+        NodeKind::Master => [None, None, None],
     }
 }
 
-/// The SDO transfers the master performs on a node after its boot-up, in order. The PDO
-/// mapping is checked, not written (see docs/can-protocol.md); the safety objects are
-/// written last, right before NMT start, so a drive is never started half-configured.
-pub fn boot_sequence(params: &ProtocolParams, kind: NodeKind) -> Vec<SdoStep> {
-    let mut s = Vec::with_capacity(32);
+/// The PDO part of the boot: in [`ConfigureMode::Write`] each PDO written by the CiA 301
+/// procedure, then in both modes every one read back and compared.
+fn configure_pdos(steps: &mut Vec<SdoStep>, kind: NodeKind, node: NodeId, mode: ConfigureMode) {
+    let pdos = pdos(kind, node);
+    if mode == ConfigureMode::Write {
+        for p in pdos.iter().flatten() {
+            write_pdo(steps, p);
+        }
+    }
+    for p in pdos.iter().flatten() {
+        check_pdo(steps, p);
+    }
+}
+
+/// The SDO transfers the master performs on a node after its boot-up, in order: the
+/// identity checks, the PDO parameters ([`configure_pdos`]: written and read back, or only
+/// read back in [`ConfigureMode::Verify`]), the mode, and the safety objects last, right
+/// before NMT start, so a drive is never started half-configured.
+pub fn boot_sequence(params: &ProtocolParams, kind: NodeKind, mode: ConfigureMode) -> Vec<SdoStep> {
+    let mut s = Vec::with_capacity(64);
     match kind {
         NodeKind::Drive(axis) => {
             let d = params.drive(axis);
@@ -70,10 +168,7 @@ pub fn boot_sequence(params: &ProtocolParams, kind: NodeKind) -> Vec<SdoStep> {
             s.push(check(od::RATED_TORQUE, 0, d.rated_torque_mnm));
             s.push(check(od::POSITION_ENCODER_RESOLUTION, 1, d.counts_per_rev));
             s.push(check(od::POSITION_ENCODER_RESOLUTION, 2, 1));
-            check_map(&mut s, od::TPDO1_MAP, &od::DRIVE_TPDO1_MAP);
-            check_map(&mut s, od::TPDO2_MAP, &od::DRIVE_TPDO2_MAP);
-            check_map(&mut s, od::RPDO1_MAP, &od::DRIVE_RPDO1_MAP);
-            check_sync_every(&mut s, &[od::TPDO1_COMM, od::TPDO2_COMM, od::RPDO1_COMM]);
+            configure_pdos(&mut s, kind, d.node, mode);
             s.push(write(od::MODES_OF_OPERATION, 0, SdoData::i8(od::MODE_CST)));
             s.push(SdoStep::Check {
                 addr: ObjAddr::new(od::MODES_OF_OPERATION_DISPLAY, 0),
@@ -114,9 +209,7 @@ pub fn boot_sequence(params: &ProtocolParams, kind: NodeKind) -> Vec<SdoStep> {
             ));
         }
         NodeKind::Imu => {
-            check_map(&mut s, od::TPDO1_MAP, &od::IMU_TPDO1_MAP);
-            check_map(&mut s, od::TPDO2_MAP, &od::IMU_TPDO2_MAP);
-            check_sync_every(&mut s, &[od::TPDO1_COMM, od::TPDO2_COMM]);
+            configure_pdos(&mut s, kind, params.imu.node, mode);
             s.push(write(
                 od::PRODUCER_HEARTBEAT_TIME,
                 0,
@@ -281,5 +374,52 @@ impl Master {
         n.sdo_deadline_ns = now_ns.saturating_add(ms(self.cfg.sdo_timeout_ms));
         let f = encode_sdo_request(n.id, &req);
         self.push(out, f);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn is_pdo_param(a: ObjAddr) -> bool {
+        matches!(
+            a.index,
+            od::TPDO1_COMM | od::TPDO2_COMM | od::TPDO1_MAP | od::TPDO2_MAP | od::RPDO1_MAP
+        ) || (a.index == od::RPDO1_COMM && a.sub <= 2)
+    }
+
+    /// The transfer counts docs/can-protocol.md ("Boot") lists.
+    #[test]
+    fn the_documented_sequences() {
+        let p = ProtocolParams::default();
+        let drive = NodeKind::Drive(Axis::WheelLeft);
+        let count = |kind, mode| boot_sequence(&p, kind, mode).len();
+        assert_eq!(count(drive, ConfigureMode::Write), 48);
+        assert_eq!(count(drive, ConfigureMode::Verify), 27);
+        assert_eq!(count(NodeKind::Imu, ConfigureMode::Write), 29);
+        assert_eq!(count(NodeKind::Imu, ConfigureMode::Verify), 13);
+        // "verify" writes no PDO parameter; "write" writes all of them before reading any
+        // back, and before the mode.
+        let verify = boot_sequence(&p, drive, ConfigureMode::Verify);
+        assert!(
+            !verify
+                .iter()
+                .any(|s| matches!(s, SdoStep::Write { addr, .. } if is_pdo_param(*addr)))
+        );
+        let write = boot_sequence(&p, drive, ConfigureMode::Write);
+        let last_write = write
+            .iter()
+            .rposition(|s| matches!(s, SdoStep::Write { addr, .. } if is_pdo_param(*addr)))
+            .unwrap();
+        let first_check = write
+            .iter()
+            .position(|s| matches!(s, SdoStep::Check { addr, .. } if is_pdo_param(*addr)))
+            .unwrap();
+        let mode = write
+            .iter()
+            .position(|s| s.addr() == ObjAddr::new(od::MODES_OF_OPERATION, 0))
+            .unwrap();
+        assert!(last_write < first_check && first_check < mode);
+        assert_eq!((last_write, first_check, mode), (24, 25, 40));
     }
 }

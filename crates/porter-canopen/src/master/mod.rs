@@ -41,6 +41,7 @@ mod receive;
 mod types;
 
 pub use boot::{SdoStep, boot_sequence};
+pub use porter_config::ConfigureMode;
 pub use types::*;
 
 /// Number of nodes the master manages: three drives and the IMU.
@@ -73,6 +74,8 @@ pub struct MasterConfig {
     /// Cycles a drive may stay in Fault after the rising edge of bit 7 before the reset is
     /// declared failed.
     pub fault_reset_timeout_cycles: u32,
+    /// Whether the boot writes each node's PDO parameters or only verifies them.
+    pub configure: ConfigureMode,
 }
 
 impl Default for MasterConfig {
@@ -86,6 +89,7 @@ impl Default for MasterConfig {
             command_stale_cycles: 10,
             tpdo_missing_cycles: 5,
             fault_reset_timeout_cycles: 50,
+            configure: ConfigureMode::Write,
         }
     }
 }
@@ -275,8 +279,9 @@ impl Master {
     /// Builds the master; the boot starts at the first [`Master::on_tick`].
     pub fn new(params: ProtocolParams, cfg: MasterConfig) -> Result<Self, ParamsError> {
         params.validate()?;
-        let node =
-            |kind: NodeKind, id: NodeId| NodeCtx::new(id, kind, boot_sequence(&params, kind));
+        let node = |kind: NodeKind, id: NodeId| {
+            NodeCtx::new(id, kind, boot_sequence(&params, kind, cfg.configure))
+        };
         let nodes = [
             node(NodeKind::Drive(Axis::WheelLeft), params.drives[0].node),
             node(NodeKind::Drive(Axis::WheelRight), params.drives[1].node),

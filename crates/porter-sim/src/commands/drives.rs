@@ -3,6 +3,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
+use porter_canopen::PowerOnMapping;
 use porter_sim::drives;
 use porter_simrobot::bus_sim::SimulatedRobot;
 use porter_simrobot::inject::{self, InjectSpec};
@@ -31,16 +32,43 @@ pub fn drives_args(
     Ok((specs, duration))
 }
 
+/// `--power-on-mapping`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PowerOnMappingArg {
+    /// porter's layout (docs/can-protocol.md).
+    Porter,
+    /// Another vendor's factory mapping (porter_canopen::PowerOnMapping::VENDOR).
+    Vendor,
+}
+
+/// How the emulated devices hold their PDO mapping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MappingOptions {
+    pub power_on: PowerOnMappingArg,
+    pub locked: bool,
+}
+
 pub fn run_drives(
     cfg: &porter_config::Config,
     iface: Option<String>,
     specs: &[InjectSpec],
     duration: Option<Duration>,
+    mapping: MappingOptions,
 ) -> anyhow::Result<()> {
     let (params, _) = porter_canopen::config::from_config(cfg).context("the [can] section")?;
     let schedule = inject::schedule(specs, &params).map_err(|e| UsageError(e.to_string()))?;
     let iface = iface.unwrap_or_else(|| cfg.can.interface.clone());
-    let robot = SimulatedRobot::new(params, cfg.robot, cfg.plant, schedule);
+    let power_on = match mapping.power_on {
+        PowerOnMappingArg::Porter => PowerOnMapping::PORTER,
+        PowerOnMappingArg::Vendor => PowerOnMapping::VENDOR,
+    };
+    let robot = SimulatedRobot::new(params, cfg.robot, cfg.plant, schedule)
+        .with_mapping(power_on, mapping.locked);
+    tracing::info!(
+        power_on_mapping = ?mapping.power_on,
+        locked_mapping = mapping.locked,
+        "PDO mapping of the emulated devices"
+    );
     // $PORTER_IOX2_ROOT, else ipc.root of the configuration (the installed robot PC's).
     let ipc = porter_topics::IpcConfig::resolve_or(None, Some(&cfg.ipc.root))?;
     let summary = drives::run_with_ipc(robot, &iface, duration, &ipc, &cfg.realtime.sim)?;
