@@ -182,12 +182,15 @@ def main(exe, config_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(scratch_env(), RUST_LOG="info"),
     )
-    t0 = time.monotonic()
-
-    # Boot-up: a heartbeat with state 0x00 from every node.
-    end = t0 + 10.0
+    # Boot-up: a heartbeat with state 0x00 from every node. The first marks the simulator's
+    # start, which the injection times count from (in the instruction-count guest the process
+    # start can take seconds of guest time: smoke.py's START_TIMEOUT_S).
+    end = time.monotonic() + 20.0
+    t0 = None
     while time.monotonic() < end:
         boots = [n for n in ids.values() if bus.get(0x700 + n)[1] > 0]
+        if boots and t0 is None:
+            t0 = time.monotonic()
         if len(boots) == len(ids):
             break
         time.sleep(0.05)

@@ -96,6 +96,26 @@ def sync_tpdos(s, timeout=1.0):
     return seen
 
 
+# How long a started simulator may take to send its boot-ups: in the instruction-count guest
+# the process start reads its binary through the host share, and the guest's clock runs on
+# while it waits (seen: more than 1.5 s of guest time on a cold page cache).
+START_TIMEOUT_S = 20.0
+
+
+def wait_bootups(s):
+    """The four boot-ups of a simulator just started; returns the time of the first (its
+    power-on, which the injection times count from)."""
+    boots, first = set(), None
+    end = time.monotonic() + START_TIMEOUT_S
+    while len(boots) < 4:
+        f, _ = recv(s, end, lambda c, d: 0x701 <= c <= 0x704 and d == b"\0")
+        if f is None:
+            fail(f"boot-ups after {START_TIMEOUT_S} s: {sorted(hex(c) for c in boots)}")
+        first = first or LOG[-1][0]
+        boots.add(f[0])
+    return first
+
+
 def main(exe):
     global SIM
     s = open_sock()
@@ -106,11 +126,8 @@ def main(exe):
         env=dict(ENV, RUST_LOG="info"),
     )
     SIM = sim
-    t0 = time.monotonic()
-    _, frames = recv(s, t0 + 1.5, lambda c, d: False)
-    boots = sorted(c for c, d in frames if 0x701 <= c <= 0x704 and d == b"\0")
-    if boots != [0x701, 0x702, 0x703, 0x704]:
-        fail(f"boot-ups: {[hex(c) for c in boots]}")
+    t0 = wait_bootups(s)
+    recv(s, t0 + 1.5, lambda c, d: False)
     ok("boot-up of nodes 1..4")
 
     cmd, index, sub, value = sdo(s, 1, 0x40, 0x1000, 0)
@@ -196,7 +213,9 @@ def main(exe):
     sim = subprocess.Popen([exe, "--config", CONFIG, "drives", "--iface", IFACE], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, env=dict(ENV, RUST_LOG="info"))
     SIM = sim
-    time.sleep(1.0)
+    s = open_sock()
+    wait_bootups(s)
+    s.close()
     subprocess.run(["ip", "link", "set", IFACE, "down"], check=True)
     time.sleep(0.5)
     subprocess.run(["ip", "link", "set", IFACE, "up"], check=True)

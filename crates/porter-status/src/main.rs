@@ -55,6 +55,15 @@ enum Command {
         #[arg(long, value_name = "SECONDS", default_value_t = 2.0)]
         timeout: f64,
     },
+    /// Print iceoryx2's config file for porter's iceoryx2 root (its root path and shared-memory
+    /// prefix), for iceoryx2's own tools: `iox2` reads it as config/iceoryx2.toml under its
+    /// working directory (docs/topics.md).
+    Iox2Config {
+        /// Write it to DIR/config/iceoryx2.toml instead (DIR and config/ created), so that
+        /// `cd DIR && iox2 node list` sees porter.
+        #[arg(long, value_name = "DIR")]
+        dir: Option<std::path::PathBuf>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -63,6 +72,13 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Some(Command::Iox2Config { dir }) = &cli.command {
+        anyhow::ensure!(
+            !cli.watch && !cli.json,
+            "--watch and --json do not apply to `porter-status iox2-config`"
+        );
+        return iox2_config(&cli.common, dir.as_deref());
+    }
     if let Some(Command::Reset { timeout }) = cli.command {
         anyhow::ensure!(
             !cli.watch,
@@ -134,6 +150,37 @@ fn reset(common: &porter_proc::ProcessArgs, timeout: f64) -> anyhow::Result<()> 
         ResetReport::Accepted(s) => println!("reset accepted: now {}", line(&s)),
         ResetReport::NotNeeded(s) => println!("not in EMERGENCY, nothing to reset: {}", line(&s)),
         ResetReport::Refused(s) => anyhow::bail!("reset refused: still {}", line(&s)),
+    }
+    Ok(())
+}
+
+/// `porter-status iox2-config`: the root as every porter process resolves it (the command
+/// line, `$PORTER_IOX2_ROOT`, `ipc.root` of the configuration), without becoming its owner:
+/// it only reads.
+fn iox2_config(
+    common: &porter_proc::ProcessArgs,
+    dir: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let (cfg, path) = common.load_config()?;
+    let ipc =
+        porter_topics::IpcConfig::resolve_or(common.iox2_root.as_deref(), Some(&cfg.ipc.root))
+            .with_context(|| format!("the iceoryx2 root (config {})", path.display()))?;
+    let text = ipc.iceoryx2_toml();
+    match dir {
+        None => print!("{text}"),
+        Some(dir) => {
+            let config_dir = dir.join("config");
+            std::fs::create_dir_all(&config_dir)
+                .with_context(|| format!("creating {}", config_dir.display()))?;
+            let file = config_dir.join("iceoryx2.toml");
+            std::fs::write(&file, &text).with_context(|| format!("writing {}", file.display()))?;
+            println!(
+                "wrote {} for the iceoryx2 root {}: `cd {} && iox2 node list` sees porter",
+                file.display(),
+                ipc.root(),
+                dir.display()
+            );
+        }
     }
     Ok(())
 }

@@ -204,3 +204,81 @@ fn errors_are_exit_1_with_the_reason() {
     let out = Command::new(STATUS).arg("--bogus").output().unwrap();
     assert_eq!(out.status.code(), Some(2), "bad command line");
 }
+
+/// `porter-status iox2-config --dir D`: the file iceoryx2's tools read (D/config/iceoryx2.toml)
+/// loads with iceoryx2's own loader to exactly the processes' config, and with it iceoryx2's
+/// node list shows porter's running node, which iceoryx2's default config does not.
+#[test]
+fn iox2_config_makes_iceoryx2_see_porters_nodes() {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::{
+        CallbackProgression, Config, FilePath, Node, NodeState, SemanticString,
+    };
+    let root = ScratchRoot::new("status-iox2");
+    let (k, v) = root.env();
+    let mut peer = Command::new(PEER)
+        .arg(process::WATCHDOG)
+        .env(k, v)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(peer.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.starts_with("ready pid"), "{line:?}");
+
+    let dir = format!("{}iox2-cwd", root.config().root());
+    let out = Command::new(STATUS)
+        .args(["--config", CONFIG, "iox2-config", "--dir", &dir])
+        .env(k, v)
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let file = format!("{dir}/config/iceoryx2.toml");
+    assert_eq!(
+        std::fs::read_to_string(&file).unwrap(),
+        root.config().iceoryx2_toml()
+    );
+    // Printed to stdout without --dir: the same text.
+    let printed = Command::new(STATUS)
+        .args(["--config", CONFIG, "iox2-config"])
+        .env(k, v)
+        .output()
+        .unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&printed.stdout),
+        root.config().iceoryx2_toml()
+    );
+
+    let loaded = Config::from_file(&FilePath::new(file.as_bytes()).unwrap()).unwrap();
+    assert_eq!(loaded, root.config().iceoryx2().unwrap());
+    let names = |config: &Config| {
+        let mut names = Vec::new();
+        Node::<iceoryx2::service::ipc::Service>::list(config, |state| {
+            if let NodeState::Alive(view) = &state
+                && let Some(d) = view.details()
+            {
+                names.push(d.name().as_str().to_owned());
+            }
+            CallbackProgression::Continue
+        })
+        .unwrap();
+        names
+    };
+    let seen = names(&loaded);
+    assert!(seen.iter().any(|n| n == process::WATCHDOG), "{seen:?}");
+    assert!(
+        !names(&Config::default())
+            .iter()
+            .any(|n| n == process::WATCHDOG),
+        "iceoryx2's default root must not see porter's nodes"
+    );
+    peer.kill().unwrap();
+    peer.wait().unwrap();
+}

@@ -109,6 +109,28 @@ impl IpcConfig {
         &self.prefix
     }
 
+    /// The iceoryx2 config file that points iceoryx2's own tools (`iox2 node list`,
+    /// `iox2 service list`, `iox2 service hz`, ...) at this root: `[global]` root path and
+    /// prefix, every other setting iceoryx2's default, so that it loads to exactly
+    /// [`IpcConfig::iceoryx2`] (tested with iceoryx2's own loader). iox2 reads
+    /// `config/iceoryx2.toml` under its working directory, else
+    /// `~/.config/iceoryx2/iceoryx2.toml`, else `/etc/iceoryx2/iceoryx2.toml`; the first, in a
+    /// directory of porter's own, changes nothing for any other iceoryx2 user
+    /// (`porter-status iox2-config`, docs/topics.md).
+    pub fn iceoryx2_toml(&self) -> String {
+        format!(
+            "# iceoryx2's config for porter's iceoryx2 root {root} (porter-status iox2-config).\n\
+             # iox2 reads it as config/iceoryx2.toml under its working directory; every setting\n\
+             # not here is iceoryx2's default, as in porter's processes.\n\
+             [global]\n\
+             root-path = {root_toml}\n\
+             prefix = {prefix_toml}\n",
+            root = self.root,
+            root_toml = toml_string(&self.root),
+            prefix_toml = toml_string(&self.prefix),
+        )
+    }
+
     /// The iceoryx2 config: defaults, with this root and prefix. Creates the root directory if
     /// it is missing. iceoryx2's own config files (`config/iceoryx2.toml`, `~/.config/...`,
     /// `/etc/iceoryx2/...`) are not read: the contract must not depend on the host.
@@ -126,6 +148,21 @@ impl IpcConfig {
             FileName::new(self.prefix.as_bytes()).map_err(|e| refuse(format!("prefix: {e:?}")))?;
         Ok(config)
     }
+}
+
+/// `s` as a TOML basic string.
+fn toml_string(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('"');
+    for c in s.chars() {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c => out.push(c),
+        }
+    }
+    out.push('"');
+    out
 }
 
 /// `iox2_pt` + 8 hex digits of the FNV-1a hash of the root + `_`.
@@ -238,6 +275,21 @@ mod tests {
             assert_eq!(IpcConfig::resolve(None).unwrap().root(), DEFAULT_ROOT);
             assert_eq!(IpcConfig::resolve(Some("")).unwrap().root(), DEFAULT_ROOT);
         }
+    }
+
+    #[test]
+    fn the_iox2_config_file_loads_to_the_processes_config() {
+        use iceoryx2::prelude::FilePath;
+        let scratch = ScratchRoot::new("iox2cfg");
+        let ipc = scratch.config();
+        let file = format!("{}iceoryx2.toml", ipc.root());
+        std::fs::create_dir_all(ipc.root()).unwrap();
+        std::fs::write(&file, ipc.iceoryx2_toml()).unwrap();
+        // iceoryx2's own loader, the one iox2 uses.
+        let loaded = Config::from_file(&FilePath::new(file.as_bytes()).unwrap()).unwrap();
+        assert_eq!(loaded, ipc.iceoryx2().unwrap());
+        assert_ne!(loaded, Config::default());
+        assert_eq!(toml_string(r#"/a"b\c/"#), r#""/a\"b\\c/""#);
     }
 
     #[test]

@@ -505,6 +505,20 @@ fn porter_under_systemd() {
     );
     println!("measured: standing: q_y {:+.4} m (bound {q_y_max} m)", q_y);
 
+    // The package's iceoryx2 config for iceoryx2's own tools names the installed root: what
+    // `porter-status iox2-config` prints on the robot for /etc/porter/porter.toml.
+    let shipped_iox2 = std::fs::read_to_string("/usr/share/porter/iox2/config/iceoryx2.toml")
+        .expect("the package installs /usr/share/porter/iox2/config/iceoryx2.toml");
+    assert_eq!(
+        shipped_iox2,
+        ok(&["porter-status", "--config", INSTALLED, "iox2-config"]),
+        "the packaged iox2 config is the installed root's"
+    );
+    assert!(
+        shipped_iox2.contains("root-path = \"/run/porter/iox2/\""),
+        "{shipped_iox2}"
+    );
+
     // porter-status as the service user, too (root above switched to it).
     let as_porter = status_json(true);
     let alive: Vec<&str> = as_porter["processes"]
