@@ -18,6 +18,9 @@ Checked, with the values from the configuration (config/porter.toml, read with t
   - SDO uploads: device type 0x1000 (CiA 402 servo drive / IMU), rated torque 0x6076 and
     encoder resolution 0x608F:01 per drive, and each node's PDO mapping (0x1600, 0x1A00,
     0x1A01) as docs/can-protocol.md documents it;
+  - each node's EDS (config/eds) imported by python-canopen: objects read by name, and
+    python-canopen's PDO API reading every mapping (the names from the EDS), transmission
+    type and COB-ID;
   - remapping posture's TPDO1 by the CiA 301 procedure (statusword + mode display), the
     refusals with their abort codes (0x06010000 while valid or sub 0 not 0, 0x06040041 not
     mappable or wrong length, 0x06040042 over 64 bits, 0x06090030 validating an empty mapping),
@@ -55,6 +58,7 @@ from rig import ideal_sensor_config, scratch_env  # noqa: E402
 
 IFACE = "vcan0"
 HERE = os.path.dirname(os.path.abspath(__file__))
+EDS_DIR = os.path.normpath(os.path.join(HERE, "../../config/eds"))
 SYNC_PERIOD_S = 0.02  # 50 Hz: python in the emulated guest (see the module doc)
 EMCY_AT_S = 6.0       # the injected over-current on wheel_right, seconds after the start
 CLEAR_AT_S = 12.0     # ... and its cause gone (clear-fault)
@@ -199,9 +203,12 @@ def main(exe, config_path):
         fail(f"no boot-up from {missing}")
     ok(f"boot-up of nodes {sorted(ids.values())}")
 
+    # Each node with its EDS (config/eds, generated from porter_canopen's object dictionary),
+    # read by python-canopen's own EDS parser ($NODEID resolved to the node's id).
     nodes = {}
     for name, node_id in ids.items():
-        node = canopen.RemoteNode(node_id, canopen.ObjectDictionary())
+        eds = os.path.join(EDS_DIR, "porter-imu.eds" if name == "imu" else "porter-drive.eds")
+        node = canopen.RemoteNode(node_id, eds)
         network.add_node(node)
         nodes[name] = node
 
@@ -230,6 +237,43 @@ def main(exe, config_path):
             if got != want:
                 fail(f"{name} {index:#06x}: {[hex(e) for e in got]}, expected {[hex(e) for e in want]}")
     ok("SDO upload: the PDO mapping of every node is the documented one")
+
+    # The EDS as python-canopen uses it: objects by name over SDO, and its PDO API reading
+    # each node's communication and mapping parameters.
+    for name in DRIVES:
+        node, d = nodes[name], can[name]
+        if node.sdo["Motor rated torque"].raw != round(d["rated_torque_nm"] * 1000):
+            fail(f"{name}: 'Motor rated torque' by name: {node.sdo['Motor rated torque'].raw}")
+        if node.sdo["Position encoder resolution"]["Encoder increments"].raw != d["counts_per_rev"]:
+            fail(f"{name}: 'Encoder increments' by name")
+    want_maps = {
+        "tpdo": {1: ["Statusword", "Torque actual value"],
+                 2: ["Position actual value", "Velocity actual value"]},
+        "rpdo": {1: ["Controlword", "Target torque"]},
+    }
+    imu_maps = {1: [(0x2100, k) for k in (1, 2, 3)], 2: [(0x2101, k) for k in (1, 2, 3)]}
+    for name, node in nodes.items():
+        node.tpdo.read()
+        if name != "imu":
+            node.rpdo.read()
+        for kind, maps in want_maps.items():
+            for k, want in maps.items():
+                if name == "imu":
+                    if kind == "rpdo":
+                        continue
+                    got = [(v.od.index, v.od.subindex) for v in node.tpdo[k].map]
+                    want = imu_maps[k]
+                else:
+                    pdo = getattr(node, kind)[k]
+                    got = [v.od.name for v in pdo.map]
+                pdo = getattr(node, kind)[k]
+                base = {"tpdo": 0x100 + 0x80 + 0x100 * (k - 1), "rpdo": 0x200}[kind]
+                if got != want or pdo.trans_type != 1 or pdo.cob_id != base + ids[name] or not pdo.enabled:
+                    fail(f"{name} {kind}{k} through python-canopen's PDO API: {got}, transmission "
+                         f"{pdo.trans_type}, COB-ID {pdo.cob_id:#x}, enabled {pdo.enabled}")
+    ok("EDS (config/eds) imported by python-canopen: objects by name, and its PDO API reads every "
+       "node's mapping as documented (names from the EDS), transmission type 1, valid, on the "
+       "predefined COB-IDs")
 
     # Remapping by the CiA 301 procedure, through python-canopen's SDO client: posture's TPDO1
     # becomes statusword + mode display (3 bytes); the refusals carry CiA 301's abort codes.

@@ -18,7 +18,8 @@
 //! - [`drive`], [`imu`], [`device`]: emulated devices for the simulator; [`mapping`]: their
 //!   PDO parameters, remappable by the CiA 301 procedure.
 //! - [`master`]: the bus master for canio.
-//! - [`busload`]: bus load of the catalogue; [`dbc`]: the DBC generator.
+//! - [`busload`]: bus load of the catalogue; [`dbc`]: the DBC generator; [`eds`]: the emulated
+//!   devices' object dictionaries and their EDS files.
 
 pub mod busload;
 pub mod cia402;
@@ -27,6 +28,7 @@ pub mod config;
 pub mod dbc;
 pub mod device;
 pub mod drive;
+pub mod eds;
 pub mod frame;
 pub mod imu;
 pub mod mapping;

@@ -1,0 +1,520 @@
+//! The electronic data sheets (CiA 306 EDS) of porter's emulated devices: every object the
+//! emulated drive and IMU serve by SDO, with its data type, access, PDO mappability and default,
+//! as the tools of the field read it (CANopen configuration tools, python-canopen's
+//! `import_od`, lely-core's `dcfgen`).
+//!
+//! `config/eds/porter-drive.eds` and `config/eds/porter-imu.eds` are [`generate`]'s output; a
+//! test keeps the files equal to it (`PORTER_UPDATE_EDS=1 cargo test -p porter-canopen --test
+//! eds` rewrites them), parses them with an INI parser of its own and checks every object
+//! against what the emulated devices answer by SDO (and that they answer nothing else).
+//! The objects below are the devices' object dictionary in one place: [`crate::drive`],
+//! [`crate::imu`] and [`crate::device`] implement them; `drive_object_bits` / `imu_object_bits`
+//! there say which ones map.
+
+use core::fmt::Write as _;
+
+use crate::mapping::Direction;
+use crate::od;
+
+/// CiA 301 data types the devices use (the EDS `DataType` codes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DataType {
+    I8,
+    I16,
+    I32,
+    U8,
+    U16,
+    U32,
+}
+
+impl DataType {
+    /// CiA 301 table 44 index.
+    pub const fn code(self) -> u16 {
+        match self {
+            Self::I8 => 0x0002,
+            Self::I16 => 0x0003,
+            Self::I32 => 0x0004,
+            Self::U8 => 0x0005,
+            Self::U16 => 0x0006,
+            Self::U32 => 0x0007,
+        }
+    }
+
+    pub const fn bytes(self) -> u8 {
+        match self {
+            Self::I8 | Self::U8 => 1,
+            Self::I16 | Self::U16 => 2,
+            Self::I32 | Self::U32 => 4,
+        }
+    }
+
+    pub const fn from_code(code: u16) -> Option<Self> {
+        Some(match code {
+            0x0002 => Self::I8,
+            0x0003 => Self::I16,
+            0x0004 => Self::I32,
+            0x0005 => Self::U8,
+            0x0006 => Self::U16,
+            0x0007 => Self::U32,
+            _ => return None,
+        })
+    }
+}
+
+/// EDS `AccessType`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    Ro,
+    Rw,
+}
+
+impl Access {
+    pub const fn name(self) -> &'static str {
+        match self {
+            Self::Ro => "ro",
+            Self::Rw => "rw",
+        }
+    }
+}
+
+/// An EDS `DefaultValue`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DefaultValue {
+    Value(i64),
+    /// `$NODEID+value` (the predefined connection set's COB-IDs).
+    NodeIdPlus(u32),
+}
+
+/// One sub-index (a VAR object is its sub 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sub {
+    pub sub: u8,
+    pub name: &'static str,
+    pub data_type: DataType,
+    pub access: Access,
+    /// The direction it maps into, if it is mappable.
+    pub pdo: Option<Direction>,
+    /// None where the value comes from the configuration (the rated torque, the encoder).
+    pub default: Option<DefaultValue>,
+}
+
+/// EDS `ObjectType`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObjectType {
+    Var,
+    Array,
+    Record,
+}
+
+impl ObjectType {
+    pub const fn code(self) -> u8 {
+        match self {
+            Self::Var => 0x7,
+            Self::Array => 0x8,
+            Self::Record => 0x9,
+        }
+    }
+}
+
+/// One object of a device's dictionary.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Object {
+    pub index: u16,
+    pub name: &'static str,
+    pub object_type: ObjectType,
+    pub subs: Vec<Sub>,
+}
+
+/// Which emulated device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Device {
+    Drive,
+    Imu,
+}
+
+impl Device {
+    pub const fn file_name(self) -> &'static str {
+        match self {
+            Self::Drive => "porter-drive.eds",
+            Self::Imu => "porter-imu.eds",
+        }
+    }
+}
+
+const fn sub(sub: u8, name: &'static str, data_type: DataType, access: Access) -> Sub {
+    Sub {
+        sub,
+        name,
+        data_type,
+        access,
+        pdo: None,
+        default: None,
+    }
+}
+
+const fn with(s: Sub, default: i64) -> Sub {
+    Sub {
+        default: Some(DefaultValue::Value(default)),
+        ..s
+    }
+}
+
+const fn mapped(s: Sub, dir: Direction) -> Sub {
+    Sub {
+        pdo: Some(dir),
+        ..s
+    }
+}
+
+fn var(index: u16, name: &'static str, s: Sub) -> Object {
+    Object {
+        index,
+        name,
+        object_type: ObjectType::Var,
+        subs: vec![Sub { sub: 0, name, ..s }],
+    }
+}
+
+fn compound(index: u16, name: &'static str, object_type: ObjectType, subs: Vec<Sub>) -> Object {
+    Object {
+        index,
+        name,
+        object_type,
+        subs,
+    }
+}
+
+fn highest(n: u8, access: Access) -> Sub {
+    with(
+        sub(0, "Highest sub-index supported", DataType::U8, access),
+        i64::from(n),
+    )
+}
+
+/// A PDO communication parameter: COB-ID and transmission type (and, for an RPDO, the event
+/// timer sub 5, the deadline monitoring of CiA 301 v4.2).
+fn pdo_comm(index: u16, name: &'static str, cob: u32, rpdo: bool) -> Object {
+    let mut subs = vec![
+        highest(if rpdo { 5 } else { 2 }, Access::Ro),
+        Sub {
+            default: Some(DefaultValue::NodeIdPlus(cob)),
+            ..sub(1, "COB-ID", DataType::U32, Access::Rw)
+        },
+        with(
+            sub(2, "Transmission type", DataType::U8, Access::Rw),
+            i64::from(od::TRANSMISSION_SYNC_EVERY),
+        ),
+    ];
+    if rpdo {
+        subs.push(with(sub(5, "Event timer", DataType::U16, Access::Rw), 0));
+    }
+    compound(index, name, ObjectType::Record, subs)
+}
+
+/// A PDO mapping parameter with its power-on entries, room for 8.
+fn pdo_map(index: u16, name: &'static str, entries: &[u32]) -> Object {
+    const NAMES: [&str; 8] = [
+        "Mapped object 1",
+        "Mapped object 2",
+        "Mapped object 3",
+        "Mapped object 4",
+        "Mapped object 5",
+        "Mapped object 6",
+        "Mapped object 7",
+        "Mapped object 8",
+    ];
+    let mut subs = vec![with(
+        sub(0, "Number of mapped objects", DataType::U8, Access::Rw),
+        entries.len() as i64,
+    )];
+    for (i, name) in NAMES.iter().enumerate() {
+        let e = entries.get(i).copied().unwrap_or(0);
+        subs.push(with(
+            sub(i as u8 + 1, name, DataType::U32, Access::Rw),
+            i64::from(e),
+        ));
+    }
+    compound(index, name, ObjectType::Record, subs)
+}
+
+/// The communication objects both devices have.
+fn communication(device: Device) -> Vec<Object> {
+    let device_type = match device {
+        Device::Drive => od::DEVICE_TYPE_SERVO_DRIVE,
+        Device::Imu => od::DEVICE_TYPE_IMU,
+    };
+    let mut v = vec![
+        var(
+            od::DEVICE_TYPE,
+            "Device type",
+            with(
+                sub(0, "", DataType::U32, Access::Ro),
+                i64::from(device_type),
+            ),
+        ),
+        var(
+            od::ERROR_REGISTER,
+            "Error register",
+            with(sub(0, "", DataType::U8, Access::Ro), 0),
+        ),
+        compound(
+            od::CONSUMER_HEARTBEAT_TIME,
+            "Consumer heartbeat time",
+            ObjectType::Array,
+            vec![
+                highest(1, Access::Ro),
+                with(
+                    sub(1, "Consumer heartbeat time 1", DataType::U32, Access::Rw),
+                    0,
+                ),
+            ],
+        ),
+        var(
+            od::PRODUCER_HEARTBEAT_TIME,
+            "Producer heartbeat time",
+            with(sub(0, "", DataType::U16, Access::Rw), 0),
+        ),
+        compound(
+            od::IDENTITY,
+            "Identity object",
+            ObjectType::Record,
+            vec![
+                highest(1, Access::Ro),
+                with(sub(1, "Vendor-ID", DataType::U32, Access::Ro), 0),
+            ],
+        ),
+        compound(
+            od::ERROR_BEHAVIOUR,
+            "Error behaviour",
+            ObjectType::Array,
+            vec![
+                highest(1, Access::Ro),
+                with(sub(1, "Communication error", DataType::U8, Access::Rw), 0),
+            ],
+        ),
+    ];
+    if device == Device::Drive {
+        v.push(pdo_comm(
+            od::RPDO1_COMM,
+            "RPDO1 communication parameter",
+            0x200,
+            true,
+        ));
+        v.push(pdo_map(
+            od::RPDO1_MAP,
+            "RPDO1 mapping parameter",
+            &od::DRIVE_RPDO1_MAP,
+        ));
+    }
+    v.push(pdo_comm(
+        od::TPDO1_COMM,
+        "TPDO1 communication parameter",
+        0x180,
+        false,
+    ));
+    v.push(pdo_comm(
+        od::TPDO2_COMM,
+        "TPDO2 communication parameter",
+        0x280,
+        false,
+    ));
+    let (t1, t2): (&[u32], &[u32]) = match device {
+        Device::Drive => (&od::DRIVE_TPDO1_MAP, &od::DRIVE_TPDO2_MAP),
+        Device::Imu => (&od::IMU_TPDO1_MAP, &od::IMU_TPDO2_MAP),
+    };
+    v.push(pdo_map(od::TPDO1_MAP, "TPDO1 mapping parameter", t1));
+    v.push(pdo_map(od::TPDO2_MAP, "TPDO2 mapping parameter", t2));
+    v
+}
+
+/// Every object of `device`, in index order.
+pub fn objects(device: Device) -> Vec<Object> {
+    use Access::{Ro, Rw};
+    use DataType::{I8, I16, I32, U32};
+    use Direction::{Receive, Transmit};
+    let mut v = communication(device);
+    match device {
+        Device::Drive => v.extend([
+            var(
+                od::ABORT_CONNECTION_OPTION,
+                "Abort connection option code",
+                with(sub(0, "", I16, Rw), i64::from(od::ABORT_CONNECTION_FAULT)),
+            ),
+            var(
+                od::CONTROLWORD,
+                "Controlword",
+                mapped(with(sub(0, "", DataType::U16, Rw), 0), Receive),
+            ),
+            var(
+                od::STATUSWORD,
+                "Statusword",
+                mapped(sub(0, "", DataType::U16, Ro), Transmit),
+            ),
+            var(
+                od::QUICK_STOP_OPTION,
+                "Quick stop option code",
+                with(sub(0, "", I16, Rw), 2),
+            ),
+            var(
+                od::MODES_OF_OPERATION,
+                "Modes of operation",
+                with(sub(0, "", I8, Rw), 0),
+            ),
+            var(
+                od::MODES_OF_OPERATION_DISPLAY,
+                "Modes of operation display",
+                mapped(sub(0, "", I8, Ro), Transmit),
+            ),
+            var(
+                od::POSITION_ACTUAL,
+                "Position actual value",
+                mapped(sub(0, "", I32, Ro), Transmit),
+            ),
+            var(
+                od::VELOCITY_ACTUAL,
+                "Velocity actual value",
+                mapped(sub(0, "", I32, Ro), Transmit),
+            ),
+            var(
+                od::TARGET_TORQUE,
+                "Target torque",
+                mapped(with(sub(0, "", I16, Rw), 0), Receive),
+            ),
+            var(od::RATED_TORQUE, "Motor rated torque", sub(0, "", U32, Ro)),
+            var(
+                od::TORQUE_ACTUAL,
+                "Torque actual value",
+                mapped(sub(0, "", I16, Ro), Transmit),
+            ),
+            compound(
+                od::POSITION_ENCODER_RESOLUTION,
+                "Position encoder resolution",
+                ObjectType::Array,
+                vec![
+                    highest(2, Ro),
+                    sub(1, "Encoder increments", U32, Ro),
+                    with(sub(2, "Motor revolutions", U32, Ro), 1),
+                ],
+            ),
+        ]),
+        Device::Imu => {
+            for (index, name) in [
+                (od::IMU_ANGULAR_RATE, "Angular rate"),
+                (od::IMU_ACCELERATION, "Acceleration"),
+            ] {
+                let axis = |k: u8, n| mapped(sub(k, n, I16, Ro), Transmit);
+                v.push(compound(
+                    index,
+                    name,
+                    ObjectType::Array,
+                    vec![highest(3, Ro), axis(1, "x"), axis(2, "y"), axis(3, "z")],
+                ));
+            }
+        }
+    }
+    v.sort_by_key(|o| o.index);
+    v
+}
+
+fn default_text(d: DefaultValue) -> String {
+    match d {
+        DefaultValue::Value(v) if v < 0 => v.to_string(),
+        DefaultValue::Value(v) if v > 9 => format!("0x{v:X}"),
+        DefaultValue::Value(v) => v.to_string(),
+        DefaultValue::NodeIdPlus(base) => format!("$NODEID+0x{base:X}"),
+    }
+}
+
+fn write_sub(out: &mut String, section: &str, name: &str, s: &Sub) {
+    let _ = writeln!(out, "[{section}]");
+    let _ = writeln!(out, "ParameterName={name}");
+    let _ = writeln!(out, "ObjectType=0x7");
+    let _ = writeln!(out, "DataType=0x{:04X}", s.data_type.code());
+    let _ = writeln!(out, "AccessType={}", s.access.name());
+    if let Some(d) = s.default {
+        let _ = writeln!(out, "DefaultValue={}", default_text(d));
+    }
+    let _ = writeln!(out, "PDOMapping={}", u8::from(s.pdo.is_some()));
+    out.push('\n');
+}
+
+/// The EDS text of `device` (CiA 306 v1.3 layout, DOS-free: `\n` line ends).
+pub fn generate(device: Device) -> String {
+    let objs = objects(device);
+    let mut out = String::new();
+    let (product, rx, tx) = match device {
+        Device::Drive => (
+            "porter emulated CiA 402 drive (cyclic synchronous torque)",
+            1,
+            2,
+        ),
+        Device::Imu => ("porter emulated IMU (angular rate, acceleration)", 0, 2),
+    };
+    let _ = writeln!(
+        out,
+        "; {product}: the device `porter-sim drives` emulates on the bus.\n\
+         ; Generated by porter_canopen::eds::generate; do not edit (PORTER_UPDATE_EDS=1 cargo test\n\
+         ; -p porter-canopen --test eds rewrites it). docs/can-protocol.md describes the protocol.\n"
+    );
+    let _ = writeln!(
+        out,
+        "[FileInfo]\nFileName={}\nFileVersion=1\nFileRevision=0\nEDSVersion=4.0\n\
+         Description={product}\nCreatedBy=porter_canopen::eds\n",
+        device.file_name()
+    );
+    let _ = writeln!(
+        out,
+        "[DeviceInfo]\nVendorName=porter\nVendorNumber=0x0\nProductName={product}\n\
+         BaudRate_10=0\nBaudRate_20=0\nBaudRate_50=0\nBaudRate_125=0\nBaudRate_250=0\n\
+         BaudRate_500=0\nBaudRate_800=0\nBaudRate_1000=1\nSimpleBootUpMaster=0\n\
+         SimpleBootUpSlave=1\nGranularity=8\nDynamicChannelsSupported=0\nGroupMessaging=0\n\
+         NrOfRXPDO={rx}\nNrOfTXPDO={tx}\nLSS_Supported=0\n"
+    );
+    let _ = writeln!(
+        out,
+        "[DummyUsage]\nDummy0001=0\nDummy0002=0\nDummy0003=0\nDummy0004=0\nDummy0005=0\n\
+         Dummy0006=0\nDummy0007=0\n"
+    );
+    let mandatory = [od::DEVICE_TYPE, od::ERROR_REGISTER, od::IDENTITY];
+    let manufacturer = |i: u16| (0x2000..0x6000).contains(&i);
+    let groups: [(&str, Vec<u16>); 3] = [
+        ("MandatoryObjects", mandatory.to_vec()),
+        (
+            "OptionalObjects",
+            objs.iter()
+                .map(|o| o.index)
+                .filter(|i| !mandatory.contains(i) && !manufacturer(*i))
+                .collect(),
+        ),
+        (
+            "ManufacturerObjects",
+            objs.iter()
+                .map(|o| o.index)
+                .filter(|i| manufacturer(*i))
+                .collect(),
+        ),
+    ];
+    for (name, list) in &groups {
+        let _ = writeln!(out, "[{name}]\nSupportedObjects={}", list.len());
+        for (k, i) in list.iter().enumerate() {
+            let _ = writeln!(out, "{}=0x{i:04X}", k + 1);
+        }
+        out.push('\n');
+    }
+    for o in &objs {
+        let section = format!("{:04X}", o.index);
+        if o.object_type == ObjectType::Var {
+            write_sub(&mut out, &section, o.name, &o.subs[0]);
+            continue;
+        }
+        let _ = writeln!(out, "[{section}]");
+        let _ = writeln!(out, "ParameterName={}", o.name);
+        let _ = writeln!(out, "ObjectType=0x{:X}", o.object_type.code());
+        let _ = writeln!(out, "SubNumber={}", o.subs.len());
+        out.push('\n');
+        for s in &o.subs {
+            write_sub(&mut out, &format!("{section}sub{:X}", s.sub), s.name, s);
+        }
+    }
+    out
+}
