@@ -57,6 +57,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let iface = cli.iface.unwrap_or_else(|| cfg.can.interface.clone());
     let core = CanioCore::from_config(&cfg, cli.require_safety_state)
         .with_context(|| format!("{}", path.display()))?;
+    // The nodes' EDS named in [can.*]: a device the boot cannot configure is a configuration
+    // error, before the bus is opened.
+    let config_dir = path.parent().unwrap_or(std::path::Path::new("."));
+    for (key, file, objects) in porter_canopen::config::check_eds(&cfg, config_dir)
+        .with_context(|| format!("{}", path.display()))?
+    {
+        tracing::info!(key, file = %file.display(), objects, "EDS checked against the boot");
+    }
     let bus = match CanBus::open_counting_drops(&iface) {
         Ok(bus) => Some(bus),
         Err(OpenError::NoSuchInterface { .. }) if cli.wait_for_iface => None,

@@ -115,3 +115,88 @@ fn waiting_for_the_interface_it_reports_down_and_stops_on_sigterm() {
     assert!(err.contains("waiting for it"), "{err}");
     assert!(err.contains("canio stopped"), "{err}");
 }
+
+/// A config with `eds` set in `[can.wheel_left]` and `[can.imu]`, written to a directory of
+/// its own, with the drive's EDS (porter's, `edit` applied) beside it.
+fn with_eds(tag: &str, edit: impl Fn(String) -> String) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("porter-canio-eds-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let eds_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../config/eds");
+    let drive = std::fs::read_to_string(eds_dir.join("porter-drive.eds")).unwrap();
+    std::fs::write(dir.join("drive.eds"), edit(drive)).unwrap();
+    let imu = eds_dir.join("porter-imu.eds").canonicalize().unwrap();
+    let text = std::fs::read_to_string(CONFIG)
+        .unwrap()
+        .replacen(
+            "[can.wheel_left]\n",
+            "[can.wheel_left]\neds = \"drive.eds\"\n",
+            1,
+        )
+        .replacen(
+            "[can.imu]\n",
+            &format!("[can.imu]\neds = {:?}\n", imu.to_str().unwrap()),
+            1,
+        );
+    let path = dir.join("porter.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_node_whose_eds_the_boot_cannot_use_is_refused_before_the_bus_opens() {
+    // porter's own EDS: checked, then canio goes on to the (missing) interface.
+    let good = with_eds("good", |t| t);
+    let out = Command::new(BIN)
+        .args(["--config", good.to_str().unwrap(), "--iface", "nocan7"])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("EDS checked against the boot"), "{err}");
+    assert!(
+        err.contains("\"nocan7\"") || err.contains("SocketCAN"),
+        "{err}"
+    );
+    // The mode of operation read-only in the vendor's file: refused, naming the key, the file,
+    // the object and why.
+    let bad = with_eds("ro", |t| {
+        t.replacen(
+            "[6060]\nParameterName=Modes of operation\nObjectType=0x7\nDataType=0x0002\nAccessType=rw",
+            "[6060]\nParameterName=Modes of operation\nObjectType=0x7\nDataType=0x0002\nAccessType=ro",
+            1,
+        )
+    });
+    let out = Command::new(BIN)
+        .args(["--config", bad.to_str().unwrap(), "--iface", "nocan7"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    for part in [
+        "can.wheel_left.eds",
+        "drive.eds",
+        "0x6060:00",
+        "AccessType=ro",
+        "write",
+    ] {
+        assert!(err.contains(part), "{part:?} in {err}");
+    }
+    assert!(
+        !err.contains("nocan7"),
+        "refused before the interface: {err}"
+    );
+    // A file that is not there.
+    let missing = with_eds("missing", |t| t);
+    std::fs::remove_file(missing.with_file_name("drive.eds")).unwrap();
+    let out = Command::new(BIN)
+        .args(["--config", missing.to_str().unwrap(), "--iface", "nocan7"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("can.wheel_left.eds") && err.contains("cannot read"),
+        "{err}"
+    );
+}

@@ -4,7 +4,7 @@ use porter_config::{CanDrive, Config};
 
 use crate::frame::NodeId;
 use crate::master::MasterConfig;
-use crate::scaling::{DriveParams, ImuParams, ParamsError, ProtocolParams};
+use crate::scaling::{Axis, DriveParams, ImuParams, ParamsError, ProtocolParams};
 
 /// Why the configuration does not make a runnable protocol.
 #[derive(Debug, thiserror::Error)]
@@ -66,6 +66,73 @@ pub fn from_config(cfg: &Config) -> Result<(ProtocolParams, MasterConfig), FromC
         configure: c.configure,
     };
     Ok((p, m))
+}
+
+/// A `[can.<node>] eds` the boot cannot work with, or cannot be read.
+#[derive(Debug, thiserror::Error)]
+#[error("{key} = {path:?}: {reason}")]
+pub struct EdsCheckError {
+    pub key: &'static str,
+    pub path: std::path::PathBuf,
+    pub reason: String,
+}
+
+/// Each node's EDS named in `[can.*]` (relative to `config_dir`) against what canio's boot
+/// reads, writes and maps on it (`eds::Dictionary::check_boot`). Returns the nodes checked:
+/// (key, file, objects in the file).
+pub fn check_eds(
+    cfg: &Config,
+    config_dir: &std::path::Path,
+) -> Result<Vec<(&'static str, std::path::PathBuf, usize)>, EdsCheckError> {
+    use crate::eds::{Dictionary, porter_maps};
+    use crate::master::boot_sequence;
+    use crate::scaling::NodeKind;
+    let (params, master) = from_config(cfg).map_err(|e| EdsCheckError {
+        key: "can",
+        path: config_dir.to_owned(),
+        reason: e.to_string(),
+    })?;
+    let c = &cfg.can;
+    let nodes = [
+        (
+            "can.wheel_left.eds",
+            c.wheel_left.eds.as_ref(),
+            NodeKind::Drive(Axis::WheelLeft),
+        ),
+        (
+            "can.wheel_right.eds",
+            c.wheel_right.eds.as_ref(),
+            NodeKind::Drive(Axis::WheelRight),
+        ),
+        (
+            "can.posture.eds",
+            c.posture.eds.as_ref(),
+            NodeKind::Drive(Axis::Posture),
+        ),
+        ("can.imu.eds", c.imu.eds.as_ref(), NodeKind::Imu),
+    ];
+    let mut checked = Vec::new();
+    for (key, file, kind) in nodes {
+        let Some(file) = file else { continue };
+        let path = config_dir.join(file);
+        let fail = |reason: String| EdsCheckError {
+            key,
+            path: path.clone(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| fail(format!("cannot read: {e}")))?;
+        let dict = Dictionary::parse(&text).map_err(|e| fail(format!("not an EDS: {e}")))?;
+        let steps = boot_sequence(&params, kind, master.configure);
+        dict.check_boot(&steps, &porter_maps(kind != NodeKind::Imu))
+            .map_err(|e| {
+                fail(format!(
+                    "{e} (can.configure = \"{}\")",
+                    master.configure.name()
+                ))
+            })?;
+        checked.push((key, path, dict.len()));
+    }
+    Ok(checked)
 }
 
 #[cfg(test)]

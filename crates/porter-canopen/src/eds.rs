@@ -10,11 +10,18 @@
 //! The objects below are the devices' object dictionary in one place: [`crate::drive`],
 //! [`crate::imu`] and [`crate::device`] implement them; `drive_object_bits` / `imu_object_bits`
 //! there say which ones map.
+//!
+//! The other way round, [`Dictionary::parse`] reads any device's EDS (a vendor's, named in
+//! `[can.<node>] eds`), and [`Dictionary::check_boot`] tells, before canio opens the bus,
+//! whether every object its boot reads, writes or maps exists there with the right length,
+//! access and mappability.
 
 use core::fmt::Write as _;
+use std::collections::BTreeMap;
 
-use crate::mapping::Direction;
-use crate::od;
+use crate::mapping::{Direction, MapEntry};
+use crate::master::SdoStep;
+use crate::od::{self, ObjAddr};
 
 /// CiA 301 data types the devices use (the EDS `DataType` codes).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -517,4 +524,314 @@ pub fn generate(device: Device) -> String {
         }
     }
     out
+}
+
+/// One sub-index of a parsed EDS.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EdsEntry {
+    pub name: String,
+    /// CiA 301 data type index (`DataType`).
+    pub data_type: u16,
+    /// `AccessType` in lower case (ro, wo, rw, rwr, rww, const).
+    pub access: String,
+    pub pdo_mapping: bool,
+}
+
+impl EdsEntry {
+    /// The length in bytes of the basic data types the boot uses, `None` for others.
+    pub fn bytes(&self) -> Option<u8> {
+        DataType::from_code(self.data_type).map(DataType::bytes)
+    }
+
+    pub fn readable(&self) -> bool {
+        self.access != "wo"
+    }
+
+    pub fn writable(&self) -> bool {
+        matches!(self.access.as_str(), "wo" | "rw" | "rwr" | "rww")
+    }
+}
+
+/// Why an EDS does not parse.
+#[derive(Debug, thiserror::Error)]
+pub enum EdsError {
+    #[error("not an INI file: {0}")]
+    Ini(String),
+    #[error("[{section}]: {reason}")]
+    Section { section: String, reason: String },
+}
+
+/// Why the boot cannot work with a device as its EDS describes it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{addr}: {reason}")]
+pub struct BootMismatch {
+    pub addr: ObjAddr,
+    pub reason: String,
+}
+
+/// A device's object dictionary as its EDS describes it: every VAR, by (index, sub).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Dictionary {
+    entries: BTreeMap<(u16, u8), EdsEntry>,
+}
+
+fn number(section: &str, key: &str, v: &str) -> Result<u32, EdsError> {
+    let v = v.trim();
+    let parsed = match v.strip_prefix("0x").or_else(|| v.strip_prefix("0X")) {
+        Some(h) => u32::from_str_radix(h, 16),
+        None => v.parse(),
+    };
+    parsed.map_err(|e| EdsError::Section {
+        section: section.to_owned(),
+        reason: format!("{key}={v}: {e}"),
+    })
+}
+
+impl Dictionary {
+    /// Parses a CiA 306 EDS: the object sections `[XXXX]` (a VAR) and `[XXXXsubN]` (the subs
+    /// of an ARRAY / RECORD); every other section is ignored.
+    pub fn parse(text: &str) -> Result<Self, EdsError> {
+        let file = ini::Ini::load_from_str(text).map_err(|e| EdsError::Ini(e.to_string()))?;
+        let mut entries = BTreeMap::new();
+        for (name, props) in file.iter() {
+            let Some(name) = name else { continue };
+            let (index, sub) = match name.to_ascii_lowercase().split_once("sub") {
+                Some((i, s)) => (i.to_owned(), Some(s.to_owned())),
+                None => (name.to_owned(), None),
+            };
+            if index.len() != 4 {
+                continue;
+            }
+            let Ok(index) = u16::from_str_radix(&index, 16) else {
+                continue;
+            };
+            let get = |key: &str| {
+                props.get(key).ok_or_else(|| EdsError::Section {
+                    section: name.to_owned(),
+                    reason: format!("no {key}"),
+                })
+            };
+            let object_type = match props.get("ObjectType") {
+                Some(t) => number(name, "ObjectType", t)?,
+                None => 0x7,
+            };
+            if sub.is_none() && object_type != 0x7 {
+                continue; // an ARRAY / RECORD header: its subs are their own sections
+            }
+            let sub = match sub {
+                Some(s) => u8::from_str_radix(&s, 16).map_err(|e| EdsError::Section {
+                    section: name.to_owned(),
+                    reason: format!("sub-index {s}: {e}"),
+                })?,
+                None => 0,
+            };
+            entries.insert(
+                (index, sub),
+                EdsEntry {
+                    name: props.get("ParameterName").unwrap_or("").to_owned(),
+                    data_type: number(name, "DataType", get("DataType")?)? as u16,
+                    access: get("AccessType")?.trim().to_ascii_lowercase(),
+                    pdo_mapping: props.get("PDOMapping").is_some_and(|v| v.trim() == "1"),
+                },
+            );
+        }
+        Ok(Self { entries })
+    }
+
+    pub fn get(&self, addr: ObjAddr) -> Option<&EdsEntry> {
+        self.entries.get(&(addr.index, addr.sub))
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Whether the boot `steps` (`master::boot_sequence`) and porter's PDO layout `maps` can
+    /// work with this device: every object read exists and is readable, every object written
+    /// exists, is writable and has the written length, every mapped object exists, is mappable
+    /// and has the mapped length. The first problem, in boot order.
+    pub fn check_boot(&self, steps: &[SdoStep], maps: &[&[u32]]) -> Result<(), BootMismatch> {
+        let miss = |addr: ObjAddr, reason: String| Err(BootMismatch { addr, reason });
+        for step in steps {
+            let addr = step.addr();
+            let Some(e) = self.get(addr) else {
+                return miss(addr, "canio's boot uses it; it is not in the EDS".into());
+            };
+            match step {
+                SdoStep::Write { data, .. } => {
+                    if !e.writable() {
+                        return miss(
+                            addr,
+                            format!("canio writes it; the EDS has AccessType={}", e.access),
+                        );
+                    }
+                    if e.bytes() != Some(data.len()) {
+                        return miss(
+                            addr,
+                            format!(
+                                "canio writes {} bytes; the EDS has DataType=0x{:04X}",
+                                data.len(),
+                                e.data_type
+                            ),
+                        );
+                    }
+                }
+                SdoStep::Check { .. } if !e.readable() => {
+                    return miss(
+                        addr,
+                        format!("canio reads it; the EDS has AccessType={}", e.access),
+                    );
+                }
+                SdoStep::Check { .. } => {}
+            }
+        }
+        for &raw in maps.iter().flat_map(|m| m.iter()) {
+            let m = MapEntry::from_raw(raw);
+            let Some(e) = self.get(m.addr) else {
+                return miss(m.addr, "porter's PDOs map it; it is not in the EDS".into());
+            };
+            if !e.pdo_mapping {
+                return miss(
+                    m.addr,
+                    "porter's PDOs map it; the EDS has PDOMapping=0".into(),
+                );
+            }
+            if e.bytes().map(|b| 8 * b) != Some(m.bits) {
+                return miss(
+                    m.addr,
+                    format!(
+                        "porter's PDOs map {} bits; the EDS has DataType=0x{:04X}",
+                        m.bits, e.data_type
+                    ),
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// porter's PDO layout of a node kind (what [`Dictionary::check_boot`] checks the mapping of).
+pub fn porter_maps(drive: bool) -> Vec<&'static [u32]> {
+    if drive {
+        vec![
+            &od::DRIVE_TPDO1_MAP,
+            &od::DRIVE_TPDO2_MAP,
+            &od::DRIVE_RPDO1_MAP,
+        ]
+    } else {
+        vec![&od::IMU_TPDO1_MAP, &od::IMU_TPDO2_MAP]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::master::{ConfigureMode, boot_sequence};
+    use crate::scaling::{Axis, NodeKind, ProtocolParams};
+
+    fn steps(kind: NodeKind, mode: ConfigureMode) -> Vec<SdoStep> {
+        boot_sequence(&ProtocolParams::default(), kind, mode)
+    }
+
+    #[test]
+    fn porters_own_devices_pass_in_both_modes() {
+        for mode in [ConfigureMode::Write, ConfigureMode::Verify] {
+            let d = Dictionary::parse(&generate(Device::Drive)).unwrap();
+            assert_eq!(d.len(), 60);
+            d.check_boot(
+                &steps(NodeKind::Drive(Axis::Posture), mode),
+                &porter_maps(true),
+            )
+            .unwrap();
+            let i = Dictionary::parse(&generate(Device::Imu)).unwrap();
+            i.check_boot(&steps(NodeKind::Imu, mode), &porter_maps(false))
+                .unwrap();
+        }
+    }
+
+    /// The drive's EDS with `section`'s `key` set to `value` (or the section removed).
+    fn edited(section: &str, key: &str, value: Option<&str>) -> Dictionary {
+        let text = generate(Device::Drive);
+        let mut out = String::new();
+        let mut inside = false;
+        for line in text.lines() {
+            if line.starts_with('[') {
+                inside = line == format!("[{section}]");
+            }
+            match (inside, value) {
+                (true, None) => continue,
+                (true, Some(v)) if line.starts_with(&format!("{key}=")) => {
+                    out.push_str(&format!("{key}={v}\n"))
+                }
+                _ => {
+                    out.push_str(line);
+                    out.push('\n');
+                }
+            }
+        }
+        Dictionary::parse(&out).unwrap()
+    }
+
+    #[test]
+    fn each_kind_of_mismatch_names_the_object_and_why() {
+        let s = steps(NodeKind::Drive(Axis::WheelLeft), ConfigureMode::Write);
+        let maps = porter_maps(true);
+        let cases = [
+            (edited("6060", "", None), 0x6060, 0, "not in the EDS"),
+            (
+                edited("6060", "AccessType", Some("ro")),
+                0x6060,
+                0,
+                "AccessType=ro",
+            ),
+            (
+                edited("6060", "DataType", Some("0x0006")),
+                0x6060,
+                0,
+                "canio writes 1 bytes",
+            ),
+            (
+                edited("6076", "AccessType", Some("wo")),
+                0x6076,
+                0,
+                "canio reads it",
+            ),
+            (
+                edited("6077", "PDOMapping", Some("0")),
+                0x6077,
+                0,
+                "PDOMapping=0",
+            ),
+            (
+                edited("1A00sub1", "AccessType", Some("ro")),
+                0x1A00,
+                1,
+                "AccessType=ro",
+            ),
+        ];
+        for (d, index, sub, why) in cases {
+            let e = d.check_boot(&s, &maps).unwrap_err();
+            assert_eq!(e.addr, ObjAddr::new(index, sub), "{e}");
+            assert!(e.to_string().contains(why), "{e}");
+        }
+        // Verify mode writes no PDO parameter: a read-only mapping is fine there.
+        let v = steps(NodeKind::Drive(Axis::WheelLeft), ConfigureMode::Verify);
+        edited("1A00sub1", "AccessType", Some("ro"))
+            .check_boot(&v, &maps)
+            .unwrap();
+        // The statusword mapped as 32 bits by a (hypothetical) layout: the length is checked.
+        let d = Dictionary::parse(&generate(Device::Drive)).unwrap();
+        let wrong = [od::map_entry(od::STATUSWORD, 0, 32)];
+        let e = d.check_boot(&[], &[&wrong]).unwrap_err();
+        assert!(e.to_string().contains("map 32 bits"), "{e}");
+        // A malformed file: the section and what is wrong.
+        let e = Dictionary::parse("[6041]\nParameterName=Statusword\nAccessType=ro\n").unwrap_err();
+        assert_eq!(e.to_string(), "[6041]: no DataType");
+        let e = Dictionary::parse("[6041]\nDataType=0xZZ\nAccessType=ro\n").unwrap_err();
+        assert!(e.to_string().starts_with("[6041]: DataType=0xZZ"), "{e}");
+    }
 }

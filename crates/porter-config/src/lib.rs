@@ -466,7 +466,7 @@ impl ConfigureMode {
 }
 
 /// A CiA 402 drive on the bus.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CanDrive {
     pub node_id: u8,
@@ -474,10 +474,15 @@ pub struct CanDrive {
     pub rated_torque_nm: f64,
     /// Encoder counts per output revolution.
     pub counts_per_rev: u32,
+    /// The drive's EDS (CiA 306; relative to this file's directory): canio checks at start-up
+    /// that every object its boot reads, writes or maps is there as it uses it. Not set: no
+    /// such check.
+    #[serde(default)]
+    pub eds: Option<PathBuf>,
 }
 
 /// The IMU node.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CanImu {
     pub node_id: u8,
@@ -485,6 +490,9 @@ pub struct CanImu {
     pub rate_lsb_rad_s: f64,
     /// LSB of the acceleration [m/s²].
     pub accel_lsb_m_s2: f64,
+    /// The IMU's EDS (see [`CanDrive::eds`]).
+    #[serde(default)]
+    pub eds: Option<PathBuf>,
 }
 
 /// The simulated robot behind the emulated drives (`porter-sim drives`).
