@@ -519,6 +519,17 @@ fn porter_under_systemd() {
         "{shipped_iox2}"
     );
 
+    // The EDS of the emulated devices, as the checkout has them.
+    for f in ["porter-drive.eds", "porter-imu.eds"] {
+        let installed = std::fs::read_to_string(format!("/usr/share/porter/eds/{f}"))
+            .unwrap_or_else(|e| panic!("/usr/share/porter/eds/{f}: {e}"));
+        let checkout = std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../config/eds/{f}")),
+        )
+        .unwrap();
+        assert_eq!(installed, checkout, "/usr/share/porter/eds/{f}");
+    }
+
     // porter-status as the service user, too (root above switched to it).
     let as_porter = status_json(true);
     let alive: Vec<&str> = as_porter["processes"]
