@@ -111,7 +111,7 @@ fn gap_non_finite(_path: &str) -> bool {
 fn gap_from_config(cfg: &Config) -> bool {
     let c = &cfg.can;
     c.control_rate_hz < 1.0
-        || [c.wheel_left, c.wheel_right, c.posture]
+        || [&c.wheel_left, &c.wheel_right, &c.posture]
             .iter()
             .any(|d| (d.rated_torque_nm * 1000.0).round() < 1.0)
 }
