@@ -44,7 +44,7 @@ import tomllib
 import cantools
 
 sys.path.insert(0, HERE := os.path.dirname(os.path.abspath(__file__)))
-from rig import scratch_env  # noqa: E402
+from rig import Checks, scratch_env  # noqa: E402
 
 IFACE = "vcan0"
 ROOT = os.path.normpath(os.path.join(HERE, "../.."))
@@ -60,13 +60,8 @@ DRIVES = ("WheelL", "WheelR", "Posture")
 NODES = (*DRIVES, "Imu")
 
 
-def fail(msg):
-    print(f"candump-check: FAIL: {msg}", flush=True)
-    sys.exit(1)
-
-
-def ok(msg):
-    print(f"candump-check: ok: {msg}", flush=True)
+CHECK = Checks("candump-check")
+fail, ok = CHECK.fail, CHECK.ok
 
 
 def guest_config(config_path, out_dir):

@@ -54,7 +54,7 @@ import tomllib
 import canopen
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from rig import ideal_sensor_config, scratch_env  # noqa: E402
+from rig import Checks, ideal_sensor_config, scratch_env  # noqa: E402
 
 IFACE = "vcan0"
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -94,21 +94,8 @@ STATES = {
     "fault": (0x4F, 0x08),
 }
 
-SIM = None
-
-
-def fail(msg):
-    print(f"canopen-check: FAIL: {msg}", flush=True)
-    if SIM is not None:
-        if SIM.poll() is None:
-            SIM.kill()
-        out, err = SIM.communicate()
-        print(f"simulator exit {SIM.returncode}\nstdout:\n{out}\nstderr:\n{err}", flush=True)
-    sys.exit(1)
-
-
-def ok(msg):
-    print(f"canopen-check: ok: {msg}", flush=True)
+CHECK = Checks("canopen-check")
+fail, ok = CHECK.fail, CHECK.ok
 
 
 class Bus:
@@ -165,7 +152,6 @@ def wait_state(bus, node_id, state, timeout_s=3.0):
 
 
 def main(exe, config_path):
-    global SIM
     config_path = ideal_sensor_config(config_path)
     with open(config_path, "rb") as f:
         cfg = tomllib.load(f)
@@ -179,7 +165,7 @@ def main(exe, config_path):
         for cob in (0x700, 0x180, 0x280, 0x080):
             bus.watch(cob + node_id)
 
-    SIM = subprocess.Popen(
+    CHECK.sim = subprocess.Popen(
         [exe, "--config", config_path, "drives", "--iface", IFACE,
          "--inject", f"{EMCY_AT_S}:wheel_right:emcy=0x2310",
          "--inject", f"{CLEAR_AT_S}:wheel_right:clear-fault"],
@@ -434,12 +420,12 @@ def main(exe, config_path):
        f"disabled ({sw:#06x}), EMCY 0x0000 (error reset)")
 
     network.sync.stop()
-    SIM.send_signal(signal.SIGTERM)
-    out, err = SIM.communicate(timeout=20)
-    if SIM.returncode != 0 or "exit=SIGTERM" not in out:
-        fail(f"SIGTERM: exit {SIM.returncode}: {out!r}")
+    CHECK.sim.send_signal(signal.SIGTERM)
+    out, err = CHECK.sim.communicate(timeout=20)
+    if CHECK.sim.returncode != 0 or "exit=SIGTERM" not in out:
+        fail(f"SIGTERM: exit {CHECK.sim.returncode}: {out!r}")
     ok(f"SIGTERM: exit 0, {out.strip()}")
-    SIM = None
+    CHECK.sim = None
     network.disconnect()
     print("canopen-check: all checks passed", flush=True)
 

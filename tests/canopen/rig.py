@@ -5,6 +5,8 @@ python3 without the venv).
   `[plant.sensors]` set to 0, so that what a TPDO carries is exactly what the drive applies or
   the plant does (a torque actual equal to the command to the LSB, the IMU's z acceleration g),
   for the protocol checks; candump_vs_dbc.py checks the noise itself, on the shipped file.
+- Checks(prefix): the `PREFIX: ok: ...` / `PREFIX: FAIL: ...` lines every script prints, a
+  failure ending the script with exit 1 and the output of the simulator it watches (`.sim`).
 - scratch_env(): the environment with an iceoryx2 root of its own (`PORTER_IOX2_ROOT`), so
   that a simulator killed by a failing check leaves nothing under the default root that a
   later run (`porter-sim up` checks that it leaves none) would find."""
@@ -13,6 +15,7 @@ import atexit
 import os
 import re
 import shutil
+import sys
 import tempfile
 
 SHIPPED = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../config/porter.toml"))
@@ -53,3 +56,25 @@ def scratch_env():
     root = tempfile.mkdtemp(prefix="iox2-")
     atexit.register(shutil.rmtree, root, True)
     return dict(os.environ, PORTER_IOX2_ROOT=root + "/")
+
+
+class Checks:
+    """One line per check, `PREFIX: ok: ...`; the first failure prints `PREFIX: FAIL: ...`, the
+    output of the simulator in `.sim` (a Popen with text pipes, killed if still running), and
+    exits 1."""
+
+    def __init__(self, prefix):
+        self.prefix = prefix
+        self.sim = None
+
+    def ok(self, msg):
+        print(f"{self.prefix}: ok: {msg}", flush=True)
+
+    def fail(self, msg):
+        print(f"{self.prefix}: FAIL: {msg}", flush=True)
+        if self.sim is not None:
+            if self.sim.poll() is None:
+                self.sim.kill()
+            out, err = self.sim.communicate()
+            print(f"simulator exit {self.sim.returncode}\nstdout:\n{out}\nstderr:\n{err}", flush=True)
+        sys.exit(1)

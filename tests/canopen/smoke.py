@@ -23,7 +23,7 @@ import time
 
 IFACE = "vcan0"
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from rig import ideal_sensor_config, scratch_env  # noqa: E402
+from rig import Checks, ideal_sensor_config, scratch_env  # noqa: E402
 
 # The shipped configuration with ideal sensors: the checks below are exact.
 CONFIG = ideal_sensor_config()
@@ -32,21 +32,8 @@ FMT = "=IB3x8s"
 LOG = []  # every frame received: (monotonic time, cob, data)
 
 
-SIM = None
-
-
-def fail(msg):
-    print(f"smoke: FAIL: {msg}", flush=True)
-    if SIM is not None:
-        if SIM.poll() is None:
-            SIM.kill()
-        out, err = SIM.communicate()
-        print(f"simulator exit {SIM.returncode}\nstdout:\n{out}\nstderr:\n{err}", flush=True)
-    sys.exit(1)
-
-
-def ok(msg):
-    print(f"smoke: ok: {msg}", flush=True)
+CHECK = Checks("smoke")
+fail, ok = CHECK.fail, CHECK.ok
 
 
 def open_sock():
@@ -117,7 +104,6 @@ def wait_bootups(s):
 
 
 def main(exe):
-    global SIM
     s = open_sock()
     sim = subprocess.Popen(
         [exe, "--config", CONFIG, "drives", "--iface", IFACE, "--duration", "8",
@@ -125,7 +111,7 @@ def main(exe):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(ENV, RUST_LOG="info"),
     )
-    SIM = sim
+    CHECK.sim = sim
     t0 = wait_bootups(s)
     recv(s, t0 + 1.5, lambda c, d: False)
     ok("boot-up of nodes 1..4")
@@ -206,13 +192,13 @@ def main(exe):
     if "injected fault" not in err or "role=wheel_right" not in err:
         fail(f"no injection logged: {err}")
     ok(f"--duration: exit 0, {out.strip()}")
-    SIM = None
+    CHECK.sim = None
     s.close()
 
     # Interface down and up, then SIGTERM.
     sim = subprocess.Popen([exe, "--config", CONFIG, "drives", "--iface", IFACE], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, env=dict(ENV, RUST_LOG="info"))
-    SIM = sim
+    CHECK.sim = sim
     s = open_sock()
     wait_bootups(s)
     s.close()
@@ -232,7 +218,7 @@ def main(exe):
     if err.count("WARN") < 2:
         fail(f"down/up not logged at WARN: {err}")
     ok(f"SIGTERM: exit 0, {out.strip()}")
-    SIM = None
+    CHECK.sim = None
 
     r = subprocess.run([exe, "--config", CONFIG, "drives", "--iface", "vcan9", "--duration", "1"],
                        capture_output=True, text=True, env=ENV)

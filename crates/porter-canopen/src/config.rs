@@ -123,13 +123,12 @@ pub fn check_eds(
         let text = std::fs::read_to_string(&path).map_err(|e| fail(format!("cannot read: {e}")))?;
         let dict = Dictionary::parse(&text).map_err(|e| fail(format!("not an EDS: {e}")))?;
         let steps = boot_sequence(&params, kind, master.configure);
-        dict.check_boot(&steps, &porter_maps(kind != NodeKind::Imu))
-            .map_err(|e| {
-                fail(format!(
-                    "{e} (can.configure = \"{}\")",
-                    master.configure.name()
-                ))
-            })?;
+        dict.check_boot(&steps, &porter_maps(kind)).map_err(|e| {
+            fail(format!(
+                "{e} (can.configure = \"{}\")",
+                master.configure.name()
+            ))
+        })?;
         checked.push((key, path, dict.len()));
     }
     Ok(checked)

@@ -21,6 +21,8 @@ use std::collections::BTreeMap;
 
 use crate::mapping::{Direction, MapEntry};
 use crate::master::SdoStep;
+/// porter's PDO layout of a node kind, what [`Dictionary::check_boot`] checks the mapping of.
+pub use crate::master::porter_maps;
 use crate::od::{self, ObjAddr};
 
 /// CiA 301 data types the devices use (the EDS `DataType` codes).
@@ -714,19 +716,6 @@ impl Dictionary {
     }
 }
 
-/// porter's PDO layout of a node kind (what [`Dictionary::check_boot`] checks the mapping of).
-pub fn porter_maps(drive: bool) -> Vec<&'static [u32]> {
-    if drive {
-        vec![
-            &od::DRIVE_TPDO1_MAP,
-            &od::DRIVE_TPDO2_MAP,
-            &od::DRIVE_RPDO1_MAP,
-        ]
-    } else {
-        vec![&od::IMU_TPDO1_MAP, &od::IMU_TPDO2_MAP]
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -744,11 +733,11 @@ mod tests {
             assert_eq!(d.len(), 60);
             d.check_boot(
                 &steps(NodeKind::Drive(Axis::Posture), mode),
-                &porter_maps(true),
+                &porter_maps(NodeKind::Drive(Axis::WheelLeft)),
             )
             .unwrap();
             let i = Dictionary::parse(&generate(Device::Imu)).unwrap();
-            i.check_boot(&steps(NodeKind::Imu, mode), &porter_maps(false))
+            i.check_boot(&steps(NodeKind::Imu, mode), &porter_maps(NodeKind::Imu))
                 .unwrap();
         }
     }
@@ -779,7 +768,7 @@ mod tests {
     #[test]
     fn each_kind_of_mismatch_names_the_object_and_why() {
         let s = steps(NodeKind::Drive(Axis::WheelLeft), ConfigureMode::Write);
-        let maps = porter_maps(true);
+        let maps = porter_maps(NodeKind::Drive(Axis::WheelLeft));
         let cases = [
             (edited("6060", "", None), 0x6060, 0, "not in the EDS"),
             (

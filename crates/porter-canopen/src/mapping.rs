@@ -20,6 +20,7 @@
 //! (`porter-sim drives --locked-mapping`) keeps its mapping fixed: a write of the present value
 //! succeeds, any other is refused with 0x06010002 (read only).
 
+use crate::device::len_is as len;
 use crate::od::ObjAddr;
 use crate::sdo::{AbortCode, SdoData};
 
@@ -243,14 +244,6 @@ impl PdoParams {
                 (e.addr, d)
             })
         })
-    }
-}
-
-fn len(data: SdoData, n: u8) -> Result<(), AbortCode> {
-    if data.len() == n {
-        Ok(())
-    } else {
-        Err(AbortCode::LENGTH_MISMATCH)
     }
 }
 

@@ -61,6 +61,23 @@ fn spawn_publishers(
     })
 }
 
+/// A peer process holding a node named "watchdog" under `root`, once it says it is ready.
+fn spawn_watchdog_peer(root: &ScratchRoot) -> std::process::Child {
+    let (k, v) = root.env();
+    let mut peer = Command::new(PEER)
+        .arg(process::WATCHDOG)
+        .env(k, v)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(peer.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.starts_with("ready pid"), "{line:?}");
+    peer
+}
+
 fn find<'a>(list: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
     list.as_array()
         .unwrap()
@@ -80,17 +97,7 @@ fn status_measures_rates_ages_validity_and_a_killed_process() {
 
     // A peer holding the node "watchdog", killed: its node stays behind, dead (opened after the
     // publishers, whose IpcNode::open would have cleaned it up).
-    let mut peer = Command::new(PEER)
-        .arg(process::WATCHDOG)
-        .env(k, v)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(peer.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    assert!(line.starts_with("ready pid"), "{line:?}");
+    let mut peer = spawn_watchdog_peer(&root);
     let peer_pid = peer.id() as i64;
     peer.kill().unwrap(); // SIGKILL
     peer.wait().unwrap();
@@ -216,17 +223,7 @@ fn iox2_config_makes_iceoryx2_see_porters_nodes() {
     };
     let root = ScratchRoot::new("status-iox2");
     let (k, v) = root.env();
-    let mut peer = Command::new(PEER)
-        .arg(process::WATCHDOG)
-        .env(k, v)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(peer.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    assert!(line.starts_with("ready pid"), "{line:?}");
+    let mut peer = spawn_watchdog_peer(&root);
 
     let dir = format!("{}iox2-cwd", root.config().root());
     let out = Command::new(STATUS)

@@ -88,6 +88,17 @@ fn check_pdo(steps: &mut Vec<SdoStep>, p: &Pdo) {
     });
 }
 
+/// The mapping entries of porter's PDOs of a node kind (what `eds::Dictionary::check_boot`
+/// checks the mappability of).
+pub fn porter_maps(kind: NodeKind) -> Vec<&'static [u32]> {
+    // The entries do not depend on the node id.
+    pdos(kind, NodeId::must(1))
+        .into_iter()
+        .flatten()
+        .map(|p| p.entries)
+        .collect()
+}
+
 /// porter's layout of a node's PDOs (docs/can-protocol.md, "PDO mapping").
 fn pdos(kind: NodeKind, node: NodeId) -> [Option<Pdo<'static>>; 3] {
     let id = u16::from(node.get());

@@ -40,7 +40,7 @@ mod quick_stop;
 mod receive;
 mod types;
 
-pub use boot::{SdoStep, boot_sequence};
+pub use boot::{SdoStep, boot_sequence, porter_maps};
 pub use porter_config::ConfigureMode;
 pub use types::*;
 
