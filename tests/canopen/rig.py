@@ -7,6 +7,8 @@ python3 without the venv).
   for the protocol checks; candump_vs_dbc.py checks the noise itself, on the shipped file.
 - Checks(prefix): the `PREFIX: ok: ...` / `PREFIX: FAIL: ...` lines every script prints, a
   failure ending the script with exit 1 and the output of the simulator it watches (`.sim`).
+- config_with(overrides, src): `src` with keys of its sections set (or added), e.g.
+  {"can": {"control_rate_hz": "50.0"}}: the values as TOML text.
 - scratch_env(): the environment with an iceoryx2 root of its own (`PORTER_IOX2_ROOT`), so
   that a simulator killed by a failing check leaves nothing under the default root that a
   later run (`porter-sim up` checks that it leaves none) would find."""
@@ -46,6 +48,29 @@ def ideal_sensor_config(src=SHIPPED):
     fd, path = tempfile.mkstemp(prefix="porter-ideal-sensors-", suffix=".toml")
     with os.fdopen(fd, "w") as f:
         f.write(text[: m.start(1)] + section + text[m.end(1):])
+    atexit.register(os.remove, path)
+    return path
+
+
+def config_with(overrides, src=SHIPPED):
+    """Writes `src` with the given keys of its sections set to the given TOML values (a key the
+    section lacks is added at its end) into a temporary file (removed at exit); returns its
+    path. Raises ValueError for a section `src` does not have."""
+    text = open(src).read()
+    for section, keys in overrides.items():
+        m = re.search(rf"^\[{re.escape(section)}\][^\n]*\n(.*?)(?=^\[|\Z)", text, re.M | re.S)
+        if m is None:
+            raise ValueError(f"{src}: no [{section}] section")
+        body = m[1]
+        for key, value in keys.items():
+            line = f"{key} = {value}  # tests/canopen (rig.config_with)"
+            body, n = re.subn(rf"^{re.escape(key)}\s*=.*$", line, body, count=1, flags=re.M)
+            if n == 0:
+                body = body.rstrip("\n") + "\n" + line + "\n\n"
+        text = text[: m.start(1)] + body + text[m.end(1):]
+    fd, path = tempfile.mkstemp(prefix="porter-canopen-", suffix=".toml")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
     atexit.register(os.remove, path)
     return path
 
