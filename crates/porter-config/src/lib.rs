@@ -276,6 +276,14 @@ pub struct Preset {
     /// tracking error on the whole robot (sensor noise through the roll loop, the yaw loop's
     /// overshoot) and the linearisation (26) of (3) stay inside it. 0: the paper.
     pub q_y_margin: f64,
+    /// The plan keeps τ this far inside its bounds [N·m]: what control's roll PD adds to the
+    /// planned torque on the whole robot (the gyro's noise through its k_d, 0.33 N·m std while
+    /// driving straight: 3σ ≈ 1 N·m). 0: the paper.
+    pub tau_margin: f64,
+    /// Control's yaw loop as the plan sees it between the samples [s]: ω reaches ω_ref[k−1]
+    /// (10) as a first-order lag of this time constant from the interval's start, instead of
+    /// at once (measured on the whole robot: ~30 ms). The samples keep (10). 0: the paper.
+    pub yaw_time_constant: f64,
     pub weights: Weights,
 }
 
@@ -1142,6 +1150,26 @@ impl Config {
                 )
             },
         );
+        let tkey = format!("{key}.tau_margin");
+        v.non_negative(&tkey, p.tau_margin);
+        v.check(
+            &tkey,
+            b.tau_min >= b.tau_max || p.tau_margin < (b.tau_max - b.tau_min) / 2.0,
+            || {
+                format!(
+                    "must leave room between the tau bounds, got {}",
+                    p.tau_margin
+                )
+            },
+        );
+        let ykey = format!("{key}.yaw_time_constant");
+        v.non_negative(&ykey, p.yaw_time_constant);
+        v.check(&ykey, p.yaw_time_constant <= 1.0, || {
+            format!(
+                "a yaw loop slower than 1 s cannot follow a quick turn, got {}",
+                p.yaw_time_constant
+            )
+        });
         let w = &p.weights;
         let wk = format!("{key}.weights");
         for (k, value) in [

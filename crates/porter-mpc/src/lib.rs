@@ -60,6 +60,9 @@ pub struct MpcInput {
     pub x: [f64; NX],
     /// u[k−1] = [θ_ref[k−1], ω_ref[k−1]].
     pub u_prev: [f64; NU],
+    /// ω_ref[k−2] [rad/s]: where ω starts on the first interval when the design models the
+    /// yaw loop's lag (`yaw_time_constant` > 0; [`prediction::Prediction::with_yaw_lag`]).
+    pub omega_ref_prev2: f64,
     /// v_ref [m/s] (c3, c6).
     pub v_ref: f64,
     /// ω_refc [rad/s], the requested turning rate (22).
@@ -72,6 +75,7 @@ impl MpcInput {
         MpcInput {
             x: [0.0; NX],
             u_prev: [0.0; NU],
+            omega_ref_prev2: 0.0,
             v_ref,
             omega_refc,
         }
@@ -79,6 +83,7 @@ impl MpcInput {
 
     fn is_finite(&self) -> bool {
         self.x.iter().chain(&self.u_prev).all(|v| v.is_finite())
+            && self.omega_ref_prev2.is_finite()
             && self.v_ref.is_finite()
             && self.omega_refc.is_finite()
     }
@@ -274,6 +279,10 @@ pub struct MpcParams {
     pub constraint_intervals: usize,
     /// The q_y bounds are tightened by this on each side in the QP [m] (0: the paper).
     pub q_y_margin: f64,
+    /// τ kept this far inside its bounds [N·m] (`tau_margin` of the preset).
+    pub tau_margin: f64,
+    /// Control's yaw loop between the samples, first order [s] (`yaw_time_constant`; 0: (10)).
+    pub yaw_time_constant: f64,
     /// Per second ([`Weights`]); [`MpcParams::step_weights`] gives them per step.
     pub weights: Weights,
     pub bounds: Bounds,
@@ -319,6 +328,8 @@ impl MpcParams {
             constraint_substeps: p.constraint_substeps,
             constraint_intervals: p.constraint_intervals,
             q_y_margin: p.q_y_margin,
+            tau_margin: p.tau_margin,
+            yaw_time_constant: p.yaw_time_constant,
             weights: p.weights,
             bounds: cfg.mpc.bounds,
             soft: Some(cfg.mpc.soft),
@@ -332,6 +343,8 @@ impl MpcParams {
         self.constraint_substeps = 1;
         self.constraint_intervals = 0;
         self.q_y_margin = 0.0;
+        self.tau_margin = 0.0;
+        self.yaw_time_constant = 0.0;
         self
     }
 
@@ -490,7 +503,8 @@ impl QpBuilder {
             np,
             &params.moves,
             params.constraint_intervals,
-        );
+        )
+        .with_yaw_lag(params.ts, params.yaw_time_constant);
         let n_du = prediction.n_du();
         let nm = prediction.n_moves();
         let n_slack = if params.soft.is_some() { 2 } else { 0 };
@@ -695,6 +709,9 @@ impl QpBuilder {
         for (f, st) in self.free_state.iter_mut().zip(prediction::FREE_STATES) {
             pr.state_free_into(st, &x, &u_prev, f);
         }
+        for (f, w) in self.free_state[2].iter_mut().zip(pr.omega_start_weights()) {
+            *f += w * input.omega_ref_prev2;
+        }
         let [f_dd, f_th, f_w, f_ddp] = &self.free_state;
         for i in 0..npc {
             self.free_q[i] = cq[0] * f_dd[i] + cq[1] * f_th[i] + cq[2] * f_w[i];
@@ -784,11 +801,12 @@ impl QpBuilder {
         // (43) for θ_ref.
         let bd = &self.params.bounds;
         let m_q = self.params.q_y_margin;
+        let m_tau = self.params.tau_margin;
         for i in 0..npc {
             self.b_vec[i] = bd.q_y_max - m_q - self.free_q[i];
             self.b_vec[npc + i] = -(bd.q_y_min + m_q) + self.free_q[i];
-            self.b_vec[2 * npc + i] = bd.tau_max - self.free_tau[i];
-            self.b_vec[3 * npc + i] = -bd.tau_min + self.free_tau[i];
+            self.b_vec[2 * npc + i] = bd.tau_max - m_tau - self.free_tau[i];
+            self.b_vec[3 * npc + i] = -(bd.tau_min + m_tau) + self.free_tau[i];
         }
         let nm = self.prediction.n_moves();
         let theta_prev = input.u_prev[input::THETA_REF];
@@ -1357,15 +1375,18 @@ pub fn closed_loop_on_model(
     let mut mpc = Mpc::new(params.clone())?;
     let mut x = nalgebra::SVector::<f64, NX>::zeros();
     let mut u = nalgebra::SVector::<f64, NU>::zeros();
+    let mut omega_ref_prev2 = 0.0;
     let mut inputs = Vec::with_capacity(steps);
     for _ in 0..steps {
         let input = MpcInput {
             x: x.into(),
             u_prev: u.into(),
+            omega_ref_prev2,
             v_ref,
             omega_refc,
         };
         let out = mpc.step(&input);
+        omega_ref_prev2 = u[1];
         u = nalgebra::SVector::<f64, NU>::new(out.theta_ref, out.omega_ref);
         x = model.a * x + model.b * u;
         inputs.push(input);

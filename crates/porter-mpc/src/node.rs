@@ -126,6 +126,8 @@ pub struct ReferenceGenerator {
     omega_refc: f64,
     /// u[k−1] = [θ_ref[k−1], ω_ref[k−1]], this generator's previous output.
     u_prev: [f64; NU],
+    /// ω_ref[k−2], the output before (the start of the first interval's yaw lag).
+    omega_ref_prev2: f64,
     /// Conventional only: the ideal roll loop (6) at Ts the shadow MPC drives, its state
     /// x_r = [θ̈, θ̇, θ] and the shadow's previous output.
     shadow: Option<Shadow>,
@@ -258,6 +260,7 @@ impl ReferenceGenerator {
             v_ref: 0.0,
             omega_refc: 0.0,
             u_prev: [0.0; NU],
+            omega_ref_prev2: 0.0,
             shadow,
             model: RollModel {
                 roll: porter_model::RollLoopModel::new(&cfg.roll_loop).discretize(cfg.mpc.ts()),
@@ -301,6 +304,7 @@ impl ReferenceGenerator {
             v_ref: self.v_ref,
             omega_refc: self.omega_refc,
             u_prev: self.u_prev,
+            omega_ref_prev2: self.omega_ref_prev2,
             shadow: self.shadow.clone(),
             model: self.model.clone(),
             resync_theta: self.resync_theta,
@@ -457,6 +461,8 @@ impl ReferenceGenerator {
                         sh.u_prev[1],
                     ],
                     u_prev: sh.u_prev,
+                    // The shadow plans at the samples only: no yaw lag.
+                    omega_ref_prev2: sh.u_prev[1],
                     v_ref,
                     omega_refc,
                 };
@@ -523,6 +529,7 @@ impl ReferenceGenerator {
                 let input = MpcInput {
                     x,
                     u_prev: self.u_prev,
+                    omega_ref_prev2: self.omega_ref_prev2,
                     v_ref,
                     omega_refc,
                 };
@@ -582,6 +589,7 @@ impl ReferenceGenerator {
         }
         r.header
             .set_valid(r.theta_ref.is_finite() && r.omega_ref.is_finite());
+        self.omega_ref_prev2 = self.u_prev[1];
         self.u_prev = [r.theta_ref, r.omega_ref];
         r
     }
@@ -661,8 +669,10 @@ mod tests {
         assert!(solved >= 15, "{solved} of 22 steps solved");
         let (plan, min_omega, wiggles) = match design {
             porter_config::PayloadDesign::Nominal => (PayloadPlan::Nominal, 0.5, 0),
-            // 15 kg planned: a slower turn; straight before it, the wiggle.
-            _ => (PayloadPlan::Robust, 0.3, 8),
+            // 15 kg planned: a slower turn (from this upright, never-leaning body ω_ref 0.287
+            // after 20 samples, 0.355 before the 1 N·m τ margin of robot-80ms); straight
+            // before it, the wiggle.
+            _ => (PayloadPlan::Robust, 0.25, 8),
         };
         assert_eq!(a.payload().plan(), plan);
         assert_eq!(wiggled, wiggles);

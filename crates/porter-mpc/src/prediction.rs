@@ -61,6 +61,9 @@ pub struct Prediction {
     /// Leading intervals that carry the S − 1 points between samples.
     pub intervals: usize,
     rows: [StateRows; 4],
+    /// Per constraint point, the weight of ω at the start of interval 0 in ω there (nonzero
+    /// only between the samples of interval 0 with a yaw lag; see [`Prediction::with_yaw_lag`]).
+    omega_start: Vec<f64>,
 }
 
 impl Prediction {
@@ -144,7 +147,61 @@ impl Prediction {
             substeps: per + 1,
             intervals,
             rows,
+            omega_start: vec![0.0; rows_total],
         }
+    }
+
+    /// Control's yaw loop as a first-order lag of time constant `t_omega` [s] between the
+    /// samples: on interval i, ω runs from its value at the interval's start, ω_ref[k+i−2]
+    /// (the target of the interval before, reached by its end), toward ω_ref[k+i−1] (10), so
+    /// at point j (time s = j·Ts/S into it) ω = (1 − φ_j) ω_ref[k+i−1] + φ_j ω_ref[k+i−2] with
+    /// φ_j = e^{−s/t_omega}. At the samples ω = ω_ref[k+i−1] as in (10). `t_omega` = 0: (10)
+    /// between the samples too (the paper's model).
+    pub fn with_yaw_lag(mut self, ts: f64, t_omega: f64) -> Self {
+        if t_omega <= 0.0 || self.intervals == 0 {
+            return self;
+        }
+        let per = self.substeps - 1;
+        let idx = READ_STATES
+            .iter()
+            .position(|&s| s == state::OMEGA_REF_PREV)
+            .expect("ω is read");
+        let np = self.np;
+        let r = &mut self.rows[idx];
+        for i in 0..self.intervals {
+            for j in 1..=per {
+                let row = np + i * per + j - 1;
+                let phi_j = (-(ts * j as f64 / self.substeps as f64) / t_omega).exp();
+                // The sub row holds X[k+i]'s ω (row i − 1 of the samples; X[k] for i = 0).
+                // Its start value: X[k+i−1]'s ω, sample row i − 2 (for i = 1: X[k]'s).
+                for c in 0..r.phi.ncols() {
+                    let start = match i {
+                        0 => 0.0,
+                        1 => f64::from(u8::from(c == state::OMEGA_REF_PREV)),
+                        _ => r.phi[(i - 2, c)],
+                    };
+                    r.phi[(row, c)] = (1.0 - phi_j) * r.phi[(row, c)] + phi_j * start;
+                }
+                for c in 0..r.upsilon.ncols() {
+                    let start = if i >= 2 { r.upsilon[(i - 2, c)] } else { 0.0 };
+                    r.upsilon[(row, c)] = (1.0 - phi_j) * r.upsilon[(row, c)] + phi_j * start;
+                }
+                for c in 0..r.theta.ncols() {
+                    let start = if i >= 2 { r.theta[(i - 2, c)] } else { 0.0 };
+                    r.theta[(row, c)] = (1.0 - phi_j) * r.theta[(row, c)] + phi_j * start;
+                }
+                if i == 0 {
+                    self.omega_start[row] = phi_j;
+                }
+            }
+        }
+        self
+    }
+
+    /// Per constraint point, the weight of ω at the start of the horizon's first interval
+    /// (ω_ref[k−2]) in ω there: zero but between the samples of interval 0 with a yaw lag.
+    pub fn omega_start_weights(&self) -> &[f64] {
+        &self.omega_start
     }
 
     /// Rows of one state the output matrix reads (`state::THETA_DDOT`, `THETA`,

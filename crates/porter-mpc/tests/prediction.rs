@@ -13,6 +13,7 @@ fn random_input(rng: &mut ChaCha8Rng) -> MpcInput {
     MpcInput {
         x: std::array::from_fn(|_| rng.random_range(-2.0..2.0)),
         u_prev: std::array::from_fn(|_| rng.random_range(-1.0..1.0)),
+        omega_ref_prev2: rng.random_range(-1.0..1.0),
         v_ref: rng.random_range(0.0..2.0),
         omega_refc: rng.random_range(-2.0..2.0),
     }
@@ -90,7 +91,8 @@ fn prediction_blocks_have_the_31_structure() {
 
 /// The constraint points between the samples (S per Ts on the first I intervals): the
 /// condensed rows against an explicit rollout of the roll loop (6) on a fine grid (S substeps
-/// of Ts/S per sample, θ_ref held, ω held at its state value (10)), for q_y (26) and τ (28):
+/// of Ts/S per sample, θ_ref held, ω at its state value (10), reached between the samples
+/// as the design's first-order yaw lag `yaw_time_constant`), for q_y (26) and τ (28):
 /// exact to 1e-9 — the robot-80ms design on every interval, fast-20ms on a 1 ms grid over
 /// its first two.
 #[test]
@@ -126,16 +128,27 @@ fn points_between_samples_equal_a_fine_rollout_of_6() {
                 (q, t)
             };
             // Fine rollout: x_r = [θ̈, θ̇, θ]; ω = the held ω state, which takes ω_ref(k+i) at
-            // the end of interval i.
+            // the end of interval i; between the samples, with the design's yaw lag T_ω, ω
+            // runs from the state before (ω_ref[k−2] on the first interval) toward it as
+            // e^{−t/T_ω}.
+            let t_omega = params.yaw_time_constant;
             let mut xr = nalgebra::Vector3::new(input.x[0], input.x[1], input.x[2]);
             let mut omega = input.x[4];
+            let mut start = input.omega_ref_prev2;
             for i in 0..np {
                 let u = input_at(input.u_prev, &params.moves, &du, i);
                 for j in 1..=s {
                     xr = fine.step(&xr, u[0]);
                     if j == s {
+                        start = omega;
                         omega = u[1];
                     }
+                    let omega = if j < s && t_omega > 0.0 {
+                        let t = params.ts * j as f64 / s as f64;
+                        omega + (start - omega) * (-t / t_omega).exp()
+                    } else {
+                        omega
+                    };
                     let r = if j == s {
                         i
                     } else if i < intervals {
@@ -153,7 +166,10 @@ fn points_between_samples_equal_a_fine_rollout_of_6() {
                 }
             }
         }
-        println!("{name}: {checked} points, worst relative error {worst:e}");
+        println!(
+            "{name} (yaw lag {} s): {checked} points, worst relative error {worst:e}",
+            params.yaw_time_constant
+        );
         assert!(worst < 1e-9, "{name}: worst relative error {worst:e}");
     }
 }

@@ -84,6 +84,7 @@ fn fig7_references_equal_a_direct_mpc_rollout() {
     let mut mpc = Mpc::new(MpcParams::from_config(&cfg)).unwrap();
     let mut x_direct = Vector3::<f64>::zeros();
     let (mut u_prev, mut thdd_prev) = ((0.0, 0.0), 0.0);
+    let mut omega_ref_prev2 = 0.0;
 
     let (mut max_dev, mut peak_q_y, mut max_theta) = (0.0f64, 0.0f64, 0.0f64);
     let mut last = MpcReference::default();
@@ -96,10 +97,12 @@ fn fig7_references_equal_a_direct_mpc_rollout() {
         let out = mpc.step(&MpcInput {
             x: [x_direct[0], x_direct[1], x_direct[2], thdd_prev, u_prev.1],
             u_prev: [u_prev.0, u_prev.1],
+            omega_ref_prev2,
             v_ref: v,
             omega_refc: w_c,
         });
         thdd_prev = x_direct[0];
+        omega_ref_prev2 = u_prev.1;
         u_prev = (out.theta_ref, out.omega_ref);
 
         for (a, b) in [
@@ -241,6 +244,7 @@ fn stale_or_invalid_estimate_is_invalid_input_with_the_library_fallback() {
         let d = mpc.step(&MpcInput {
             x: [f64::NAN; 5],
             u_prev: u,
+            omega_ref_prev2: u[1],
             v_ref: v,
             omega_refc: w_c,
         });
@@ -346,6 +350,7 @@ fn stale_motion_command_means_omega_refc_zero_and_v_ref_held() {
     let d = mpc.step(&MpcInput {
         x: [0.3, 0.2, -0.1, 0.0, 0.0],
         u_prev: [0.0, 0.0],
+        omega_ref_prev2: 0.0,
         v_ref: v,
         omega_refc: 0.0,
     });
@@ -357,6 +362,7 @@ fn stale_motion_command_means_omega_refc_zero_and_v_ref_held() {
     let d0 = mpc0.step(&MpcInput {
         x: [0.3, 0.2, -0.1, 0.0, 0.0],
         u_prev: [0.0, 0.0],
+        omega_ref_prev2: 0.0,
         v_ref: 0.0,
         omega_refc: 0.0,
     });
@@ -389,6 +395,7 @@ fn conventional_generator_is_5_on_fig7s_omega_ref() {
     let mut mpc = Mpc::new(params).unwrap();
     let mut x = Vector3::<f64>::zeros();
     let (mut u_prev, mut thdd_prev) = ((0.0, 0.0), 0.0);
+    let mut omega_ref_prev2 = 0.0;
     let (mut max_dev_w, mut max_dev_theta) = (0.0f64, 0.0f64);
     let mut last = MpcReference::default();
     for k in 0..=37u64 {
@@ -398,10 +405,12 @@ fn conventional_generator_is_5_on_fig7s_omega_ref() {
         let out = mpc.step(&MpcInput {
             x: [x[0], x[1], x[2], thdd_prev, u_prev.1],
             u_prev: [u_prev.0, u_prev.1],
+            omega_ref_prev2,
             v_ref: v,
             omega_refc: w_c,
         });
         thdd_prev = x[0];
+        omega_ref_prev2 = u_prev.1;
         u_prev = (out.theta_ref, out.omega_ref);
         for _ in 0..per_sample {
             x = roll.step(&x, out.theta_ref);
@@ -723,6 +732,8 @@ fn the_model_holds_the_previous_reference_until_it_was_published() {
         m.step(&MpcInput {
             x: [x[0], x[1], x[2], 0.0, r0.omega_ref],
             u_prev: [r0.theta_ref, r0.omega_ref],
+            // The step before r0 planned from rest.
+            omega_ref_prev2: 0.0,
             v_ref: 1.667,
             omega_refc: 1.766,
         })

@@ -13,6 +13,7 @@ fn mid_turn() -> MpcInput {
     MpcInput {
         x: [-1.2, -0.35, -0.12, -0.9, 1.1],
         u_prev: [-0.2, 1.1],
+        omega_ref_prev2: 1.1,
         v_ref: 1.667,
         omega_refc: 1.766,
     }
@@ -23,6 +24,7 @@ fn hopeless() -> MpcInput {
     MpcInput {
         x: [0.0, 3.0, 1.2, 0.0, 2.4],
         u_prev: [0.2, 2.4],
+        omega_ref_prev2: 2.4,
         v_ref: 1.667,
         omega_refc: 1.766,
     }
@@ -272,6 +274,7 @@ fn soft_bounds_change_nothing_where_the_hard_ones_hold() {
         let input = MpcInput {
             x: x.into(),
             u_prev: u.into(),
+            omega_ref_prev2: u[1],
             v_ref: 1.667,
             omega_refc: 1.766,
         };

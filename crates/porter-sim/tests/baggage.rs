@@ -12,15 +12,10 @@
 //! `control.posture_torque_limit` (= the bound): the applied torque cannot exceed the clamp, so
 //! a bound on it could not fail.
 //!
-//! Expected failure (the assertion at the spec, the measured figure in the suite's summary):
-//! the heaviest bag, 15 kg, asks for 13.17 N·m in the turn with both the adaptive and the robust
-//! design (measured 2026-12-24). The MPC's plan sits at the bound there (its predicted peak
-//! 12.06 N·m, no slack); control's demand at the peak = τ_ff 12.18 (of which 0.54 is the yaw
-//! loop's lag behind the counter-steer ω_ref, which (28) takes as ω) + τ_fb 1.00 (the gyro's
-//! noise through the roll PD's k_d). Its q_y and identification hold. 10 kg sits at the bound
-//! (12.23 N·m; [`TAU_MARGIN_BAG_KG`]): a τ miss there is reported with the 15 kg one.
-
-use std::path::Path;
+//! What holds it at the heaviest bag (docs/payload.md): the design's model of control's yaw
+//! loop between the samples (robot-80ms `yaw_time_constant`: the lag behind the counter-steer
+//! ω_ref, which (28) took as ω at once, asked 0.54 N·m more at 15 kg) and its τ margin (1 N·m,
+//! 3σ of what the roll PD adds on the gyro's noise). Before them 15 kg asked for 13.17 N·m.
 
 use porter_config::{Config, PayloadDesign};
 use porter_sim::report;
@@ -84,15 +79,6 @@ fn misses(c: &Config, f: &Figures, identify: bool) -> Vec<String> {
     m
 }
 
-/// Records an expected failure for the suite's summary (tests/run-all prints the file).
-fn expected_failure(test: &str, why: &str, measured: &str) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/host-expected-failures");
-    let _ = std::fs::create_dir_all(&dir);
-    let line = format!("EXPECTED FAILURE {test}: {why}; measured: {measured}\n");
-    eprint!("{line}");
-    let _ = std::fs::write(dir.join(format!("{test}.txt")), line);
-}
-
 #[test]
 fn adaptive_identifies_the_bag_and_holds_the_bounds() {
     let c = cfg();
@@ -102,8 +88,6 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
         "the shipped design"
     );
     let empty = Summary::of(&c, &full::run(&c, Scenario::Fig7).unwrap().trajectory);
-    let mut heaviest = None;
-    let mut at_the_margin = Vec::new();
     for sc in Scenario::BAGGAGE {
         let bag = sc.bag(&c).unwrap();
         let f = figures(&c, sc);
@@ -114,52 +98,19 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
             assert!(t <= 1.2 * t0, "t90 {t} s against the empty robot's {t0} s");
         }
         let miss = misses(&c, &f, true);
-        if bag >= c.payload.max_mass {
-            heaviest = Some(miss);
-        } else if bag >= TAU_MARGIN_BAG_KG && !miss.is_empty() {
-            // The same cause as the heaviest bag's, at the bound: the τ figure alone.
-            assert!(
-                miss.len() == 1 && miss[0].starts_with("τ demand"),
-                "{}: {miss:?}",
-                sc.name()
-            );
-            at_the_margin.push(format!("{}: {}", sc.name(), miss[0]));
-        } else {
-            assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
-        }
+        assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
     }
-    // The heaviest bag: the expected failure (it turns green by being fixed).
-    let miss = heaviest.unwrap();
-    assert_eq!(
-        miss.len(),
-        1,
-        "the expected failure is the torque alone: {miss:?}"
-    );
-    assert!(miss[0].starts_with("τ demand"), "{miss:?}");
-    at_the_margin.push(miss[0].clone());
-    expected_failure(
-        "baggage::adaptive_identifies_the_bag_and_holds_the_bounds",
-        "issue 12: with the heaviest bag (payload.max_mass = 15 kg) the MPC's plan rides the τ \
-         bound at the turn-in and control asks the posture drive for more: the yaw loop lags the \
-         counter-steer ω_ref that (28) takes as ω (M h grows with the bag), and the roll PD adds \
-         the gyro's noise through k_d (0.33 N·m std); neither is in the MPC's model. With 10 kg \
-         the peak sits at the bound and the noise decides: 11.83 N·m with the boot of \
-         can.configure = \"verify\", 12.23 N·m with \"write\" (its boot longer: 40.5 against 28.5 ms in memory, so another \
-         stretch of the sensors' noise falls on the turn)",
-        &at_the_margin.join("; "),
-    );
 }
-
-/// From this bag on, the τ demand's peak at the turn-in is within the roll PD's noise of the
-/// bound (issue 12; measured: 10 kg 11.83 / 12.23 N·m with two boot durations, 5 kg 11.43 /
-/// 11.47 N·m): a τ miss there is the heaviest bag's expected failure, reported beside it.
-const TAU_MARGIN_BAG_KG: f64 = 10.0;
 
 #[test]
 fn the_robust_design_holds_the_bounds_and_the_nominal_one_breaks_them() {
     let mut c = cfg();
     c.payload.design = PayloadDesign::Robust;
-    for sc in [Scenario::Baggage5kg, Scenario::Baggage10kg] {
+    for sc in [
+        Scenario::Baggage5kg,
+        Scenario::Baggage10kg,
+        Scenario::Baggage15kg,
+    ] {
         let f = figures(&c, sc);
         assert_eq!(f.plan_at_turn, "robust");
         let miss = misses(&c, &f, false);

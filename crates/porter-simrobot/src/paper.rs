@@ -304,6 +304,7 @@ pub fn run(
         omega: 0.0,
     };
     let mut u_prev = (0.0, 0.0); // u[−1] = 0
+    let mut omega_ref_prev2 = 0.0; // ω_ref[−2] = 0
     let mut theta_ddot_prev_sample = 0.0; // θ̈[−1] = 0
     let mut samples = Vec::with_capacity(n_samples + 1);
     let mut fine = Vec::with_capacity(n_fine + 1);
@@ -326,6 +327,7 @@ pub fn run(
                         plant.omega,
                     ],
                     u_prev: [u_prev.0, u_prev.1],
+                    omega_ref_prev2,
                     v_ref: v,
                     omega_refc,
                 };
@@ -355,6 +357,7 @@ pub fn run(
             fine.push(plant_row(&p, i as f64 * dt, v, omega_refc, u, &plant));
             plant.x_r = plant.roll.step(&plant.x_r, u.0);
         }
+        omega_ref_prev2 = u_prev.1;
         u_prev = u;
     }
     Ok(Trajectory {

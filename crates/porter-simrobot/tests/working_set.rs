@@ -119,6 +119,9 @@ fn recorded_inputs(cfg: &Config, csv: &str) -> (Vec<MpcInput>, Vec<porter_config
         inputs.push(MpcInput {
             x: [v[0], v[1], v[2], v[3], v[4]],
             u_prev: [v[5], v[6]],
+            // Not recorded: fast-20ms models no yaw lag (yaw_time_constant = 0), which is
+            // all ω_ref[k−2] is read for.
+            omega_ref_prev2: v[6],
             v_ref: v[7],
             omega_refc: v[8],
         });
