@@ -6,11 +6,11 @@ config/porter.dbc under cantools (a DBC parser and decoder that shares no code w
     tests/canopen/candump_vs_dbc.py --log OUT_DIR/candump.log [CONFIG]   (the checks only, on a
                                                                          log of an earlier run)
 
-Run it where vcan0 exists (tests/canopen/run brings up a guest for it). It starts
-`candump -L vcan0`, runs the whole stack and the simulated robot on vcan0
-(`porter-sim up --scenario stand`, at the rates the vcan suite runs the stack at in a guest:
-`control_rate_hz = 250`, `rate_hz = 500`, porter-e2e's GUEST_RATES: one emulated core does not
-carry the shipped 500 Hz loop and the MPC), stops candump, and checks, with cantools:
+Run it where vcan0 exists (tests/canopen/run brings up a guest for it). With PORTER_SIM it
+makes the live run of tests/canopen/live_run.py (candump -L on vcan0 while the whole stack and
+the simulated robot stand: `porter-sim up` and `porter-sim scenario stand`, at the guest's rates
+of porter-e2e's GUEST_RATES) and checks its log; tests/canopen/run makes that run once for
+this and the other ecosystem checks and gives this script `--log`. It checks, with cantools:
 
   - candump dropped no frame (its -d drop count), every other line of the log is a frame, every frame's id is a message of the DBC and decodes
     with its length (none unknown, none that fails);
@@ -37,21 +37,16 @@ that fails. The log and the stack's output stay in OUT_DIR.
 import os
 import re
 import statistics
-import subprocess
 import sys
 import tomllib
 
 import cantools
 
 sys.path.insert(0, HERE := os.path.dirname(os.path.abspath(__file__)))
-from rig import Checks, scratch_env  # noqa: E402
+import live_run  # noqa: E402
+from rig import Checks  # noqa: E402
 
-IFACE = "vcan0"
 ROOT = os.path.normpath(os.path.join(HERE, "../.."))
-# porter-e2e GUEST_RATES (tests/e2e/src/lib.rs): the stack's rates in an emulated guest.
-GUEST_RATES = {"control_rate_hz": "250.0", "rate_hz": "500.0"}
-RCVBUF_BYTES = 64 << 20
-QUIET_MS = 5000
 STAND_WHEEL_MAX = 1.0  # rad/s: 0.1 m/s at r = 0.1 m, for a robot balancing on the spot
 LATE_MAX = 0.05  # of the TPDO1s, carrying the target of two SYNCs before (the torque check)
 DROPS = re.compile(r"^DROPCOUNT: dropped (\d+) CAN frames? on '(\S+)' socket \(total drops (\d+)\)$")
@@ -62,20 +57,6 @@ NODES = (*DRIVES, "Imu")
 
 CHECK = Checks("candump-check")
 fail, ok = CHECK.fail, CHECK.ok
-
-
-def guest_config(config_path, out_dir):
-    """The shipped configuration with GUEST_RATES, each changed line commented."""
-    text = open(config_path).read()
-    for key, value in GUEST_RATES.items():
-        pat = re.compile(rf"^{key} = .*$", re.M)
-        if not pat.search(text):
-            fail(f"{config_path}: no line `{key} = ...`")
-        text = pat.sub(f"{key} = {value}  # the emulated guest's rate (candump_vs_dbc.py)", text, count=1)
-    path = os.path.join(out_dir, "porter.toml")
-    with open(path, "w") as f:
-        f.write(text)
-    return path
 
 
 # SDO command bytes: upload request, expedited download of 1, 2, 4 bytes.
@@ -114,37 +95,6 @@ def boot_sdos(node, nid, c):
     return seq
 
 
-def record(exe, config_path, out_dir):
-    log_path = os.path.join(out_dir, "candump.log")
-    with open(log_path, "w") as log:
-        # -d: candump reports the frames its socket dropped (a DROPCOUNT line). -r: a receive
-        # buffer for the whole run: measured in the guest with the default one, candump (not
-        # real-time) dropped 2237 of ~24000 frames while the stack's SCHED_FIFO processes ran.
-        # -T: it lags behind the bus, so it is not stopped but left to drain its buffer and end
-        # after QUIET_MS of silence once the stack has stopped (a SIGINT cut off the last frames).
-        dump = subprocess.Popen(["candump", "-L", "-d", "-r", str(RCVBUF_BYTES), "-T", str(QUIET_MS), IFACE],
-                                stdout=log, stderr=subprocess.PIPE, text=True)
-        try:
-            up = subprocess.run(
-                [exe, "--config", config_path, "up", "--iface", IFACE, "--scenario", "stand",
-                 "--out", os.path.join(out_dir, "up")],
-                capture_output=True, text=True, timeout=300, env=scratch_env(),
-            )
-            _, dump_err = dump.communicate(timeout=QUIET_MS / 1000 + 60)
-        finally:
-            if dump.poll() is None:
-                dump.kill()
-                fail(f"candump did not end {QUIET_MS} ms after the bus went quiet")
-    with open(os.path.join(out_dir, "up.log"), "w") as f:
-        f.write(up.stdout + up.stderr)
-    if up.returncode != 0:
-        fail(f"porter-sim up --scenario stand: exit {up.returncode}\n{up.stdout}\n{up.stderr}")
-    if dump.returncode != 0:
-        fail(f"candump exit {dump.returncode}: {dump_err}")
-    ok(f"porter-sim up --scenario stand on {IFACE} recorded by candump -L: {log_path}")
-    return log_path
-
-
 def main(exe, out_dir, config_path, log_path=None):
     with open(config_path, "rb") as f:
         cfg = tomllib.load(f)
@@ -152,8 +102,7 @@ def main(exe, out_dir, config_path, log_path=None):
     node_ids = {n: cfg["can"][k]["node_id"] for n, k in
                 zip(NODES, ("wheel_left", "wheel_right", "posture", "imu"))}
     if log_path is None:
-        os.makedirs(out_dir, exist_ok=True)
-        log_path = record(exe, guest_config(config_path, out_dir), out_dir)
+        log_path = live_run.run(exe, config_path, out_dir)["candump"]
 
     frames = []  # (t, name, decoded)
     bad_lines, unknown, undecodable, drops = [], {}, [], 0
@@ -178,7 +127,7 @@ def main(exe, out_dir, config_path, log_path=None):
             except Exception as e:  # cantools raises several types for a bad payload
                 undecodable.append((n, msg.name, line.strip(), e))
     if drops:
-        fail(f"candump dropped {drops} frames (its socket's receive buffer, {RCVBUF_BYTES} bytes "
+        fail(f"candump dropped {drops} frames (its socket's receive buffer, {live_run.RCVBUF_BYTES} bytes "
              "asked): the log is not the whole run")
     if bad_lines:
         fail(f"{len(bad_lines)} lines that are not frames, first {bad_lines[0]!r}")

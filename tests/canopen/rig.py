@@ -9,12 +9,17 @@ python3 without the venv).
   failure ending the script with exit 1 and the output of the simulator it watches (`.sim`).
 - scratch_env(): the environment with an iceoryx2 root of its own (`PORTER_IOX2_ROOT`), so
   that a simulator killed by a failing check leaves nothing under the default root that a
-  later run (`porter-sim up` checks that it leaves none) would find."""
+  later run (`porter-sim up` checks that it leaves none) would find.
+- porter_tables(bin_dir): porter's topic registry and process table (crates/porter-topics) as
+  porter prints them (`porter-topics-peer topics` / `processes`, the tables of docs/topics.md),
+  for the checks that compare what another tool sees with them; topic_rate_hz() a topic's
+  nominal rate at a configuration."""
 
 import atexit
 import os
 import re
 import shutil
+import subprocess
 import sys
 import tempfile
 
@@ -56,6 +61,49 @@ def scratch_env():
     root = tempfile.mkdtemp(prefix="iox2-")
     atexit.register(shutil.rmtree, root, True)
     return dict(os.environ, PORTER_IOX2_ROOT=root + "/")
+
+
+def md_rows(text):
+    """The rows of the first markdown table in `text` as dicts keyed by its header, the cells
+    without backticks; raises ValueError when there is none."""
+    lines = [line.strip() for line in text.splitlines() if line.strip().startswith("|")]
+    if len(lines) < 3:
+        raise ValueError(f"no markdown table in {text!r}")
+
+    def cells(line):
+        return [c.strip().replace("`", "") for c in line.strip("|").split("|")]
+
+    head = cells(lines[0])
+    return [dict(zip(head, cells(line))) for line in lines[2:]]
+
+
+def porter_tables(bin_dir):
+    """(topics, processes): porter's registry and process table as row dicts, printed by
+    `BIN_DIR/porter-topics-peer` from porter_topics::TOPICS and PROCESSES (keys: "service",
+    "payload type", "rate", "publisher", ...; "process", "program", ...). Raises RuntimeError
+    naming the command when it fails."""
+    def table(what):
+        argv = [os.path.join(bin_dir, "porter-topics-peer"), what]
+        try:
+            out = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+            if out.returncode != 0:
+                raise RuntimeError(f"exit {out.returncode}: {out.stderr.strip()}")
+            return md_rows(out.stdout)
+        except (OSError, subprocess.TimeoutExpired, RuntimeError, ValueError) as e:
+            raise RuntimeError(f"`{' '.join(argv)}`: {e}") from e
+
+    return table("topics"), table("processes")
+
+
+def topic_rate_hz(row, cfg):
+    """A registry row's nominal rate [Hz] at the configuration `cfg` (parsed TOML): "control"
+    follows can.control_rate_hz, "N Hz" is fixed; None for "on demand" and for "1/Ts" (the MPC
+    preset's, not resolved here)."""
+    rate = row["rate"]
+    if rate.startswith("control"):
+        return float(cfg["can"]["control_rate_hz"])
+    m = re.fullmatch(r"([0-9.]+) Hz", rate)
+    return float(m[1]) if m else None
 
 
 class Checks:
