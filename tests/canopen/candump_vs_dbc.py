@@ -49,6 +49,8 @@ from rig import Checks  # noqa: E402
 ROOT = os.path.normpath(os.path.join(HERE, "../.."))
 STAND_WHEEL_MAX = 1.0  # rad/s: 0.1 m/s at r = 0.1 m, for a robot balancing on the spot
 LATE_MAX = 0.05  # of the TPDO1s, carrying the target of two SYNCs before (the torque check)
+# The chance that the torque check's noise bound is crossed by a correct run (any of its samples).
+FAMILY_ALPHA = 1e-6
 DROPS = re.compile(r"^DROPCOUNT: dropped (\d+) CAN frames? on '(\S+)' socket \(total drops (\d+)\)$")
 LINE = re.compile(r"^\((\d+\.\d{6})\) (\S+) ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]*)$")
 DRIVES = ("WheelL", "WheelR", "Posture")
@@ -238,14 +240,17 @@ def main(exe, out_dir, config_path, log_path=None):
     # torque_noise) and the LSB's rounding. When a plant step lies between two SYNCs, the sample
     # is the target latched one SYNC before. When the simulator ran late and handled two SYNCs
     # in one plant step, it is the target latched two SYNCs before (seen in the guest: 0.2-0.3 %
-    # of the TPDO1s, after a stall). Every TPDO1 must be one of the two within 4 standard
-    # deviations of the sensor, at most LATE_MAX of them the second; the first give the
-    # statistics.
+    # of the TPDO1s, after a stall). Every TPDO1 must be one of the two within the noise's
+    # bound for that many samples, at most LATE_MAX of them the second; the first give the
+    # statistics. The bound: the sensor's Gaussian noise (sd torque_noise) beyond z·sd for any
+    # of the n samples with probability FAMILY_ALPHA (z from n: 6.1 sd for ~1400 TPDO1), plus
+    # half an LSB of rounding. A fixed 4 sd was crossed by chance in ~6 % of runs (4.45 sd seen
+    # once in ~1400 samples: P(any of 1400 beyond 4 sd) = 8.5 %).
     noise = cfg["plant"]["sensors"]["torque_noise"]
     for d in DRIVES:
         lsb = db.get_message_by_name(f"RPDO1_{d}").get_signal_by_name("TargetTorque").scale
         want_sd = (noise**2 + lsb**2 / 12) ** 0.5
-        pending, latched, enabled, err, late, bad = None, [], False, [], 0, []
+        pending, latched, enabled, pairs = None, [], False, []
         for t, name, s in frames:
             if name == f"RPDO1_{d}":
                 pending = s["TargetTorque"]
@@ -255,17 +260,22 @@ def main(exe, out_dir, config_path, log_path=None):
                 was, enabled = enabled, s["Statusword"] & 0x6F == 0x27
                 if not (was and enabled) or len(latched) < 3 or None in latched[-3:-1]:
                     continue
-                e1, e2 = s["TorqueActual"] - latched[-2], s["TorqueActual"] - latched[-3]
-                if abs(e1) <= 4 * want_sd:
-                    err.append(e1)
-                elif abs(e2) <= 4 * want_sd:
-                    late += 1
-                else:
-                    bad.append((t, s["TorqueActual"], latched[-2], latched[-3]))
+                pairs.append((t, s["TorqueActual"], latched[-2], latched[-3]))
+        z = statistics.NormalDist().inv_cdf(1 - FAMILY_ALPHA / (2 * max(len(pairs), 1)))
+        bound = z * noise + lsb / 2
+        err, late, bad = [], 0, []
+        for t, actual, one, two in pairs:
+            if abs(actual - one) <= bound:
+                err.append(actual - one)
+            elif abs(actual - two) <= bound:
+                late += 1
+            else:
+                bad.append((t, actual, one, two))
         n = len(err) + late + len(bad)
         if bad:
             fail(f"{d}: {len(bad)} of {n} TPDO1 carry neither the target latched one nor two SYNCs "
-                 f"before (time, actual, one before, two before): {bad[:5]}")
+                 f"before within {bound:.4f} N·m ({z:.2f} sd + half an LSB) (time, actual, one "
+                 f"before, two before): {bad[:5]}")
         if n < 100 or late > LATE_MAX * n:
             fail(f"{d}: of {n} TPDO1 in Operation enabled, {late} carry the target of two SYNCs "
                  f"before (at most {LATE_MAX:.0%})")
