@@ -12,7 +12,7 @@ use porter_canopen::codec::{self, Emcy, NmtCommand, NmtState};
 use porter_canopen::master::MasterConfig;
 use porter_canopen::od::ObjAddr;
 use porter_canopen::pdo::{self, DriveRpdo1, DriveTpdo1, DriveTpdo2, ImuTpdo1, ImuTpdo2};
-use porter_canopen::sdo::{self, AbortCode, SdoData, SdoRequest, SdoResponse};
+use porter_canopen::sdo::{self, AbortCode, SdoData, SdoRequest, SdoResponse, Segment};
 use porter_canopen::{CanFrame, NodeId, ProtocolParams, TorqueCommand};
 use porter_fuzz::canopen::{Bus, STEP_NS, ops};
 use porter_fuzz::config::{SHIPPED, leaves};
@@ -88,6 +88,42 @@ fn catalogue() -> Vec<(&'static str, CanFrame)> {
                 &SdoResponse::Upload {
                     addr: ObjAddr::new(0x1000, 0),
                     data: SdoData::u32(0x0002_0192),
+                },
+            ),
+        ),
+        (
+            "sdo-upload-segmented-resp-1",
+            sdo::encode_sdo_response(
+                n(1),
+                &SdoResponse::UploadSegmented {
+                    addr: ObjAddr::new(0x1008, 0),
+                    size: Some(29),
+                },
+            ),
+        ),
+        (
+            "sdo-upload-segment-req-1",
+            sdo::encode_sdo_request(n(1), &SdoRequest::UploadSegment { toggle: true }),
+        ),
+        (
+            "sdo-upload-segment-resp-1",
+            sdo::encode_sdo_response(
+                n(1),
+                &SdoResponse::UploadSegment {
+                    toggle: false,
+                    last: false,
+                    data: Segment::new(b"porter "),
+                },
+            ),
+        ),
+        (
+            "sdo-download-segment-req-2",
+            sdo::encode_sdo_request(
+                n(2),
+                &SdoRequest::DownloadSegment {
+                    toggle: true,
+                    last: true,
+                    data: Segment::new(&[1, 2, 3]),
                 },
             ),
         ),

@@ -30,8 +30,7 @@ fn error_cob_id(e: &DecodeError) -> Option<u16> {
         | DecodeError::UnknownId { cob_id }
         | DecodeError::UnexpectedFunction { cob_id, .. }
         | DecodeError::BadNmtState { cob_id, .. }
-        | DecodeError::BadSdoCommand { cob_id, .. }
-        | DecodeError::SdoNotExpedited { cob_id, .. } => Some(cob_id),
+        | DecodeError::BadSdoCommand { cob_id, .. } => Some(cob_id),
         DecodeError::BadNmtCommand { .. } | DecodeError::BadNmtNode { .. } => None,
     }
 }
@@ -97,7 +96,7 @@ pub fn check_decoders(f: &CanFrame, p: &ProtocolParams) {
         let g = sdo::encode_sdo_request(n, &req);
         assert_eq!(g.id(), f.id());
         assert_eq!(sdo::decode_sdo_request(&g), Ok((n, req)));
-        let _ = format!("{req:?} {}", req.addr());
+        let _ = format!("{req:?} {:?}", req.addr());
     }
     let r = sdo::decode_sdo_response(f);
     check_err(f, &r);

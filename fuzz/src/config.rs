@@ -18,6 +18,10 @@ use porter_config::{Config, ConfigError};
 
 use crate::Reader;
 
+/// The keys of `[can.<drive>]` that may be left out (a drive without the CST object:
+/// docs/can-protocol.md, "Boot"); every other key is required.
+pub const OPTIONAL: [&str; 3] = ["interpolation_period", "max_torque_nm", "torque_slope_nm_s"];
+
 /// The shipped configuration (the seed of every mutation).
 pub const SHIPPED: &str = include_str!("../../config/porter.toml");
 
@@ -273,6 +277,10 @@ pub fn run_mutate(data: &[u8]) {
             let text = format!("{}{}", &SHIPPED[..line_start], &SHIPPED[line_end..]);
             let res = parse(&text);
             check_any(&text, &res);
+            if leaf.table.starts_with("can.") && OPTIONAL.contains(&leaf.key.as_str()) {
+                assert!(res.is_ok(), "{} is optional: {res:?}", leaf.path);
+                return;
+            }
             let e = res.expect_err("a required key deleted");
             assert_eq!(e.key(), leaf.table, "{e}");
             assert!(

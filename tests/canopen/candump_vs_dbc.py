@@ -17,8 +17,10 @@ carry the shipped 500 Hz loop and the MPC), stops candump, and checks, with cant
   - the frames of every kind the stack uses are there: NMT, SYNC, the TPDOs and heartbeats of
     the four nodes, the RPDOs of the three drives, canio's SDO requests and the answers;
   - canio's SDO requests to each node after its last boot-up are, in order, the boot sequence
-    docs/can-protocol.md documents (the PDO mapping written by the CiA 301 procedure and read
-    back, the mode, the safety objects), written out in this script, and none is aborted;
+    docs/can-protocol.md documents (the device name 0x1008 by segmented upload, the PDO mapping
+    written by the CiA 301 procedure and read back, the mode, the CST objects the drive's table
+    enables, the safety objects, the vendor writes), written out in this script, and none is
+    aborted;
   - every SYNC while a node is operational (NMT start to any other NMT command) is answered
     by its TPDO1 and TPDO2, exactly;
   - every drive's statusword (TPDO1) reaches Operation enabled;
@@ -34,6 +36,7 @@ Prints `candump-check: ok: ...` per check, `candump-check: FAIL: ...` and exits 
 that fails. The log and the stack's output stay in OUT_DIR.
 """
 
+import configparser
 import os
 import re
 import statistics
@@ -78,15 +81,39 @@ def guest_config(config_path, out_dir):
     return path
 
 
-# SDO command bytes: upload request, expedited download of 1, 2, 4 bytes.
-UPLOAD, DL1, DL2, DL4 = 0x40, 0x2F, 0x2B, 0x23
+# SDO command bytes: upload request, expedited download of 1, 2, 4 bytes, upload segment
+# request with toggle 0 / 1 (its other bytes are reserved: 0).
+UPLOAD, DL1, DL2, DL4, SEG0, SEG1 = 0x40, 0x2F, 0x2B, 0x23, 0x60, 0x70
+DOWNLOAD = {"u8": DL1, "i8": DL1, "u16": DL2, "i16": DL2, "u32": DL4, "i32": DL4}
+EDS_DIR = os.path.join(ROOT, "config/eds")
 
 
-def boot_sdos(node, nid, c):
+def device_name(node):
+    """0x1008 of porter's emulated device, from its EDS (its DefaultValue)."""
+    eds = configparser.ConfigParser(interpolation=None)
+    eds.optionxform = str
+    eds.read(os.path.join(EDS_DIR, "porter-imu.eds" if node == "Imu" else "porter-drive.eds"))
+    return eds["1008"]["DefaultValue"]
+
+
+def interpolation_period(period_us):
+    """0x60C2 (value, index) of a SYNC period, as docs/can-protocol.md describes it: in ms when
+    the period is whole milliseconds, else the finest unit down to µs, else coarser."""
+    for index in (-3, -4, -5, -6, -2, -1, 0):
+        unit = 10 ** (index + 6)
+        if period_us % unit == 0 and period_us // unit <= 255:
+            return period_us // unit, index
+    raise ValueError(f"no 0x60C2 form for {period_us} µs")
+
+
+def boot_sdos(node, nid, c, sync_period_us):
     """The SDO requests of canio's boot of `node` (docs/can-protocol.md, "Boot", "write"):
-    (command, index, sub, value or None for an upload)."""
+    (command, index, sub, value or None for an upload); a segment request's bytes are 0."""
     def entry(index, sub, bits):
         return index << 16 | sub << 8 | bits
+
+    def checked(cmd, index, sub, value):
+        return [(cmd, index, sub, value), (UPLOAD, index, sub, None)]
 
     if node == "Imu":
         pdos = [(0x1800, 0x1A00, 0x180, [entry(0x2100, k, 16) for k in (1, 2, 3)]),
@@ -95,7 +122,9 @@ def boot_sdos(node, nid, c):
         pdos = [(0x1800, 0x1A00, 0x180, [entry(0x6041, 0, 16), entry(0x6077, 0, 16)]),
                 (0x1801, 0x1A01, 0x280, [entry(0x6064, 0, 32), entry(0x606C, 0, 32)]),
                 (0x1400, 0x1600, 0x200, [entry(0x6040, 0, 16), entry(0x6071, 0, 16)])]
-    seq = []
+    # The device name by segmented upload: 7 bytes a segment, the toggle alternating.
+    segments = -(-len(device_name(node)) // 7)
+    seq = [(UPLOAD, 0x1008, 0, None)] + [(SEG1 if k % 2 else SEG0, 0, 0, 0) for k in range(segments)]
     if node != "Imu":
         seq += [(UPLOAD, 0x1000, 0, None), (UPLOAD, 0x6076, 0, None),
                 (UPLOAD, 0x608F, 1, None), (UPLOAD, 0x608F, 2, None)]
@@ -106,11 +135,26 @@ def boot_sdos(node, nid, c):
     for comm, mp, _, entries in pdos:
         seq += [(UPLOAD, mp, k, None) for k in range(len(entries) + 1)]
         seq += [(UPLOAD, comm, 2, None), (UPLOAD, comm, 1, None)]
+    d = c.get({"WheelL": "wheel_left", "WheelR": "wheel_right", "Posture": "posture"}.get(node), {})
     if node != "Imu":
-        seq += [(DL1, 0x6060, 0, 10), (UPLOAD, 0x6061, 0, None), (DL2, 0x605A, 0, 2),
+        seq += [(DL1, 0x6060, 0, 10), (UPLOAD, 0x6061, 0, None)]
+        # The optional CST objects its table enables, each read back.
+        if d.get("interpolation_period", False):
+            value, index = interpolation_period(sync_period_us)
+            seq += checked(DL1, 0x60C2, 1, value) + checked(DL1, 0x60C2, 2, index & 0xFF)
+        permille = lambda x: round(x / d["rated_torque_nm"] * 1000)
+        if "max_torque_nm" in d:
+            seq += checked(DL2, 0x6072, 0, permille(d["max_torque_nm"]))
+        if "torque_slope_nm_s" in d:
+            seq += checked(DL4, 0x6087, 0, permille(d["torque_slope_nm_s"]))
+        seq += [(DL2, 0x605A, 0, 2),
                 (DL2, 0x6007, 0, 3), (DL1, 0x1029, 1, 1), (DL2, 0x1400, 5, c["drive_rpdo_timeout_ms"]),
                 (DL4, 0x1016, 1, c["master_node_id"] << 16 | c["drive_heartbeat_consumer_ms"])]
     seq += [(DL2, 0x1017, 0, c["node_heartbeat_ms"])]
+    # The vendor's objects last, each read back ([[can.<drive>.sdo]]).
+    for w in d.get("sdo", []):
+        bits = {DL1: 8, DL2: 16, DL4: 32}[DOWNLOAD[w["type"]]]
+        seq += checked(DOWNLOAD[w["type"]], w["index"], w["sub"], w["value"] & ((1 << bits) - 1))
     return seq
 
 
@@ -211,9 +255,11 @@ def main(exe, out_dir, config_path, log_path=None):
     # sequence docs/can-protocol.md ("Boot") documents for can.configure = "write", written out
     # here from that page, not from porter's code.
     c = cfg["can"]
+    # The stack ran at the guest's SYNC rate (guest_config).
+    sync_period_us = round(1e6 / float(GUEST_RATES["control_rate_hz"]))
     for n in NODES:
         nid = node_ids[n]
-        want = boot_sdos(n, nid, c)
+        want = boot_sdos(n, nid, c, sync_period_us)
         got, aborts = [], []
         for _, name, s in frames:
             if name == f"HB_{n}" and s["NMT_State"] == 0:
@@ -234,7 +280,8 @@ def main(exe, out_dir, config_path, log_path=None):
                  f"{fmt(got[first]) if first < len(got) else 'missing'}, the documented one "
                  f"{fmt(want[first]) if first < len(want) else 'none'} ({len(got)} sent, {len(want)} documented)")
     ok("canio's SDO requests to each node after its boot-up are the documented boot sequence, "
-       f"in order, none aborted ({', '.join(f'{n} {len(boot_sdos(n, node_ids[n], c))}' for n in NODES)})")
+       f"in order, none aborted ({', '.join(f'{n} {len(boot_sdos(n, node_ids[n], c, sync_period_us))}' for n in NODES)} "
+       "requests: the name's segments included)")
 
     # Every SYNC while a node is operational (from an NMT start addressed to it or to all, to
     # any other NMT command) is answered by its two TPDOs: the log is lossless and in bus order.

@@ -27,6 +27,11 @@ Checked, with the values from the configuration (config/porter.toml, read with t
     the mapping read back, and the TPDO carrying the new layout after NMT start;
   - an SDO upload of an object that does not exist aborts with 0x06020000, a download to a
     read-only one with 0x06010002;
+  - segmented SDO through python-canopen's client: every node's device name 0x1008 (the EDS's
+    DefaultValue) and software version 0x100A uploaded in segments, by index and by the EDS's
+    name; a segmented download (force_segment) of max torque 0x6072 taken and read back, one
+    of 5 bytes refused with 0x06070010; the CST objects 0x60C2, 0x6072, 0x6087 by name at
+    their EDS defaults;
   - SDO download of the mode of operation 0x6060 = 10 (CST) and its display 0x6061 read back;
   - NMT start: each node's heartbeat says operational;
   - SYNC at 50 Hz: every SYNC answered by the 8 TPDOs, the IMU's z acceleration = g;
@@ -42,6 +47,7 @@ Checked, with the values from the configuration (config/porter.toml, read with t
   - SIGTERM: the simulator exits 0.
 """
 
+import configparser
 import os
 import signal
 import struct
@@ -123,6 +129,14 @@ class Bus:
 def upload_u32(node, index, sub):
     data = node.sdo.upload(index, sub)
     return int.from_bytes(data, "little")
+
+
+def eds_default(name, section):
+    """The DefaultValue of `section` in the EDS of node `name` (config/eds)."""
+    eds = configparser.ConfigParser(interpolation=None)
+    eds.optionxform = str
+    eds.read(os.path.join(EDS_DIR, "porter-imu.eds" if name == "imu" else "porter-drive.eds"))
+    return eds[section]["DefaultValue"]
 
 
 def expect_abort(node, what, code, op):
@@ -296,6 +310,38 @@ def main(exe, config_path):
     expect_abort(nodes["wheel_left"], "download to 0x6041 (read-only)", 0x06010002,
                  lambda: nodes["wheel_left"].sdo.download(0x6041, 0, b"\x00\x00"))
     ok("SDO aborts: 0x06020000 for a missing object, 0x06010002 for a read-only one")
+
+    # Segmented SDO, python-canopen's client against porter's server: the names are longer than
+    # the 4 bytes of an expedited transfer.
+    for name, node in nodes.items():
+        want = eds_default(name, "1008")
+        got = node.sdo.upload(0x1008, 0).decode("ascii")
+        by_name = node.sdo["Manufacturer device name"].raw
+        if got != want or by_name != want or len(want) <= 4:
+            fail(f"{name} 0x1008: {got!r}, by name {by_name!r}, the EDS says {want!r}")
+        version = node.sdo.upload(0x100A, 0).decode("ascii")
+        if not version.startswith("porter-canopen "):
+            fail(f"{name} 0x100A: {version!r}")
+    wl = nodes["wheel_left"]
+    before = upload_u32(wl, 0x6072, 0)
+    wl.sdo.download(0x6072, 0, struct.pack("<H", 900), force_segment=True)
+    if upload_u32(wl, 0x6072, 0) != 900:
+        fail(f"wheel_left 0x6072 after a segmented download of 900: {upload_u32(wl, 0x6072, 0)}")
+    expect_abort(wl, "a segmented download of 5 bytes to 0x6072 (u16)", 0x06070010,
+                 lambda: wl.sdo.download(0x6072, 0, b"\x01\x02\x03\x04\x05"))
+    wl.sdo.download(0x6072, 0, struct.pack("<H", before))
+    for name in DRIVES:
+        node = nodes[name]
+        ip = node.sdo["Interpolation time period"]
+        got = (ip["Interpolation time period value"].raw, ip["Interpolation time index"].raw,
+               node.sdo["Max torque"].raw, node.sdo["Torque slope"].raw)
+        want = (int(eds_default(name, "60C2sub1"), 0), int(eds_default(name, "60C2sub2"), 0),
+                int(eds_default(name, "6072"), 0), int(eds_default(name, "6087"), 0))
+        if got != want:
+            fail(f"{name}: 0x60C2:01/:02, 0x6072, 0x6087 by name {got}, the EDS's defaults {want}")
+    ok(f"segmented SDO: every node's 0x1008 ({', '.join(repr(eds_default(n, '1008')) for n in ('wheel_left', 'imu'))}) "
+       "and 0x100A uploaded by index and by name; 0x6072 downloaded segmented and read back, "
+       "5 bytes refused with 0x06070010; 0x60C2, 0x6072, 0x6087 by name at the EDS's defaults")
 
     for name in DRIVES:
         nodes[name].sdo.download(0x6060, 0, struct.pack("<b", 10))

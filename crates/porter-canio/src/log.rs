@@ -128,6 +128,26 @@ fn log_master_event(e: &MasterEvent, p: &ProtocolParams) {
             role = role(p, node),
             "node configured and started"
         ),
+        MasterEvent::DeviceName {
+            node,
+            name: Ok(name),
+        } => tracing::info!(
+            node = node.get(),
+            role = role(p, node),
+            name = %name,
+            truncated = name.truncated(),
+            announced_len = name.announced_len(),
+            "device name (0x1008)"
+        ),
+        MasterEvent::DeviceName {
+            node,
+            name: Err(code),
+        } => tracing::info!(
+            node = node.get(),
+            role = role(p, node),
+            refused = %code,
+            "no device name (0x1008 refused)"
+        ),
         MasterEvent::BootFailed { node, failure } => {
             let detail = match failure {
                 BootFailure::SdoAbort { addr, code } => format!("SDO abort {code} at {addr}"),
@@ -137,6 +157,9 @@ fn log_master_event(e: &MasterEvent, p: &ProtocolParams) {
                     got,
                 } => format!("{addr} is {got:#x}, expected {expected:#x}"),
                 BootFailure::Protocol { addr } => format!("protocol error at {addr}"),
+                BootFailure::ClientAbort { addr, code } => {
+                    format!("canio aborted the transfer of {addr}: {code}")
+                }
             };
             tracing::error!(
                 node = node.get(),

@@ -77,15 +77,6 @@ pub enum DecodeError {
         "SDO (COB-ID {cob_id:#05x}, node {node}): command specifier byte {cs:#04x} not supported"
     )]
     BadSdoCommand { cob_id: u16, node: NodeId, cs: u8 },
-    #[error(
-        "SDO (COB-ID {cob_id:#05x}, node {node}) {index:#06x}:{sub:02x}: segmented transfer, only expedited is supported"
-    )]
-    SdoNotExpedited {
-        cob_id: u16,
-        node: NodeId,
-        index: u16,
-        sub: u8,
-    },
 }
 
 pub(crate) fn check_dlc(f: &CanFrame, kind: FrameKind, expected: u8) -> Result<(), DecodeError> {

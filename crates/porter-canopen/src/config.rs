@@ -1,10 +1,12 @@
 //! The protocol's parameters from porter's configuration (`[can]` of porter.toml).
 
-use porter_config::{CanDrive, Config};
+use porter_config::{CanDrive, Config, SdoType};
 
 use crate::frame::NodeId;
-use crate::master::MasterConfig;
+use crate::master::{DriveSetup, MasterConfig, VendorWrite};
+use crate::od::ObjAddr;
 use crate::scaling::{Axis, DriveParams, ImuParams, ParamsError, ProtocolParams};
+use crate::sdo::SdoData;
 
 /// Why the configuration does not make a runnable protocol.
 #[derive(Debug, thiserror::Error)]
@@ -29,6 +31,30 @@ fn drive(key: &'static str, d: &CanDrive) -> Result<DriveParams, FromConfigError
         rated_torque_mnm: (d.rated_torque_nm * 1000.0).round() as u32,
         counts_per_rev: d.counts_per_rev,
     })
+}
+
+/// What canio's boot writes to a drive besides porter's layout (the configuration validated
+/// the ranges: `Config::validate`).
+fn drive_setup(d: &CanDrive) -> DriveSetup {
+    // Per mille of the rated torque, as the drive's objects hold it.
+    let permille = |x: f64| (x / d.rated_torque_nm * 1000.0).round();
+    DriveSetup {
+        interpolation_period: d.interpolation_period,
+        max_torque_permille: d.max_torque_nm.map(|t| permille(t) as u16),
+        torque_slope_permille_s: d.torque_slope_nm_s.map(|t| permille(t) as u32),
+        vendor: d
+            .sdo
+            .iter()
+            .map(|w| VendorWrite {
+                addr: ObjAddr::new(w.index, w.sub),
+                data: match w.data_type {
+                    SdoType::U8 | SdoType::I8 => SdoData::u8(w.value as u8),
+                    SdoType::U16 | SdoType::I16 => SdoData::u16(w.value as u16),
+                    SdoType::U32 | SdoType::I32 => SdoData::u32(w.value as u32),
+                },
+            })
+            .collect(),
+    }
 }
 
 /// [`ProtocolParams`] and [`MasterConfig`] from a validated configuration.
@@ -64,6 +90,11 @@ pub fn from_config(cfg: &Config) -> Result<(ProtocolParams, MasterConfig), FromC
         tpdo_missing_cycles: c.tpdo_missing_cycles,
         fault_reset_timeout_cycles: c.fault_reset_timeout_cycles,
         configure: c.configure,
+        drives: [
+            drive_setup(&c.wheel_left),
+            drive_setup(&c.wheel_right),
+            drive_setup(&c.posture),
+        ],
     };
     Ok((p, m))
 }
@@ -78,8 +109,9 @@ pub struct EdsCheckError {
 }
 
 /// Each node's EDS named in `[can.*]` (relative to `config_dir`) against what canio's boot
-/// reads, writes and maps on it (`eds::Dictionary::check_boot`). Returns the nodes checked:
-/// (key, file, objects in the file).
+/// reads, writes and maps on it (`eds::Dictionary::check_boot`), the drive's vendor writes
+/// (`[[can.<drive>.sdo]]`) included. Returns the nodes checked: (key, file, objects in the
+/// file).
 pub fn check_eds(
     cfg: &Config,
     config_dir: &std::path::Path,
@@ -122,10 +154,23 @@ pub fn check_eds(
         };
         let text = std::fs::read_to_string(&path).map_err(|e| fail(format!("cannot read: {e}")))?;
         let dict = Dictionary::parse(&text).map_err(|e| fail(format!("not an EDS: {e}")))?;
-        let steps = boot_sequence(&params, kind, master.configure);
+        let steps = boot_sequence(&params, &master, kind);
         dict.check_boot(&steps, &porter_maps(kind)).map_err(|e| {
+            // A vendor write's object: name its entry of the table.
+            let vendor = match kind {
+                NodeKind::Drive(axis) => master.drives[axis.index()]
+                    .vendor
+                    .iter()
+                    .position(|v| v.addr == e.addr)
+                    .map(|k| {
+                        let table = key.trim_end_matches(".eds");
+                        format!(" ({table}.sdo[{k}])")
+                    }),
+                _ => None,
+            };
             fail(format!(
-                "{e} (can.configure = \"{}\")",
+                "{e}{} (can.configure = \"{}\")",
+                vendor.unwrap_or_default(),
                 master.configure.name()
             ))
         })?;
@@ -147,5 +192,100 @@ mod tests {
         let (p, m) = super::from_config(&cfg).unwrap();
         assert_eq!(p, crate::ProtocolParams::default());
         assert_eq!(m, crate::MasterConfig::default());
+    }
+
+    fn shipped() -> porter_config::Config {
+        porter_config::Config::load(Path::new(porter_config::SHIPPED_CONFIG)).unwrap()
+    }
+
+    #[test]
+    fn vendor_writes_and_cst_objects_convert_to_the_drives_objects() {
+        use porter_config::{SdoType, SdoWrite};
+        let mut cfg = shipped();
+        cfg.can.posture.torque_slope_nm_s = Some(40.0);
+        cfg.can.wheel_left.sdo = vec![
+            SdoWrite {
+                index: 0x2000,
+                sub: 0,
+                data_type: SdoType::U16,
+                value: 2500,
+            },
+            SdoWrite {
+                index: 0x3000,
+                sub: 7,
+                data_type: SdoType::I16,
+                value: -2,
+            },
+        ];
+        let (_, m) = super::from_config(&cfg).unwrap();
+        assert_eq!(m.drives[2].torque_slope_permille_s, Some(2000));
+        assert_eq!(m.drives[2].max_torque_permille, Some(603));
+        let v = &m.drives[0].vendor;
+        assert_eq!(v[0].addr, crate::od::ObjAddr::new(0x2000, 0));
+        assert_eq!(v[0].data, crate::sdo::SdoData::u16(2500));
+        assert_eq!(v[1].data, crate::sdo::SdoData::i16(-2));
+        assert!(m.drives[1].vendor.is_empty());
+    }
+
+    /// porter's drive EDS without the sections whose names start with one of `drop`, in a
+    /// scratch directory; returns the directory.
+    fn eds_without(name: &str, drop: &[&str]) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("porter-eds-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut out = String::new();
+        let mut keep = true;
+        for line in crate::eds::generate(crate::eds::Device::Drive).lines() {
+            if line.starts_with('[') {
+                keep = !drop.iter().any(|d| line[1..].starts_with(d));
+            }
+            if keep {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        std::fs::write(dir.join("drive.eds"), out).unwrap();
+        dir
+    }
+
+    #[test]
+    fn the_eds_check_covers_the_vendor_writes_and_not_an_absent_name() {
+        use porter_config::{SdoType, SdoWrite};
+        let dir = eds_without("vendor", &["1008]", "2000]"]);
+        let mut cfg = shipped();
+        cfg.can.wheel_left.eds = Some("drive.eds".into());
+        // 0x1008 is optional: a drive without it passes.
+        let checked = super::check_eds(&cfg, &dir).unwrap();
+        assert_eq!(checked.len(), 1);
+        cfg.can.wheel_left.sdo = vec![SdoWrite {
+            index: 0x2000,
+            sub: 0,
+            data_type: SdoType::U16,
+            value: 1,
+        }];
+        let e = super::check_eds(&cfg, &dir).unwrap_err().to_string();
+        assert!(
+            e.contains(
+                "0x2000:00: canio's boot uses it; it is not in the EDS (can.wheel_left.sdo[0])"
+            ),
+            "{e}"
+        );
+        // Written with the length of its type.
+        let dir = eds_without("length", &[]);
+        cfg.can.wheel_left.sdo[0].data_type = SdoType::U32;
+        let e = super::check_eds(&cfg, &dir).unwrap_err().to_string();
+        assert!(
+            e.contains("canio writes 4 bytes; the EDS has DataType=0x0006"),
+            "{e}"
+        );
+        // The CST objects are checked like porter's others.
+        let dir = eds_without("cst", &["6072]"]);
+        cfg.can.wheel_left.sdo.clear();
+        let e = super::check_eds(&cfg, &dir).unwrap_err().to_string();
+        assert!(e.contains("0x6072:00: canio's boot uses it"), "{e}");
+        for name in ["vendor", "length", "cst"] {
+            let dir =
+                std::env::temp_dir().join(format!("porter-eds-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(dir);
+        }
     }
 }

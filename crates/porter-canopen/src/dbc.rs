@@ -234,7 +234,10 @@ fn messages(p: &ProtocolParams) -> Vec<Msg> {
             tx: name,
             rx: vec![MASTER],
             signals: sdo_signals(),
-            comment: format!("Expedited SDO server to client of node {node}"),
+            comment: format!(
+                "SDO server to client of node {node}: the layout of an expedited or initiate \
+                 frame; a segment's bytes 1..7 are data"
+            ),
             cycle_ms: None,
         });
         v.push(Msg {
@@ -244,7 +247,10 @@ fn messages(p: &ProtocolParams) -> Vec<Msg> {
             tx: MASTER,
             rx: vec![name],
             signals: sdo_signals(),
-            comment: format!("Expedited SDO client to server of node {node}"),
+            comment: format!(
+                "SDO client to server of node {node}: the layout of an expedited or initiate \
+                 frame; a segment's bytes 1..7 are data"
+            ),
             cycle_ms: None,
         });
     }
@@ -336,10 +342,10 @@ pub fn generate(p: &ProtocolParams) -> String {
                     "0 \"BootUp\" 4 \"Stopped\" 5 \"Operational\" 127 \"PreOperational\""
                 }
                 "SDO_Command" if m.name.starts_with("SDO_Req") => {
-                    "35 \"Download4\" 39 \"Download3\" 43 \"Download2\" 47 \"Download1\" 64 \"Upload\" 128 \"Abort\""
+                    "32 \"DownloadSegmented\" 33 \"DownloadSegmentedSize\" 35 \"Download4\" 39 \"Download3\" 43 \"Download2\" 47 \"Download1\" 64 \"Upload\" 96 \"UploadSegment0\" 112 \"UploadSegment1\" 128 \"Abort\""
                 }
                 "SDO_Command" => {
-                    "67 \"Upload4\" 71 \"Upload3\" 75 \"Upload2\" 79 \"Upload1\" 96 \"DownloadAck\" 128 \"Abort\""
+                    "32 \"DownloadSegmentAck0\" 48 \"DownloadSegmentAck1\" 64 \"UploadSegmented\" 65 \"UploadSegmentedSize\" 67 \"Upload4\" 71 \"Upload3\" 75 \"Upload2\" 79 \"Upload1\" 96 \"DownloadAck\" 128 \"Abort\""
                 }
                 _ => continue,
             };

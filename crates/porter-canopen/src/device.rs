@@ -1,5 +1,6 @@
 //! The CiA 301 part every emulated device shares: NMT state, boot-up, heartbeat producer and
-//! consumer, SDO server for the communication objects, EMCY producer, error register, and the
+//! consumer, SDO server (expedited and segmented, [`SdoServer`]) for the communication objects,
+//! the identity strings (0x1008 / 0x1009 / 0x100A), EMCY producer, error register, and the
 //! fault-injection knobs for communication (mute heartbeat, drop/delay TPDOs).
 //!
 //! [`crate::drive::Drive`] and [`crate::imu::Imu`] embed a `DeviceCore` and add their
@@ -11,7 +12,7 @@ use crate::codec::{
 use crate::frame::{CanFrame, FrameBuf, NodeId, cob};
 use crate::mapping::{Direction, PdoParams};
 use crate::od::{self, ObjAddr, error_register};
-use crate::sdo::{AbortCode, SdoData, SdoRequest, SdoResponse, encode_sdo_response};
+use crate::sdo::{AbortCode, SdoData, SdoRequest, SdoResponse, Segment, encode_sdo_response};
 
 /// The NMT state of an emulated device, including "no power".
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -138,6 +139,178 @@ impl PdoLayout {
     }
 }
 
+/// The identity strings of a device (VISIBLE_STRING, read-only), served by segmented upload
+/// when longer than 4 bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DeviceStrings {
+    /// 0x1008 manufacturer device name.
+    pub name: &'static str,
+    /// 0x1009 manufacturer hardware version.
+    pub hardware: &'static str,
+    /// 0x100A manufacturer software version.
+    pub software: &'static str,
+}
+
+impl DeviceStrings {
+    /// The string object at `addr`: `None` when `addr` is not one of them.
+    fn get(&self, addr: ObjAddr) -> Option<Result<&'static [u8], AbortCode>> {
+        let s = match addr.index {
+            od::DEVICE_NAME => self.name,
+            od::HARDWARE_VERSION => self.hardware,
+            od::SOFTWARE_VERSION => self.software,
+            _ => return None,
+        };
+        Some(if addr.sub == 0 {
+            Ok(s.as_bytes())
+        } else {
+            Err(AbortCode::NO_SUBINDEX)
+        })
+    }
+}
+
+/// How long the server waits for the client's next segment before it aborts with 0x05040000
+/// (CANopenNode's default SDO server timeout).
+pub const SDO_SERVER_TIMEOUT_NS: u64 = 1_000_000_000;
+
+/// The SDO server's transfer in progress: one at a time (CiA 301), none for an expedited one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Transfer {
+    Idle,
+    /// Uploading `bytes[pos..]`; the next upload segment request must carry `toggle`.
+    Upload {
+        addr: ObjAddr,
+        bytes: &'static [u8],
+        pos: usize,
+        toggle: bool,
+    },
+    /// Collecting a download to `addr` (its `size`, if the client indicated it); the next
+    /// segment must carry `toggle`. Every writable object has at most 4 bytes, so 4 bytes
+    /// hold any download that can succeed.
+    Download {
+        addr: ObjAddr,
+        size: Option<u32>,
+        buf: [u8; 4],
+        len: u8,
+        toggle: bool,
+    },
+}
+
+/// The segmented-transfer state of a device's SDO server (CiA 301 §7.2.4.3).
+///
+/// Refused with an abort, after which the server is idle again: a segment whose toggle bit
+/// did not alternate (0x05030000), a segment request with no transfer of its kind in progress
+/// (0x05040001), a download longer than the object or than the size its initiate indicated
+/// (0x06070010), and a client silent for [`SDO_SERVER_TIMEOUT_NS`] mid-transfer (0x05040000).
+/// A new initiate while a transfer is in progress starts over (the client gave the old one up);
+/// a client's abort ends the transfer without an answer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct SdoServer {
+    transfer: Transfer,
+    deadline_ns: u64,
+}
+
+impl SdoServer {
+    const fn new() -> Self {
+        Self {
+            transfer: Transfer::Idle,
+            deadline_ns: 0,
+        }
+    }
+
+    /// The object of the transfer in progress (for aborts), 0x0000:00 when idle.
+    fn addr(&self) -> ObjAddr {
+        match self.transfer {
+            Transfer::Idle => ObjAddr::new(0, 0),
+            Transfer::Upload { addr, .. } | Transfer::Download { addr, .. } => addr,
+        }
+    }
+
+    fn abort(&mut self, code: AbortCode) -> SdoResponse {
+        let addr = self.addr();
+        self.transfer = Transfer::Idle;
+        SdoResponse::Abort { addr, code }
+    }
+
+    /// The next upload segment (toggle checked).
+    fn upload_segment(&mut self, toggle: bool, now_ns: u64) -> SdoResponse {
+        let Transfer::Upload {
+            addr,
+            bytes,
+            pos,
+            toggle: want,
+        } = self.transfer
+        else {
+            return self.abort(AbortCode::BAD_COMMAND);
+        };
+        if toggle != want {
+            return self.abort(AbortCode::TOGGLE);
+        }
+        let end = (pos + Segment::CAPACITY).min(bytes.len());
+        let last = end == bytes.len();
+        self.transfer = if last {
+            Transfer::Idle
+        } else {
+            Transfer::Upload {
+                addr,
+                bytes,
+                pos: end,
+                toggle: !toggle,
+            }
+        };
+        self.deadline_ns = now_ns.saturating_add(SDO_SERVER_TIMEOUT_NS);
+        SdoResponse::UploadSegment {
+            toggle,
+            last,
+            data: Segment::new(&bytes[pos..end]),
+        }
+    }
+
+    /// A download segment (toggle and length checked). `Ok(Some(..))` is the whole download,
+    /// to be written; `Ok(None)` means more segments come.
+    fn download_segment(
+        &mut self,
+        toggle: bool,
+        last: bool,
+        data: Segment,
+        now_ns: u64,
+    ) -> Result<Option<(ObjAddr, SdoData)>, SdoResponse> {
+        let Transfer::Download {
+            addr,
+            size,
+            mut buf,
+            len,
+            toggle: want,
+        } = self.transfer
+        else {
+            return Err(self.abort(AbortCode::BAD_COMMAND));
+        };
+        if toggle != want {
+            return Err(self.abort(AbortCode::TOGGLE));
+        }
+        let n = usize::from(len) + data.bytes().len();
+        if n > buf.len() || size.is_some_and(|s| n as u64 > u64::from(s)) {
+            return Err(self.abort(AbortCode::LENGTH_MISMATCH));
+        }
+        buf[usize::from(len)..n].copy_from_slice(data.bytes());
+        self.deadline_ns = now_ns.saturating_add(SDO_SERVER_TIMEOUT_NS);
+        if !last {
+            self.transfer = Transfer::Download {
+                addr,
+                size,
+                buf,
+                len: n as u8,
+                toggle: !toggle,
+            };
+            return Ok(None);
+        }
+        if n == 0 || size.is_some_and(|s| n as u64 != u64::from(s)) {
+            return Err(self.abort(AbortCode::LENGTH_MISMATCH));
+        }
+        self.transfer = Transfer::Idle;
+        Ok(Some((addr, SdoData::new(&buf[..n]))))
+    }
+}
+
 /// Communication-profile part of a device.
 #[derive(Debug, Clone)]
 pub(crate) struct DeviceCore {
@@ -145,6 +318,7 @@ pub(crate) struct DeviceCore {
     pub nmt: DeviceNmt,
     pub device_type: u32,
     pub vendor_id: u32,
+    pub strings: DeviceStrings,
     pub layout: PdoLayout,
     /// TPDO1, TPDO2 as they are now (the layout's after reset communication, then as the
     /// master configured them).
@@ -170,16 +344,24 @@ pub(crate) struct DeviceCore {
     pub tpdo_fault: TpdoFault,
     pending: FrameBuf<4>,
     pending_release_ns: u64,
+    sdo: SdoServer,
     pub counters: DeviceCounters,
 }
 
 impl DeviceCore {
-    pub fn new(id: NodeId, device_type: u32, default_heartbeat_ms: u16, layout: PdoLayout) -> Self {
+    pub fn new(
+        id: NodeId,
+        device_type: u32,
+        strings: DeviceStrings,
+        default_heartbeat_ms: u16,
+        layout: PdoLayout,
+    ) -> Self {
         Self {
             id,
             nmt: DeviceNmt::Off,
             device_type,
             vendor_id: 0,
+            strings,
             tpdo: layout.tpdos(id),
             rpdo1: layout.rpdo1(id),
             layout,
@@ -196,6 +378,7 @@ impl DeviceCore {
             tpdo_fault: TpdoFault::Normal,
             pending: FrameBuf::new(),
             pending_release_ns: 0,
+            sdo: SdoServer::new(),
             counters: DeviceCounters::default(),
         }
     }
@@ -214,6 +397,7 @@ impl DeviceCore {
         self.errors.rpdo = false;
         self.errors.pdo_length = false;
         self.pending.clear();
+        self.sdo = SdoServer::new();
         self.nmt = DeviceNmt::PreOperational;
         out.push(encode_bootup(self.id));
         self.next_hb_ns = now_ns.saturating_add(ms_to_ns(self.hb_producer_ms));
@@ -222,6 +406,7 @@ impl DeviceCore {
     pub fn power_off(&mut self) {
         self.nmt = DeviceNmt::Off;
         self.pending.clear();
+        self.sdo = SdoServer::new();
     }
 
     pub fn is_on(&self) -> bool {
@@ -554,7 +739,33 @@ impl DeviceCore {
         Some(r)
     }
 
-    /// Runs one SDO request through the communication objects, then the application's.
+    /// Reads an object of at most 4 bytes: the communication objects, then the application's.
+    fn read_small<A: AppObjects + ?Sized>(
+        &self,
+        app: &A,
+        addr: ObjAddr,
+    ) -> Result<SdoData, AbortCode> {
+        self.read_comm(addr).unwrap_or_else(|| app.read(addr))
+    }
+
+    /// Writes an object: the identity strings are read only, then the communication objects,
+    /// then the application's.
+    fn write_any<A: AppObjects + ?Sized>(
+        &mut self,
+        app: &mut A,
+        addr: ObjAddr,
+        data: SdoData,
+        now_ns: u64,
+    ) -> Result<(), AbortCode> {
+        if let Some(r) = self.strings.get(addr) {
+            return r.and(Err(AbortCode::READ_ONLY));
+        }
+        self.write_comm(addr, data, now_ns)
+            .unwrap_or_else(|| app.write(addr, data, now_ns))
+    }
+
+    /// Runs one SDO request through the server: an expedited transfer at once, a segmented
+    /// one step by step ([`SdoServer`]). `None` when no answer is due (a client's abort).
     pub fn serve_sdo<A: AppObjects + ?Sized>(
         &mut self,
         app: &mut A,
@@ -562,24 +773,85 @@ impl DeviceCore {
         now_ns: u64,
     ) -> Option<SdoResponse> {
         self.counters.sdo_requests = self.counters.sdo_requests.saturating_add(1);
+        let deadline = now_ns.saturating_add(SDO_SERVER_TIMEOUT_NS);
         let resp = match req {
             SdoRequest::Upload { addr } => {
-                match self.read_comm(addr).unwrap_or_else(|| app.read(addr)) {
-                    Ok(data) => SdoResponse::Upload { addr, data },
-                    Err(code) => SdoResponse::Abort { addr, code },
+                // A new initiate ends whatever transfer was in progress.
+                self.sdo.transfer = Transfer::Idle;
+                match self.strings.get(addr) {
+                    Some(Ok(bytes)) if bytes.len() > 4 => {
+                        self.sdo.transfer = Transfer::Upload {
+                            addr,
+                            bytes,
+                            pos: 0,
+                            toggle: false,
+                        };
+                        self.sdo.deadline_ns = deadline;
+                        SdoResponse::UploadSegmented {
+                            addr,
+                            size: Some(bytes.len() as u32),
+                        }
+                    }
+                    Some(Ok(bytes)) => SdoResponse::Upload {
+                        addr,
+                        data: SdoData::new(bytes),
+                    },
+                    Some(Err(code)) => SdoResponse::Abort { addr, code },
+                    None => match self.read_small(app, addr) {
+                        Ok(data) => SdoResponse::Upload { addr, data },
+                        Err(code) => SdoResponse::Abort { addr, code },
+                    },
                 }
             }
+            SdoRequest::UploadSegment { toggle } => self.sdo.upload_segment(toggle, now_ns),
             SdoRequest::Download { addr, data } => {
-                match self
-                    .write_comm(addr, data, now_ns)
-                    .unwrap_or_else(|| app.write(addr, data, now_ns))
-                {
+                self.sdo.transfer = Transfer::Idle;
+                match self.write_any(app, addr, data, now_ns) {
                     Ok(()) => SdoResponse::DownloadAck { addr },
                     Err(code) => SdoResponse::Abort { addr, code },
                 }
             }
-            // An abort from the client ends nothing here: every transfer is one frame.
-            SdoRequest::Abort { .. } => return None,
+            SdoRequest::DownloadSegmented { addr, size } => {
+                self.sdo.transfer = Transfer::Idle;
+                // The object must exist, and a size indicated must be its length; a
+                // read-only one is refused when the data has come (as an expedited write).
+                let cur = match self.strings.get(addr) {
+                    Some(r) => r.and(Err(AbortCode::READ_ONLY)),
+                    None => self.read_small(app, addr).map(|d| d.len()),
+                };
+                match cur {
+                    Err(code) => SdoResponse::Abort { addr, code },
+                    Ok(len) if size.is_some_and(|s| s != u32::from(len)) => SdoResponse::Abort {
+                        addr,
+                        code: AbortCode::LENGTH_MISMATCH,
+                    },
+                    Ok(_) => {
+                        self.sdo.transfer = Transfer::Download {
+                            addr,
+                            size,
+                            buf: [0; 4],
+                            len: 0,
+                            toggle: false,
+                        };
+                        self.sdo.deadline_ns = deadline;
+                        SdoResponse::DownloadAck { addr }
+                    }
+                }
+            }
+            SdoRequest::DownloadSegment { toggle, last, data } => {
+                match self.sdo.download_segment(toggle, last, data, now_ns) {
+                    Err(abort) => abort,
+                    Ok(None) => SdoResponse::DownloadSegmentAck { toggle },
+                    Ok(Some((addr, data))) => match self.write_any(app, addr, data, now_ns) {
+                        Ok(()) => SdoResponse::DownloadSegmentAck { toggle },
+                        Err(code) => SdoResponse::Abort { addr, code },
+                    },
+                }
+            }
+            SdoRequest::Abort { .. } => {
+                self.sdo.transfer = Transfer::Idle;
+                return None;
+            }
         };
         if matches!(resp, SdoResponse::Abort { .. }) {
             self.counters.sdo_aborts_sent = self.counters.sdo_aborts_sent.saturating_add(1);
@@ -587,24 +859,36 @@ impl DeviceCore {
         Some(resp)
     }
 
-    /// An SDO server answers a command it does not understand with an abort (the other
-    /// decode errors get no answer).
+    /// The SDO server's timeout: a segmented transfer whose client went silent is aborted
+    /// (0x05040000).
+    pub fn tick_sdo<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
+        if self.sdo.transfer != Transfer::Idle && now_ns >= self.sdo.deadline_ns {
+            let resp = self.sdo.abort(AbortCode::TIMEOUT);
+            out.push(encode_sdo_response(self.id, &resp));
+            self.counters.sdo_aborts_sent = self.counters.sdo_aborts_sent.saturating_add(1);
+        }
+    }
+
+    /// An SDO server answers a command it does not understand (a block transfer) with an
+    /// abort, which also ends a transfer in progress; the other decode errors get no answer.
     pub fn abort_malformed_sdo<const N: usize>(
         &mut self,
         e: &DecodeError,
         f: &CanFrame,
         out: &mut FrameBuf<N>,
     ) {
-        let code = match e {
-            DecodeError::BadSdoCommand { .. } => AbortCode::BAD_COMMAND,
-            DecodeError::SdoNotExpedited { .. } => AbortCode::UNSUPPORTED_ACCESS,
-            _ => return,
-        };
+        if !matches!(e, DecodeError::BadSdoCommand { .. }) {
+            return;
+        }
+        self.sdo.transfer = Transfer::Idle;
         let d = f.raw_data();
         let addr = ObjAddr::new(u16::from_le_bytes([d[1], d[2]]), d[3]);
         out.push(encode_sdo_response(
             self.id,
-            &SdoResponse::Abort { addr, code },
+            &SdoResponse::Abort {
+                addr,
+                code: AbortCode::BAD_COMMAND,
+            },
         ));
         self.counters.sdo_aborts_sent = self.counters.sdo_aborts_sent.saturating_add(1);
     }

@@ -10,14 +10,19 @@
 //! - heartbeat consumer of the master (0x1016) and RPDO deadline (0x1400:05): on expiry an EMCY
 //!   (0x8130 / 0x8250) and the abort-connection reaction 0x6007 (quick stop once the master has
 //!   configured it; a fresh drive faults);
-//! - quick stop brakes (velocity damping, limited) and stays in Quick stop active when 0x605A is
-//!   5..8; a fault needs a rising edge of controlword bit 7 and a gone cause to reset.
+//! - quick stop brakes (velocity damping 0x2000, limited) and stays in Quick stop active when
+//!   0x605A is 5..8; a fault needs a rising edge of controlword bit 7 and a gone cause to reset;
+//! - every torque it applies is limited to max torque 0x6072, and in Operation enabled the
+//!   applied torque follows the target at most as fast as torque slope 0x6087 allows, advanced
+//!   by the plant's steps ([`Drive::step_torque`]); interpolation time period 0x60C2 is kept
+//!   (the emulator applies each target at its SYNC, whatever the period);
+//! - its identity strings 0x1008 / 0x1009 / 0x100A are served by segmented upload.
 
 use crate::cia402::{self, Command, State, cw, sw};
 use crate::codec::{DecodeError, FrameKind, NmtCommand, decode_heartbeat, decode_nmt, decode_sync};
 use crate::device::{
-    ActiveErrors, AppObjects, DeviceCore, DeviceCounters, DeviceNmt, NmtEffect, PdoLayout,
-    TpdoFault, len_is,
+    ActiveErrors, AppObjects, DeviceCore, DeviceCounters, DeviceNmt, DeviceStrings, NmtEffect,
+    PdoLayout, TpdoFault, len_is,
 };
 use crate::frame::{CanFrame, CobKind, FrameBuf, NodeId, classify};
 use crate::mapping::Direction;
@@ -35,9 +40,12 @@ pub struct DriveConfig {
     pub counts_per_rev: u32,
     /// 0x1000.
     pub device_type: u32,
+    /// 0x1008 (the hardware and software versions are the emulator's).
+    pub device_name: &'static str,
     /// 0x1017 after reset (0 = no heartbeat until the master configures one, as most drives).
     pub default_heartbeat_ms: u16,
-    /// Quick stop braking: torque = −damping · velocity …
+    /// Quick stop braking: torque = −damping · velocity … (0x2000 at power-on, in mN·m per
+    /// rad/s, rounded)
     pub quick_stop_damping_nm_per_rad_s: f64,
     /// … limited to ± this.
     pub quick_stop_max_torque_nm: f64,
@@ -90,6 +98,7 @@ impl DriveConfig {
             rated_torque_mnm: d.rated_torque_mnm,
             counts_per_rev: d.counts_per_rev,
             device_type: od::DEVICE_TYPE_SERVO_DRIVE,
+            device_name: od::DRIVE_DEVICE_NAME,
             default_heartbeat_ms: 0,
             quick_stop_damping_nm_per_rad_s: 1.0,
             quick_stop_max_torque_nm: 0.3 * f64::from(d.rated_torque_mnm) / 1000.0,
@@ -120,6 +129,12 @@ pub struct DriveSnapshot {
     pub target_torque: i16,
     pub applied_torque_nm: f64,
     pub mode_of_operation: i8,
+    /// 0x6072, ‰.
+    pub max_torque: u16,
+    /// 0x6087, ‰/s.
+    pub torque_slope: u32,
+    /// 0x60C2 (value, index).
+    pub interpolation_period: (u8, i8),
     pub heartbeat_consumer_expired: bool,
     pub rpdo_timeout: bool,
     /// The code that caused the present Fault (or the last injected one), cleared by reset.
@@ -173,7 +188,25 @@ struct DriveApp {
     fault_cause_active: bool,
     /// Set by an SDO write of 0x6040 (applied by the drive after the SDO server returns).
     sdo_controlword: Option<u16>,
+    /// 0x6072, ‰ of the rated torque.
+    max_torque: u16,
+    /// 0x6087, ‰ of the rated torque per second; [`NO_TORQUE_SLOPE`] does not ramp.
+    torque_slope: u32,
+    /// 0x60C2:01 / :02.
+    interpolation_period: (u8, i8),
+    /// 0x2000, mN·m per rad/s.
+    quick_stop_damping: u16,
+    /// The torque applied during the last plant step ([`Drive::step_torque`]); `None` before
+    /// the first.
+    ramp_nm: Option<f64>,
 }
+
+/// 0x6072 at power-on: the whole range of 0x6071 (no limit beyond the target's own).
+pub const POWER_ON_MAX_TORQUE: u16 = i16::MAX as u16;
+/// 0x6087 at power-on, and the value that means "no ramp": the target applies at once.
+pub const NO_TORQUE_SLOPE: u32 = u32::MAX;
+/// 0x60C2 at power-on: 1 ms.
+pub const POWER_ON_INTERPOLATION_PERIOD: (u8, i8) = (1, -3);
 
 impl DriveApp {
     fn new(cfg: &DriveConfig, scale: DriveParams) -> Self {
@@ -192,6 +225,13 @@ impl DriveApp {
             fault_code: None,
             fault_cause_active: false,
             sdo_controlword: None,
+            max_torque: POWER_ON_MAX_TORQUE,
+            torque_slope: NO_TORQUE_SLOPE,
+            interpolation_period: POWER_ON_INTERPOLATION_PERIOD,
+            quick_stop_damping: (cfg.quick_stop_damping_nm_per_rad_s * 1000.0)
+                .round()
+                .clamp(0.0, f64::from(u16::MAX)) as u16,
+            ramp_nm: None,
         }
     }
 
@@ -243,6 +283,12 @@ impl AppObjects for DriveApp {
             (od::POSITION_ENCODER_RESOLUTION, 0) => SdoData::u8(2),
             (od::POSITION_ENCODER_RESOLUTION, 1) => SdoData::u32(self.counts_per_rev),
             (od::POSITION_ENCODER_RESOLUTION, 2) => SdoData::u32(1),
+            (od::MAX_TORQUE, 0) => SdoData::u16(self.max_torque),
+            (od::TORQUE_SLOPE, 0) => SdoData::u32(self.torque_slope),
+            (od::INTERPOLATION_TIME_PERIOD, 0) => SdoData::u8(2),
+            (od::INTERPOLATION_TIME_PERIOD, 1) => SdoData::u8(self.interpolation_period.0),
+            (od::INTERPOLATION_TIME_PERIOD, 2) => SdoData::i8(self.interpolation_period.1),
+            (od::QUICK_STOP_DAMPING, 0) => SdoData::u16(self.quick_stop_damping),
             (
                 od::CONTROLWORD
                 | od::STATUSWORD
@@ -255,7 +301,11 @@ impl AppObjects for DriveApp {
                 | od::TARGET_TORQUE
                 | od::RATED_TORQUE
                 | od::TORQUE_ACTUAL
-                | od::POSITION_ENCODER_RESOLUTION,
+                | od::POSITION_ENCODER_RESOLUTION
+                | od::MAX_TORQUE
+                | od::TORQUE_SLOPE
+                | od::INTERPOLATION_TIME_PERIOD
+                | od::QUICK_STOP_DAMPING,
                 _,
             ) => return Err(AbortCode::NO_SUBINDEX),
             _ => return Err(AbortCode::NO_OBJECT),
@@ -302,6 +352,40 @@ impl AppObjects for DriveApp {
                 self.target_torque = data.as_i32() as i16;
                 Ok(())
             }
+            (od::MAX_TORQUE, 0) => {
+                len_is(data, 2)?;
+                self.max_torque = data.as_u32() as u16;
+                Ok(())
+            }
+            (od::TORQUE_SLOPE, 0) => {
+                len_is(data, 4)?;
+                // A slope of 0 would hold the torque for ever.
+                if data.as_u32() == 0 {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.torque_slope = data.as_u32();
+                Ok(())
+            }
+            (od::INTERPOLATION_TIME_PERIOD, 1) => {
+                len_is(data, 1)?;
+                self.interpolation_period.0 = data.as_u32() as u8;
+                Ok(())
+            }
+            (od::INTERPOLATION_TIME_PERIOD, 2) => {
+                len_is(data, 1)?;
+                let index = data.as_i32() as i8;
+                // CiA 402: the index is −128 … 63.
+                if index > 63 {
+                    return Err(AbortCode::VALUE_RANGE);
+                }
+                self.interpolation_period.1 = index;
+                Ok(())
+            }
+            (od::QUICK_STOP_DAMPING, 0) => {
+                len_is(data, 2)?;
+                self.quick_stop_damping = data.as_u32() as u16;
+                Ok(())
+            }
             _ => ro_write(self.read(a)?, data),
         }
     }
@@ -323,7 +407,17 @@ impl Drive {
             locked: cfg.locked_mapping,
         };
         Self {
-            core: DeviceCore::new(cfg.node, cfg.device_type, cfg.default_heartbeat_ms, layout),
+            core: DeviceCore::new(
+                cfg.node,
+                cfg.device_type,
+                DeviceStrings {
+                    name: cfg.device_name,
+                    hardware: od::EMULATED_HARDWARE_VERSION,
+                    software: od::EMULATED_SOFTWARE_VERSION,
+                },
+                cfg.default_heartbeat_ms,
+                layout,
+            ),
             app: DriveApp::new(&cfg, scale),
             cfg,
             scale,
@@ -356,11 +450,12 @@ impl Drive {
         self.app.actual = actual;
     }
 
-    /// The torque the plant should apply now, N·m: the target torque in Operation enabled
-    /// (CST, halt bit low), braking in Quick stop active, zero otherwise.
-    pub fn applied_torque_nm(&self) -> f64 {
+    /// The torque the drive asks of its power stage now, N·m: the target torque in Operation
+    /// enabled (CST, halt bit low), braking in Quick stop active, zero otherwise; limited to
+    /// max torque 0x6072. No ramp.
+    fn demanded_torque_nm(&self) -> f64 {
         let a = &self.app;
-        match a.state {
+        let t = match a.state {
             State::OperationEnabled
                 if a.mode == od::MODE_CST && a.controlword & cw::HALT_BIT == 0 =>
             {
@@ -372,11 +467,54 @@ impl Drive {
                     0.0
                 } else {
                     let lim = self.cfg.quick_stop_max_torque_nm.abs();
-                    (-self.cfg.quick_stop_damping_nm_per_rad_s * v).clamp(-lim, lim)
+                    let damping = f64::from(a.quick_stop_damping) / 1000.0;
+                    (-damping * v).clamp(-lim, lim)
                 }
             }
             _ => 0.0,
+        };
+        let max = self.permille_nm(f64::from(a.max_torque));
+        t.clamp(-max, max)
+    }
+
+    /// `permille` of the rated torque in N·m, as `DriveParams::permille_to_nm` computes it
+    /// (so a limit of the target's own value is exactly it), unsaturated.
+    fn permille_nm(&self, permille: f64) -> f64 {
+        permille * self.scale.torque_lsb_nm()
+    }
+
+    /// Whether torque slope 0x6087 ramps the applied torque now (Operation enabled with a
+    /// slope other than [`NO_TORQUE_SLOPE`]).
+    fn ramps(&self) -> bool {
+        self.app.state == State::OperationEnabled && self.app.torque_slope != NO_TORQUE_SLOPE
+    }
+
+    /// The torque the plant should apply now, N·m: the target torque in Operation enabled
+    /// (CST, halt bit low), braking in Quick stop active, zero otherwise, within max torque
+    /// 0x6072. With a torque slope 0x6087 in Operation enabled, the torque of the last
+    /// [`Drive::step_torque`] (it changes only in plant steps).
+    pub fn applied_torque_nm(&self) -> f64 {
+        match self.app.ramp_nm {
+            Some(r) if self.ramps() => r,
+            _ => self.demanded_torque_nm(),
         }
+    }
+
+    /// One plant step of `dt_s`: the torque applied during it, N·m. With a torque slope
+    /// 0x6087 in Operation enabled, it moves from the last step's towards the demanded torque
+    /// by at most slope × dt (the emulator's ramp is as fine as the plant's step); otherwise
+    /// it is the demanded torque. The plant calls it once per step.
+    pub fn step_torque(&mut self, dt_s: f64) -> f64 {
+        let demand = self.demanded_torque_nm();
+        let out = match self.app.ramp_nm {
+            Some(prev) if self.ramps() => {
+                let step = self.permille_nm(f64::from(self.app.torque_slope)) * dt_s.max(0.0);
+                demand.clamp(prev - step, prev + step)
+            }
+            _ => demand,
+        };
+        self.app.ramp_nm = Some(out);
+        out
     }
 
     pub fn state(&self) -> State {
@@ -396,6 +534,9 @@ impl Drive {
             target_torque: self.app.target_torque,
             applied_torque_nm: self.applied_torque_nm(),
             mode_of_operation: self.app.mode,
+            max_torque: self.app.max_torque,
+            torque_slope: self.app.torque_slope,
+            interpolation_period: self.app.interpolation_period,
             heartbeat_consumer_expired: self.core.errors.heartbeat,
             rpdo_timeout: self.core.errors.rpdo,
             fault_code: self.app.fault_code,
@@ -496,6 +637,7 @@ impl Drive {
         }
         self.core.tick_pending(now_ns, out);
         self.core.tick_heartbeat(now_ns, out);
+        self.core.tick_sdo(now_ns, out);
         if self.core.check_consumer(now_ns) {
             self.core.emcy(emcy_code::HEARTBEAT, [0; 5], out);
             self.connection_lost(emcy_code::HEARTBEAT);
@@ -1167,5 +1309,338 @@ mod tests {
         rpdo(&mut d, 8, cw::FAULT_RESET, 0);
         assert_eq!(d.state(), State::SwitchOnDisabled);
         assert_eq!(d.snapshot().fault_code, None);
+    }
+
+    // --- the SDO server's segmented transfers, with hand-built frames ---------------------
+
+    fn req(d: &mut Drive, now: u64, bytes: [u8; 8]) -> Vec<[u8; 8]> {
+        let mut out = TxBuf::new();
+        let _ = d.on_frame(now, &CanFrame::new(0x601, &bytes).unwrap(), &mut out);
+        out.iter()
+            .filter(|f| f.id() == 0x581)
+            .map(|f| f.data().try_into().unwrap())
+            .collect()
+    }
+
+    fn powered() -> Drive {
+        let (mut d, _) = drive();
+        d.power_on(0, &mut TxBuf::new());
+        d
+    }
+
+    #[test]
+    fn the_device_name_is_uploaded_in_segments_with_the_toggle_bit() {
+        let mut d = powered();
+        // Initiate upload of 0x1008: segmented, 29 bytes indicated.
+        assert_eq!(
+            req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]),
+            [[0x41, 0x08, 0x10, 0, 29, 0, 0, 0]]
+        );
+        let mut name = Vec::new();
+        for (k, cs) in [0x60u8, 0x70, 0x60, 0x70, 0x60].into_iter().enumerate() {
+            let r = req(&mut d, 2, [cs, 0, 0, 0, 0, 0, 0, 0])[0];
+            // Toggle as requested; 7 bytes but in the last (29 = 4 × 7 + 1: n = 6, c = 1).
+            assert_eq!(r[0] & 0x10, cs & 0x10, "segment {k}");
+            if k < 4 {
+                assert_eq!(r[0] & 0x0F, 0, "segment {k}");
+                name.extend_from_slice(&r[1..8]);
+            } else {
+                assert_eq!(r[0], 0x0D);
+                name.push(r[1]);
+            }
+        }
+        assert_eq!(name, od::DRIVE_DEVICE_NAME.as_bytes());
+        // The transfer is over: one more segment request is out of place.
+        assert_eq!(
+            req(&mut d, 3, [0x70, 0, 0, 0, 0, 0, 0, 0]),
+            [[0x80, 0, 0, 0, 0x01, 0x00, 0x04, 0x05]]
+        );
+        // A name of any length, e.g. 100 bytes: 15 segments.
+        let p = ProtocolParams::default();
+        let mut cfg = DriveConfig::from_params(&p, Axis::WheelLeft);
+        cfg.device_name = Box::leak("0123456789".repeat(10).into_boxed_str());
+        let mut d = Drive::new(cfg);
+        d.power_on(0, &mut TxBuf::new());
+        assert_eq!(req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0])[0][4], 100);
+        let mut got = Vec::new();
+        let mut toggle = 0u8;
+        loop {
+            let r = req(&mut d, 1, [0x60 | toggle, 0, 0, 0, 0, 0, 0, 0])[0];
+            let n = usize::from((r[0] >> 1) & 7);
+            got.extend_from_slice(&r[1..8 - n]);
+            if r[0] & 1 == 1 {
+                break;
+            }
+            toggle ^= 0x10;
+        }
+        assert_eq!(got, cfg.device_name.as_bytes());
+        // 0x1009 is segmented too ("emulated", 8 bytes); a sub of 0x1008 other than 0 is not.
+        assert_eq!(
+            req(&mut d, 1, [0x40, 0x09, 0x10, 0, 0, 0, 0, 0])[0][..5],
+            [0x41, 0x09, 0x10, 0, 8]
+        );
+        assert_eq!(
+            req(&mut d, 1, [0x40, 0x08, 0x10, 1, 0, 0, 0, 0]),
+            [[0x80, 0x08, 0x10, 1, 0x11, 0x00, 0x09, 0x06]]
+        );
+    }
+
+    #[test]
+    fn segment_errors_abort_with_their_codes_and_leave_the_server_idle() {
+        let toggle = [0x80, 0x08, 0x10, 0, 0x00, 0x00, 0x03, 0x05];
+        let bad_command_idle = [0x80, 0, 0, 0, 0x01, 0x00, 0x04, 0x05];
+        let mut d = powered();
+        // A segment request with no transfer: 0x05040001 for object 0000:00.
+        assert_eq!(
+            req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]),
+            [bad_command_idle]
+        );
+        // The first segment request must have toggle 0.
+        req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]);
+        assert_eq!(req(&mut d, 1, [0x70, 0, 0, 0, 0, 0, 0, 0]), [toggle]);
+        assert_eq!(
+            req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]),
+            [bad_command_idle]
+        );
+        // A repeated toggle mid-transfer.
+        req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]);
+        req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]), [toggle]);
+        // A client's abort ends the transfer without an answer.
+        req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]);
+        req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x80, 0x08, 0x10, 0, 0, 0, 0x04, 0x05]),
+            Vec::<[u8; 8]>::new()
+        );
+        assert_eq!(
+            req(&mut d, 1, [0x70, 0, 0, 0, 0, 0, 0, 0]),
+            [bad_command_idle]
+        );
+        // A new initiate mid-transfer starts over: its first segment has toggle 0 again.
+        req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]);
+        req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]);
+        req(&mut d, 1, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            &req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0])[0][1..8],
+            b"porter "
+        );
+        // A download segment during an upload: 0x05040001 for the upload's object.
+        assert_eq!(
+            req(&mut d, 1, [0x01, 1, 0, 0, 0, 0, 0, 0]),
+            [[0x80, 0x08, 0x10, 0, 0x01, 0x00, 0x04, 0x05]]
+        );
+        // Silent mid-transfer for a second: the server aborts with 0x05040000.
+        req(&mut d, 1_000, [0x40, 0x08, 0x10, 0, 0, 0, 0, 0]);
+        let mut out = TxBuf::new();
+        d.on_tick(1_000 + crate::device::SDO_SERVER_TIMEOUT_NS - 1, &mut out);
+        assert!(out.iter().all(|f| f.id() != 0x581));
+        d.on_tick(1_000 + crate::device::SDO_SERVER_TIMEOUT_NS, &mut out);
+        let aborts: Vec<_> = out.iter().filter(|f| f.id() == 0x581).collect();
+        assert_eq!(aborts.len(), 1);
+        assert_eq!(
+            aborts[0].data(),
+            &[0x80, 0x08, 0x10, 0, 0x00, 0x00, 0x04, 0x05]
+        );
+        assert_eq!(
+            req(&mut d, 1, [0x60, 0, 0, 0, 0, 0, 0, 0]),
+            [bad_command_idle]
+        );
+    }
+
+    #[test]
+    fn a_segmented_download_writes_as_an_expedited_one_would() {
+        let mut d = powered();
+        // 0x6060 = 10 in one segment, size 1 indicated: ack, segment ack (toggle 0), written.
+        assert_eq!(
+            req(&mut d, 1, [0x21, 0x60, 0x60, 0, 1, 0, 0, 0]),
+            [[0x60, 0x60, 0x60, 0, 0, 0, 0, 0]]
+        );
+        assert_eq!(
+            req(&mut d, 1, [0x0D, 10, 0, 0, 0, 0, 0, 0]),
+            [[0x20, 0, 0, 0, 0, 0, 0, 0]]
+        );
+        assert_eq!(d.snapshot().mode_of_operation, 10);
+        // 0x6087 (4 bytes) in two segments without a size: 3 bytes, then 1 (toggle 1, last).
+        req(&mut d, 1, [0x20, 0x87, 0x60, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x08, 0x20, 0xA1, 0x07, 0, 0, 0, 0]),
+            [[0x20, 0, 0, 0, 0, 0, 0, 0]]
+        );
+        assert_eq!(
+            req(&mut d, 1, [0x1D, 0x00, 0, 0, 0, 0, 0, 0]),
+            [[0x30, 0, 0, 0, 0, 0, 0, 0]]
+        );
+        assert_eq!(d.snapshot().torque_slope, 500_000);
+        let length = |a: [u8; 3]| [0x80, a[0], a[1], a[2], 0x10, 0x00, 0x07, 0x06];
+        // A size that is not the object's: refused at once (0x06070010).
+        assert_eq!(
+            req(&mut d, 1, [0x21, 0x60, 0x60, 0, 5, 0, 0, 0]),
+            [length([0x60, 0x60, 0])]
+        );
+        // More bytes than the object holds (no size indicated): refused at the segment.
+        req(&mut d, 1, [0x20, 0x72, 0x60, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x04, 1, 2, 3, 4, 5, 0, 0]),
+            [length([0x72, 0x60, 0])]
+        );
+        // Fewer than indicated, and an expedited-length mismatch at the end (2 bytes of 1).
+        req(&mut d, 1, [0x21, 0x72, 0x60, 0, 2, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x0D, 1, 0, 0, 0, 0, 0, 0]),
+            [length([0x72, 0x60, 0])]
+        );
+        req(&mut d, 1, [0x20, 0x60, 0x60, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x0B, 10, 0, 0, 0, 0, 0, 0]),
+            [length([0x60, 0x60, 0])]
+        );
+        // A toggle that did not alternate.
+        req(&mut d, 1, [0x20, 0x87, 0x60, 0, 0, 0, 0, 0]);
+        req(&mut d, 1, [0x0A, 1, 2, 0, 0, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x0B, 3, 4, 0, 0, 0, 0, 0]),
+            [[0x80, 0x87, 0x60, 0, 0x00, 0x00, 0x03, 0x05]]
+        );
+        // An object that does not exist, the read-only name, a read-only value.
+        assert_eq!(
+            req(&mut d, 1, [0x21, 0xFF, 0x5F, 0, 1, 0, 0, 0]),
+            [[0x80, 0xFF, 0x5F, 0, 0x00, 0x00, 0x02, 0x06]]
+        );
+        assert_eq!(
+            req(&mut d, 1, [0x21, 0x08, 0x10, 0, 29, 0, 0, 0]),
+            [[0x80, 0x08, 0x10, 0, 0x02, 0x00, 0x01, 0x06]]
+        );
+        req(&mut d, 1, [0x21, 0x41, 0x60, 0, 2, 0, 0, 0]);
+        assert_eq!(
+            req(&mut d, 1, [0x0B, 0xFF, 0xFF, 0, 0, 0, 0, 0]),
+            [[0x80, 0x41, 0x60, 0, 0x02, 0x00, 0x01, 0x06]]
+        );
+    }
+
+    // --- the CST objects --------------------------------------------------------------------
+
+    /// A drive in Operation enabled (CST) applying `target` ‰.
+    fn enabled(target: i16) -> Drive {
+        let mut d = powered();
+        ack(&mut d, od::MODES_OF_OPERATION, 0, SdoData::i8(od::MODE_CST));
+        d.on_frame(0, &encode_nmt(NmtCommand::Start, None), &mut TxBuf::new())
+            .unwrap();
+        for word in [cw::SHUTDOWN, cw::SWITCH_ON, cw::ENABLE_OPERATION] {
+            rpdo(&mut d, 1, word, target);
+        }
+        rpdo(&mut d, 2, cw::ENABLE_OPERATION, target);
+        assert_eq!(d.state(), State::OperationEnabled);
+        d
+    }
+
+    #[test]
+    fn max_torque_limits_what_the_drive_applies() {
+        let mut d = enabled(800);
+        assert_eq!(d.applied_torque_nm(), 8.0);
+        ack(&mut d, od::MAX_TORQUE, 0, SdoData::u16(500));
+        assert_eq!(d.applied_torque_nm(), 5.0);
+        rpdo(&mut d, 3, cw::ENABLE_OPERATION, -900);
+        assert_eq!(d.applied_torque_nm(), -5.0);
+        // The quick stop's braking too (0.3 × rated = 3 N·m, limited to 2).
+        ack(&mut d, od::MAX_TORQUE, 0, SdoData::u16(200));
+        d.set_actual(ActualValues {
+            velocity_rad_s: 10.0,
+            ..Default::default()
+        });
+        rpdo(&mut d, 4, cw::QUICK_STOP, 0);
+        assert_eq!(d.applied_torque_nm(), -2.0);
+        assert_eq!(d.snapshot().max_torque, 200);
+        assert_eq!(
+            download(&mut d, od::MAX_TORQUE, 0, SdoData::u32(1)),
+            SdoResponse::Abort {
+                addr: ObjAddr::new(od::MAX_TORQUE, 0),
+                code: AbortCode::LENGTH_MISMATCH
+            }
+        );
+    }
+
+    #[test]
+    fn torque_slope_ramps_the_applied_torque_in_plant_steps() {
+        let mut d = enabled(0);
+        // Not written (the power-on value): the target applies at once.
+        rpdo(&mut d, 3, cw::ENABLE_OPERATION, 500);
+        assert_eq!(d.step_torque(1e-3), 5.0);
+        // 1000 ‰/s = 10 N·m/s: 0.01 N·m per 1 ms step, both ways.
+        ack(&mut d, od::TORQUE_SLOPE, 0, SdoData::u32(1000));
+        rpdo(&mut d, 4, cw::ENABLE_OPERATION, 510);
+        assert_eq!(d.applied_torque_nm(), 5.0, "changes only in a plant step");
+        let steps: Vec<f64> = (0..3).map(|_| d.step_torque(1e-3)).collect();
+        let want = [5.01, 5.02, 5.03];
+        for (got, want) in steps.iter().zip(want) {
+            assert!((got - want).abs() < 1e-12, "{steps:?}");
+        }
+        assert_eq!(d.applied_torque_nm(), steps[2]);
+        rpdo(&mut d, 5, cw::ENABLE_OPERATION, 505);
+        let t = (0..100).map(|_| d.step_torque(1e-3)).last().unwrap();
+        assert!((t - 5.05).abs() < 1e-12, "{t}");
+        // Leaving Operation enabled cuts the torque at once (no ramp down to zero).
+        rpdo(&mut d, 6, cw::DISABLE_VOLTAGE, 0);
+        assert_eq!(d.step_torque(1e-3), 0.0);
+        // 0 would hold the torque for ever: refused.
+        assert_eq!(
+            download(&mut d, od::TORQUE_SLOPE, 0, SdoData::u32(0)),
+            SdoResponse::Abort {
+                addr: ObjAddr::new(od::TORQUE_SLOPE, 0),
+                code: AbortCode::VALUE_RANGE
+            }
+        );
+    }
+
+    #[test]
+    fn interpolation_period_and_quick_stop_damping_are_kept() {
+        let mut d = powered();
+        assert_eq!(d.snapshot().interpolation_period, (1, -3));
+        ack(&mut d, od::INTERPOLATION_TIME_PERIOD, 1, SdoData::u8(2));
+        ack(&mut d, od::INTERPOLATION_TIME_PERIOD, 2, SdoData::i8(-3));
+        assert_eq!(d.snapshot().interpolation_period, (2, -3));
+        assert_eq!(
+            download(&mut d, od::INTERPOLATION_TIME_PERIOD, 2, SdoData::i8(64)),
+            SdoResponse::Abort {
+                addr: ObjAddr::new(od::INTERPOLATION_TIME_PERIOD, 2),
+                code: AbortCode::VALUE_RANGE
+            }
+        );
+        assert_eq!(
+            download(&mut d, od::INTERPOLATION_TIME_PERIOD, 0, SdoData::u8(3)),
+            SdoResponse::Abort {
+                addr: ObjAddr::new(od::INTERPOLATION_TIME_PERIOD, 0),
+                code: AbortCode::READ_ONLY
+            }
+        );
+        // 0x2000: braking 2 N·m per rad/s instead of 1.
+        let mut d = enabled(0);
+        ack(&mut d, od::QUICK_STOP_DAMPING, 0, SdoData::u16(2000));
+        d.set_actual(ActualValues {
+            velocity_rad_s: 1.0,
+            ..Default::default()
+        });
+        rpdo(&mut d, 3, cw::QUICK_STOP, 0);
+        assert_eq!(d.applied_torque_nm(), -2.0);
+        // Reset node: everything at its power-on value again.
+        d.on_frame(
+            4,
+            &encode_nmt(NmtCommand::ResetNode, None),
+            &mut TxBuf::new(),
+        )
+        .unwrap();
+        let snap = d.snapshot();
+        assert_eq!(
+            (
+                snap.max_torque,
+                snap.torque_slope,
+                snap.interpolation_period
+            ),
+            (
+                POWER_ON_MAX_TORQUE,
+                NO_TORQUE_SLOPE,
+                POWER_ON_INTERPOLATION_PERIOD
+            )
+        );
     }
 }

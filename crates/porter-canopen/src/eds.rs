@@ -34,6 +34,8 @@ pub enum DataType {
     U8,
     U16,
     U32,
+    /// VISIBLE_STRING: any length (longer than 4 bytes: segmented SDO).
+    VisibleString,
 }
 
 impl DataType {
@@ -46,14 +48,17 @@ impl DataType {
             Self::U8 => 0x0005,
             Self::U16 => 0x0006,
             Self::U32 => 0x0007,
+            Self::VisibleString => 0x0009,
         }
     }
 
-    pub const fn bytes(self) -> u8 {
+    /// The length in bytes of an integer type; `None` for a string.
+    pub const fn bytes(self) -> Option<u8> {
         match self {
-            Self::I8 | Self::U8 => 1,
-            Self::I16 | Self::U16 => 2,
-            Self::I32 | Self::U32 => 4,
+            Self::I8 | Self::U8 => Some(1),
+            Self::I16 | Self::U16 => Some(2),
+            Self::I32 | Self::U32 => Some(4),
+            Self::VisibleString => None,
         }
     }
 
@@ -65,6 +70,7 @@ impl DataType {
             0x0005 => Self::U8,
             0x0006 => Self::U16,
             0x0007 => Self::U32,
+            0x0009 => Self::VisibleString,
             _ => return None,
         })
     }
@@ -75,6 +81,8 @@ impl DataType {
 pub enum Access {
     Ro,
     Rw,
+    /// Read only and never changes (the identity strings).
+    Const,
 }
 
 impl Access {
@@ -82,6 +90,7 @@ impl Access {
         match self {
             Self::Ro => "ro",
             Self::Rw => "rw",
+            Self::Const => "const",
         }
     }
 }
@@ -92,6 +101,8 @@ pub enum DefaultValue {
     Value(i64),
     /// `$NODEID+value` (the predefined connection set's COB-IDs).
     NodeIdPlus(u32),
+    /// A VISIBLE_STRING.
+    Text(&'static str),
 }
 
 /// One sub-index (a VAR object is its sub 0).
@@ -252,6 +263,14 @@ fn communication(device: Device) -> Vec<Object> {
         Device::Drive => od::DEVICE_TYPE_SERVO_DRIVE,
         Device::Imu => od::DEVICE_TYPE_IMU,
     };
+    let name = match device {
+        Device::Drive => od::DRIVE_DEVICE_NAME,
+        Device::Imu => od::IMU_DEVICE_NAME,
+    };
+    let text = |default| Sub {
+        default,
+        ..sub(0, "", DataType::VisibleString, Access::Const)
+    };
     let mut v = vec![
         var(
             od::DEVICE_TYPE,
@@ -265,6 +284,22 @@ fn communication(device: Device) -> Vec<Object> {
             od::ERROR_REGISTER,
             "Error register",
             with(sub(0, "", DataType::U8, Access::Ro), 0),
+        ),
+        var(
+            od::DEVICE_NAME,
+            "Manufacturer device name",
+            text(Some(DefaultValue::Text(name))),
+        ),
+        var(
+            od::HARDWARE_VERSION,
+            "Manufacturer hardware version",
+            text(Some(DefaultValue::Text(od::EMULATED_HARDWARE_VERSION))),
+        ),
+        // No default: it changes with every release of porter.
+        var(
+            od::SOFTWARE_VERSION,
+            "Manufacturer software version",
+            text(None),
         ),
         compound(
             od::CONSUMER_HEARTBEAT_TIME,
@@ -339,7 +374,7 @@ fn communication(device: Device) -> Vec<Object> {
 /// Every object of `device`, in index order.
 pub fn objects(device: Device) -> Vec<Object> {
     use Access::{Ro, Rw};
-    use DataType::{I8, I16, I32, U32};
+    use DataType::{I8, I16, I32, U8, U16, U32};
     use Direction::{Receive, Transmit};
     let mut v = communication(device);
     match device {
@@ -405,6 +440,43 @@ pub fn objects(device: Device) -> Vec<Object> {
                     with(sub(2, "Motor revolutions", U32, Ro), 1),
                 ],
             ),
+            var(
+                od::MAX_TORQUE,
+                "Max torque",
+                with(
+                    sub(0, "", U16, Rw),
+                    i64::from(crate::drive::POWER_ON_MAX_TORQUE),
+                ),
+            ),
+            var(
+                od::TORQUE_SLOPE,
+                "Torque slope",
+                with(
+                    sub(0, "", U32, Rw),
+                    i64::from(crate::drive::NO_TORQUE_SLOPE),
+                ),
+            ),
+            compound(
+                od::INTERPOLATION_TIME_PERIOD,
+                "Interpolation time period",
+                ObjectType::Record,
+                vec![
+                    highest(2, Ro),
+                    with(
+                        sub(1, "Interpolation time period value", U8, Rw),
+                        i64::from(crate::drive::POWER_ON_INTERPOLATION_PERIOD.0),
+                    ),
+                    with(
+                        sub(2, "Interpolation time index", I8, Rw),
+                        i64::from(crate::drive::POWER_ON_INTERPOLATION_PERIOD.1),
+                    ),
+                ],
+            ),
+            var(
+                od::QUICK_STOP_DAMPING,
+                "Quick stop damping",
+                with(sub(0, "", U16, Rw), 1000),
+            ),
         ]),
         Device::Imu => {
             for (index, name) in [
@@ -431,6 +503,7 @@ fn default_text(d: DefaultValue) -> String {
         DefaultValue::Value(v) if v > 9 => format!("0x{v:X}"),
         DefaultValue::Value(v) => v.to_string(),
         DefaultValue::NodeIdPlus(base) => format!("$NODEID+0x{base:X}"),
+        DefaultValue::Text(t) => t.to_owned(),
     }
 }
 
@@ -542,7 +615,7 @@ pub struct EdsEntry {
 impl EdsEntry {
     /// The length in bytes of the basic data types the boot uses, `None` for others.
     pub fn bytes(&self) -> Option<u8> {
-        DataType::from_code(self.data_type).map(DataType::bytes)
+        DataType::from_code(self.data_type).and_then(DataType::bytes)
     }
 
     pub fn readable(&self) -> bool {
@@ -661,6 +734,10 @@ impl Dictionary {
         for step in steps {
             let addr = step.addr();
             let Some(e) = self.get(addr) else {
+                // The device name is optional (CiA 301): the boot goes on without it.
+                if matches!(step, SdoStep::ReadName { .. }) {
+                    continue;
+                }
                 return miss(addr, "canio's boot uses it; it is not in the EDS".into());
             };
             match step {
@@ -682,13 +759,13 @@ impl Dictionary {
                         );
                     }
                 }
-                SdoStep::Check { .. } if !e.readable() => {
+                SdoStep::Check { .. } | SdoStep::ReadName { .. } if !e.readable() => {
                     return miss(
                         addr,
                         format!("canio reads it; the EDS has AccessType={}", e.access),
                     );
                 }
-                SdoStep::Check { .. } => {}
+                SdoStep::Check { .. } | SdoStep::ReadName { .. } => {}
             }
         }
         for &raw in maps.iter().flat_map(|m| m.iter()) {
@@ -719,18 +796,22 @@ impl Dictionary {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::master::{ConfigureMode, boot_sequence};
+    use crate::master::{ConfigureMode, MasterConfig, boot_sequence};
     use crate::scaling::{Axis, NodeKind, ProtocolParams};
 
     fn steps(kind: NodeKind, mode: ConfigureMode) -> Vec<SdoStep> {
-        boot_sequence(&ProtocolParams::default(), kind, mode)
+        let cfg = MasterConfig {
+            configure: mode,
+            ..MasterConfig::default()
+        };
+        boot_sequence(&ProtocolParams::default(), &cfg, kind)
     }
 
     #[test]
     fn porters_own_devices_pass_in_both_modes() {
         for mode in [ConfigureMode::Write, ConfigureMode::Verify] {
             let d = Dictionary::parse(&generate(Device::Drive)).unwrap();
-            assert_eq!(d.len(), 60);
+            assert_eq!(d.len(), 69);
             d.check_boot(
                 &steps(NodeKind::Drive(Axis::Posture), mode),
                 &porter_maps(NodeKind::Drive(Axis::WheelLeft)),

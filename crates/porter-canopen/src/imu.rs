@@ -1,13 +1,16 @@
 //! An emulated IMU: a CiA 301 node (no device profile) that answers every SYNC with angular
 //! rate and acceleration, for the simulator.
 //!
-//! Objects: 0x1000/0x1001/0x1017/0x1018/0x1029, the TPDO parameters (0x1800/0x1801,
+//! Objects: 0x1000/0x1001/0x1017/0x1018/0x1029, the identity strings 0x1008/0x1009/0x100A
+//! (segmented upload), the TPDO parameters (0x1800/0x1801,
 //! 0x1A00/0x1A01: remappable per CiA 301 with the measurements, [`crate::mapping`], unless
 //! locked), and the measurements 0x2100:01..03 (rate) and 0x2101:01..03 (acceleration),
 //! read-only. It has no heartbeat consumer: it drives nothing, so it needs no safe stop.
 
 use crate::codec::{DecodeError, decode_nmt, decode_sync};
-use crate::device::{AppObjects, DeviceCore, DeviceCounters, DeviceNmt, PdoLayout, TpdoFault};
+use crate::device::{
+    AppObjects, DeviceCore, DeviceCounters, DeviceNmt, DeviceStrings, PdoLayout, TpdoFault,
+};
 use crate::frame::{CanFrame, CobKind, FrameBuf, NodeId, classify};
 use crate::mapping::Direction;
 use crate::od::{self, ObjAddr};
@@ -19,6 +22,8 @@ use crate::sdo::{AbortCode, SdoData, decode_sdo_request, encode_sdo_response};
 pub struct ImuConfig {
     pub params: ImuParams,
     pub device_type: u32,
+    /// 0x1008.
+    pub device_name: &'static str,
     /// 0x1017 after reset.
     pub default_heartbeat_ms: u16,
     /// The mapping cannot be changed (see [`crate::drive::DriveConfig::locked_mapping`]).
@@ -30,6 +35,7 @@ impl ImuConfig {
         Self {
             params: p.imu,
             device_type: od::DEVICE_TYPE_IMU,
+            device_name: od::IMU_DEVICE_NAME,
             default_heartbeat_ms: 0,
             locked_mapping: false,
         }
@@ -105,6 +111,11 @@ impl Imu {
             core: DeviceCore::new(
                 cfg.params.node,
                 cfg.device_type,
+                DeviceStrings {
+                    name: cfg.device_name,
+                    hardware: od::EMULATED_HARDWARE_VERSION,
+                    software: od::EMULATED_SOFTWARE_VERSION,
+                },
                 cfg.default_heartbeat_ms,
                 layout,
             ),
@@ -199,11 +210,12 @@ impl Imu {
         r
     }
 
-    /// Advances time: heartbeat producer and delayed TPDOs.
+    /// Advances time: heartbeat producer, delayed TPDOs, the SDO server's timeout.
     pub fn on_tick<const N: usize>(&mut self, now_ns: u64, out: &mut FrameBuf<N>) {
         if self.core.is_on() {
             self.core.tick_pending(now_ns, out);
             self.core.tick_heartbeat(now_ns, out);
+            self.core.tick_sdo(now_ns, out);
         }
     }
 }

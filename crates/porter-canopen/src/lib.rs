@@ -11,7 +11,7 @@
 //! Modules:
 //! - [`frame`]: [`CanFrame`], [`NodeId`], COB-ID classification, [`FrameBuf`].
 //! - [`codec`]: NMT, SYNC, heartbeat, EMCY codecs; [`codec::decode_message`] for any frame.
-//! - [`sdo`], [`pdo`]: expedited SDO and the PDO payloads.
+//! - [`sdo`], [`pdo`]: SDO (expedited and segmented) and the PDO payloads.
 //! - [`scaling`]: [`ProtocolParams`] and SI ↔ raw conversions.
 //! - [`cia402`]: statusword states, controlword commands, transitions.
 //! - [`od`]: object dictionary indices and the fixed PDO mapping.
@@ -46,8 +46,8 @@ pub use drive::{ActualValues, Drive, DriveConfig, DriveSnapshot, PowerOnMapping}
 pub use frame::{CanFrame, CobKind, FrameBuf, FrameError, NodeId, TxBuf};
 pub use imu::{Imu, ImuConfig, ImuMeasurement};
 pub use master::{
-    BootFailure, BusEvent, CommandError, Counters, DriveSample, ImuSample, Master, MasterConfig,
-    MasterEvent, MasterStatus, NodePhase, NodeReport, QuickStopCause, ResetRefused, RxError,
-    RxEvent, SdoStep, SensorCycle, TickOutput, TorqueCommand,
+    BootFailure, BusEvent, CommandError, Counters, DeviceName, DriveSample, DriveSetup, ImuSample,
+    Master, MasterConfig, MasterEvent, MasterStatus, NodePhase, NodeReport, QuickStopCause,
+    ResetRefused, RxError, RxEvent, SdoStep, SensorCycle, TickOutput, TorqueCommand, VendorWrite,
 };
 pub use scaling::{Axis, DriveParams, ImuParams, NodeKind, ParamsError, ProtocolParams};

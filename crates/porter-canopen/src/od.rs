@@ -32,6 +32,12 @@ pub const ERROR_REGISTER: u16 = 0x1001;
 pub const CONSUMER_HEARTBEAT_TIME: u16 = 0x1016;
 /// Producer heartbeat time (u16, ms; 0 = off).
 pub const PRODUCER_HEARTBEAT_TIME: u16 = 0x1017;
+/// Manufacturer device name (VISIBLE_STRING, read by segmented upload when > 4 bytes).
+pub const DEVICE_NAME: u16 = 0x1008;
+/// Manufacturer hardware version (VISIBLE_STRING).
+pub const HARDWARE_VERSION: u16 = 0x1009;
+/// Manufacturer software version (VISIBLE_STRING).
+pub const SOFTWARE_VERSION: u16 = 0x100A;
 /// Identity object (sub 1 vendor id, u32).
 pub const IDENTITY: u16 = 0x1018;
 /// Error behaviour (sub 1: communication error → 0 pre-operational, 1 no change, 2 stopped).
@@ -73,6 +79,20 @@ pub const RATED_TORQUE: u16 = 0x6076;
 pub const TORQUE_ACTUAL: u16 = 0x6077;
 /// Position encoder resolution (sub 1 increments, sub 2 revolutions).
 pub const POSITION_ENCODER_RESOLUTION: u16 = 0x608F;
+/// Max torque (u16, per mille of rated torque): the drive limits every torque it applies.
+pub const MAX_TORQUE: u16 = 0x6072;
+/// Torque slope (u32, per mille of rated torque per second): the drive ramps the target
+/// torque at most this fast.
+pub const TORQUE_SLOPE: u16 = 0x6087;
+/// Interpolation time period (record: sub 1 value u8, sub 2 index i8; the period is
+/// value × 10^index s): the SYNC period of the cyclic synchronous modes.
+pub const INTERPOLATION_TIME_PERIOD: u16 = 0x60C2;
+
+// porter's emulated drive, manufacturer-specific area.
+/// Quick stop damping (u16, mN·m per rad/s): the emulated drive brakes in Quick stop active
+/// with torque = −damping · velocity (limited). A vendor object to configure with
+/// `[can.<drive>] sdo`.
+pub const QUICK_STOP_DAMPING: u16 = 0x2000;
 
 // IMU, manufacturer-specific area (0x2000..0x5FFF).
 /// Angular rate, subs 1..3 = x, y, z (i16, LSB from config, default 0.001 rad/s).
@@ -100,6 +120,18 @@ pub const DEVICE_TYPE_SERVO_DRIVE: u32 = 0x0002_0192;
 pub const DEVICE_TYPE_IMU: u32 = 0x0000_0000;
 /// Transmission type "synchronous, every SYNC" (CiA 301).
 pub const TRANSMISSION_SYNC_EVERY: u8 = 1;
+/// 0x1008 of porter's emulated drive.
+pub const DRIVE_DEVICE_NAME: &str = "porter emulated CiA 402 drive";
+/// 0x1008 of porter's emulated IMU.
+pub const IMU_DEVICE_NAME: &str = "porter emulated IMU";
+/// 0x1009 of porter's emulated devices.
+pub const EMULATED_HARDWARE_VERSION: &str = "emulated";
+/// 0x100A of porter's emulated devices.
+pub const EMULATED_SOFTWARE_VERSION: &str = concat!("porter-canopen ", env!("CARGO_PKG_VERSION"));
+
+/// A period in µs as 0x60C2 holds it, (value, index) with period = value × 10^index s (the
+/// configuration validates with the same function).
+pub use porter_config::interpolation_time_period as interpolation_period;
 
 /// A PDO mapping entry as CiA 301 stores it: index << 16 | sub << 8 | bit length.
 pub const fn map_entry(index: u16, sub: u8, bits: u8) -> u32 {
@@ -161,4 +193,22 @@ pub mod error_register {
     pub const COMMUNICATION: u8 = 0x10;
     pub const PROFILE: u8 = 0x20;
     pub const MANUFACTURER: u8 = 0x80;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::interpolation_period;
+
+    #[test]
+    fn interpolation_periods() {
+        assert_eq!(interpolation_period(2000), Some((2, -3))); // 500 Hz
+        assert_eq!(interpolation_period(4000), Some((4, -3))); // 250 Hz
+        assert_eq!(interpolation_period(1000), Some((1, -3)));
+        assert_eq!(interpolation_period(2500), Some((25, -4))); // 400 Hz
+        assert_eq!(interpolation_period(125), Some((125, -6))); // 8 kHz
+        assert_eq!(interpolation_period(255_000), Some((255, -3)));
+        assert_eq!(interpolation_period(300_000), Some((30, -2)));
+        assert_eq!(interpolation_period(3003), None); // 333 Hz
+        assert_eq!(interpolation_period(0), None);
+    }
 }

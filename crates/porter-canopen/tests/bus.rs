@@ -6,9 +6,10 @@ use common::{Bench, End, MS, Stepped};
 use porter_canopen::cia402::{State, cw};
 use porter_canopen::master::{
     BootFailure, ConfigureMode, MasterConfig, MasterEvent, NodePhase, QuickStopCause, ResetRefused,
+    VendorWrite,
 };
 use porter_canopen::od::{self, ObjAddr, emcy_code};
-use porter_canopen::sdo::{AbortCode, SdoRequest, decode_sdo_request};
+use porter_canopen::sdo::{AbortCode, SdoData, SdoRequest, decode_sdo_request};
 use porter_canopen::{
     Axis, BusEvent, CanFrame, DeviceNmt, Drive, DriveConfig, NodeId, PowerOnMapping,
     ProtocolParams, TorqueCommand, TpdoFault,
@@ -713,7 +714,10 @@ fn other_node_ids_and_scaling_work() {
     p.drives[2].node = n(12);
     p.imu.node = n(20);
     p.drives[2].rated_torque_mnm = 15_000;
-    let mut b = Bench::with(p, MasterConfig::default());
+    // 0x6072 is in ‰ of the rated torque: control's 12.06 N·m of 15 N·m.
+    let mut cfg = MasterConfig::default();
+    cfg.drives[2].max_torque_permille = Some(804);
+    let mut b = Bench::with(p, cfg);
     b.boot();
     b.command = Some(TorqueCommand {
         torque_nm: [0.5, 0.25, -12.06],
@@ -838,4 +842,189 @@ fn a_heartbeat_loss_before_the_first_enable_holds_the_enable_without_a_latch() {
         .expect("enabled once the heartbeat is back");
     assert!(b.has_event(|e| *e == MasterEvent::HeartbeatRestored { node: drive }));
     assert_eq!(b.master.quick_stop_cause(), None);
+}
+
+/// The SDO requests the master sent to `node`, in order.
+fn requests(b: &Bench, node: u8) -> Vec<SdoRequest> {
+    b.log
+        .iter()
+        .filter(|(_, src, f)| *src == End::Master && f.id() == 0x600 + u16::from(node))
+        .filter_map(|(_, _, f)| decode_sdo_request(f).ok().map(|(_, r)| r))
+        .collect()
+}
+
+#[test]
+fn the_master_reads_every_emulated_devices_name_by_segmented_upload() {
+    let mut b = Bench::new();
+    b.boot();
+    let name = |slot| b.master.device_name(slot).unwrap().unwrap().to_string();
+    for slot in 0..3 {
+        assert_eq!(name(slot), od::DRIVE_DEVICE_NAME);
+    }
+    assert_eq!(name(3), od::IMU_DEVICE_NAME);
+    for node in 1..=4 {
+        assert!(
+            b.has_event(|e| matches!(e,
+            MasterEvent::DeviceName { node: x, name: Ok(nm) } if *x == n(node) && !nm.truncated()))
+        );
+        // The first request of each boot: the initiate of 0x1008, then its segments with the
+        // toggle alternating (29 bytes: 5 segments; the IMU's 19: 3), then 0x1000 or the PDOs.
+        let r = requests(&b, node);
+        let segments = if node == 4 { 3 } else { 5 };
+        assert_eq!(
+            r[0],
+            SdoRequest::Upload {
+                addr: ObjAddr::new(od::DEVICE_NAME, 0)
+            }
+        );
+        for (k, req) in r[1..=segments].iter().enumerate() {
+            assert_eq!(*req, SdoRequest::UploadSegment { toggle: k % 2 == 1 });
+        }
+        assert!(
+            matches!(r[segments + 1], SdoRequest::Upload { addr } | SdoRequest::Download { addr, .. } if addr.index != od::DEVICE_NAME)
+        );
+    }
+    assert_eq!(b.master.counters().sdo_aborts, 0);
+}
+
+#[test]
+fn a_name_longer_than_the_masters_buffer_is_kept_truncated_and_the_drive_boots() {
+    let p = ProtocolParams::default();
+    let mut drives: Vec<Drive> = Axis::ALL
+        .iter()
+        .map(|&a| Drive::new(DriveConfig::from_params(&p, a)))
+        .collect();
+    let mut long = DriveConfig::from_params(&p, Axis::Posture);
+    long.device_name = "a vendor's drive with a name far longer than thirty-two bytes";
+    drives[2] = Drive::new(long);
+    let mut b = Bench::with_devices(p, MasterConfig::default(), drives);
+    b.boot();
+    let got = *b.master.device_name(2).unwrap().unwrap();
+    assert!(got.truncated());
+    assert_eq!(got.as_bytes(), &long.device_name.as_bytes()[..32]);
+    assert_eq!(got.announced_len(), Some(long.device_name.len() as u32));
+    // canio read 5 segments (35 bytes ≥ 32), then aborted the upload and went on.
+    let r = requests(&b, 3);
+    assert_eq!(
+        r[6],
+        SdoRequest::Abort {
+            addr: ObjAddr::new(od::DEVICE_NAME, 0),
+            code: AbortCode::OUT_OF_MEMORY
+        }
+    );
+    assert_eq!(
+        r[7],
+        SdoRequest::Upload {
+            addr: ObjAddr::new(od::DEVICE_TYPE, 0)
+        }
+    );
+    assert_eq!(b.drives[2].state(), State::OperationEnabled);
+}
+
+#[test]
+fn the_cst_objects_are_written_and_read_back() {
+    let mut b = Bench::new();
+    b.boot();
+    for (d, max) in b.drives.iter().zip([1000, 1000, 603]) {
+        let s = d.snapshot();
+        assert_eq!(s.interpolation_period, (2, -3), "2 ms SYNC");
+        assert_eq!(s.max_torque, max);
+        assert_eq!(s.torque_slope, porter_canopen::drive::NO_TORQUE_SLOPE);
+    }
+    // Written after the mode and before the safety objects.
+    let w = downloads(&b, 3);
+    let at = |index| w.iter().position(|&(i, _, _)| i == index).unwrap();
+    assert!(at(od::MODES_OF_OPERATION) < at(od::INTERPOLATION_TIME_PERIOD));
+    assert!(at(od::MAX_TORQUE) < at(od::QUICK_STOP_OPTION));
+    assert!(w.contains(&(od::MAX_TORQUE, 0, 603)));
+    // A drive asked for more than control's limit applies the limit.
+    b.command = Some(TorqueCommand {
+        torque_nm: [12.0, -11.0, 15.0],
+    });
+    b.run_for(10 * MS);
+    let applied: Vec<f64> = b.drives.iter().map(|d| d.applied_torque_nm()).collect();
+    assert_eq!(applied, [10.0, -10.0, 12.06]);
+    // A slope written and read back too, when configured.
+    let mut cfg = MasterConfig::default();
+    cfg.drives[1].torque_slope_permille_s = Some(250_000);
+    let mut b = Bench::with(ProtocolParams::default(), cfg);
+    b.boot();
+    assert_eq!(b.drives[1].snapshot().torque_slope, 250_000);
+}
+
+#[test]
+fn vendor_writes_go_last_and_a_missing_object_fails_the_boot_naming_it() {
+    let mut cfg = MasterConfig::default();
+    cfg.drives[0].vendor = vec![VendorWrite {
+        addr: ObjAddr::new(od::QUICK_STOP_DAMPING, 0),
+        data: SdoData::u16(2500),
+    }];
+    let mut b = Bench::with(ProtocolParams::default(), cfg.clone());
+    b.boot();
+    // Written after porter's objects (0x1017 is their last), then read back, then NMT start.
+    let r = requests(&b, 1);
+    let last = r.len() - 1;
+    assert_eq!(
+        r[last - 1..],
+        [
+            SdoRequest::Download {
+                addr: ObjAddr::new(od::QUICK_STOP_DAMPING, 0),
+                data: SdoData::u16(2500)
+            },
+            SdoRequest::Upload {
+                addr: ObjAddr::new(od::QUICK_STOP_DAMPING, 0)
+            }
+        ]
+    );
+    assert_eq!(
+        r[last - 2].addr(),
+        Some(ObjAddr::new(od::PRODUCER_HEARTBEAT_TIME, 0))
+    );
+    // The drive brakes with it: 2.5 N·m per rad/s.
+    b.velocity = [1.0, 0.0, 0.0];
+    b.master.request_quick_stop();
+    b.run_for(6 * MS);
+    assert_eq!(b.drives[0].applied_torque_nm(), -2.5);
+
+    // An object the drive does not have: 0x06020000, the boot of that drive fails with it.
+    cfg.drives[0].vendor.push(VendorWrite {
+        addr: ObjAddr::new(0x2345, 1),
+        data: SdoData::i8(-3),
+    });
+    let mut b = Bench::with(ProtocolParams::default(), cfg);
+    b.power_on();
+    b.run_for(300 * MS);
+    let st = b.master.status(b.now);
+    assert_eq!(st.nodes[0].phase, NodePhase::Failed);
+    let failure = BootFailure::SdoAbort {
+        addr: ObjAddr::new(0x2345, 1),
+        code: AbortCode::NO_OBJECT,
+    };
+    assert_eq!(st.nodes[0].failure, Some(failure));
+    assert!(b.has_event(|e| *e
+        == MasterEvent::BootFailed {
+            node: n(1),
+            failure
+        }));
+    assert_eq!(b.drives[0].snapshot().nmt, DeviceNmt::PreOperational);
+    assert!(!st.all_enabled);
+}
+
+#[test]
+fn boots_in_verify_mode() {
+    let cfg = MasterConfig {
+        configure: ConfigureMode::Verify,
+        ..MasterConfig::default()
+    };
+    let mut b = Bench::with(ProtocolParams::default(), cfg.clone());
+    let t = b.boot();
+    let mut b = Bench::with(ProtocolParams::default(), cfg);
+    b.dt = b.params.sync_period_ns();
+    let t_sync = b.boot();
+    eprintln!(
+        "verify mode: Operation enabled at {} µs, ticking every 2 ms at {} ms",
+        t / 1000,
+        t_sync / MS
+    );
+    assert!(t < 100 * MS && t_sync < 200 * MS);
 }

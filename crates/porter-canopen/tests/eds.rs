@@ -1,8 +1,8 @@
 //! `config/eds/*.eds` and the emulated devices cannot drift: each file is
 //! `porter_canopen::eds::generate`'s output, and every object the file describes, parsed with
 //! an INI parser of its own (rust-ini), is served by the emulated device by SDO as described
-//! (its length, default, access, PDO mappability), and the device serves no object the file
-//! does not list.
+//! (its length, default, access, PDO mappability; the strings by segmented upload), and the
+//! device serves no object the file does not list.
 //!
 //! Regenerate the files after a deliberate change with
 //! `PORTER_UPDATE_EDS=1 cargo test -p porter-canopen --test eds`.
@@ -13,7 +13,7 @@ use porter_canopen::frame::TxBuf;
 use porter_canopen::mapping::COB_ID_INVALID;
 use porter_canopen::od::{self, ObjAddr};
 use porter_canopen::sdo::{
-    AbortCode, SdoData, SdoRequest, SdoResponse, decode_sdo_response, encode_sdo_request,
+    AbortCode, SdoData, SdoRequest, SdoResponse, Segment, decode_sdo_response, encode_sdo_request,
 };
 use porter_canopen::{Axis, Drive, DriveConfig, Imu, ImuConfig, NmtCommand, ProtocolParams};
 
@@ -73,6 +73,40 @@ impl Dev {
         self.sdo(SdoRequest::Upload {
             addr: ObjAddr::new(index, sub),
         })
+    }
+
+    /// A whole upload, expedited or segmented (toggle alternating, to the last segment).
+    fn upload_bytes(&mut self, index: u16, sub: u8) -> Vec<u8> {
+        let size = match self.upload(index, sub) {
+            SdoResponse::Upload { data, .. } => return data.bytes().to_vec(),
+            SdoResponse::UploadSegmented { size, .. } => size,
+            r => panic!("{index:#06x}:{sub:02x}: upload {r:?}"),
+        };
+        let mut bytes = Vec::new();
+        let mut toggle = false;
+        loop {
+            match self.sdo(SdoRequest::UploadSegment { toggle }) {
+                SdoResponse::UploadSegment {
+                    toggle: t,
+                    last,
+                    data,
+                } => {
+                    assert_eq!(t, toggle, "{index:#06x}: toggle");
+                    bytes.extend_from_slice(data.bytes());
+                    if last {
+                        break;
+                    }
+                }
+                r => panic!("{index:#06x}:{sub:02x}: segment {r:?}"),
+            }
+            toggle = !toggle;
+        }
+        assert_eq!(
+            size,
+            Some(bytes.len() as u32),
+            "{index:#06x}: size indicated"
+        );
+        bytes
     }
 
     fn download(&mut self, index: u16, sub: u8, data: SdoData) -> SdoResponse {
@@ -166,10 +200,59 @@ fn entries(device: Device) -> Vec<Entry> {
 
 fn data(t: DataType, v: i64) -> SdoData {
     match t.bytes() {
-        1 => SdoData::u8(v as u8),
-        2 => SdoData::u16(v as u16),
+        Some(1) => SdoData::u8(v as u8),
+        Some(2) => SdoData::u16(v as u16),
         _ => SdoData::u32(v as u32),
     }
+}
+
+/// A VISIBLE_STRING object: its text is the default, it refuses an expedited and a segmented
+/// download, and it maps nowhere.
+fn check_string(dev: &mut Dev, e: &Entry, what: &str) {
+    let got = dev.upload_bytes(e.index, e.sub);
+    assert!(
+        got.iter().all(|c| (0x20..0x7F).contains(c)),
+        "{what}: visible"
+    );
+    if let Some(d) = &e.default {
+        assert_eq!(
+            String::from_utf8_lossy(&got),
+            d.as_str(),
+            "{what}: DefaultValue"
+        );
+    }
+    assert_eq!(e.access, "const", "{what}: AccessType");
+    let addr = ObjAddr::new(e.index, e.sub);
+    let ro = SdoResponse::Abort {
+        addr,
+        code: AbortCode::READ_ONLY,
+    };
+    assert_eq!(
+        dev.download(e.index, e.sub, SdoData::new(b"abcd")),
+        ro,
+        "{what}"
+    );
+    assert_eq!(
+        dev.sdo(SdoRequest::DownloadSegmented {
+            addr,
+            size: Some(got.len() as u32)
+        }),
+        ro,
+        "{what}: segmented download"
+    );
+    assert!(!e.pdo, "{what}: PDOMapping");
+    // The server is idle after the refusal: a segment now is a command out of place.
+    assert!(matches!(
+        dev.sdo(SdoRequest::DownloadSegment {
+            toggle: false,
+            last: true,
+            data: Segment::new(&got[..1]),
+        }),
+        SdoResponse::Abort {
+            code: AbortCode::BAD_COMMAND,
+            ..
+        }
+    ));
 }
 
 fn value(t: DataType, d: SdoData) -> i64 {
@@ -203,13 +286,19 @@ fn every_object_of_the_files_is_served_as_described() {
         let list = entries(device);
         let mut dev = Dev::new(device);
         let node = i64::from(dev.node().get());
+        let mut strings = 0;
         for e in &list {
             let what = format!("{device:?} {:#06x}:{:02x}", e.index, e.sub);
+            if e.data_type == DataType::VisibleString {
+                check_string(&mut dev, e, &what);
+                strings += 1;
+                continue;
+            }
             let got = match dev.upload(e.index, e.sub) {
                 SdoResponse::Upload { data, .. } => data,
                 r => panic!("{what}: upload {r:?}"),
             };
-            assert_eq!(got.len(), e.data_type.bytes(), "{what}: length");
+            assert_eq!(Some(got.len()), e.data_type.bytes(), "{what}: length");
             let current = value(e.data_type, got);
             if let Some(d) = &e.default {
                 let want = match d.strip_prefix("$NODEID+") {
@@ -266,7 +355,7 @@ fn every_object_of_the_files_is_served_as_described() {
                 dev.download(map, 0, SdoData::u8(0)),
                 SdoResponse::DownloadAck { .. }
             ));
-            let bits = 8 * u32::from(e.data_type.bytes());
+            let bits = 8 * u32::from(got.len());
             let entry = SdoData::u32(u32::from(e.index) << 16 | u32::from(e.sub) << 8 | bits);
             let r = dev.download(map, 1, entry);
             if e.pdo {
@@ -287,10 +376,12 @@ fn every_object_of_the_files_is_served_as_described() {
             dev.reset_communication();
         }
         println!(
-            "{device:?}: {} objects of {} served as described",
+            "{device:?}: {} objects of {} served as described ({strings} strings by segmented \
+             upload)",
             list.len(),
             device.file_name()
         );
+        assert_eq!(strings, 3, "0x1008, 0x1009, 0x100A");
     }
 }
 

@@ -1,10 +1,11 @@
 //! The cyclic path allocates nothing: after the boot, a second of 500 Hz operation (master,
 //! three drives and the IMU exchanging frames through fixed buffers) makes zero heap
-//! allocations. One test in this binary, so no other test thread allocates meanwhile.
+//! allocations, and so does a boot of the whole bus after start-up (segmented name uploads
+//! included). One test in this binary, so no other test thread allocates meanwhile.
 
 use porter_topics::testing::CountingAlloc;
 
-use porter_canopen::master::{Master, MasterConfig};
+use porter_canopen::master::{Master, MasterConfig, NodePhase};
 use porter_canopen::{
     ActualValues, Axis, Drive, DriveConfig, FrameBuf, Imu, ImuConfig, ImuMeasurement,
     ProtocolParams, RxEvent, TorqueCommand, TxBuf,
@@ -118,4 +119,25 @@ fn cyclic_path_does_not_allocate() {
     assert_eq!(allocs, 0, "heap allocations in 1 s of cyclic operation");
     assert_eq!(rig.complete - complete, 500);
     assert!(rig.master.all_enabled());
+
+    // The bus booted again (as after a bus-off): the SDO configuration, the segmented upload
+    // of each node's name included, allocates nothing either.
+    let before = GLOBAL.allocations();
+    rig.master.reboot(rig.now);
+    let configured = |rig: &Rig| {
+        let st = rig.master.status(rig.now);
+        st.nodes.iter().all(|n| n.phase == NodePhase::Operational)
+    };
+    let mut steps = 0;
+    while steps < 1000 && (steps < 2 || !configured(&rig)) {
+        rig.step(1_000_000, &cmd);
+        steps += 1;
+    }
+    assert!(configured(&rig), "booted again");
+    assert!(rig.master.device_name(0).unwrap().is_ok());
+    assert_eq!(
+        GLOBAL.allocations() - before,
+        0,
+        "heap allocations in a boot after start-up"
+    );
 }

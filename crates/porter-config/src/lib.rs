@@ -479,6 +479,162 @@ pub struct CanDrive {
     /// such check.
     #[serde(default)]
     pub eds: Option<PathBuf>,
+    /// Write 0x60C2 interpolation time period = the SYNC period (1 / `can.control_rate_hz`),
+    /// and read it back. Absent or false: not written (a drive without the object).
+    #[serde(default)]
+    pub interpolation_period: bool,
+    /// Write 0x6072 max torque [N·m] (sent in per mille of `rated_torque_nm`), and read it
+    /// back. Absent: not written.
+    #[serde(default)]
+    pub max_torque_nm: Option<f64>,
+    /// Write 0x6087 torque slope [N·m/s] (sent in per mille of `rated_torque_nm` per second),
+    /// and read it back. Absent: not written.
+    #[serde(default)]
+    pub torque_slope_nm_s: Option<f64>,
+    /// The vendor's objects canio writes, in this order, after porter's own and before NMT
+    /// start, each read back (`[[can.wheel_left.sdo]]`, docs/can-protocol.md).
+    #[serde(default)]
+    pub sdo: Vec<SdoWrite>,
+}
+
+/// One SDO write of a vendor's object at boot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SdoWrite {
+    /// Object index, 0x1000 … 0x9FFF.
+    pub index: u16,
+    pub sub: u8,
+    /// The object's data type, as the drive's manual or EDS gives it.
+    #[serde(rename = "type")]
+    pub data_type: SdoType,
+    /// Within the type's range (TOML integers: `500`, `-3`, `0x1F`).
+    pub value: i64,
+}
+
+/// The data types a vendor write may have (CiA 301's basic integer types).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SdoType {
+    U8,
+    U16,
+    U32,
+    I8,
+    I16,
+    I32,
+}
+
+impl SdoType {
+    pub const fn name(self) -> &'static str {
+        match self {
+            SdoType::U8 => "u8",
+            SdoType::U16 => "u16",
+            SdoType::U32 => "u32",
+            SdoType::I8 => "i8",
+            SdoType::I16 => "i16",
+            SdoType::I32 => "i32",
+        }
+    }
+
+    /// Length in bytes.
+    pub const fn bytes(self) -> u8 {
+        match self {
+            SdoType::U8 | SdoType::I8 => 1,
+            SdoType::U16 | SdoType::I16 => 2,
+            SdoType::U32 | SdoType::I32 => 4,
+        }
+    }
+
+    /// The values of the type, inclusive.
+    pub const fn range(self) -> (i64, i64) {
+        match self {
+            SdoType::U8 => (0, u8::MAX as i64),
+            SdoType::U16 => (0, u16::MAX as i64),
+            SdoType::U32 => (0, u32::MAX as i64),
+            SdoType::I8 => (i8::MIN as i64, i8::MAX as i64),
+            SdoType::I16 => (i16::MIN as i64, i16::MAX as i64),
+            SdoType::I32 => (i32::MIN as i64, i32::MAX as i64),
+        }
+    }
+}
+
+/// The objects of a drive porter itself configures, checks or exchanges (docs/can-protocol.md,
+/// "Boot", "PDO mapping"), which a vendor write (`[[can.<drive>.sdo]]`) must not touch, and
+/// what porter does with each; besides, the PDO parameters 0x1400 … 0x1BFF. porter-canopen's
+/// tests keep the list equal to what its boot sequence and PDOs use.
+pub const PORTER_DRIVE_OBJECTS: &[(u16, &str)] = &[
+    (0x1000, "device type: canio's boot checks it"),
+    (0x1008, "manufacturer device name: canio's boot reads it"),
+    (0x1016, "consumer heartbeat time: canio's boot writes it"),
+    (0x1017, "producer heartbeat time: canio's boot writes it"),
+    (0x1029, "error behaviour: canio's boot writes it"),
+    (
+        0x6007,
+        "abort connection option code: canio's boot writes it",
+    ),
+    (0x6040, "controlword: porter's RPDO carries it"),
+    (0x6041, "statusword: porter's TPDO carries it"),
+    (0x605A, "quick stop option code: canio's boot writes it"),
+    (0x6060, "modes of operation: canio's boot writes it"),
+    (0x6061, "modes of operation display: canio's boot checks it"),
+    (0x6064, "position actual value: porter's TPDO carries it"),
+    (0x606C, "velocity actual value: porter's TPDO carries it"),
+    (0x6071, "target torque: porter's RPDO carries it"),
+    (
+        0x6072,
+        "max torque: set it with max_torque_nm of the same table",
+    ),
+    (0x6076, "motor rated torque: canio's boot checks it"),
+    (0x6077, "torque actual value: porter's TPDO carries it"),
+    (
+        0x6087,
+        "torque slope: set it with torque_slope_nm_s of the same table",
+    ),
+    (
+        0x608F,
+        "position encoder resolution: canio's boot checks it",
+    ),
+    (
+        0x60C2,
+        "interpolation time period: set it with interpolation_period of the same table",
+    ),
+];
+
+/// Why a vendor write may not touch object `index` of a drive (see [`PORTER_DRIVE_OBJECTS`]);
+/// `None` for an object porter leaves alone.
+pub fn porter_drive_object(index: u16) -> Option<&'static str> {
+    if (0x1400..=0x1BFF).contains(&index) {
+        return Some("a PDO parameter: canio owns the PDO layout");
+    }
+    PORTER_DRIVE_OBJECTS
+        .iter()
+        .find(|(i, _)| *i == index)
+        .map(|(_, why)| *why)
+}
+
+/// A period of `period_us` µs as CiA 402's interpolation time period 0x60C2 holds it: (value,
+/// index) with period = value × 10^index s and value ≤ 255; in ms (index −3) when the period is
+/// whole milliseconds, else the finest unit down to µs (−4 … −6), else coarser (−2 … 0).
+/// `None` when no unit represents it exactly (e.g. 3003 µs).
+pub const fn interpolation_time_period(period_us: u32) -> Option<(u8, i8)> {
+    // (index, µs per unit)
+    const UNITS: [(i8, u32); 7] = [
+        (-3, 1_000),
+        (-4, 100),
+        (-5, 10),
+        (-6, 1),
+        (-2, 10_000),
+        (-1, 100_000),
+        (0, 1_000_000),
+    ];
+    let mut i = 0;
+    while i < UNITS.len() {
+        let (index, unit) = UNITS[i];
+        if period_us > 0 && period_us.is_multiple_of(unit) && period_us / unit <= 255 {
+            return Some(((period_us / unit) as u8, index));
+        }
+        i += 1;
+    }
+    None
 }
 
 /// The IMU node.
@@ -1161,6 +1317,83 @@ impl Config {
         v.positive(&format!("{wk}.delta_omega_ref"), w.delta_omega_ref);
     }
 
+    /// The optional CST objects and the vendor writes of `[can.<name>]`.
+    fn validate_drive_setup(&self, v: &mut Validator, name: &str, d: &CanDrive) {
+        if d.interpolation_period {
+            let us = self.sync_period_us();
+            v.check(
+                &format!("can.{name}.interpolation_period"),
+                interpolation_time_period(us).is_some(),
+                || {
+                    format!(
+                        "the SYNC period {us} µs (can.control_rate_hz = {}) has no exact form \
+                         value × 10^index s with value <= 255 for 0x60C2",
+                        self.can.control_rate_hz
+                    )
+                },
+            );
+        }
+        // Per mille of the rated torque, as the drive takes them.
+        let permille = |x: f64| x / d.rated_torque_nm * 1000.0;
+        if let Some(t) = d.max_torque_nm {
+            let key = format!("can.{name}.max_torque_nm");
+            v.positive(&key, t);
+            v.check(&key, permille(t).round() <= f64::from(u16::MAX), || {
+                format!(
+                    "0x6072 holds at most 65535 per mille of can.{name}.rated_torque_nm = {} N·m, \
+                     got {t} N·m",
+                    d.rated_torque_nm
+                )
+            });
+        }
+        if let Some(t) = d.torque_slope_nm_s {
+            let key = format!("can.{name}.torque_slope_nm_s");
+            v.positive(&key, t);
+            v.check(
+                &key,
+                permille(t).round() >= 1.0 && permille(t).round() <= f64::from(u32::MAX),
+                || {
+                    format!(
+                        "0x6087 holds 1 … 4294967295 per mille of can.{name}.rated_torque_nm = {} \
+                         N·m per second, got {t} N·m/s",
+                        d.rated_torque_nm
+                    )
+                },
+            );
+        }
+        for (k, w) in d.sdo.iter().enumerate() {
+            let key = format!("can.{name}.sdo[{k}]");
+            v.check(
+                &format!("{key}.index"),
+                (0x1000..=0x9FFF).contains(&w.index),
+                || {
+                    format!(
+                        "must be an object of the communication (0x1000 … 0x1FFF), manufacturer \
+                         (0x2000 … 0x5FFF) or device profile (0x6000 … 0x9FFF) area, got {:#06x}",
+                        w.index
+                    )
+                },
+            );
+            if let Some(why) = porter_drive_object(w.index) {
+                v.check(&format!("{key}.index"), false, || {
+                    format!("{:#06x} is porter's own: {why}", w.index)
+                });
+            }
+            let (lo, hi) = w.data_type.range();
+            v.check(
+                &format!("{key}.value"),
+                (lo..=hi).contains(&w.value),
+                || {
+                    format!(
+                        "must fit type = \"{}\" ({lo} … {hi}), got {}",
+                        w.data_type.name(),
+                        w.value
+                    )
+                },
+            );
+        }
+    }
+
     fn validate_can(&self, v: &mut Validator) {
         let c = &self.can;
         v.check(
@@ -1228,6 +1461,7 @@ impl Config {
                 d.counts_per_rev > 0,
                 || "must be > 0".into(),
             );
+            self.validate_drive_setup(v, name, d);
         }
         // The MPC's torque bound must be reachable by the posture drive.
         v.check(

@@ -1,6 +1,7 @@
 //! Random mutations of the shipped porter.toml never panic the parser, and its errors name
 //! the key: a value of the wrong type or a NaN/inf at a known key is reported at that key, a
-//! deleted key at its table as `missing field`, an unknown key at its own path as
+//! deleted key at its table as `missing field` (but a drive's optional keys, [`OPTIONAL`], whose
+//! absence is valid), an unknown key at its own path as
 //! `unknown field`. Cut-short
 //! and byte-mutated text only has to give an error that renders and names a key.
 //!
@@ -11,6 +12,10 @@ use std::path::{Path, PathBuf};
 
 use porter_config::{Config, ConfigError};
 use proptest::prelude::*;
+
+/// The keys of `[can.<drive>]` that may be left out (a drive without the CST object:
+/// docs/can-protocol.md, "Boot").
+const OPTIONAL: [&str; 3] = ["interpolation_period", "max_torque_nm", "torque_slope_nm_s"];
 
 fn shipped_path() -> PathBuf {
     PathBuf::from(porter_config::SHIPPED_CONFIG)
@@ -243,6 +248,10 @@ proptest! {
         let text = format!("{}{}", &t[..leaf.line.start], &t[leaf.line.end..]);
         let r = parse(&text);
         check_any(&r)?;
+        if leaf.table.starts_with("can.") && OPTIONAL.contains(&leaf.key.as_str()) {
+            prop_assert!(r.is_ok(), "{} is optional: {:?}", leaf.path, r.err());
+            return Ok(());
+        }
         let e = r.expect_err("every key is required");
         prop_assert_eq!(e.key(), leaf.table.as_str(), "{}", e);
         let missing = format!("missing field `{}`", leaf.key);

@@ -379,3 +379,190 @@ fn can_configure_is_write_or_verify() {
     assert_eq!(e.key(), "can.configure");
     assert!(e.to_string().contains("unknown variant `check`"), "{e}");
 }
+
+/// The shipped text with `extra` inserted right before the `[can.wheel_right]` table (so it
+/// belongs to `[can.wheel_left]`, or is a `[[can.wheel_left.sdo]]` table of its own).
+fn with_wheel_left(extra: &str) -> String {
+    let text = shipped_text();
+    let at = text.find("[can.wheel_right]").unwrap();
+    format!("{}{extra}\n{}", &text[..at], &text[at..])
+}
+
+#[test]
+fn the_drives_cst_objects_are_optional_keys() {
+    let cfg = Config::load(&shipped_path()).unwrap();
+    let c = &cfg.can;
+    assert!(c.wheel_left.interpolation_period && c.posture.interpolation_period);
+    assert_eq!(c.wheel_left.max_torque_nm, Some(10.0));
+    assert_eq!(c.posture.max_torque_nm, Some(12.06));
+    assert_eq!(c.wheel_left.torque_slope_nm_s, None);
+    assert!(c.wheel_left.sdo.is_empty());
+    // A drive without them: nothing written.
+    let text = in_table(
+        &shipped_text(),
+        "[can.wheel_right]",
+        "interpolation_period",
+        "",
+    );
+    let text = in_table(&text, "[can.wheel_right]", "max_torque_nm", "");
+    let cfg = Config::from_toml_str(&text, Path::new("test.toml")).unwrap();
+    assert!(!cfg.can.wheel_right.interpolation_period);
+    assert_eq!(cfg.can.wheel_right.max_torque_nm, None);
+    let slope = in_table(
+        &shipped_text(),
+        "[can.posture]",
+        "max_torque_nm",
+        "torque_slope_nm_s = 400.0",
+    );
+    let cfg = Config::from_toml_str(&slope, Path::new("test.toml")).unwrap();
+    assert_eq!(cfg.can.posture.torque_slope_nm_s, Some(400.0));
+    for (line, key, why) in [
+        ("max_torque_nm = 0.0", "max_torque_nm", "must be > 0"),
+        (
+            "max_torque_nm = 700.0",
+            "max_torque_nm",
+            "at most 65535 per mille",
+        ),
+        (
+            "torque_slope_nm_s = -5.0",
+            "torque_slope_nm_s",
+            "must be > 0",
+        ),
+        (
+            "torque_slope_nm_s = 0.0001",
+            "torque_slope_nm_s",
+            "1 … 4294967295",
+        ),
+    ] {
+        let e = err_of(&in_table(
+            &shipped_text(),
+            "[can.wheel_left]",
+            "max_torque_nm",
+            line,
+        ));
+        assert_eq!(e.key(), format!("can.wheel_left.{key}"), "{line}");
+        assert!(e.to_string().contains(why), "{e}");
+    }
+    let e = err_of(&in_table(
+        &shipped_text(),
+        "[can.posture]",
+        "interpolation_period",
+        "interpolation_period = 1",
+    ));
+    assert_eq!(e.key(), "can.posture.interpolation_period");
+    // A SYNC period of 3003 µs has no exact 0x60C2 form.
+    let e = err_of(&with_line(
+        "control_rate_hz",
+        &format!("control_rate_hz = {}", 1e6 / 3003.0),
+    ));
+    assert_eq!(e.key(), "can.wheel_left.interpolation_period", "{e}");
+    assert!(e.to_string().contains("the SYNC period 3003 µs"), "{e}");
+}
+
+#[test]
+fn vendor_writes_are_a_table_per_write_checked_with_their_key_paths() {
+    let two = "[[can.wheel_left.sdo]]\nindex = 0x2000\nsub = 0\ntype = \"u16\"\nvalue = 1500\n\
+               [[can.wheel_left.sdo]]\nindex = 0x3001\nsub = 2\ntype = \"i8\"\nvalue = -3\n";
+    let cfg = Config::from_toml_str(&with_wheel_left(two), Path::new("test.toml")).unwrap();
+    let sdo = &cfg.can.wheel_left.sdo;
+    assert_eq!(sdo.len(), 2);
+    assert_eq!(
+        (sdo[0].index, sdo[0].sub, sdo[0].data_type, sdo[0].value),
+        (0x2000, 0, porter_config::SdoType::U16, 1500)
+    );
+    assert_eq!((sdo[1].index, sdo[1].value), (0x3001, -3));
+    assert!(cfg.can.wheel_right.sdo.is_empty());
+    // The same as an inline array in the drive's table.
+    let inline = in_table(
+        &shipped_text(),
+        "[can.wheel_left]",
+        "max_torque_nm",
+        "max_torque_nm = 10.0\nsdo = [{ index = 0x2000, sub = 0, type = \"u16\", value = 1500 }]",
+    );
+    let cfg = Config::from_toml_str(&inline, Path::new("test.toml")).unwrap();
+    assert_eq!(cfg.can.wheel_left.sdo[0].value, 1500);
+
+    let one = |index: &str, sub: &str, ty: &str, value: &str| {
+        with_wheel_left(&format!(
+            "[[can.wheel_left.sdo]]\nindex = {index}\nsub = {sub}\ntype = {ty}\nvalue = {value}\n"
+        ))
+    };
+    for (text, key, why) in [
+        (
+            one("0x2000", "0", "\"u8\"", "300"),
+            "can.wheel_left.sdo[0].value",
+            "must fit type = \"u8\" (0 … 255), got 300",
+        ),
+        (
+            one("0x2000", "0", "\"u16\"", "-1"),
+            "can.wheel_left.sdo[0].value",
+            "(0 … 65535), got -1",
+        ),
+        (
+            one("0x2000", "0", "\"i8\"", "-129"),
+            "can.wheel_left.sdo[0].value",
+            "(-128 … 127)",
+        ),
+        (
+            one("0x2000", "0", "\"i32\"", "0x80000000"),
+            "can.wheel_left.sdo[0].value",
+            "got 2147483648",
+        ),
+        (
+            one("0x0005", "0", "\"u8\"", "1"),
+            "can.wheel_left.sdo[0].index",
+            "got 0x0005",
+        ),
+        (
+            one("0xA000", "0", "\"u8\"", "1"),
+            "can.wheel_left.sdo[0].index",
+            "device profile (0x6000 … 0x9FFF) area, got 0xa000",
+        ),
+        (
+            one("0x6060", "0", "\"i8\"", "10"),
+            "can.wheel_left.sdo[0].index",
+            "0x6060 is porter's own: modes of operation: canio's boot writes it",
+        ),
+        (
+            one("0x6072", "0", "\"u16\"", "500"),
+            "can.wheel_left.sdo[0].index",
+            "set it with max_torque_nm of the same table",
+        ),
+        (
+            one("0x1A03", "1", "\"u32\"", "0"),
+            "can.wheel_left.sdo[0].index",
+            "a PDO parameter",
+        ),
+        (
+            one("0x2000", "256", "\"u8\"", "1"),
+            "can.wheel_left.sdo[0].sub",
+            "u8",
+        ),
+        (
+            one("0x2000", "0", "\"u64\"", "1"),
+            "can.wheel_left.sdo[0].type",
+            "unknown variant `u64`",
+        ),
+        (
+            with_wheel_left("[[can.wheel_left.sdo]]\nindex = 0x2000\nsub = 0\ntype = \"u8\"\n"),
+            "can.wheel_left.sdo[0]",
+            "missing field `value`",
+        ),
+        (
+            with_wheel_left(
+                "[[can.wheel_left.sdo]]\nindex = 0x2000\nsubindex = 0\nsub = 0\ntype = \"u8\"\nvalue = 1\n",
+            ),
+            "can.wheel_left.sdo[0].subindex",
+            "unknown field `subindex`",
+        ),
+    ] {
+        let e = err_of(&text);
+        assert_eq!(e.key(), key, "{e}");
+        assert!(e.to_string().contains(why), "{e}");
+    }
+    // The second entry is named by its position.
+    let e = err_of(&with_wheel_left(&format!(
+        "{two}[[can.wheel_left.sdo]]\nindex = 0x2001\nsub = 0\ntype = \"u8\"\nvalue = 256\n"
+    )));
+    assert_eq!(e.key(), "can.wheel_left.sdo[2].value");
+}

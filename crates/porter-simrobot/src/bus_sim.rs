@@ -10,6 +10,8 @@
 //!   ([`RobotPlant::encoder`]: the stators sit on the base);
 //! - posture drive: torque τ → the roll joint of (27); position / velocity actual = θ / θ̇;
 //! - torque actual = what the drive applies at that instant ([`Drive::applied_torque_nm`]);
+//!   each plant step takes its torques from [`Drive::step_torque`], so a drive's torque slope
+//!   0x6087 ramps them step by step (and its max torque 0x6072 limits them);
 //! - IMU: [`RobotPlant::imu`] (body rate and specific force at the roll axis);
 //! - every measurement gets the noise and biases of `[plant.sensors]` ([`SensorModel`]) before
 //!   the devices quantise it into their TPDOs (counts, ‰ of the rated torque, the IMU's LSBs).
@@ -204,7 +206,7 @@ impl SimulatedRobot {
             self.plant_ns += skip;
         }
         while self.plant_ns + self.step_ns <= now_ns {
-            let u = self.applied_torques();
+            let u = self.step_torques();
             self.plant.step(&u, self.step_s);
             self.plant_ns += self.step_ns;
             steps += 1;
@@ -267,6 +269,18 @@ impl SimulatedRobot {
                     t => imu.set_tpdo_fault(tpdo(t).unwrap_or_default()),
                 }
             }
+        }
+    }
+
+    /// The torques the drives apply during the next plant step (their torque ramps advance
+    /// by one step).
+    fn step_torques(&mut self) -> PlantTorques {
+        let dt = self.step_s;
+        let mut t = |a: Axis| self.drives[a.index()].step_torque(dt);
+        PlantTorques {
+            wheel_left: t(Axis::WheelLeft),
+            wheel_right: t(Axis::WheelRight),
+            posture: t(Axis::Posture),
         }
     }
 

@@ -295,24 +295,25 @@ fn posture_torque_minus_h_m_g_sin_theta_holds_the_roll_and_zero_lets_it_fall() {
 
 #[test]
 fn imu_reports_the_turn_through_the_bus() {
-    // A steady level turn, set on the plant: φ̇ = 12, 20 rad/s (v = 1.6 m/s, ω = 2 rad/s), the
-    // wheels' torques b φ̇ (0.6, 1.0 N·m: the friction; ψ = 0 is then an equilibrium) and the
-    // roll held upright against v·ω by τ = −h M v ω (quantised to the posture drive's ‰).
+    // A steady level turn, set on the plant: φ̇ = 12, 16 rad/s (v = 1.4 m/s, ω = 1 rad/s), the
+    // wheels' torques b φ̇ (0.6, 0.8 N·m: the friction; ψ = 0 is then an equilibrium) and the
+    // roll held upright against v·ω by τ = −h M v ω = −7.7 N·m (quantised to the posture
+    // drive's ‰; within its max torque 0x6072, 12.06 N·m as shipped).
     let mut r = Rig::ideal(&[]);
     r.boot();
     let rb = r.cfg.robot;
     r.command = Some(TorqueCommand {
-        torque_nm: [0.6, 1.0, -rb.h * rb.m * 3.2],
+        torque_nm: [0.6, 0.8, -rb.h * rb.m * 1.4],
     });
     r.run_until(10 * MS, |r| {
-        r.robot.drive(Axis::WheelRight).applied_torque_nm() == 1.0
+        (r.robot.drive(Axis::WheelRight).applied_torque_nm() - 0.8).abs() < 1e-9
     })
     .expect("the drives apply the command");
     {
         let p = r.robot.plant_mut();
         p.state = porter_model::plant::PlantState {
             phi_dot_left: 12.0,
-            phi_dot_right: 20.0,
+            phi_dot_right: 16.0,
             ..Default::default()
         };
     }
@@ -321,7 +322,7 @@ fn imu_reports_the_turn_through_the_bus() {
     let st = r.robot.plant().state;
     let (v, w) = r.robot.plant().current_v_omega();
     assert!(
-        (w - 2.0).abs() < 1e-9 && (v - 1.6).abs() < 1e-9,
+        (w - 1.0).abs() < 1e-9 && (v - 1.4).abs() < 1e-9,
         "v {v}, ω {w}"
     );
     assert!(st.pitch.abs() < 1e-9 && st.theta.abs() < 1e-4, "{st:?}");
@@ -329,8 +330,8 @@ fn imu_reports_the_turn_through_the_bus() {
     let (s, c) = st.theta.sin_cos();
     let want_z = -s * st.pitch_rate + c * w * st.pitch.cos();
     assert!((truth.rate[2] - want_z).abs() < 1e-12);
-    assert!((truth.accel[1] - 3.2).abs() < 1e-3 && (truth.accel[2] - rb.g).abs() < 1e-3);
-    assert!((r.robot.plant().lateral_accel() - 3.2).abs() < 1e-9);
+    assert!((truth.accel[1] - 1.4).abs() < 1e-3 && (truth.accel[2] - rb.g).abs() < 1e-3);
+    assert!((r.robot.plant().lateral_accel() - 1.4).abs() < 1e-9);
     let cy = *r.master.cycle();
     let (rl, al) = (r.params.imu.rate_lsb_rad_s, r.params.imu.accel_lsb_m_s2);
     for k in 0..3 {
@@ -350,11 +351,11 @@ fn imu_reports_the_turn_through_the_bus() {
     // The truth topic's payload: q_y by (3) = −vω (h + r)/g at θ = θ̈ ≈ 0.
     let t = r.robot.truth();
     assert!(
-        (t.q_y + 3.2 * (rb.h + rb.r) / rb.g).abs() < 1e-3,
+        (t.q_y + 1.4 * (rb.h + rb.r) / rb.g).abs() < 1e-3,
         "{}",
         t.q_y
     );
-    assert_eq!(t.wheel_torque, [0.6, 1.0]);
+    assert!((t.wheel_torque[0] - 0.6).abs() < 1e-9 && (t.wheel_torque[1] - 0.8).abs() < 1e-9);
     assert_eq!(t.tipped, 0);
 }
 
@@ -645,4 +646,32 @@ fn drives_quick_stop_on_their_own_when_only_the_master_heartbeat_stops() {
         r.master.quick_stop_cause(),
         Some(QuickStopCause::DriveStopped(_))
     ));
+}
+
+#[test]
+fn the_drives_max_torque_and_torque_slope_act_in_the_plant_step() {
+    // The shipped 0x6072: a posture command beyond control's 12.06 N·m reaches the plant as
+    // 12.06 N·m. With a torque slope of 1000 N·m/s (50000 ‰/s of 20 N·m) configured, a step of
+    // the command reaches the plant at 1 N·m per 1 ms plant step.
+    let mut cfg = common::ideal_sensors(common::config());
+    cfg.can.posture.torque_slope_nm_s = Some(1000.0);
+    let mut r = Rig::with_config(cfg, &[]);
+    r.boot();
+    assert_eq!(r.robot.drive(Axis::Posture).snapshot().torque_slope, 50_000);
+    r.command = Some(TorqueCommand {
+        torque_nm: [0.0, 0.0, 15.0],
+    });
+    let mut applied = Vec::new();
+    for _ in 0..20 {
+        r.step();
+        applied.push(r.robot.truth().tau);
+    }
+    // From 0: +1 N·m a plant step once the RPDO of the new command took effect, then held at
+    // the max torque.
+    let first = applied.iter().position(|&t| t > 0.0).unwrap();
+    for (k, t) in applied[first..].iter().enumerate() {
+        let want = (k as f64 + 1.0).min(12.06);
+        assert!((t - want).abs() < 1e-9, "step {k}: {t} (all {applied:?})");
+    }
+    assert_eq!(*applied.last().unwrap(), 12.06);
 }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use porter_canopen::od::emcy_code;
+use porter_canopen::od::{self, emcy_code};
 use porter_canopen::pdo::{decode_drive_rpdo1, decode_drive_tpdo1};
 use porter_canopen::{CanFrame, cia402};
 use porter_e2e::*;
@@ -242,6 +242,23 @@ fn nodes_enable_within_one_second_and_sync_keeps_its_period() {
         "boot: all drives Operation enabled {boot_ms:.1} ms after canio was spawned ({first_frame:?} ms after its first frame)"
     );
     assert!(boot_ms <= 1000.0, "took {boot_ms:.1} ms; {}", st.logs());
+    // Each node's 0x1008, read by segmented upload at its boot, logged with its node id.
+    let log = st.canio().log_text();
+    for (node, name) in [
+        (1, od::DRIVE_DEVICE_NAME),
+        (2, od::DRIVE_DEVICE_NAME),
+        (3, od::DRIVE_DEVICE_NAME),
+        (4, od::IMU_DEVICE_NAME),
+    ] {
+        assert!(
+            log.lines().any(|l| l.contains("device name (0x1008)")
+                && l.contains(&format!("node={node} "))
+                && l.contains(&format!("name={name} "))
+                && l.contains("truncated=false")),
+            "no device name of node {node} logged; {}",
+            st.logs()
+        );
+    }
 
     // The DriveStatus topic agrees.
     let node = IpcNode::open(process::STATUS, st.root.config()).unwrap();

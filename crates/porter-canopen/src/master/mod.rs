@@ -51,8 +51,44 @@ pub const IMU_SLOT: usize = 3;
 /// Capacity of the event queue; older events are kept, newer ones counted as dropped.
 pub const EVENT_CAPACITY: usize = 64;
 
-/// Master timing and policy (what only canio needs to know).
+/// What canio's boot writes to a drive beyond porter's PDO layout, mode and safety objects
+/// (`[can.wheel_left]` … of porter.toml): the optional CST objects, each written then read
+/// back, and the vendor's objects.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct DriveSetup {
+    /// Write 0x60C2 interpolation time period = the SYNC period
+    /// (`ProtocolParams::sync_period_us`, [`od::interpolation_period`]).
+    pub interpolation_period: bool,
+    /// 0x6072 max torque, ‰ of the rated torque.
+    pub max_torque_permille: Option<u16>,
+    /// 0x6087 torque slope, ‰ of the rated torque per second.
+    pub torque_slope_permille_s: Option<u32>,
+    /// Vendor objects, written in this order after porter's own objects (before NMT start),
+    /// each read back.
+    pub vendor: Vec<VendorWrite>,
+}
+
+/// One write of a vendor's object (`[[can.<drive>.sdo]]`): the value with its type's length.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct VendorWrite {
+    pub addr: ObjAddr,
+    pub data: SdoData,
+}
+
+/// The shipped drives' setup (config/porter.toml): 0x60C2 = the SYNC period and 0x6072 =
+/// control's own torque limits (10 N·m of the wheels' 10 N·m, 12.06 N·m of the posture
+/// drive's 20 N·m), no torque slope, no vendor objects.
+fn shipped_drive_setup(max_torque_permille: u16) -> DriveSetup {
+    DriveSetup {
+        interpolation_period: true,
+        max_torque_permille: Some(max_torque_permille),
+        torque_slope_permille_s: None,
+        vendor: Vec::new(),
+    }
+}
+
+/// Master timing and policy (what only canio needs to know).
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MasterConfig {
     /// How long a node may stay silent before it gets an NMT reset communication (and again
     /// after each reset).
@@ -76,6 +112,8 @@ pub struct MasterConfig {
     pub fault_reset_timeout_cycles: u32,
     /// Whether the boot writes each node's PDO parameters or only verifies them.
     pub configure: ConfigureMode,
+    /// What the boot writes to each drive besides (indexed by [`Axis::index`]).
+    pub drives: [DriveSetup; 3],
 }
 
 impl Default for MasterConfig {
@@ -90,6 +128,11 @@ impl Default for MasterConfig {
             tpdo_missing_cycles: 5,
             fault_reset_timeout_cycles: 50,
             configure: ConfigureMode::Write,
+            drives: [
+                shipped_drive_setup(1000),
+                shipped_drive_setup(1000),
+                shipped_drive_setup(603),
+            ],
         }
     }
 }
@@ -111,7 +154,14 @@ struct NodeCtx {
     steps: Vec<SdoStep>,
     step: usize,
     attempts: u8,
+    /// The object of the request in flight (an initiate, or a segment of its upload).
     outstanding: Option<ObjAddr>,
+    /// A segmented upload past its initiate: the toggle of the next segment, the bytes so far.
+    upload: Option<Upload>,
+    /// A request to send at the next tick: the next segment request, or an abort.
+    next: Option<SdoRequest>,
+    /// 0x1008 as this boot read it (`None` before).
+    name: Option<Result<DeviceName, AbortCode>>,
     sdo_deadline_ns: u64,
     bootup_deadline_ns: u64,
     last_reset_ns: Option<u64>,
@@ -145,6 +195,9 @@ impl NodeCtx {
             step: 0,
             attempts: 0,
             outstanding: None,
+            upload: None,
+            next: None,
+            name: None,
             sdo_deadline_ns: 0,
             bootup_deadline_ns: u64::MAX,
             last_reset_ns: None,
@@ -201,6 +254,9 @@ impl NodeCtx {
         self.step = 0;
         self.attempts = 0;
         self.outstanding = None;
+        self.upload = None;
+        self.next = None;
+        self.name = None;
         self.failure = None;
         self.send_start = false;
         self.fault_reset = FaultReset::Idle;
@@ -209,6 +265,16 @@ impl NodeCtx {
         self.tpdo_lost = false;
         self.hb_lost = false;
     }
+}
+
+/// A segmented upload in progress (the name read of the boot).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Upload {
+    /// The toggle bit the next segment must carry.
+    toggle: bool,
+    /// Bytes received so far.
+    received: u32,
+    name: DeviceName,
 }
 
 /// Fixed-capacity event ring (no allocation after construction).
@@ -279,9 +345,8 @@ impl Master {
     /// Builds the master; the boot starts at the first [`Master::on_tick`].
     pub fn new(params: ProtocolParams, cfg: MasterConfig) -> Result<Self, ParamsError> {
         params.validate()?;
-        let node = |kind: NodeKind, id: NodeId| {
-            NodeCtx::new(id, kind, boot_sequence(&params, kind, cfg.configure))
-        };
+        let node =
+            |kind: NodeKind, id: NodeId| NodeCtx::new(id, kind, boot_sequence(&params, &cfg, kind));
         let nodes = [
             node(NodeKind::Drive(Axis::WheelLeft), params.drives[0].node),
             node(NodeKind::Drive(Axis::WheelRight), params.drives[1].node),
@@ -361,6 +426,16 @@ impl Master {
 
     pub fn node_report(&self, slot: usize, now_ns: u64) -> Option<NodeReport> {
         self.nodes.get(slot).map(|n| n.status(now_ns))
+    }
+
+    /// The device name (0x1008) node slot `slot` gave at its last boot, or the abort code it
+    /// refused it with; `None` before its boot read it.
+    pub fn device_name(&self, slot: usize) -> Option<Result<&DeviceName, AbortCode>> {
+        self.nodes
+            .get(slot)?
+            .name
+            .as_ref()
+            .map(|r| r.as_ref().map_err(|&c| c))
     }
 
     pub fn status(&self, now_ns: u64) -> MasterStatus {

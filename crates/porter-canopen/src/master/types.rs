@@ -1,5 +1,5 @@
 //! The master's public types: node phases, quick-stop reasons, events, counters, status, the
-//! sensor cycle, the torque command and the errors.
+//! sensor cycle, the torque command, a node's device name and the errors.
 
 use super::*;
 
@@ -35,6 +35,96 @@ pub enum BootFailure {
     Protocol {
         addr: ObjAddr,
     },
+    /// canio aborted a segmented transfer the node got wrong (its toggle bit did not
+    /// alternate, an answer that does not fit the transfer, more or fewer bytes than it
+    /// announced), with the abort code it sent.
+    ClientAbort {
+        addr: ObjAddr,
+        code: AbortCode,
+    },
+}
+
+/// How many bytes of a node's device name (0x1008) the master keeps: a longer name is
+/// truncated, [`DeviceName::truncated`] says so, and canio stops the upload there (abort
+/// 0x05040005, out of memory) instead of reading the rest.
+pub const NAME_CAPACITY: usize = 32;
+
+/// A node's manufacturer device name (0x1008, VISIBLE_STRING) as its boot read it: at most
+/// [`NAME_CAPACITY`] bytes, no allocation.
+#[derive(Clone, Copy, PartialEq, Eq, Default)]
+pub struct DeviceName {
+    bytes: [u8; NAME_CAPACITY],
+    len: u8,
+    truncated: bool,
+    announced: Option<u32>,
+}
+
+impl DeviceName {
+    /// A name from `bytes`, truncated to [`NAME_CAPACITY`] (e.g. for tests).
+    pub fn new(bytes: &[u8]) -> Self {
+        let mut n = Self::default();
+        n.push(bytes);
+        n
+    }
+
+    /// The bytes kept, as the node sent them.
+    pub fn as_bytes(&self) -> &[u8] {
+        &self.bytes[..usize::from(self.len)]
+    }
+
+    /// The node's name was longer than [`NAME_CAPACITY`]: only its first bytes are kept.
+    pub const fn truncated(&self) -> bool {
+        self.truncated
+    }
+
+    /// The length the node announced for the whole name (a segmented upload with its size
+    /// indicated), `None` otherwise.
+    pub const fn announced_len(&self) -> Option<u32> {
+        self.announced
+    }
+
+    /// Appends what fits; returns false (and marks the name truncated) when `b` did not.
+    pub(super) fn push(&mut self, b: &[u8]) -> bool {
+        let len = usize::from(self.len);
+        let n = b.len().min(NAME_CAPACITY - len);
+        self.bytes[len..len + n].copy_from_slice(&b[..n]);
+        self.len = (len + n) as u8;
+        if n < b.len() {
+            self.truncated = true;
+        }
+        !self.truncated
+    }
+
+    pub(super) fn announce(&mut self, size: Option<u32>) {
+        self.announced = size;
+    }
+}
+
+/// The name as text: printable ASCII as it is, other bytes as `\xNN`, trailing NULs (a
+/// fixed-size field's padding) dropped.
+impl core::fmt::Display for DeviceName {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let b = self.as_bytes();
+        let end = b.iter().rposition(|&c| c != 0).map_or(0, |i| i + 1);
+        for &c in &b[..end] {
+            if (0x20..0x7F).contains(&c) {
+                core::fmt::Write::write_char(f, char::from(c))?;
+            } else {
+                write!(f, "\\x{c:02X}")?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl core::fmt::Debug for DeviceName {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "DeviceName(\"{self}\"")?;
+        if self.truncated {
+            write!(f, ", truncated")?;
+        }
+        write!(f, ")")
+    }
 }
 
 /// Why the master quick-stopped the drives, with the node concerned: the protocol core's own
@@ -100,6 +190,12 @@ pub enum MasterEvent {
     /// Configuration done, NMT start sent.
     Started {
         node: NodeId,
+    },
+    /// The node's device name (0x1008) was read, or the node refused it (the object is
+    /// optional: the boot goes on).
+    DeviceName {
+        node: NodeId,
+        name: Result<DeviceName, AbortCode>,
     },
     BootFailed {
         node: NodeId,
@@ -325,8 +421,8 @@ pub enum RxError {
         "COB-ID {cob_id:#05x}: a frame only a master sends was received (a second master on the bus?)"
     )]
     Unexpected { cob_id: u16 },
-    #[error("SDO response from node {node} for {addr} matches no pending request")]
-    SdoUnexpected { node: NodeId, addr: ObjAddr },
+    #[error("SDO response from node {node} matches no pending request: {resp:?}")]
+    SdoUnexpected { node: NodeId, resp: SdoResponse },
 }
 
 /// The result of one tick.
