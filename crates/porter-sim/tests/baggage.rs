@@ -143,16 +143,17 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
          bound at the turn-in and control asks the posture drive for more: the yaw loop lags the \
          counter-steer ω_ref that (28) takes as ω (M h grows with the bag), and the roll PD adds \
          the gyro's noise through k_d (0.33 N·m std); neither is in the MPC's model. With 10 kg \
-         the peak sits at the bound and the noise decides: 11.83 N·m with the boot of \
-         can.configure = \"verify\", 12.23 N·m with \"write\" (its boot longer: 40.5 against 28.5 ms in memory, so another \
+         the peak sits at the bound and the noise decides: 12.05 N·m with the boot of \
+         can.configure = \"verify\", 12.16 N·m with \"write\" (its boot longer: 46.5 against 34.5 ms in memory, so another \
          stretch of the sensors' noise falls on the turn)",
         &at_the_margin.join("; "),
     );
 }
 
 /// From this bag on, the τ demand's peak at the turn-in is within the roll PD's noise of the
-/// bound (issue 12; measured: 10 kg 11.83 / 12.23 N·m with two boot durations, 5 kg 11.43 /
-/// 11.47 N·m): a τ miss there is the heaviest bag's expected failure, reported beside it.
+/// bound (issue 12; measured: 10 kg 12.05 / 12.16 N·m with two boot durations, 5 kg 11.30 /
+/// 11.49 N·m; 11.83 / 12.23 and 11.43 / 11.47 before issue 13's longer boot): a τ miss there is
+/// the heaviest bag's expected failure, reported beside it.
 const TAU_MARGIN_BAG_KG: f64 = 10.0;
 
 #[test]
