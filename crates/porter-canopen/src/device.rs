@@ -152,6 +152,16 @@ pub struct DeviceStrings {
 }
 
 impl DeviceStrings {
+    /// porter's emulated device called `name`, with the emulator's hardware and software
+    /// versions.
+    pub const fn emulated(name: &'static str) -> Self {
+        Self {
+            name,
+            hardware: od::EMULATED_HARDWARE_VERSION,
+            software: od::EMULATED_SOFTWARE_VERSION,
+        }
+    }
+
     /// The string object at `addr`: `None` when `addr` is not one of them.
     fn get(&self, addr: ObjAddr) -> Option<Result<&'static [u8], AbortCode>> {
         let s = match addr.index {

@@ -410,11 +410,7 @@ impl Drive {
             core: DeviceCore::new(
                 cfg.node,
                 cfg.device_type,
-                DeviceStrings {
-                    name: cfg.device_name,
-                    hardware: od::EMULATED_HARDWARE_VERSION,
-                    software: od::EMULATED_SOFTWARE_VERSION,
-                },
+                DeviceStrings::emulated(cfg.device_name),
                 cfg.default_heartbeat_ms,
                 layout,
             ),

@@ -111,11 +111,7 @@ impl Imu {
             core: DeviceCore::new(
                 cfg.params.node,
                 cfg.device_type,
-                DeviceStrings {
-                    name: cfg.device_name,
-                    hardware: od::EMULATED_HARDWARE_VERSION,
-                    software: od::EMULATED_SOFTWARE_VERSION,
-                },
+                DeviceStrings::emulated(cfg.device_name),
                 cfg.default_heartbeat_ms,
                 layout,
             ),
