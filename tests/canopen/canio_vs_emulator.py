@@ -57,7 +57,7 @@ import tomllib
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import emulator as emu  # noqa: E402
-from candump_vs_dbc import boot_sdos, DL1, DL2, DL4, UPLOAD  # noqa: E402
+from candump_vs_dbc import boot_sdos, device_name, SEG0, SEG1, UPLOAD  # noqa: E402
 from rig import Checks, config_with, scratch_env  # noqa: E402
 
 IFACE = "vcan0"
@@ -205,23 +205,72 @@ def boot_window(e, node, since):
             and x["t"] <= end]
 
 
-def check_requests(e, ids, since, cfg_can, mode):
+# candump_vs_dbc's node names for boot_sdos.
+BOOT_NAME = {"wheel_left": "WheelL", "wheel_right": "WheelR", "posture": "Posture", "imu": "Imu"}
+# canio keeps 32 bytes of 0x1008 and stops a longer upload (docs/can-protocol.md, "Segmented
+# SDO"): abort 0x05040005 once they are in.
+NAME_CAPACITY, ABORT_REQUEST, OUT_OF_MEMORY = 32, 0x80, 0x05040005
+
+
+def name_sdos(n):
+    """canio's requests for a 0x1008 of n bytes: the initiate, a segment request per 7 bytes
+    until all are in or 32 are (then its abort)."""
+    segments = -(-n // 7)
+    kept = min(segments, -(-NAME_CAPACITY // 7))
+    seq = [(UPLOAD, 0x1008, 0, None)] + [(SEG1 if k % 2 else SEG0, 0, 0, 0) for k in range(kept)]
+    if kept < segments:
+        seq.append((ABORT_REQUEST, 0x1008, 0, OUT_OF_MEMORY))
+    return seq
+
+
+def documented(name, nid, cfg_can, sync_period_us, emulated_name):
+    """The documented boot of porter's layout (candump_vs_dbc.boot_sdos, written out from
+    docs/can-protocol.md), its 0x1008 part for this emulator's name instead of porter's."""
+    want = boot_sdos(BOOT_NAME[name], nid, cfg_can, sync_period_us)
+    porter_part = len(name_sdos(len(device_name(BOOT_NAME[name]).encode())))
+    return name_sdos(len(emulated_name.encode())) + want[porter_part:]
+
+
+def no_emulator_errors(e):
+    errors = e.rec.select(None, "emulator-error")
+    if errors:
+        fail(f"the emulator's own callbacks raised: {errors[:3]}")
+
+
+def check_requests(e, ids, since, cfg_can, mode, sync_period_us):
     """Part 2: every request well-formed, the sequence the documented one."""
+    no_emulator_errors(e)
     for name, nid in ids.items():
         reqs = boot_window(e, nid, since)
         bad = [r for r in reqs if r["problems"]]
         if bad:
             fail(f"{name}: malformed SDO requests: {bad[:3]}")
-        got = [(r["command"], r["index"], r["sub"], r.get("value")) for r in reqs if r["kind"] == "sdo"]
-        want = boot_sdos("Imu" if name == "imu" else "Drive", nid, cfg_can)
+        got = [(r["command"], r["index"], r["sub"], r.get("value")) if r["kind"] == "sdo"
+               else (int(r["raw"][:2], 16), 0, 0, 0) for r in reqs]
+        emulated = e.nodes_by_id[nid].get(0x1008)
+        want = documented(name, nid, cfg_can, sync_period_us, emulated)
         if mode == "write" and got != want:
             first = next((i for i, (g, w) in enumerate(zip(got, want)) if g != w), min(len(got), len(want)))
             fail(f"{name}: canio's SDO sequence differs from the documented one at request {first}: "
-                       f"got {got[first:first + 3]}, documented {want[first:first + 3]} "
-                       f"({len(got)} requests, {len(want)} documented)")
+                 f"got {got[first:first + 3]}, documented {want[first:first + 3]} "
+                 f"({len(got)} requests, {len(want)} documented)")
         segments = sum(1 for r in reqs if r["kind"] == "sdo-segment")
-        ok(f"{name}: {len(got)} SDO requests (+{segments} segments), each well-formed"
+        ok(f"{name}: {len(got)} SDO requests ({segments} of them upload segments), each well-formed"
            + (", in the documented order" if mode == "write" else ""))
+
+
+def check_names(canio, e, ids):
+    """canio logged each node's 0x1008: the emulator's name, cut to 32 bytes and flagged."""
+    for name, nid in ids.items():
+        full = e.nodes_by_id[nid].get(0x1008)
+        lines = [ln for ln in canio.text().splitlines() if "device name (0x1008)" in ln and f"node={nid} " in ln]
+        kept, cut = full[:NAME_CAPACITY], len(full) > NAME_CAPACITY
+        if not lines or f"name={kept} " not in lines[-1] and not lines[-1].rstrip().endswith(f"name={kept}") \
+                or f"truncated={str(cut).lower()}" not in lines[-1]:
+            fail(f"{name}: canio's device name line {lines[-1:]}: expected name={kept!r}, truncated={cut}")
+    lengths = sorted({len(e.nodes_by_id[nid].get(0x1008)) for nid in ids.values()})
+    ok(f"canio logged every node's 0x1008 from the emulator ({lengths} bytes: over {NAME_CAPACITY} cut "
+       "and flagged truncated, the others whole)")
 
 
 def porter_layout(name, nid):
@@ -310,11 +359,13 @@ def main(canio_exe, commander_exe, artifacts=None):
     drives = {n: ids[n] for n in NODES[:3]}
     rated = {n: c[n]["rated_torque_nm"] for n in NODES[:3]}
     sync_s = 1 / c["control_rate_hz"]
+    sync_us = round(1e6 / c["control_rate_hz"])
     imu = c["imu"]
     rates = [round(r / imu["rate_lsb_rad_s"]) for r in (0.012, -0.034, 0.005)]
     accel = [round(a / imu["accel_lsb_m_s2"]) for a in (0.0, 0.0, 9.80665)]
     e = emu.Emulator(IFACE, {drives[n]: round(rated[n] * 1000) for n in drives}, (ids["imu"], rates, accel))
     e.drives_mode = lambda nid: e.drives[nid].get(0x6061)
+    e.nodes_by_id = {n.id: n for n in e.nodes}
     procs = []
 
     try:
@@ -338,7 +389,7 @@ def main(canio_exe, commander_exe, artifacts=None):
                       and (0x1400 <= r["index"] <= 0x1BFF)]
         if pdo_writes:
             fail(f"verify: canio wrote PDO parameters: {pdo_writes[:3]}")
-        check_requests(e, ids, t0, c, "verify")
+        check_requests(e, ids, t0, c, "verify", sync_us)
         ok(f"configure = \"verify\": every node refused, naming the differing mapping entry: {lines[0].strip()[-120:]}")
         if canio.stop() != 0:
             fail(f"verify: canio exit {canio.proc.returncode} on SIGTERM")
@@ -354,7 +405,8 @@ def main(canio_exe, commander_exe, artifacts=None):
         if canio.wait_log("EDS", 1, 30) is None:
             fail("canio did not log its EDS check of the configured files")
         wait_started(e, ids, t0, canio)
-        check_requests(e, ids, t0, c, "write")
+        check_requests(e, ids, t0, c, "write", sync_us)
+        check_names(canio, e, ids)
         wait_enabled(e, drives, t0, "after the boot")
         check_torque(e, cmd, drives, rated, [(1.234, -2.5, 7.77), (-9.99, 9.99, -19.99), (0.0, 0.005, -0.004)],
                      sync_s)
@@ -406,11 +458,12 @@ def main(canio_exe, commander_exe, artifacts=None):
         resets = e.rec.select(None, "boot-up", t0)
         if {x["node"] for x in resets} != set(ids.values()):
             fail(f"restart: boot-ups {resets}: canio did not reset every node")
-        check_requests(e, ids, t0, c_hb, "write")
+        check_requests(e, ids, t0, c_hb, "write", sync_us)
         wait_enabled(e, drives, t0, "after canio's restart")
         check_kill(e, canio, drives, c_hb, sync_s, "heartbeat-lost")
         if cmd.close() != 0:
             fail(f"drive_commander exit {cmd.proc.returncode}")
+        no_emulator_errors(e)
     finally:
         for p in procs:
             if isinstance(p, Canio):

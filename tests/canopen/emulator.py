@@ -95,6 +95,19 @@ class Recorder:
                 self.cond.wait(left)
 
 
+def guarded(callback):
+    """A bus or timer callback whose exception is recorded as an `emulator-error` event (the
+    checks fail on any) instead of being lost in python-can's notifier thread."""
+    def run(self, *args, **kwargs):
+        try:
+            return callback(self, *args, **kwargs)
+        except SdoAbortedError:
+            raise
+        except Exception as e:  # noqa: BLE001 - recorded, and the checks fail on it
+            self.rec.add(self.id, "emulator-error", where=callback.__name__, error=repr(e))
+    return run
+
+
 def u32(b):
     return struct.unpack_from("<I", b)[0]
 
@@ -173,6 +186,7 @@ class Node:
     def reset_communication(self):
         pass
 
+    @guarded
     def on_nmt(self, can_id, data, timestamp):
         if len(data) != 2:
             self.rec.add(self.id, "nmt-malformed", data=bytes(data).hex())
@@ -199,6 +213,7 @@ class Node:
                     del self.local.data_store[index]
                 self.boot_up("reset communication")
 
+    @guarded
     def tick(self, now):
         """Timers, from the emulator's ticker thread."""
         with self.lock:
@@ -208,6 +223,7 @@ class Node:
                 self.hb_next = max(self.hb_next + period, now) if period else None
 
     # -- the SDO requests, as seen on the bus (python-canopen's server answers them) --
+    @guarded
     def on_sdo_request(self, can_id, data, timestamp):
         data = bytes(data)
         entry = dict(dlc=len(data), raw=data.hex())
@@ -221,10 +237,12 @@ class Node:
                 kind, toggle = self.sdo_segmented
                 if data[0] & 0x10 != toggle:
                     problems.append("toggle bit not alternated")
+                if kind == "upload" and (data[0] & 0x0F or data[1:] != bytes(7)):
+                    problems.append("upload segment request: bits 0-3 and bytes 1-7 are reserved (0)")
                 self.sdo_segmented = (kind, toggle ^ 0x10)
                 if (ccs == 3) != (kind == "upload"):
                     problems.append(f"segment command {data[0]:#04x} in a segmented {kind}")
-                entry.update(command="segment", kind=kind)
+                entry.update(command="segment", transfer=kind)
                 if kind == "download" and data[0] & 0x01:
                     self.sdo_segmented = None
                 self.rec.add(self.id, "sdo-segment", problems=problems, **entry)
@@ -257,6 +275,7 @@ class Node:
                     entry["bytes"] = u32(data[4:]) if sized else None
             elif ccs == 4:
                 entry["op"] = "abort"
+                entry["value"] = u32(data[4:])
                 self.sdo_segmented = None
             else:
                 problems.append(f"command specifier {ccs} is not a request this node answers")
@@ -354,6 +373,7 @@ class Node:
             bits += n
         return value.to_bytes((bits + 7) // 8, "little")
 
+    @guarded
     def on_rpdo(self, comm, data):
         data = bytes(data)
         with self.lock:
@@ -387,6 +407,7 @@ class Node:
     def on_actuated(self, comm):
         pass
 
+    @guarded
     def on_sync(self, can_id, data, timestamp):
         with self.lock:
             if self.nmt != NMT_OPERATIONAL:
@@ -463,6 +484,7 @@ class Drive(Node):
                 if producer:
                     self.network.subscribe(0x700 + producer, cb)
 
+    @guarded
     def on_heartbeat(self, can_id, data, timestamp):
         with self.lock:
             self.hb_last = time.monotonic()
@@ -577,6 +599,7 @@ class Drive(Node):
         with self.lock:
             self.fault_cause = None
 
+    @guarded
     def tick(self, now):
         super().tick(now)
         with self.lock:
