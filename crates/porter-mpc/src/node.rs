@@ -669,7 +669,7 @@ mod tests {
         assert!(solved >= 15, "{solved} of 22 steps solved");
         let (plan, min_omega, wiggles) = match design {
             porter_config::PayloadDesign::Nominal => (PayloadPlan::Nominal, 0.5, 0),
-            // 15 kg planned: a slower turn (from this upright, never-leaning body ω_ref 0.287
+            // 15 kg planned: a slower turn (from this upright, never-leaning body ω_ref 0.263
             // after 20 samples, 0.355 before the 1 N·m τ margin of robot-80ms); straight
             // before it, the wiggle.
             _ => (PayloadPlan::Robust, 0.25, 8),

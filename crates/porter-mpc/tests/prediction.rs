@@ -98,8 +98,18 @@ fn prediction_blocks_have_the_31_structure() {
 #[test]
 fn points_between_samples_equal_a_fine_rollout_of_6() {
     let cfg = common::config();
-    for name in ["robot-80ms", "fast-20ms", "fast-10ms"] {
-        let params = MpcParams::with_preset(&cfg, name).unwrap();
+    // robot-80ms also with control's yaw lag between the samples (its measured 0.03 s, which
+    // the shipped file leaves off: docs/payload.md).
+    for (name, yaw_lag) in [
+        ("robot-80ms", None),
+        ("robot-80ms", Some(0.03)),
+        ("fast-20ms", None),
+        ("fast-10ms", None),
+    ] {
+        let mut params = MpcParams::with_preset(&cfg, name).unwrap();
+        if let Some(t) = yaw_lag {
+            params.yaw_time_constant = t;
+        }
         let (s, intervals) = (params.constraint_substeps, params.constraint_intervals);
         assert!(s > 1, "{name} constrains between samples");
         let mut mpc = Mpc::new(params.clone()).unwrap();
