@@ -247,7 +247,7 @@ def check_requests(e, ids, since, cfg_can, mode, sync_period_us):
             fail(f"{name}: malformed SDO requests: {bad[:3]}")
         got = [(r["command"], r["index"], r["sub"], r.get("value")) if r["kind"] == "sdo"
                else (int(r["raw"][:2], 16), 0, 0, 0) for r in reqs]
-        emulated = e.nodes_by_id[nid].get(0x1008)
+        emulated = e.by_id[nid].get(0x1008)
         want = documented(name, nid, cfg_can, sync_period_us, emulated)
         if mode == "write" and got != want:
             first = next((i for i, (g, w) in enumerate(zip(got, want)) if g != w), min(len(got), len(want)))
@@ -262,13 +262,14 @@ def check_requests(e, ids, since, cfg_can, mode, sync_period_us):
 def check_names(canio, e, ids):
     """canio logged each node's 0x1008: the emulator's name, cut to 32 bytes and flagged."""
     for name, nid in ids.items():
-        full = e.nodes_by_id[nid].get(0x1008)
+        full = e.by_id[nid].get(0x1008)
         lines = [ln for ln in canio.text().splitlines() if "device name (0x1008)" in ln and f"node={nid} " in ln]
+        line = lines[-1].rstrip() if lines else ""
         kept, cut = full[:NAME_CAPACITY], len(full) > NAME_CAPACITY
-        if not lines or f"name={kept} " not in lines[-1] and not lines[-1].rstrip().endswith(f"name={kept}") \
-                or f"truncated={str(cut).lower()}" not in lines[-1]:
-            fail(f"{name}: canio's device name line {lines[-1:]}: expected name={kept!r}, truncated={cut}")
-    lengths = sorted({len(e.nodes_by_id[nid].get(0x1008)) for nid in ids.values()})
+        named = f"name={kept} " in line or line.endswith(f"name={kept}")
+        if not named or f"truncated={str(cut).lower()}" not in line:
+            fail(f"{name}: canio's device name line {line!r}: expected name={kept!r}, truncated={cut}")
+    lengths = sorted({len(e.by_id[nid].get(0x1008)) for nid in ids.values()})
     ok(f"canio logged every node's 0x1008 from the emulator ({lengths} bytes: over {NAME_CAPACITY} cut "
        "and flagged truncated, the others whole)")
 
@@ -312,8 +313,8 @@ def wait_enabled(e, drives, since, what):
             fail(f"{name}: not in Operation enabled {what}; its states: {states}")
         seen = [x["new"] for x in e.rec.select(nid, "state", since) if x["t"] <= hit["t"]]
         tail = [s for s in seen if s in walk]
-        if tail[-3:] != walk[1:] or e.drives_mode(nid) != 10:
-            fail(f"{name}: walk {seen}, mode {e.drives_mode(nid)}; expected {walk} in CST (10)")
+        if tail[-3:] != walk[1:] or e.drives[nid].get(0x6061) != 10:
+            fail(f"{name}: walk {seen}, mode {e.drives[nid].get(0x6061)}; expected {walk} in CST (10)")
     ok(f"CiA 402 walk of {', '.join(drives)} {what}: ready to switch on, switched on, operation enabled, CST")
     return time.monotonic()
 
@@ -364,8 +365,6 @@ def main(canio_exe, commander_exe, artifacts=None):
     rates = [round(r / imu["rate_lsb_rad_s"]) for r in (0.012, -0.034, 0.005)]
     accel = [round(a / imu["accel_lsb_m_s2"]) for a in (0.0, 0.0, 9.80665)]
     e = emu.Emulator(IFACE, {drives[n]: round(rated[n] * 1000) for n in drives}, (ids["imu"], rates, accel))
-    e.drives_mode = lambda nid: e.drives[nid].get(0x6061)
-    e.nodes_by_id = {n.id: n for n in e.nodes}
     procs = []
 
     try:

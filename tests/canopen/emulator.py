@@ -442,8 +442,8 @@ class Drive(Node):
         self.hb_lost = False
         self.rpdo_lost = False
         self.rpdos = []
-        super().__init__(network, node_id, DRIVE_EDS if eds is None else eds, rec)
         self.hb_sub = None
+        super().__init__(network, node_id, eds, rec)
 
     def reset_application(self):
         self.set(0x6076, 0, self.rated_torque_mnm)
@@ -645,6 +645,7 @@ class Emulator:
         self.drives = {n: Drive(self.network, n, self.rec, t) for n, t in drives.items()}
         self.imu = Imu(self.network, imu[0], self.rec, imu[1], imu[2]) if imu else None
         self.nodes = list(self.drives.values()) + ([self.imu] if self.imu else [])
+        self.by_id = {n.id: n for n in self.nodes}
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.run, daemon=True)
 

@@ -28,14 +28,29 @@ import tempfile
 SHIPPED = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../config/porter.toml"))
 
 
+def _section(text, name, src):
+    """The match of section [name] of a config's text: group 1 its body, up to the next header."""
+    m = re.search(rf"^\[{re.escape(name)}\][^\n]*\n(.*?)(?=^\[|\Z)", text, re.M | re.S)
+    if m is None:
+        raise ValueError(f"{src}: no [{name}] section")
+    return m
+
+
+def _temp_config(text, prefix):
+    """Writes `text` into a temporary .toml file (removed at exit) and returns its path."""
+    fd, path = tempfile.mkstemp(prefix=prefix, suffix=".toml")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    atexit.register(os.remove, path)
+    return path
+
+
 def ideal_sensor_config(src=SHIPPED):
     """Writes `src` with every `*_noise` and `*_bias` key of [plant.sensors] set to 0 into a
     temporary file (removed at exit) and returns its path; raises ValueError when the section
     has none."""
     text = open(src).read()
-    m = re.search(r"^\[plant\.sensors\]\n(.*?)(?=^\[|\Z)", text, re.M | re.S)
-    if m is None:
-        raise ValueError(f"{src}: no [plant.sensors] section")
+    m = _section(text, "plant.sensors", src)
     section, n = m[1], 0
 
     def zero(line):
@@ -50,11 +65,7 @@ def ideal_sensor_config(src=SHIPPED):
     section = "\n".join(zero(line) for line in section.split("\n"))
     if n == 0:
         raise ValueError(f"{src}: no *_noise or *_bias key in [plant.sensors]")
-    fd, path = tempfile.mkstemp(prefix="porter-ideal-sensors-", suffix=".toml")
-    with os.fdopen(fd, "w") as f:
-        f.write(text[: m.start(1)] + section + text[m.end(1):])
-    atexit.register(os.remove, path)
-    return path
+    return _temp_config(text[: m.start(1)] + section + text[m.end(1):], "porter-ideal-sensors-")
 
 
 def config_with(overrides, src=SHIPPED):
@@ -62,10 +73,8 @@ def config_with(overrides, src=SHIPPED):
     section lacks is added at its end) into a temporary file (removed at exit); returns its
     path. Raises ValueError for a section `src` does not have."""
     text = open(src).read()
-    for section, keys in overrides.items():
-        m = re.search(rf"^\[{re.escape(section)}\][^\n]*\n(.*?)(?=^\[|\Z)", text, re.M | re.S)
-        if m is None:
-            raise ValueError(f"{src}: no [{section}] section")
+    for name, keys in overrides.items():
+        m = _section(text, name, src)
         body = m[1]
         for key, value in keys.items():
             line = f"{key} = {value}  # tests/canopen (rig.config_with)"
@@ -73,11 +82,7 @@ def config_with(overrides, src=SHIPPED):
             if n == 0:
                 body = body.rstrip("\n") + "\n" + line + "\n\n"
         text = text[: m.start(1)] + body + text[m.end(1):]
-    fd, path = tempfile.mkstemp(prefix="porter-canopen-", suffix=".toml")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    atexit.register(os.remove, path)
-    return path
+    return _temp_config(text, "porter-canopen-")
 
 
 def scratch_env():

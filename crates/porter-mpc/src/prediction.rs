@@ -173,23 +173,12 @@ impl Prediction {
                 let row = np + i * per + j - 1;
                 let phi_j = (-(ts * j as f64 / self.substeps as f64) / t_omega).exp();
                 // The sub row holds X[k+i]'s ω (row i − 1 of the samples; X[k] for i = 0).
-                // Its start value: X[k+i−1]'s ω, sample row i − 2 (for i = 1: X[k]'s).
-                for c in 0..r.phi.ncols() {
-                    let start = match i {
-                        0 => 0.0,
-                        1 => f64::from(u8::from(c == state::OMEGA_REF_PREV)),
-                        _ => r.phi[(i - 2, c)],
-                    };
-                    r.phi[(row, c)] = (1.0 - phi_j) * r.phi[(row, c)] + phi_j * start;
-                }
-                for c in 0..r.upsilon.ncols() {
-                    let start = if i >= 2 { r.upsilon[(i - 2, c)] } else { 0.0 };
-                    r.upsilon[(row, c)] = (1.0 - phi_j) * r.upsilon[(row, c)] + phi_j * start;
-                }
-                for c in 0..r.theta.ncols() {
-                    let start = if i >= 2 { r.theta[(i - 2, c)] } else { 0.0 };
-                    r.theta[(row, c)] = (1.0 - phi_j) * r.theta[(row, c)] + phi_j * start;
-                }
+                // Its start value: X[k+i−1]'s ω, sample row i − 2 (for i = 1: X[k]'s own ω;
+                // for i = 0: ω_ref[k−2], outside X, through `omega_start`).
+                let x_omega = |c: usize| f64::from(u8::from(c == state::OMEGA_REF_PREV));
+                blend_row(&mut r.phi, row, i, phi_j, x_omega);
+                blend_row(&mut r.upsilon, row, i, phi_j, |_| 0.0);
+                blend_row(&mut r.theta, row, i, phi_j, |_| 0.0);
                 if i == 0 {
                     self.omega_start[row] = phi_j;
                 }
@@ -312,6 +301,19 @@ impl Prediction {
                 *f += k * acc;
             }
         }
+    }
+}
+
+/// Row `row` ← (1 − φ)·row + φ·start, start = sample row i − 2 (the state X[k+i−1]), `at_x(c)`
+/// on interval 1 (X[k] itself), 0 on interval 0 (what X does not hold).
+fn blend_row(m: &mut DMatrix<f64>, row: usize, i: usize, phi: f64, at_x: impl Fn(usize) -> f64) {
+    for c in 0..m.ncols() {
+        let start = match i {
+            0 => 0.0,
+            1 => at_x(c),
+            _ => m[(i - 2, c)],
+        };
+        m[(row, c)] = (1.0 - phi) * m[(row, c)] + phi * start;
     }
 }
 
