@@ -382,6 +382,10 @@ pub struct Solver {
     pub working_set: bool,
     /// Working-set solves per step at most; past it the complete QP is solved.
     pub max_rounds: u32,
+    /// When the working set's prediction (equality-constrained solves on the rows the last
+    /// step left active) already satisfies the complete QP's KKT conditions, that point is the
+    /// answer and clarabel does not run; false: clarabel solves every step.
+    pub certify_prediction: bool,
     /// Rows a working set may hold; a step that needs more solves the complete QP.
     pub working_set_rows: usize,
 }

@@ -13,7 +13,8 @@
 //!   (I = J + M h²), so θ follows (6) — what the MPC predicts with.
 //!
 //! The references (θ_ref, ω_ref) come from the MPC while its reference is valid and fresh (held
-//! between its samples, as the paper's ZOH); otherwise from the conventional (5) with a
+//! between its samples, as the paper's ZOH, each from where its plan starts: `plan_delay_ns`
+//! after its sample); otherwise from the conventional (5) with a
 //! rate-limited ω_ref (DEGRADED); a stale motion command ramps v_ref and ω_ref to zero while
 //! balancing (SAFE_STOP). A stale, invalid or non-finite estimate disables the drives.
 //!
@@ -377,6 +378,9 @@ pub struct Controller {
 
     motion: Option<Stamped<(f64, f64)>>,
     reference: Option<Stamped<(f64, f64)>>,
+    /// A valid MPC reference that arrived before its plan starts (`sample_ns +
+    /// plan_delay_ns`), with that time: applied by the first step from then on.
+    pending_reference: Option<(u64, MpcReference)>,
     /// The watchdog's level, stamped with its arrival.
     safety: Option<Stamped<SafetyLevel>>,
     safety_stale_ns: u64,
@@ -444,6 +448,7 @@ impl Controller {
             fallback,
             motion: None,
             reference: None,
+            pending_reference: None,
             safety: None,
             safety_stale_ns: SAFETY_STATE
                 .spec()
@@ -516,12 +521,41 @@ impl Controller {
     /// A new MPC reference (θ_ref, ω_ref), held until the next one. An invalid one switches to
     /// the conventional fallback at once.
     ///
-    /// θ_ref[k] applies at once; the yaw-rate loop tracks ω_ref[k−1], the previous sample's:
+    /// It applies when its plan starts: `plan_delay_ns` after its sample, the computation
+    /// delay the MPC planned for (θ_ref[k−1] and ω_ref[k−1] until then); one that arrives
+    /// later applies at once. So a step faster than the delay it planned for does not act
+    /// early, and the plan's start is where the roll loop really switches.
+    ///
+    /// θ_ref[k] applies then; the yaw-rate loop tracks ω_ref[k−1], the previous sample's:
     /// the MPC predicts with (10) — over [kTs, (k+1)Ts) the yaw loop delivers ω_ref[k−1] — so
     /// the lean it plans comes before the turn rate that needs it. Tracking ω_ref[k] at once
     /// (this yaw loop is faster than Ts) brings the centripetal load a sample early, before the
     /// lean, and drives q_y and τ past the bounds the plan respected.
-    pub fn on_reference(&mut self, _now_ns: u64, r: &MpcReference) {
+    pub fn on_reference(&mut self, now_ns: u64, r: &MpcReference) {
+        // A reference still waiting is superseded: it applies now, before the new one.
+        if let Some((_, p)) = self.pending_reference.take() {
+            self.apply_reference(&p);
+        }
+        let ok = r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite();
+        let starts_ns = r.sample_ns.saturating_add(r.plan_delay_ns);
+        if ok && r.plan_delay_ns > 0 && now_ns < starts_ns {
+            self.pending_reference = Some((starts_ns, *r));
+        } else {
+            self.apply_reference(r);
+        }
+    }
+
+    /// The pending reference, once its plan has started.
+    fn apply_due_reference(&mut self, now_ns: u64) {
+        if let Some((starts_ns, r)) = self.pending_reference
+            && now_ns >= starts_ns
+        {
+            self.pending_reference = None;
+            self.apply_reference(&r);
+        }
+    }
+
+    fn apply_reference(&mut self, r: &MpcReference) {
         self.inputs.reference_seq = r.header.seq;
         let ok = r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite();
         self.reference_valid = ok;
@@ -681,6 +715,7 @@ impl Controller {
     /// One control step: one command per estimate (published or not: [`Controller::step`]),
     /// naming the inputs it was computed from.
     pub fn on_estimate(&mut self, now_ns: u64, e: &StateEstimate) -> ActuatorCommand {
+        self.apply_due_reference(now_ns);
         let cmd = self.control_step(now_ns, e);
         self.naming_inputs(cmd, now_ns)
     }

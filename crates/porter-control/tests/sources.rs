@@ -591,3 +591,70 @@ fn the_core_reports_its_transitions_as_events() {
         })
     );
 }
+
+/// A reference applies when its plan starts (`sample_ns + plan_delay_ns`): one that arrives
+/// early waits, θ_ref[k−1] and ω_ref[k−1] held until then; one that arrives after it applies
+/// at once; an invalid one never waits.
+#[test]
+fn a_reference_applies_when_its_plan_starts() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    c.on_motion(T0, &motion_command(T0, 1.0, 0.5));
+    c.on_reference(T0, &mpc_reference(T0, -0.05, 0.3));
+    let mut seq = 0;
+    let mut theta_ref_at = |c: &mut Controller, now: u64| {
+        seq += 1;
+        c.on_estimate(now, &estimate(now, seq));
+        assert_eq!(c.source(), ReferenceSource::Mpc, "{}", c.reason());
+        c.terms().theta_ref
+    };
+    assert_eq!(theta_ref_at(&mut c, T0), -0.05);
+    // Sampled at 20 ms, planned for a 4 ms delay, published after 1 ms.
+    let sample = T0 + 20 * MS;
+    let mut r = mpc_reference(sample + MS, -0.10, 0.6);
+    r.sample_ns = sample;
+    r.plan_delay_ns = 4 * MS;
+    c.on_reference(sample + MS, &r);
+    assert_eq!(
+        theta_ref_at(&mut c, sample + 2 * MS),
+        -0.05,
+        "before its plan starts"
+    );
+    assert_eq!(theta_ref_at(&mut c, sample + 4 * MS - 1), -0.05);
+    assert_eq!(
+        theta_ref_at(&mut c, sample + 4 * MS),
+        -0.10,
+        "at its plan's start"
+    );
+    // The yaw loop tracks ω_ref[k−1] from then on: the first reference's.
+    assert_eq!(c.terms().omega_ref, 0.3);
+    // Published 6 ms after its sample, 2 ms after its plan should have started: at once.
+    let sample = sample + 20 * MS;
+    let mut r = mpc_reference(sample + 6 * MS, -0.15, 0.9);
+    r.sample_ns = sample;
+    r.plan_delay_ns = 4 * MS;
+    c.on_reference(sample + 6 * MS, &r);
+    assert_eq!(theta_ref_at(&mut c, sample + 6 * MS), -0.15);
+    assert_eq!(c.terms().omega_ref, 0.6);
+    // A reference waiting when the next arrives applies first (ω_ref[k−1] is its ω_ref).
+    let sample = sample + 20 * MS;
+    let mut r = mpc_reference(sample + MS, -0.18, 1.2);
+    r.sample_ns = sample;
+    r.plan_delay_ns = 4 * MS;
+    c.on_reference(sample + MS, &r);
+    let mut next = mpc_reference(sample + 2 * MS, -0.22, 1.5);
+    next.sample_ns = sample + MS;
+    c.on_reference(sample + 2 * MS, &next);
+    assert_eq!(theta_ref_at(&mut c, sample + 2 * MS), -0.22);
+    assert_eq!(c.terms().omega_ref, 1.2);
+    // An invalid reference switches to the fallback at once, whatever its plan delay.
+    let sample = sample + 20 * MS;
+    let mut bad = mpc_reference(sample + MS, f64::NAN, 1.5);
+    bad.sample_ns = sample;
+    bad.plan_delay_ns = 4 * MS;
+    c.on_reference(sample + MS, &bad);
+    seq += 1;
+    c.on_estimate(sample + MS, &estimate(sample + MS, seq));
+    assert_eq!(c.source(), ReferenceSource::Conventional);
+    assert_eq!(c.reason(), "MPC reference invalid");
+}

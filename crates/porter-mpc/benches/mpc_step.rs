@@ -7,7 +7,8 @@
 //!   on, tolerances 1e-8;
 //! - each technique alone on top of it: soft bounds, the solver settings (refinement and
 //!   equilibration off, tolerances 1e-7), the working set;
-//! - `shipped`: the configured step (all of them);
+//! - `shipped`: the configured step (all of them); `shipped, clarabel every step`: the same
+//!   without accepting a certified prediction (clarabel solves every step);
 //! - the paper's QP (samples only, 130 rows), baseline and shipped;
 //! - the QP build alone; the presets `fast-20ms` and `fast-10ms` as shipped.
 //!
@@ -210,6 +211,11 @@ fn main() {
     if want("shipped") {
         rows.push(measure("shipped", &shipped, &inputs, steps));
     }
+    let mut p = shipped.clone();
+    p.solver.certify_prediction = false;
+    if want("shipped, clarabel every step") {
+        rows.push(measure("shipped, clarabel every step", &p, &inputs, steps));
+    }
 
     let paper_base = baseline(&shipped.clone().at_samples_only());
     let paper_inputs = fig7_inputs(&cfg, &paper_base);
@@ -311,12 +317,12 @@ fn main() {
             s.max,
             s.mean,
             base_p50 / s.p50,
-            if r.iterations > 0.0 {
+            if r.max_dev.is_some() {
                 format!("{:.1}", r.iterations)
             } else {
                 "-".into()
             },
-            if r.rounds_mean > 0.0 {
+            if r.max_dev.is_some() {
                 format!("{:.2}/{}", r.rounds_mean, r.rounds_max)
             } else {
                 "-".into()

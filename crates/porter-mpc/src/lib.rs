@@ -1154,12 +1154,12 @@ impl Mpc {
         self.working_set.as_ref().map_or(&[], |ws| ws.carried())
     }
 
-    /// Working-set answers the polish made exact, and those left at clarabel's tolerance
-    /// (diagnostics).
-    pub fn polish_counts(&self) -> (u64, u64) {
+    /// Working-set answers certified from the prediction alone (no clarabel solve), those the
+    /// polish made exact, and those left at clarabel's tolerance (diagnostics).
+    pub fn polish_counts(&self) -> (u64, u64, u64) {
         self.working_set
             .as_ref()
-            .map_or((0, 0), |ws| (ws.polished, ws.unpolished))
+            .map_or((0, 0, 0), |ws| (ws.predicted, ws.polished, ws.unpolished))
     }
 
     /// One sample: build the QP from `input`, solve it, apply Δu(k|k).

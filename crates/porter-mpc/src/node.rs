@@ -171,7 +171,11 @@ struct Pending {
     theta_before: f64,
     theta_after: f64,
     sample_ns: u64,
+    /// When the roll loop switches to `theta_after`: the publish, or the plan's start when
+    /// that is later (control holds a reference until then).
     published_ns: u64,
+    /// The computation delay the plan was made for.
+    plan_delay_ns: u64,
 }
 
 impl RollModel {
@@ -339,12 +343,15 @@ impl ReferenceGenerator {
     /// The reference of the last [`step`](Self::step) was published at `published_ns` (the
     /// shell: after the solve). The MPC's model of the roll loop then keeps θ_ref[k−1] until
     /// then — what the roll loop really gets — instead of assuming θ_ref[k] from the sample
-    /// instant. (The solve takes 1–2 ms on the robot PC, tens of ms in an emulated guest.)
+    /// instant; or until its plan starts (`plan_delay_ns` after the sample) when that is later:
+    /// control holds an early reference until then. (The solve takes well under 1 ms on the
+    /// robot PC, up to ~10 ms in the emulated guest.)
     pub fn on_published(&mut self, published_ns: u64) {
         let m = &mut self.model;
         if let Some(p) = &mut m.pending {
-            p.published_ns = published_ns.max(p.sample_ns);
-            m.delays_ns[m.next_delay] = p.published_ns - p.sample_ns;
+            let published_ns = published_ns.max(p.sample_ns);
+            m.delays_ns[m.next_delay] = published_ns - p.sample_ns;
+            p.published_ns = published_ns.max(p.sample_ns + p.plan_delay_ns);
             m.next_delay = (m.next_delay + 1) % DELAY_WINDOW;
         }
     }
@@ -550,7 +557,8 @@ impl ReferenceGenerator {
                         theta_before: self.u_prev[0],
                         theta_after: theta_ref,
                         sample_ns: now_ns,
-                        published_ns: now_ns,
+                        published_ns: now_ns + delay_ns,
+                        plan_delay_ns: delay_ns,
                     });
                 }
                 r.theta_ref = theta_ref;

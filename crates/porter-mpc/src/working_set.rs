@@ -125,6 +125,11 @@ pub(crate) struct WorkingSet {
     last_tol: f64,
     /// The polish's active rows with their multipliers, for ordering.
     order: Vec<(f64, usize)>,
+    /// [`Solver::certify_prediction`](porter_config::Solver): a certified prediction is the
+    /// answer without clarabel.
+    certify_prediction: bool,
+    /// Answers the prediction certified (no clarabel solve).
+    pub(crate) predicted: u64,
     /// Answers the polish made exact, and those left at clarabel's tolerance.
     pub(crate) polished: u64,
     pub(crate) unpolished: u64,
@@ -159,6 +164,7 @@ impl WorkingSet {
             tight,
             settings,
             max_rounds: s.max_rounds,
+            certify_prediction: s.certify_prediction,
             tol: s.tol_feas,
             step: 0,
             set: Vec::with_capacity(n_cand),
@@ -173,6 +179,7 @@ impl WorkingSet {
             eq: EqualityQp::new(n, n - n_du + s.working_set_rows),
             last_tol: s.tol_feas,
             order: Vec::with_capacity(s.working_set_rows),
+            predicted: 0,
             polished: 0,
             unpolished: 0,
         })
@@ -261,7 +268,7 @@ impl WorkingSet {
                 self.add(r);
             }
         }
-        self.predict(qp);
+        let certified = self.predict(qp);
         let mut rounds = 0;
         let mut iterations = 0;
         let report = |outcome, rounds, iterations| SolveReport {
@@ -269,6 +276,13 @@ impl WorkingSet {
             rounds,
             iterations,
         };
+        if certified && self.certify_prediction {
+            // The prediction's point passes the test the polish applies to clarabel's: the
+            // complete QP's optimum to rounding, without a solve (rounds 0).
+            self.predicted += 1;
+            self.carry_rows(qp);
+            return report(Outcome::Solved(StepStatus::Solved), 0, 0);
+        }
         loop {
             let Some(size) = self.sizes.iter().position(|s| s.k >= self.set.len()) else {
                 return report(Outcome::TooManyRows, rounds, iterations);
@@ -344,7 +358,11 @@ impl WorkingSet {
     /// constrained QP on the set (slacks at 0), the most violated rows at its solution added,
     /// again, [`PREDICT_ROUNDS`] times at most or until nothing is violated. Only the set is
     /// kept: clarabel solves the step's QP on it, and the check judges clarabel's answer.
-    fn predict(&mut self, qp: &QpBuilder) {
+    ///
+    /// True when the last equality-constrained point is certified as the polish's is (every
+    /// multiplier ≥ 0, every row of the complete QP held to [`EXACT_TOL`]): it satisfies the
+    /// complete QP's KKT conditions and is in `self.x`, with `self.viol` of it.
+    fn predict(&mut self, qp: &QpBuilder) -> bool {
         self.eq.clear();
         for j in 0..self.n_slack {
             self.eq.push_sign(j);
@@ -359,20 +377,21 @@ impl WorkingSet {
         for _ in 0..PREDICT_ROUNDS {
             // Rows with a negative multiplier leave the equalities (not the set).
             if !self.eq.solve(qp, &mut self.row) {
-                return;
+                return false;
             }
             self.x.copy_from_slice(self.eq.x());
-            self.check(qp, true, EXACT_TOL);
+            let violated = self.check(qp, true, EXACT_TOL);
             self.worst_runs(|r| self.eq.has_row(r), &mut top);
             // One row a round: rows of one constraint point (q_y and τ at the start of the
             // horizon depend on the first move alone) added together make the system singular.
             let (_, r) = top[0];
             if r == usize::MAX {
-                return;
+                return violated == 0;
             }
             self.add(r);
             self.eq.push_row(r);
         }
+        false
     }
 
     /// One clarabel solve with the current set in solver `size` (of the tight family when

@@ -3,7 +3,8 @@
 //! timer, which drops the nested sub-timer hash maps, so the first sub-timer started in the
 //! next solve allocates a fresh table (404 bytes, freed again in the following solve). porter's
 //! QP build, the working set (its prediction, slots, check and polish), the complete QP's data
-//! update and the fallback paths allocate nothing: the count equals the clarabel solves.
+//! update and the fallback paths allocate nothing: the count equals the clarabel solves, and a
+//! step its certified prediction answers (no clarabel solve) allocates nothing at all.
 
 mod common;
 
@@ -44,25 +45,34 @@ fn walk(mpc: &mut Mpc, steps: usize) -> (usize, usize) {
 #[test]
 fn steps_do_not_allocate() {
     let cfg = common::config();
-    for (name, working_set) in [
-        ("robot-80ms", true),
-        ("robot-80ms", false),
-        ("fast-10ms", true),
+    // (preset, working set, certified predictions accepted)
+    for (name, working_set, certify) in [
+        ("robot-80ms", true, true),
+        ("robot-80ms", true, false),
+        ("robot-80ms", false, false),
+        ("fast-10ms", true, true),
+        ("fast-10ms", true, false),
     ] {
         let mut p = MpcParams::with_preset(&cfg, name).unwrap();
         p.solver.working_set = working_set;
+        p.solver.certify_prediction = certify;
         let mut mpc = Mpc::new(p).unwrap();
         // Warm-up: the first solves may size internal state.
         walk(&mut mpc, 3);
         let (a0, b0) = (GLOBAL.allocations(), GLOBAL.bytes());
         let (solves, rounds) = walk(&mut mpc, 120);
         let (a1, b1) = (GLOBAL.allocations(), GLOBAL.bytes());
-        assert!(solves >= 120, "{name}: {solves} solves");
+        // clarabel solves every step unless a certified prediction answers it (robot-80ms:
+        // every step of this walk, so it allocates nothing at all; fast-10ms: none of this
+        // walk's jumping states).
+        if !certify {
+            assert!(solves >= 120, "{name}: {solves} solves");
+        }
         assert_eq!(
             a1 - a0,
             solves,
-            "{name} (working set {working_set}): one allocation per clarabel solve, in its timers \
-             ({rounds} working-set solves)"
+            "{name} (working set {working_set}, certify {certify}): one allocation per clarabel \
+             solve, in its timers ({rounds} working-set solves)"
         );
         assert_eq!(b1 - b0, solves * CLARABEL_TIMER_TABLE_BYTES);
 

@@ -749,6 +749,72 @@ fn the_model_holds_the_previous_reference_until_it_was_published() {
     assert!((x_once[2] - x_late[2]).abs() > 1e-4, "the delay matters");
 }
 
+/// A reference published before its plan starts is held by control until then
+/// (porter-control's `on_reference`), so the model switches θ_ref there, not at the publish:
+/// published 1 ms after its sample with a plan for 4 ms, the next plan starts from a 1 ms
+/// rollout of (6) whose θ_ref switches 4 ms after the sample.
+#[test]
+fn the_model_switches_an_early_reference_where_its_plan_starts() {
+    let cfg = nominal();
+    let ts_ms = (cfg.mpc.ts() * 1e3).round() as usize;
+    let ts_ns = ts_ms as u64 * MS;
+    let d_ms = (cfg.mpc.max_plan_delay * 1e3).round() as usize;
+    let fine = RollLoopModel::new(&cfg.roll_loop).discretize(0.001);
+    let mut node = ReferenceGenerator::new(&cfg, Generator::Mpc).unwrap();
+    let step = |node: &mut ReferenceGenerator, k: u64| {
+        let t = T0 + k * ts_ns;
+        node.on_motion(t, &motion(1.667, 1.766));
+        node.on_estimate(&estimate(k + 1, t, 0.0, 0.0, 0.0));
+        node.step(t)
+    };
+    let r0 = step(&mut node, 0);
+    node.on_published(T0 + 26 * MS);
+    let r1 = step(&mut node, 1);
+    assert_eq!(r1.plan_delay_ns, d_ms as u64 * MS);
+    node.on_published(T0 + ts_ns + MS);
+    let r2 = step(&mut node, 2);
+    assert_eq!(
+        r2.plan_delay_ns,
+        d_ms as u64 * MS,
+        "26 ms is still the window's largest"
+    );
+    // The roll loop from rest: 0 for 26 ms, r0's θ_ref until r1's plan starts, r1's after.
+    let roll = |r1_from_ms: usize, until_ms: usize| {
+        let mut x = Vector3::<f64>::zeros();
+        for i in 0..until_ms {
+            let th = match i {
+                i if i < 26 => 0.0,
+                i if i < r1_from_ms => r0.theta_ref,
+                _ => r1.theta_ref,
+            };
+            x = fine.step(&x, th);
+        }
+        x
+    };
+    let r1_start = roll(usize::MAX, ts_ms + d_ms);
+    let direct = |r1_from_ms: usize| {
+        let x = roll(r1_from_ms, 2 * ts_ms + d_ms);
+        let mut m = Mpc::new(MpcParams::from_config(&cfg)).unwrap();
+        m.step(&MpcInput {
+            x: [x[0], x[1], x[2], r1_start[0], r1.omega_ref],
+            u_prev: [r1.theta_ref, r1.omega_ref],
+            omega_ref_prev2: r0.omega_ref,
+            v_ref: 1.667,
+            omega_refc: 1.766,
+        })
+    };
+    let (held, at_publish) = (direct(ts_ms + d_ms), direct(ts_ms + 1));
+    println!(
+        "θ_ref[2]: node {:.9}, switched at the plan's start {:.9}, at the publish {:.9}",
+        r2.theta_ref, held.theta_ref, at_publish.theta_ref
+    );
+    assert!((r2.theta_ref - held.theta_ref).abs() < 1e-6);
+    assert!(
+        (held.theta_ref - at_publish.theta_ref).abs() > 1e-4,
+        "the switch time matters"
+    );
+}
+
 /// A valid, fresh estimate with a NaN in what the MPC reads is refused like a stale one
 /// (InvalidInput, the fallback), not planned from: NaN > resync_theta is false, so the resync
 /// test alone would let it through.

@@ -138,36 +138,53 @@ fn complete_solution_is_feasible_and_optimal() {
 }
 
 /// The working set's answer is the complete QP's (solved at tolerances 1e-10), within 1e-9
-/// of the largest |ΔU|, on states where rows are active and where none is, in one solve.
+/// of the largest |ΔU|, on states where rows are active and where none is, in one solve —
+/// with clarabel on every step, and as shipped, where a prediction that passes the KKT test
+/// is the answer without clarabel (rounds 0). The states follow each other, so the later
+/// ones start from the rows the earlier left active.
 #[test]
 fn working_set_answer_is_the_complete_qps() {
     let cfg = common::config();
-    let mut fast = common::mpc();
     let mut reference = Mpc::new(tight(MpcParams::from_config(&cfg))).unwrap();
-    let n_du = fast.qp().prediction().n_du();
-    for input in [
+    let inputs = [
         MpcInput::at_rest(1.667, 1.766),
+        mid_turn(),
         mid_turn(),
         MpcInput::at_rest(1.667, 0.5886),
         MpcInput::at_rest(0.0, 0.0),
-    ] {
-        let a = fast.step(&input);
-        let b = reference.step(&input);
-        assert_eq!(a.path, SolvePath::WorkingSet, "{input:?}");
-        assert_eq!(a.status, b.status);
-        let scale = reference.plan()[..n_du]
-            .iter()
-            .fold(1e-3f64, |m, v| m.max(v.abs()));
-        let dev = fast.plan()[..n_du]
-            .iter()
-            .zip(&reference.plan()[..n_du])
-            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
-        assert!(
-            dev <= 1e-9 * scale,
-            "{input:?}: deviation {dev:e} of {scale:e}"
-        );
-        assert!(a.rounds >= 1);
+    ];
+    let mut certified = 0;
+    for certify in [false, true] {
+        let mut p = MpcParams::from_config(&cfg);
+        p.solver.certify_prediction = certify;
+        let mut fast = Mpc::new(p).unwrap();
+        let n_du = fast.qp().prediction().n_du();
+        for input in &inputs {
+            let a = fast.step(input);
+            let b = reference.step(input);
+            assert_eq!(a.path, SolvePath::WorkingSet, "{input:?}");
+            assert_eq!(a.status, b.status);
+            let scale = reference.plan()[..n_du]
+                .iter()
+                .fold(1e-3f64, |m, v| m.max(v.abs()));
+            let dev = fast.plan()[..n_du]
+                .iter()
+                .zip(&reference.plan()[..n_du])
+                .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+            assert!(
+                dev <= 1e-9 * scale,
+                "certify {certify}, {input:?}: deviation {dev:e} of {scale:e}"
+            );
+            if certify {
+                assert!(a.rounds <= 1, "{a:?}");
+                certified += usize::from(a.rounds == 0);
+            } else {
+                assert_eq!(a.rounds, 1, "{a:?}");
+            }
+        }
     }
+    // The repeated mid-turn state starts from its own active rows: certified at least there.
+    assert!(certified >= 1, "no step was certified from its prediction");
 }
 
 #[test]

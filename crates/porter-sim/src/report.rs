@@ -128,11 +128,12 @@ pub fn table(cfg: &Config, s: &Summary) -> String {
         "",
         b.theta_ref_max
     );
-    if s.max_iterations > 0 {
+    if s.mpc_samples > 0 {
         let _ = writeln!(
             o,
-            "  MPC: max {} iterations, {} fallbacks",
-            s.max_iterations, s.fallbacks
+            "  MPC: {} of {} samples answered by the certified prediction (no clarabel solve), \
+             max {} clarabel iterations, {} fallbacks",
+            s.certified_samples, s.mpc_samples, s.max_iterations, s.fallbacks
         );
     }
     o

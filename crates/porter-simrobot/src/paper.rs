@@ -173,6 +173,7 @@ impl Row {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SampleDiag {
     pub status: &'static str,
+    /// clarabel's iterations (0 on a solved sample: the certified prediction answered).
     pub iterations: u32,
     pub fallback: bool,
 }
@@ -429,7 +430,12 @@ pub struct Summary {
     pub theta_ref: Peak,
     /// Samples where the MPC fell back (0 without an MPC).
     pub fallbacks: usize,
+    /// MPC samples (0 without an MPC).
+    pub mpc_samples: usize,
+    /// The most clarabel iterations of a sample.
     pub max_iterations: u32,
+    /// Samples the working set's certified prediction answered without a clarabel solve.
+    pub certified_samples: usize,
 }
 
 impl Summary {
@@ -470,7 +476,13 @@ impl Summary {
                 b.theta_ref_max,
             ),
             fallbacks: tr.diag.iter().filter(|d| d.fallback).count(),
+            mpc_samples: tr.diag.len(),
             max_iterations: tr.diag.iter().map(|d| d.iterations).max().unwrap_or(0),
+            certified_samples: tr
+                .diag
+                .iter()
+                .filter(|d| !d.fallback && d.iterations == 0)
+                .count(),
         }
     }
 }
