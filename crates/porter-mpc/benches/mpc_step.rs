@@ -322,7 +322,7 @@ fn main() {
             } else {
                 "-".into()
             },
-            if r.max_dev.is_some() {
+            if r.max_dev.is_some() && (r.rounds_max > 0 || r.complete_steps == 0) {
                 format!("{:.2}/{}", r.rounds_mean, r.rounds_max)
             } else {
                 "-".into()
