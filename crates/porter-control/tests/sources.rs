@@ -597,6 +597,13 @@ fn the_core_reports_its_transitions_as_events() {
 /// at once; an invalid one never waits.
 #[test]
 fn a_reference_applies_when_its_plan_starts() {
+    // Published at `stamp`, sampled at `sample`, planned for a 4 ms computation delay.
+    let planned = |stamp: u64, sample: u64, theta_ref: f64, omega_ref: f64| {
+        let mut r = mpc_reference(stamp, theta_ref, omega_ref);
+        r.sample_ns = sample;
+        r.plan_delay_ns = 4 * MS;
+        r
+    };
     let cfg = common::cfg();
     let mut c = Controller::new(&cfg);
     c.on_motion(T0, &motion_command(T0, 1.0, 0.5));
@@ -611,9 +618,7 @@ fn a_reference_applies_when_its_plan_starts() {
     assert_eq!(theta_ref_at(&mut c, T0), -0.05);
     // Sampled at 20 ms, planned for a 4 ms delay, published after 1 ms.
     let sample = T0 + 20 * MS;
-    let mut r = mpc_reference(sample + MS, -0.10, 0.6);
-    r.sample_ns = sample;
-    r.plan_delay_ns = 4 * MS;
+    let r = planned(sample + MS, sample, -0.10, 0.6);
     c.on_reference(sample + MS, &r);
     assert_eq!(
         theta_ref_at(&mut c, sample + 2 * MS),
@@ -630,17 +635,13 @@ fn a_reference_applies_when_its_plan_starts() {
     assert_eq!(c.terms().omega_ref, 0.3);
     // Published 6 ms after its sample, 2 ms after its plan should have started: at once.
     let sample = sample + 20 * MS;
-    let mut r = mpc_reference(sample + 6 * MS, -0.15, 0.9);
-    r.sample_ns = sample;
-    r.plan_delay_ns = 4 * MS;
+    let r = planned(sample + 6 * MS, sample, -0.15, 0.9);
     c.on_reference(sample + 6 * MS, &r);
     assert_eq!(theta_ref_at(&mut c, sample + 6 * MS), -0.15);
     assert_eq!(c.terms().omega_ref, 0.6);
     // A reference waiting when the next arrives applies first (ω_ref[k−1] is its ω_ref).
     let sample = sample + 20 * MS;
-    let mut r = mpc_reference(sample + MS, -0.18, 1.2);
-    r.sample_ns = sample;
-    r.plan_delay_ns = 4 * MS;
+    let r = planned(sample + MS, sample, -0.18, 1.2);
     c.on_reference(sample + MS, &r);
     let mut next = mpc_reference(sample + 2 * MS, -0.22, 1.5);
     next.sample_ns = sample + MS;
@@ -649,9 +650,7 @@ fn a_reference_applies_when_its_plan_starts() {
     assert_eq!(c.terms().omega_ref, 1.2);
     // An invalid reference switches to the fallback at once, whatever its plan delay.
     let sample = sample + 20 * MS;
-    let mut bad = mpc_reference(sample + MS, f64::NAN, 1.5);
-    bad.sample_ns = sample;
-    bad.plan_delay_ns = 4 * MS;
+    let bad = planned(sample + MS, sample, f64::NAN, 1.5);
     c.on_reference(sample + MS, &bad);
     seq += 1;
     c.on_estimate(sample + MS, &estimate(sample + MS, seq));
