@@ -122,8 +122,8 @@ pub fn table(s: &Snapshot) -> String {
             );
             let _ = writeln!(
                 o,
-                "  MPC                    generator {}, solver {} ({} iterations, {}, {} round(s)), \
-                 fallback {}, {} unusable in the window",
+                "  MPC                    generator {}, solver {} ({} iterations, {}, {} clarabel \
+                 solve(s)), fallback {}, {} unusable in the window",
                 m.generator,
                 m.solver_status,
                 m.iterations,

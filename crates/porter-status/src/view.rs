@@ -459,6 +459,8 @@ fn mpc_lines(s: &Snapshot) -> Vec<Line<'static>> {
         // The working set and its solves, the complete QP, or why the working set gave up.
         Span::styled(
             match m.solve_path.as_str() {
+                // No clarabel solve: the working set's certified prediction answered.
+                "working-set" if m.rounds == 0 => "ws certified".to_owned(),
                 "working-set" => format!("ws×{}", m.rounds),
                 "complete" => "qp".to_owned(),
                 other => other.to_owned(),

@@ -612,3 +612,24 @@ fn durations_and_clock() {
     assert_eq!(view::utc_clock(1_714_566_896), "12:34:56");
     assert_eq!(view::level_label("safe-stop"), "SAFE_STOP");
 }
+
+/// A step the working set's certified prediction answered (no clarabel solve: 0 iterations,
+/// 0 rounds) says so instead of "ws×0".
+#[test]
+fn a_certified_step_says_so() {
+    let mut obs = healthy();
+    let mpc = index_of("porter/mpc_reference");
+    stream(1, 80, 1, |h| {
+        let mut r = reference(Header { seq: 26, ..h });
+        r.iterations = 0;
+        r.rounds = 0;
+        obs.note(mpc, &r);
+    });
+    let s = Snapshot::build(&obs);
+    let screen = lines(&render(Some(&s), &state(), 120, 40));
+    assert!(
+        line_with(&screen, "solver").contains("solved (0 it)  ws certified  fallback none"),
+        "{}",
+        line_with(&screen, "solver")
+    );
+}
