@@ -12,10 +12,11 @@
 //!   can hold, and the least-violating plan when they cannot; the QP is never infeasible.
 //!   θ_ref (20) stays a hard bound.
 //! - **Working set.** Only a few of the hundreds of rows are ever active. Each step first
-//!   solves with a working set of rows (the previous step's active ones), checks every row of
-//!   the complete QP at that answer, adds the violated ones and solves again until none is. The
-//!   answer then solves the complete QP: it is optimal for a relaxation of it and feasible for
-//!   it. Past `mpc.solver.max_rounds` solves, or a set larger than `working_set_rows`, or a
+//!   predicts them from the previous step's active ones; a predicted point that satisfies the
+//!   complete QP's KKT conditions is the answer without a clarabel solve. Else it solves with
+//!   that working set of rows, checks every row of the complete QP at that answer, adds the
+//!   violated ones and solves again until none is. The answer then solves the complete QP: it
+//!   is optimal for a relaxation of it and feasible for it. Past `mpc.solver.max_rounds` solves, or a set larger than `working_set_rows`, or a
 //!   failed solve, the complete QP is solved; [`SolvePath`] says which happened.
 //! - **Move blocking and constraint points between samples** ([`prediction`]).
 //!

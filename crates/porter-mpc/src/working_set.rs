@@ -12,7 +12,9 @@
 //! - **The set is predicted.** A step starts from the rows active (or nearly) in the last
 //!   step's answer, each also shifted one sample earlier (the horizon moves on). Before
 //!   clarabel runs, the equality-constrained QP on those rows (ε = 0) gives a guess of the
-//!   answer; the rows it violates join the set. Most steps then need one clarabel solve.
+//!   answer; the rows it violates join the set. When the last guess passes the polish's test
+//!   below it is the answer and clarabel does not run (`mpc.solver.certify_prediction`:
+//!   every step of the shipped fig7); else one clarabel solve usually completes the step.
 //! - **Slots.** clarabel keeps its problem's dimensions, so the set lives in solvers of 1 … 8,
 //!   16, 32 … dense row slots built once; a step uses the smallest that holds its set, and an
 //!   empty slot carries 0·x ≤ 1, which never binds. Each row is scaled to unit ∞-norm (porter's
