@@ -207,6 +207,11 @@ impl RampResponse {
     }
 }
 
+/// A reference control may apply: valid, θ_ref and ω_ref finite.
+fn usable(r: &MpcReference) -> bool {
+    r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite()
+}
+
 /// The DEGRADED / SAFE_STOP reference limits.
 ///
 /// Quasi-static turn: ω ≈ ω_ref (the yaw loop is much faster than (6)) while θ follows
@@ -536,7 +541,7 @@ impl Controller {
         if let Some((_, p)) = self.pending_reference.take() {
             self.apply_reference(&p);
         }
-        let ok = r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite();
+        let ok = usable(r);
         let starts_ns = r.sample_ns.saturating_add(r.plan_delay_ns);
         if ok && r.plan_delay_ns > 0 && now_ns < starts_ns {
             self.pending_reference = Some((starts_ns, *r));
@@ -557,7 +562,7 @@ impl Controller {
 
     fn apply_reference(&mut self, r: &MpcReference) {
         self.inputs.reference_seq = r.header.seq;
-        let ok = r.header.is_valid() && r.theta_ref.is_finite() && r.omega_ref.is_finite();
+        let ok = usable(r);
         self.reference_valid = ok;
         let omega_prev = match self.omega_ref_prev_sample {
             Some(w) if ok => w,

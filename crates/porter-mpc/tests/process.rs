@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use nalgebra::Vector3;
 use porter_config::Config;
-use porter_model::RollLoopModel;
+use porter_model::{DiscreteRollLoop, RollLoopModel};
 use porter_mpc::node::{MpcEvent, ReferenceGenerator};
 use porter_mpc::{Mpc, MpcInput, MpcParams};
 use porter_topics::testing::sigterm_and_wait;
@@ -67,6 +67,21 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 
 /// fig7 on the ideal plant (crates/porter-simrobot/src/paper.rs): the closed roll loop (6) on the
 /// 1 ms grid, θ_ref held between samples. Estimates carry the plant's θ̈, θ̇, θ at k·Ts.
+/// (6) from rest on a 1 ms grid for `until_ms`, θ_ref a staircase: `steps` holds (from ms,
+/// θ_ref) in order, 0 before the first.
+fn roll_from_rest(
+    fine: &DiscreteRollLoop,
+    steps: &[(usize, f64)],
+    until_ms: usize,
+) -> Vector3<f64> {
+    let mut x = Vector3::<f64>::zeros();
+    for i in 0..until_ms {
+        let th = steps.iter().rev().find(|s| s.0 <= i).map_or(0.0, |s| s.1);
+        x = fine.step(&x, th);
+    }
+    x
+}
+
 #[test]
 fn fig7_references_equal_a_direct_mpc_rollout() {
     let cfg = nominal();
@@ -714,14 +729,10 @@ fn the_model_holds_the_previous_reference_until_it_was_published() {
     );
     // The explicit rollouts of the roll loop from rest, to the sample and on to the plan's
     // start (θ_ref[k−1] = r0's still applies).
-    let roll_from_rest = |late_ms: usize, extra_ms: usize| {
-        let mut x = Vector3::<f64>::zeros();
-        for i in 0..80 + extra_ms {
-            x = fine.step(&x, if i < late_ms { 0.0 } else { r0.theta_ref });
-        }
-        x
-    };
-    let (x_once, x_late) = (roll_from_rest(0, 0), roll_from_rest(26, max_delay_ms));
+    let (x_once, x_late) = (
+        roll_from_rest(&fine, &[(0, r0.theta_ref)], 80),
+        roll_from_rest(&fine, &[(26, r0.theta_ref)], 80 + max_delay_ms),
+    );
     println!(
         "θ at the plan's start: θ_ref at once {:.6} rad, 26 ms late (+{max_delay_ms} ms) {:.6} rad; θ_ref[1] {:.6} vs {:.6}",
         x_once[2], x_late[2], at_once.theta_ref, late.theta_ref
@@ -779,21 +790,13 @@ fn the_model_switches_an_early_reference_where_its_plan_starts() {
         "26 ms is still the window's largest"
     );
     // The roll loop from rest: 0 for 26 ms, r0's θ_ref until r1's plan starts, r1's after.
-    let roll = |r1_from_ms: usize, until_ms: usize| {
-        let mut x = Vector3::<f64>::zeros();
-        for i in 0..until_ms {
-            let th = match i {
-                i if i < 26 => 0.0,
-                i if i < r1_from_ms => r0.theta_ref,
-                _ => r1.theta_ref,
-            };
-            x = fine.step(&x, th);
-        }
-        x
-    };
-    let r1_start = roll(usize::MAX, ts_ms + d_ms);
+    let r1_start = roll_from_rest(&fine, &[(26, r0.theta_ref)], ts_ms + d_ms);
     let direct = |r1_from_ms: usize| {
-        let x = roll(r1_from_ms, 2 * ts_ms + d_ms);
+        let x = roll_from_rest(
+            &fine,
+            &[(26, r0.theta_ref), (r1_from_ms, r1.theta_ref)],
+            2 * ts_ms + d_ms,
+        );
         let mut m = Mpc::new(MpcParams::from_config(&cfg)).unwrap();
         m.step(&MpcInput {
             x: [x[0], x[1], x[2], r1_start[0], r1.omega_ref],
