@@ -762,6 +762,9 @@ pub struct Estimator {
     pub hold_periods: f64,
 }
 
+/// The longest actuation delay `control.actuation_delay_periods` may give [periods].
+pub const MAX_ACTUATION_DELAY_PERIODS: u32 = 10;
+
 /// The inner loops of Fig. 4 (`porter-control`). The roll loop's target behaviour is
 /// `[roll_loop]` (6); these are the WIP and yaw gains and the limits.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -791,6 +794,12 @@ pub struct Control {
     pub reference_stale_samples: f64,
     /// A motion command older than this ramps v_ref and ω_refc to zero [s].
     pub motion_stale: f64,
+    /// Control periods from the sensors' sample to the torque the drives apply: the roll
+    /// feed-forward (27) is evaluated that far ahead [periods].
+    pub actuation_delay_periods: u32,
+    /// The yaw loop's closed-loop response to a step of ω_ref, first order [s]: how the
+    /// feed-forward predicts ω over the actuation delay.
+    pub yaw_time_constant: f64,
 }
 
 /// The safety policy of DESIGN section 5 (`porter-watchdog`, docs/safety.md): how long each
@@ -1185,6 +1194,18 @@ impl Config {
         v.at_least_one("control.estimate_stale_periods", c.estimate_stale_periods);
         v.at_least_one("control.reference_stale_samples", c.reference_stale_samples);
         v.positive("control.motion_stale", c.motion_stale);
+        v.check(
+            "control.actuation_delay_periods",
+            c.actuation_delay_periods <= MAX_ACTUATION_DELAY_PERIODS,
+            || {
+                format!(
+                    "must be at most {MAX_ACTUATION_DELAY_PERIODS} (a longer delay is a broken \
+                     bus, not one to compensate), got {}",
+                    c.actuation_delay_periods
+                )
+            },
+        );
+        v.positive("control.yaw_time_constant", c.yaw_time_constant);
         let w = &self.watchdog;
         v.non_negative("watchdog.deadline_floor", w.deadline_floor);
         v.positive("watchdog.rate_window", w.rate_window);

@@ -566,3 +566,31 @@ fn vendor_writes_are_a_table_per_write_checked_with_their_key_paths() {
     )));
     assert_eq!(e.key(), "can.wheel_left.sdo[2].value");
 }
+
+#[test]
+fn the_feed_forwards_delay_and_yaw_lag_are_checked() {
+    let text = shipped_text();
+    let e = err_of(&in_table(
+        &text,
+        "[control]",
+        "actuation_delay_periods",
+        "actuation_delay_periods = 11",
+    ));
+    assert_eq!(e.key(), "control.actuation_delay_periods");
+    assert!(e.to_string().contains("must be at most 10"), "{e}");
+    let e = err_of(&in_table(
+        &text,
+        "[control]",
+        "actuation_delay_periods",
+        "actuation_delay_periods = -1",
+    ));
+    assert_eq!(e.key(), "control.actuation_delay_periods", "{e}");
+    let e = err_of(&in_table(
+        &text,
+        "[control]",
+        "yaw_time_constant",
+        "yaw_time_constant = 0.0",
+    ));
+    assert_eq!(e.key(), "control.yaw_time_constant");
+    assert!(e.to_string().contains("must be > 0, got 0"), "{e}");
+}

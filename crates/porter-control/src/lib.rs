@@ -10,13 +10,21 @@
 //!   θ̈_d; the posture torque is the inverse of (27) at θ̈_d with the measured θ, v·ω, ω² (the
 //!   feed-forward, which cancels gravity and the lateral acceleration) plus a PD on θ − θ_d, θ̇ −
 //!   θ̇_d. With the plant equal to (27) the tracking error obeys I ë + k_d ė + k_p e = 0
-//!   (I = J + M h²), so θ follows (6) — what the MPC predicts with.
+//!   (I = J + M h²), so θ follows (6) — what the MPC predicts with. The torque of a step acts
+//!   `control.actuation_delay_periods` SYNC periods after the sensors sampled (canio sends it
+//!   after the next SYNC, the drives apply it at the one after), so the feed-forward is the
+//!   inverse of (27) at the state of then: θ̈_d from (6) run on that far (with the reference
+//!   due by then), θ + L θ̇, and ω run toward ω_ref over L and the odometry filter's lag with
+//!   `control.yaw_time_constant`. Evaluated now, it came 4 ms late: at a 15 kg bag's turn-in
+//!   v ω grows 16 rad/s² × 12.4 kg·m of M h, and the PD made up 1–2 N·m of it (docs/payload.md).
 //!
 //! The references (θ_ref, ω_ref) come from the MPC while its reference is valid and fresh (held
 //! between its samples, as the paper's ZOH, each from where its plan starts: `plan_delay_ns`
 //! after its sample); otherwise from the conventional (5) with a
-//! rate-limited ω_ref (DEGRADED); a stale motion command ramps v_ref and ω_ref to zero while
-//! balancing (SAFE_STOP). A stale, invalid or non-finite estimate disables the drives.
+//! rate-limited ω_ref (DEGRADED), its θ_ref moving from the last one applied toward (5) at the
+//! rate S α its limits are derived for (no step when the MPC's lean is handed over); a stale
+//! motion command ramps v_ref and ω_ref to zero while balancing (SAFE_STOP). A stale, invalid
+//! or non-finite estimate disables the drives.
 //!
 //! The watchdog's safety state ([`Controller::on_safety`]) narrows that choice while it is fresh:
 //! DEGRADED → the conventional reference even with a fresh MPC reference, SAFE_STOP → stopping,
@@ -30,8 +38,8 @@ pub mod tuning;
 
 use core::time::Duration;
 
-use nalgebra::Vector3;
-use porter_config::{Bounds, Config, Robot};
+use nalgebra::{Matrix3, Vector3};
+use porter_config::{Bounds, Config, MAX_ACTUATION_DELAY_PERIODS, Robot};
 use porter_model::{DiscreteRollLoop, RollLoopModel, tau_nonlinear, theta_ref_conventional};
 use porter_topics::{
     ActuatorCommand, MotionCommand, MpcReference, Rates, SAFETY_STATE, SafetyLevel, SafetyState,
@@ -297,13 +305,20 @@ impl FallbackLimits {
         w
     }
 
+    /// S = v (h + r)/(h g), the largest |∂θ_ref/∂ω_ref| of (5) at speed v [rad per rad/s]: with
+    /// ω_ref ramping at α, θ_ref moves at most S α (see the type's doc).
+    pub fn theta_ref_slope(&self, v: f64) -> f64 {
+        let p = &self.robot;
+        v.abs() * (p.h + p.r) / (p.h * p.g)
+    }
+
     /// The rate limit α of ω_ref at speed v [rad/s²] (see the type's doc).
     pub fn omega_rate(&mut self, v: f64) -> f64 {
         let v = v.abs();
         let w = self.omega_max(v);
         let p = &self.robot;
         let k = porter_model::OutputCoefficients::new(p, v, w * w);
-        let slope = v * (p.h + p.r) / (p.h * p.g);
+        let slope = self.theta_ref_slope(v);
         if slope <= 0.0 {
             return f64::INFINITY;
         }
@@ -413,7 +428,35 @@ pub struct Controller {
     speed_integral: f64,
     yaw_integral: f64,
     x_r: Vector3<f64>,
+    /// θ_ref of the last step, whatever its source [rad]: where the fallback's starts.
+    theta_ref_applied: f64,
+    /// The actuation delay in control periods, and in seconds [s].
+    actuation_periods: u32,
+    actuation_delay: f64,
+    /// θ̈_d that many steps of (6) on, as row 0 of A_rⁿ on x_r plus weights on the θ_ref of each
+    /// step (row 0 of A_rⁿ⁻ⁱ b_r for step i): the n steps without stepping them.
+    preview_state: [f64; 3],
+    preview_input: [f64; MAX_ACTUATION_DELAY_PERIODS as usize],
+    /// e^{−(L + the odometry filter's lag)/yaw_time_constant}: what is left of ω − ω_ref when
+    /// the torque acts.
+    omega_settle: f64,
     terms: Terms,
+}
+
+/// Row 0 of A_rⁿ, and row 0 of A_rⁿ⁻ⁱ b_r for i = 1..=n (zero beyond): θ̈ after n steps of
+/// (6) from x with θ_ref u_i over step i is a·x + Σ d_i u_i.
+fn roll_preview(
+    model: &DiscreteRollLoop,
+    n: usize,
+) -> ([f64; 3], [f64; MAX_ACTUATION_DELAY_PERIODS as usize]) {
+    let mut d = [0.0; MAX_ACTUATION_DELAY_PERIODS as usize];
+    let mut power = Matrix3::identity();
+    // A_rⁿ⁻ⁱ b_r for i = n, n−1, …, 1.
+    for i in (0..n).rev() {
+        d[i] = (power * model.b_r)[0];
+        power = model.a_r * power;
+    }
+    ([power[(0, 0)], power[(0, 1)], power[(0, 2)]], d)
 }
 
 fn secs_to_ns(s: f64) -> u64 {
@@ -430,6 +473,13 @@ impl Controller {
         let period = 1.0 / cfg.can.control_rate_hz;
         let roll_model = RollLoopModel::new(&cfg.roll_loop).discretize(period);
         let fallback = FallbackLimits::new(cfg, &roll_model);
+        // (Config validation keeps it at most MAX_ACTUATION_DELAY_PERIODS.)
+        let actuation_periods = c.actuation_delay_periods.min(MAX_ACTUATION_DELAY_PERIODS);
+        let (preview_state, preview_input) = roll_preview(&roll_model, actuation_periods as usize);
+        // The estimate's ω lags the wheels' by the first-order odometry filter's τ.
+        let omega_horizon = f64::from(actuation_periods) * period
+            + 1.0 / (core::f64::consts::TAU * cfg.estimator.odometry_cutoff_hz);
+        let omega_settle = (-omega_horizon / c.yaw_time_constant).exp();
         // Until the first reference: the bag the MPC starts planning with.
         let start_mass = match cfg.payload.design {
             porter_config::PayloadDesign::Nominal => 0.0,
@@ -480,6 +530,12 @@ impl Controller {
             speed_integral: 0.0,
             yaw_integral: 0.0,
             x_r: Vector3::zeros(),
+            theta_ref_applied: 0.0,
+            actuation_periods,
+            actuation_delay: f64::from(actuation_periods) * period,
+            preview_state,
+            preview_input,
+            omega_settle,
             terms: Terms::default(),
         }
     }
@@ -725,6 +781,42 @@ impl Controller {
         self.naming_inputs(cmd, now_ns)
     }
 
+    /// θ̈_d, θ and ω when this step's torque acts, `actuation_delay_periods` on: (6) stepped on
+    /// with θ_ref (the pending MPC reference's from its start), θ + L θ̇, and ω run toward the
+    /// ω_ref the yaw loop tracks as a first-order lag over L and the odometry filter's lag.
+    fn at_actuation(
+        &self,
+        now_ns: u64,
+        source: ReferenceSource,
+        theta_ref: f64,
+        e: &StateEstimate,
+    ) -> (f64, f64, f64) {
+        let period_ns = secs_to_ns(self.period);
+        // (Only a usable reference is ever pending: on_reference.)
+        let pending = match &self.pending_reference {
+            Some((starts_ns, r)) if source == ReferenceSource::Mpc => Some((
+                *starts_ns,
+                r.theta_ref
+                    .clamp(self.bounds.theta_ref_min, self.bounds.theta_ref_max),
+            )),
+            _ => None,
+        };
+        let [a0, a1, a2] = self.preview_state;
+        let mut theta_ddot = a0 * self.x_r[0] + a1 * self.x_r[1] + a2 * self.x_r[2];
+        let n = self.actuation_periods as usize;
+        for (i, d) in self.preview_input[..n].iter().enumerate() {
+            let at_ns = now_ns.saturating_add((i as u64 + 1) * period_ns);
+            let target = match pending {
+                Some((starts_ns, theta)) if at_ns >= starts_ns => theta,
+                _ => theta_ref,
+            };
+            theta_ddot += d * target;
+        }
+        let theta = e.theta + self.actuation_delay * e.theta_dot;
+        let omega = self.omega_ref + (e.omega - self.omega_ref) * self.omega_settle;
+        (theta_ddot, theta, omega)
+    }
+
     fn control_step(&mut self, now_ns: u64, e: &StateEstimate) -> ActuatorCommand {
         self.last_sensor_seq = e.sensor_seq;
         self.last_sensor_stamp_seen_ns = e.sensor_stamp_ns;
@@ -763,6 +855,7 @@ impl Controller {
             self.speed_integral = 0.0;
             self.yaw_integral = 0.0;
             self.x_r = Vector3::new(0.0, e.theta_dot, e.theta);
+            self.theta_ref_applied = e.theta;
         }
         self.stepped_sensor_seq = e.sensor_seq;
         let dt = f64::from(steps) * self.period;
@@ -816,9 +909,20 @@ impl Controller {
                     omega_target.clamp(-omega_max, omega_max)
                 };
                 self.omega_ref = toward(self.omega_ref, target, alpha * dt);
-                self.fallback.theta_ref(self.v_ref, self.omega_ref)
+                // Bumpless: from the θ_ref applied last (the MPC's, when it just went) toward (5)
+                // no faster than the ramp the limits are derived for, S α. Stepping to (5) mid-
+                // turn, with (6) mid-transient toward the MPC's lean, asked a 15 kg bag's body
+                // for 19.9 N·m (docs/payload.md).
+                let rate = self.fallback.theta_ref_slope(v_for_limits) * alpha;
+                let conventional = self.fallback.theta_ref(self.v_ref, self.omega_ref);
+                if rate.is_finite() {
+                    toward(self.theta_ref_applied, conventional, rate * dt)
+                } else {
+                    conventional
+                }
             }
         };
+        self.theta_ref_applied = theta_ref;
 
         // Roll reference model (6), θ_ref held over the steps.
         for _ in 0..steps {
@@ -847,8 +951,10 @@ impl Controller {
             self.yaw_integral += e_w * dt;
         }
 
-        // Roll 2-DOF: inverse of (27) at θ̈_d with the measured θ, v, ω, plus PD on the error.
-        let tau_ff = tau_nonlinear(&self.robot, e.v, e.omega, e.theta, theta_ddot_d);
+        // Roll 2-DOF: inverse of (27) where the torque will act (the crate doc), plus PD on
+        // the error now.
+        let (theta_ddot_a, theta_a, omega_a) = self.at_actuation(now_ns, source, theta_ref, e);
+        let tau_ff = tau_nonlinear(&self.robot, e.v, omega_a, theta_a, theta_ddot_a);
         let tau_fb = -g.roll_kp * (e.theta - theta_d) - g.roll_kd * (e.theta_dot - theta_dot_d);
         let posture = (tau_ff + tau_fb).clamp(-self.posture_limit, self.posture_limit);
 

@@ -37,13 +37,17 @@ fn complete() -> MpcParams {
     p
 }
 
+/// clarabel as a reference: the complete QP at tolerances 1e-12. At 1e-10 its answer on the
+/// mid-turn state is itself 7e-9 off the answer at 1e-13 (measured), more than the 1e-9 the
+/// working set is held to (whose equality-constrained solve is within 7e-13 of it); at 1e-13
+/// clarabel stops short (AlmostSolved) on a step of the soft-against-hard walk.
 fn tight(mut p: MpcParams) -> MpcParams {
     p.solver.working_set = false;
     p.solver.iterative_refinement = true;
-    p.solver.max_iter = 200;
-    p.solver.tol_gap_abs = 1e-10;
-    p.solver.tol_gap_rel = 1e-10;
-    p.solver.tol_feas = 1e-10;
+    p.solver.max_iter = 400;
+    p.solver.tol_gap_abs = 1e-12;
+    p.solver.tol_gap_rel = 1e-12;
+    p.solver.tol_feas = 1e-12;
     p
 }
 
@@ -137,7 +141,7 @@ fn complete_solution_is_feasible_and_optimal() {
     );
 }
 
-/// The working set's answer is the complete QP's (solved at tolerances 1e-10), within 1e-9
+/// The working set's answer is the complete QP's (solved at tolerances 1e-12), within 1e-9
 /// of the largest |ΔU|, on states where rows are active and where none is, in one solve —
 /// with clarabel on every step, and as shipped, where a prediction that passes the KKT test
 /// is the answer without clarabel (rounds 0). The states follow each other, so the later
@@ -187,18 +191,20 @@ fn working_set_answer_is_the_complete_qps() {
     assert!(certified >= 1, "no step was certified from its prediction");
 }
 
+/// Updating clarabel's data in place gives what a solver built from scratch gives. Both at the
+/// reference tolerances: at the shipped ones (gap 1e-7) each is up to 6e-5 rad/s off the exact
+/// answer on this walk (measured), which would hide an update that is wrong by as much.
 #[test]
 fn reused_solver_matches_a_fresh_solver() {
-    let mut reused = Mpc::new(complete()).unwrap();
-    let mut fresh = Mpc::new(complete()).unwrap();
+    let mut reused = Mpc::new(tight(complete())).unwrap();
+    let mut fresh = Mpc::new(tight(complete())).unwrap();
     let mut input = MpcInput::at_rest(1.667, 1.766);
     // Walk a few different steps so P and A really change between updates.
     for _ in 0..6 {
         let a = reused.step(&input);
         let b = fresh.step_with_fresh_solver(&input);
-        // Both solve to the gap tolerance 1e-7 of the shipped settings.
-        assert!((a.theta_ref - b.theta_ref).abs() < 1e-5, "{a:?} vs {b:?}");
-        assert!((a.omega_ref - b.omega_ref).abs() < 1e-5, "{a:?} vs {b:?}");
+        assert!((a.theta_ref - b.theta_ref).abs() < 1e-9, "{a:?} vs {b:?}");
+        assert!((a.omega_ref - b.omega_ref).abs() < 1e-9, "{a:?} vs {b:?}");
         input.x[4] = a.omega_ref;
         input.x[2] = 0.5 * a.theta_ref;
         input.u_prev = [a.theta_ref, a.omega_ref];

@@ -336,9 +336,9 @@ pub struct TauDemandPeak {
     pub tau_ff: f64,
     /// The PD on the roll tracking error (mostly the gyro's noise through k_d) [N·m].
     pub tau_fb: f64,
-    /// The part of τ_ff the MPC's model does not have: (28) takes ω = ω_ref[k−1], control
-    /// the measured ω; −(M h)·v·(ω − ω_ref)·cos θ with the planned body and the plant's
-    /// ω, v, θ [N·m].
+    /// The part of τ_ff from ω lagging ω_ref: −(M h)·v·(ω − ω_ref)·cos θ with the planned body
+    /// and the plant's ω, v, θ [N·m]. (28) with `yaw_time_constant` 0 takes ω = ω_ref[k−1] and
+    /// has none of it; robot-80ms plans with the lag.
     pub yaw_lag: f64,
 }
 

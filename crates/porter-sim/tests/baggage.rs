@@ -12,14 +12,11 @@
 //! `control.posture_torque_limit` (= the bound): the applied torque cannot exceed the clamp, so
 //! a bound on it could not fail.
 //!
-//! Expected failure (the assertion at the spec, the measured figure in the suite's summary):
-//! the heaviest bag, 15 kg, asks for 13.18 N·m in the turn (measured 2026-12-24, robot-80ms
-//! with its 1 N·m τ margin). The plan rides the τ margin at the turn-in; control's demand adds
-//! the yaw loop's lag behind the counter-steer ω_ref, which (28) takes as ω at once, and the
-//! roll loop's tracking error. The yaw lag in the plan (`yaw_time_constant` 0.03 s) brings it
-//! to 12.03 N·m but raises the live fig7's ZMP over its bound (0.0822 m); docs/payload.md.
-
-use std::path::Path;
+//! The heaviest bag (15 kg) was the expected failure until 2026-12-24 (13.18 N·m): the plan
+//! took ω = ω_ref[k−1] at once while control's yaw loop lags it (robot-80ms now plans with that
+//! lag, `yaw_time_constant` 0.03 s), and control evaluated the feed-forward (27) at the state of
+//! the sensors' sample while the torque acts two SYNC periods later (it now looks that far
+//! ahead, `control.actuation_delay_periods`); docs/payload.md.
 
 use porter_config::{Config, PayloadDesign};
 use porter_sim::report;
@@ -92,7 +89,6 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
         "the shipped design"
     );
     let empty = Summary::of(&c, &full::run(&c, Scenario::Fig7).unwrap().trajectory);
-    let mut heaviest = None;
     for sc in Scenario::BAGGAGE {
         let bag = sc.bag(&c).unwrap();
         let f = figures(&c, sc);
@@ -103,48 +99,15 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
             assert!(t <= 1.2 * t0, "t90 {t} s against the empty robot's {t0} s");
         }
         let miss = misses(&c, &f, true);
-        if bag >= c.payload.max_mass {
-            heaviest = Some(miss);
-        } else {
-            assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
-        }
+        assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
     }
-    // The heaviest bag: the expected failure (it turns green by being fixed).
-    let miss = heaviest.unwrap();
-    assert_eq!(
-        miss.len(),
-        1,
-        "the expected failure is the torque alone: {miss:?}"
-    );
-    assert!(miss[0].starts_with("τ demand"), "{miss:?}");
-    expected_failure(
-        "baggage::adaptive_identifies_the_bag_and_holds_the_bounds",
-        "issue 12: with the heaviest bag (payload.max_mass = 15 kg) the plan rides robot-80ms's \
-         1 N·m τ margin at the turn-in and control asks the posture drive for more: the yaw loop \
-         lags the counter-steer ω_ref that (28) takes as ω at once (M h grows with the bag), and \
-         the roll loop's tracking error adds to it. Modelling the lag in the plan \
-         (mpc.presets.robot-80ms.yaw_time_constant = 0.03 s) brings it to 12.03 N·m, but the live \
-         fig7's ZMP then exceeds its bound (0.0822 m), and the q_y margin that holds it (15 mm) \
-         leaves the QP tests' solver agreement out of tolerance: not shipped",
-        &miss[0],
-    );
-}
-
-/// Records an expected failure for the suite's summary (tests/run-all prints the file).
-fn expected_failure(test: &str, why: &str, measured: &str) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/host-expected-failures");
-    let _ = std::fs::create_dir_all(&dir);
-    let line = format!("EXPECTED FAILURE {test}: {why}; measured: {measured}\n");
-    eprint!("{line}");
-    let _ = std::fs::write(dir.join(format!("{test}.txt")), line);
 }
 
 #[test]
 fn the_robust_design_holds_the_bounds_and_the_nominal_one_breaks_them() {
     let mut c = cfg();
     c.payload.design = PayloadDesign::Robust;
-    // (15 kg: the adaptive test's expected failure, the same plan.)
-    for sc in [Scenario::Baggage5kg, Scenario::Baggage10kg] {
+    for sc in Scenario::BAGGAGE {
         let f = figures(&c, sc);
         assert_eq!(f.plan_at_turn, "robust");
         let miss = misses(&c, &f, false);
@@ -172,4 +135,63 @@ fn a_higher_bag_is_over_estimated_and_the_turn_holds() {
     );
     let miss = misses(&c, &f, false);
     assert!(miss.is_empty(), "{miss:?}");
+}
+
+/// DEGRADED with a bag: the MPC node dies at several points of fig7's turn with the bag in the
+/// basket from power-on (`[plant.payload]`), and control's conventional fallback takes over;
+/// the bounds (q_y by (3), the torque control asks for) hold as without a bag (issue 11's
+/// spec). Expected failure: the heaviest bag with the MPC dying 0.2 or 0.3 s into the turn (the
+/// fallback's (5) and limits are the empty body's; docs/payload.md). Every 10 kg case holds
+/// since the fallback takes the MPC's lean over without a step (14.82 / 16.91 N·m at 0.1 / 0.2
+/// s before).
+#[test]
+fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
+    let mut misses = Vec::new();
+    for bag in [10.0, 15.0] {
+        let mut c = cfg();
+        c.plant.payload.mass = bag;
+        for at in [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 1.0] {
+            let r = full::run_degraded_at(&c, at).unwrap().report;
+            println!(
+                "bag {bag} kg, MPC dies {at} s into the turn: peak q_y {:.4} m, τ asked {:.2} \
+                 N·m, tipped {:?}",
+                r.peak_q_y, r.peak_tau_demand, r.tipped
+            );
+            assert!(r.tipped.is_none(), "{bag} kg, {at} s: tipped");
+            assert!(
+                r.peak_q_y <= c.mpc.bounds.q_y_max,
+                "{bag} kg, {at} s: {r:?}"
+            );
+            if r.peak_tau_demand > c.mpc.bounds.tau_max {
+                misses.push((bag, at, r.peak_tau_demand));
+            }
+        }
+    }
+    // The expected failure, and nothing else (it turns red when fixed: then remove this).
+    let cases: Vec<(f64, f64)> = misses.iter().map(|&(b, a, _)| (b, a)).collect();
+    assert_eq!(cases, [(15.0, 0.2), (15.0, 0.3)], "{misses:?}");
+    let measured = misses
+        .iter()
+        .map(|(_, at, tau)| format!("{tau:.2} N·m asked dying at {at} s"))
+        .collect::<Vec<_>>()
+        .join(", ");
+    expected_failure(
+        "baggage::the_mpc_dying_with_a_bag_falls_back_inside_the_bounds",
+        "issue 12: DEGRADED with the heaviest bag (15 kg) when the MPC dies 0.2-0.3 s into fig7's \
+         turn: control holds the dead MPC's last θ_ref for 3 Ts, then its conventional fallback \
+         ramps ω_ref at the empty body's rate from the lean the MPC left for a faster turn; \
+         holding that lean with the bag's body asks the posture drive for more than its bound \
+         (the drive at its clamp, the roll PD winds up)",
+        &format!("{measured} (bound 12.06)"),
+    );
+}
+
+/// Records an expected failure for the suite's summary (tests/run-all prints the file).
+fn expected_failure(test: &str, why: &str, measured: &str) {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../target/host-expected-failures");
+    let _ = std::fs::create_dir_all(&dir);
+    let line = format!("EXPECTED FAILURE {test}: {why}; measured: {measured}\n");
+    eprint!("{line}");
+    let _ = std::fs::write(dir.join(format!("{test}.txt")), line);
 }
