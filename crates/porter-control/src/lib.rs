@@ -410,6 +410,11 @@ pub struct Controller {
     reference_valid: bool,
     /// ω_ref of the last valid MPC reference: the yaw loop tracks it over the next Ts (10).
     omega_ref_prev_sample: Option<f64>,
+    /// When the last valid reference's own ω_ref takes over from ω_ref[k−1] if no successor
+    /// applied by then, and that ω_ref.
+    omega_ref_own: Option<(u64, f64)>,
+    /// Ts + mpc.max_plan_delay [ns].
+    own_omega_after_ns: u64,
 
     source: ReferenceSource,
     reason: &'static str,
@@ -516,6 +521,8 @@ impl Controller {
             fault_reset_request: 0,
             reference_valid: false,
             omega_ref_prev_sample: None,
+            omega_ref_own: None,
+            own_omega_after_ns: secs_to_ns(cfg.mpc.ts() + cfg.mpc.max_plan_delay),
             source: ReferenceSource::Disabled,
             reason: "no estimate yet",
             engaged: false,
@@ -591,7 +598,9 @@ impl Controller {
     /// the MPC predicts with (10) — over [kTs, (k+1)Ts) the yaw loop delivers ω_ref[k−1] — so
     /// the lean it plans comes before the turn rate that needs it. Tracking ω_ref[k] at once
     /// (this yaw loop is faster than Ts) brings the centripetal load a sample early, before the
-    /// lean, and drives q_y and τ past the bounds the plan respected.
+    /// lean, and drives q_y and τ past the bounds the plan respected. With no successor
+    /// applied Ts + `mpc.max_plan_delay` after its sample, the held reference turns at its own
+    /// ω_ref[k]: by (10) the plan for the sample after it.
     pub fn on_reference(&mut self, now_ns: u64, r: &MpcReference) {
         // A reference still waiting is superseded: it applies now, before the new one.
         if let Some((_, p)) = self.pending_reference.take() {
@@ -620,6 +629,14 @@ impl Controller {
         self.inputs.reference_seq = r.header.seq;
         let ok = usable(r);
         self.reference_valid = ok;
+        // By (10) the yaw loop delivers ω_ref[k] over the next sample: when no successor has
+        // applied by then (the next sample, with the longest plan delay), the held reference
+        // is the plan's u[k] held, ω_ref[k] included. Timed from its sample, not from its
+        // arrival: a replay of the recorded inputs reproduces every step.
+        self.omega_ref_own = ok.then_some((
+            r.sample_ns.saturating_add(self.own_omega_after_ns),
+            r.omega_ref,
+        ));
         let omega_prev = match self.omega_ref_prev_sample {
             Some(w) if ok => w,
             _ => r.omega_ref,
@@ -896,8 +913,11 @@ impl Controller {
         let v_for_limits = self.v_ref.abs().max(v_target.abs());
         let theta_ref = match (source, reference) {
             (ReferenceSource::Mpc, Some(r)) => {
-                let (theta_ref, omega_ref) = r.value;
-                self.omega_ref = omega_ref;
+                let (theta_ref, omega_prev) = r.value;
+                self.omega_ref = match self.omega_ref_own {
+                    Some((after_ns, own)) if now_ns >= after_ns => own,
+                    _ => omega_prev,
+                };
                 theta_ref.clamp(self.bounds.theta_ref_min, self.bounds.theta_ref_max)
             }
             _ => {

@@ -34,12 +34,13 @@ pub fn motion_command(stamp_ns: u64, v_ref: f64, omega_refc: f64) -> MotionComma
     }
 }
 
-/// A valid MPC reference stamped `stamp_ns`.
+/// A valid MPC reference stamped `stamp_ns`, sampled then (no plan delay).
 pub fn mpc_reference(stamp_ns: u64, theta_ref: f64, omega_ref: f64) -> MpcReference {
     MpcReference {
         header: header(stamp_ns, 1, true),
         theta_ref,
         omega_ref,
+        sample_ns: stamp_ns,
         ..MpcReference::default()
     }
 }

@@ -657,3 +657,44 @@ fn a_reference_applies_when_its_plan_starts() {
     assert_eq!(c.source(), ReferenceSource::Conventional);
     assert_eq!(c.reason(), "MPC reference invalid");
 }
+
+/// A held reference is the plan's u[k] held: the yaw loop tracks ω_ref[k−1] over the sample
+/// after it (10), and its own ω_ref[k] once no successor has applied by the next sample with
+/// the longest plan delay (Ts + mpc.max_plan_delay after its sample). Held on ω_ref[k−1] for
+/// all 3 Ts, a dying MPC left the robot leaning for a turn rate it never got (docs/payload.md).
+#[test]
+fn a_held_reference_turns_at_its_own_omega_ref_after_one_sample() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let ts = (cfg.mpc.ts() * 1e9).round() as u64;
+    let after = ts + (cfg.mpc.max_plan_delay * 1e9).round() as u64;
+    let stale = (cfg.control.reference_stale_samples * cfg.mpc.ts() * 1e9) as u64;
+    let mut seq = 0;
+    let mut omega_at = |c: &mut Controller, now: u64| {
+        seq += 1;
+        let _ = c.on_estimate(now, &estimate(now, seq));
+        assert_eq!(c.source(), ReferenceSource::Mpc, "at {now}");
+        c.terms().omega_ref
+    };
+    c.on_motion(T0, &motion_command(T0, 1.667, 1.766));
+    c.on_reference(T0, &mpc_reference(T0, -0.05, 0.3));
+    assert_eq!(omega_at(&mut c, T0), 0.3, "the first reference: its own");
+    let r1 = T0 + ts;
+    c.on_motion(r1, &motion_command(r1, 1.667, 1.766));
+    c.on_reference(r1, &mpc_reference(r1, -0.10, 0.6));
+    // Over the sample after it: ω_ref[k−1] ...
+    assert_eq!(omega_at(&mut c, r1), 0.3);
+    assert_eq!(omega_at(&mut c, r1 + after - 2 * MS), 0.3);
+    // ... and, no successor by then, its own, until it is stale.
+    c.on_motion(r1 + after, &motion_command(r1 + after, 1.667, 1.766));
+    assert_eq!(omega_at(&mut c, r1 + after), 0.6);
+    assert_eq!(omega_at(&mut c, r1 + stale), 0.6);
+    // A successor in time keeps the (10) order: ω_ref[k−1] = 0.6 again, not its own 0.9.
+    let r2 = r1 + stale + 2 * MS;
+    c.on_motion(r2, &motion_command(r2, 1.667, 1.766));
+    c.on_reference(r2, &mpc_reference(r2, -0.12, 0.9));
+    assert_eq!(omega_at(&mut c, r2), 0.6);
+    let r3 = r2 + ts;
+    c.on_reference(r3, &mpc_reference(r3, -0.14, 1.2));
+    assert_eq!(omega_at(&mut c, r3 + after - 2 * MS), 0.9);
+}
