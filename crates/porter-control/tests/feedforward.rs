@@ -8,27 +8,19 @@ mod common;
 use porter_control::Controller;
 use porter_control::tuning::{motion_command, mpc_reference};
 use porter_model::{RollLoopModel, tau_nonlinear};
-use porter_topics::{Header, StateEstimate, estimate_valid};
+use porter_topics::StateEstimate;
 
 const MS: u64 = 1_000_000;
 const T0: u64 = 10_000 * MS;
 
+/// Mid-turn: v, ω, θ, θ̇ as a turn-in has them.
 fn estimate(stamp_ns: u64, seq: u64) -> StateEstimate {
     StateEstimate {
-        header: Header {
-            stamp_ns,
-            seq,
-            valid: 1,
-            _reserved: [0; 7],
-        },
-        sensor_seq: seq,
-        sensor_stamp_ns: stamp_ns,
-        validity: estimate_valid::REQUIRED,
         v: 1.667,
         omega: 0.2,
         theta: -0.03,
         theta_dot: -0.4,
-        ..StateEstimate::default()
+        ..common::estimate(stamp_ns, seq)
     }
 }
 

@@ -3,28 +3,14 @@
 
 mod common;
 
+use common::estimate;
 use porter_control::tuning::{motion_command, mpc_reference};
 use porter_control::{Controller, ReferenceSource};
 use porter_model::{q_y_nonlinear, tau_nonlinear, theta_ref_conventional};
-use porter_topics::{Header, StateEstimate, estimate_valid};
+use porter_topics::{StateEstimate, estimate_valid};
 
 const MS: u64 = 1_000_000;
 const T0: u64 = 10_000 * MS;
-
-fn estimate(stamp_ns: u64, seq: u64) -> StateEstimate {
-    StateEstimate {
-        header: Header {
-            stamp_ns,
-            seq,
-            valid: 1,
-            _reserved: [0; 7],
-        },
-        sensor_seq: seq,
-        sensor_stamp_ns: stamp_ns,
-        validity: estimate_valid::REQUIRED,
-        ..StateEstimate::default()
-    }
-}
 
 #[test]
 fn fallback_limits_from_the_bounds() {
