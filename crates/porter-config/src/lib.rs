@@ -713,6 +713,9 @@ pub struct PlantPayload {
     pub mass: f64,
     /// Its centre of gravity above the roll axis [m].
     pub height: f64,
+    /// ... and off the roll plane's centre line, to the side +y at θ = 0 [m] (0: centred).
+    /// Only the simulated robot knows it: porter plans for a centred bag (docs/payload.md).
+    pub lateral_offset: f64,
 }
 
 /// Sensor models behind the emulated drives and IMU: white Gaussian noise (standard
@@ -1114,6 +1117,12 @@ impl Config {
         let pp = &self.plant.payload;
         v.non_negative("plant.payload.mass", pp.mass);
         v.positive("plant.payload.height", pp.height);
+        v.finite("plant.payload.lateral_offset", pp.lateral_offset);
+        v.check(
+            "plant.payload.lateral_offset",
+            pp.lateral_offset.abs() <= pp.height,
+            || "must be within ±plant.payload.height (a bag on the upper body)".to_owned(),
+        );
         let py = &self.payload;
         v.non_negative("payload.max_mass", py.max_mass);
         v.positive("payload.basket_height", py.basket_height);

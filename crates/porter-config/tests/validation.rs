@@ -594,3 +594,35 @@ fn the_feed_forwards_delay_and_yaw_lag_are_checked() {
     assert_eq!(e.key(), "control.yaw_time_constant");
     assert!(e.to_string().contains("must be > 0, got 0"), "{e}");
 }
+
+#[test]
+fn the_bags_lateral_offset_is_checked() {
+    let text = shipped_text();
+    let e = err_of(&in_table(
+        &text,
+        "[plant.payload]",
+        "lateral_offset",
+        "lateral_offset = 0.5",
+    ));
+    assert_eq!(e.key(), "plant.payload.lateral_offset");
+    assert!(
+        e.to_string()
+            .contains("must be within ±plant.payload.height"),
+        "{e}"
+    );
+    let e = err_of(&in_table(
+        &text,
+        "[plant.payload]",
+        "lateral_offset",
+        "lateral_offset = nan",
+    ));
+    assert_eq!(e.key(), "plant.payload.lateral_offset", "{e}");
+    let ok = in_table(
+        &text,
+        "[plant.payload]",
+        "lateral_offset",
+        "lateral_offset = -0.05",
+    );
+    let c = Config::from_toml_str(&ok, Path::new("t.toml")).unwrap();
+    assert_eq!(c.plant.payload.lateral_offset, -0.05);
+}

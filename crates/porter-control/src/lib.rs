@@ -27,7 +27,8 @@
 //! or non-finite estimate disables the drives.
 //!
 //! The watchdog's safety state ([`Controller::on_safety`]) narrows that choice while it is fresh:
-//! DEGRADED → the conventional reference even with a fresh MPC reference, SAFE_STOP → stopping,
+//! DEGRADED → the conventional reference even with a fresh MPC reference (but for the reason
+//! `payload-estimate-fault`: the MPC, planning with the robust design), SAFE_STOP → stopping,
 //! EMERGENCY → drives disabled. A stale or missing safety state adds nothing (canio quick-stops
 //! on it). Each reset the watchdog accepts (its `reset_count` grows) bumps the commands'
 //! `fault_reset_request`, which makes canio clear its quick-stop latch.
@@ -42,8 +43,8 @@ use nalgebra::{Matrix3, Vector3};
 use porter_config::{Bounds, Config, MAX_ACTUATION_DELAY_PERIODS, Robot};
 use porter_model::{DiscreteRollLoop, RollLoopModel, tau_nonlinear, theta_ref_conventional};
 use porter_topics::{
-    ActuatorCommand, MotionCommand, MpcReference, Rates, SAFETY_STATE, SafetyLevel, SafetyState,
-    StateEstimate, estimate_valid,
+    ActuatorCommand, MotionCommand, MpcReference, Rates, SAFETY_STATE, SafetyLevel, SafetyReason,
+    SafetyState, StateEstimate, estimate_valid,
 };
 
 /// The error dynamics of the roll feedback: ω_e = this × ω_r (the (6) bandwidth).
@@ -402,7 +403,7 @@ pub struct Controller {
     /// plan_delay_ns`), with that time: applied by the first step from then on.
     pending_reference: Option<(u64, MpcReference)>,
     /// The watchdog's level, stamped with its arrival.
-    safety: Option<Stamped<SafetyLevel>>,
+    safety: Option<Stamped<(SafetyLevel, Option<SafetyReason>)>>,
     safety_stale_ns: u64,
     /// The watchdog's reset count last seen, and the counter the commands carry.
     safety_reset_count: Option<u32>,
@@ -664,7 +665,7 @@ impl Controller {
         self.inputs.safety_rx_ns = now_ns;
         self.safety = Some(Stamped {
             stamp_ns: now_ns,
-            value: s.effective_level(),
+            value: (s.effective_level(), s.reason()),
         });
         if s.header.is_valid()
             && self
@@ -677,8 +678,8 @@ impl Controller {
         }
     }
 
-    /// The fresh safety level, if any.
-    fn safety_level(&self, now_ns: u64) -> Option<SafetyLevel> {
+    /// The fresh safety level and its reason, if any.
+    fn safety_level(&self, now_ns: u64) -> Option<(SafetyLevel, Option<SafetyReason>)> {
         self.safety
             .filter(|s| now_ns.saturating_sub(s.stamp_ns) <= self.safety_stale_ns)
             .map(|s| s.value)
@@ -846,7 +847,7 @@ impl Controller {
         if e.header.age_ns(now_ns) > self.estimate_stale_ns {
             return self.disabled(e, "estimate stale");
         }
-        let safety = self.safety_level(now_ns);
+        let (safety, safety_reason) = self.safety_level(now_ns).unzip();
         if safety == Some(SafetyLevel::Emergency) {
             return self.disabled(e, "safety state EMERGENCY");
         }
@@ -899,6 +900,17 @@ impl Controller {
         let (source, reason) = match (safety, source) {
             (Some(SafetyLevel::SafeStop), _) => {
                 (ReferenceSource::Stopping, "safety state SAFE_STOP")
+            }
+            // The bag's estimate at fault: the MPC plans with the robust design already (the
+            // estimate is not confident), which holds the bounds for any bag up to the maximum;
+            // (5) knows no bag (docs/payload.md).
+            (Some(SafetyLevel::Degraded), ReferenceSource::Mpc)
+                if safety_reason == Some(Some(SafetyReason::PayloadEstimateFault)) =>
+            {
+                (
+                    ReferenceSource::Mpc,
+                    "safety state DEGRADED for the bag estimate: the MPC plans robust",
+                )
             }
             (Some(SafetyLevel::Degraded), ReferenceSource::Mpc) => {
                 (ReferenceSource::Conventional, "safety state DEGRADED")

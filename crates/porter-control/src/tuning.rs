@@ -66,7 +66,9 @@ pub fn estimate_of(plant: &RobotPlant, seq: u64, stamp_ns: u64, tau: f64) -> Sta
         sensor_seq: seq,
         sensor_stamp_ns: stamp_ns,
         validity: estimate_valid::REQUIRED,
-        _reserved: [0; 4],
+        // A perfect estimator of the empty robot, which plans with no bag.
+        payload_status: porter_topics::PayloadStatus::Identifying.code(),
+        _reserved: [0; 3],
     }
 }
 

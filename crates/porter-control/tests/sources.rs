@@ -392,9 +392,10 @@ fn the_safety_state_narrows_the_source_and_a_reset_bumps_the_counter() {
     use porter_topics::SafetyLevel as L;
     let cfg = common::cfg();
     let mut c = Controller::new(&cfg);
-    let mut k = 0u64;
-    let mut step = |c: &mut Controller, level: Option<L>, resets: u32| {
-        k += 1;
+    let k = core::cell::Cell::new(0u64);
+    let step = |c: &mut Controller, level: Option<L>, resets: u32| {
+        k.set(k.get() + 1);
+        let k = k.get();
         let now = T0 + 2 * MS * k;
         c.on_motion(now, &motion_command(now, 1.0, 0.5));
         c.on_reference(now, &mpc_reference(now, -0.05, 0.5));
@@ -409,6 +410,26 @@ fn the_safety_state_narrows_the_source_and_a_reset_bumps_the_counter() {
     step(&mut c, Some(L::Degraded), 0);
     assert_eq!(c.source(), ReferenceSource::Conventional);
     assert_eq!(c.reason(), "safety state DEGRADED");
+    // DEGRADED for the bag's estimate: the MPC plans robust, control keeps it; for the MPC,
+    // (5).
+    let now = T0 + 2 * MS * (k.get() + 1);
+    let mut s = safety(L::Degraded, 0);
+    s.set_reason(porter_topics::SafetyReason::PayloadEstimateFault);
+    c.on_safety(now, &s);
+    c.on_motion(now, &motion_command(now, 1.0, 0.5));
+    c.on_reference(now, &mpc_reference(now, -0.05, 0.5));
+    c.on_estimate(now, &estimate(now, k.get() + 1));
+    assert_eq!(c.source(), ReferenceSource::Mpc);
+    assert_eq!(
+        c.reason(),
+        "safety state DEGRADED for the bag estimate: the MPC plans robust"
+    );
+    let now = T0 + 2 * MS * (k.get() + 2);
+    s.set_reason(porter_topics::SafetyReason::MpcFailing);
+    c.on_safety(now, &s);
+    c.on_estimate(now, &estimate(now, k.get() + 2));
+    assert_eq!(c.source(), ReferenceSource::Conventional);
+    k.set(k.get() + 2);
     step(&mut c, Some(L::SafeStop), 0);
     assert_eq!(c.source(), ReferenceSource::Stopping);
     let cmd = step(&mut c, Some(L::Emergency), 0);

@@ -43,7 +43,8 @@
 //! - **Payload mass**: the bag's mass by recursive least squares on (27) ([`payload`]), fed the
 //!   estimated θ, θ̇, the unfiltered odometry's v, ω and the measured τ of every frame whose roll, odometry and torque
 //!   groups are valid (restarted with the filters). `payload_mass` / `payload_std` are its
-//!   estimate; `estimate_valid::PAYLOAD_MASS` is set when it is confident. The measured ZMP (3)
+//!   estimate; `estimate_valid::PAYLOAD_MASS` is set when it is confident, `payload_status`
+//!   says which (identifying, confident, or a fault: implausible, diverging). The measured ZMP (3)
 //!   uses the upper body with the bag once confident, the empty one until then.
 //!
 //! # Validity
@@ -451,6 +452,7 @@ impl Estimator {
             last_out: StateEstimate {
                 payload_mass: params.payload.prior_mean,
                 payload_std: params.payload.prior_std,
+                payload_status: porter_topics::PayloadStatus::Identifying.code(),
                 ..StateEstimate::default()
             },
             identifier: payload::PayloadIdentifier::new(params.payload),
@@ -843,6 +845,7 @@ impl Estimator {
             }
         }
         e.validity = validity;
+        e.set_payload_status(bag.status());
         e.header.seq = self.seq;
         e.header.stamp_ns = frame.header.stamp_ns;
         e.header

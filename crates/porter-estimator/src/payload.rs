@@ -29,7 +29,16 @@
 //!   min(1, dt·a/2).
 //! - **Confidence** ([`PayloadEstimate::confident`]): at least `min_updates` informative samples
 //!   since the last reset, std = √P ≤ `confident_std`, the last informative sample at most
-//!   `max_info_age` ago, and plausible: within [0, `max_mass`] widened by 3 std.
+//!   `max_info_age` ago, plausible (within [0, `max_mass`] widened by 3 std and
+//!   [`PLAUSIBLE_MARGIN_KG`]) and not diverging.
+//! - **Faults** ([`PayloadEstimate::status`]): an implausible estimate (judged after
+//!   `min_updates` informative samples, as the confidence), or one whose data keep
+//!   failing to fit it ([`DIVERGE_CHANGES`] change resets within [`DIVERGE_WINDOW_S`]: not a
+//!   bag put in while driving, which is one, but a model that does not hold — a bag higher
+//!   than the basket, sliding in it, a roll drive that does not deliver its torque) is
+//!   reported as such; a diverging estimate goes back to the prior and stays diverging until
+//!   the bag is forgotten (the next standstill); the watchdog goes DEGRADED on it and the MPC
+//!   plans with the robust design meanwhile.
 //! - **Forgetting a bag.** Standing still for `standstill_forget` (|v| < 0.05 m/s, |ω| < 0.05
 //!   rad/s), a bag may be put in or taken out: the estimate goes back to the prior (the robust
 //!   design holds until the next identification), once per standstill; the standstill ends
@@ -41,6 +50,7 @@ use core::f64::consts::TAU;
 
 use porter_config::Config;
 use porter_model::RollParameters;
+use porter_topics::PayloadStatus;
 
 /// |v| [m/s] and |ω| [rad/s] below these: the robot stands still; a standstill ends only
 /// beyond the MOVING ones (a balancing robot's v wobbles around 0 by a few cm/s).
@@ -48,11 +58,24 @@ const STILL_V: f64 = 0.05;
 const STILL_OMEGA: f64 = 0.05;
 const MOVING_V: f64 = 0.2;
 const MOVING_OMEGA: f64 = 0.2;
-/// An estimate further than this many standard deviations outside [0, max_mass] is implausible.
+/// An estimate further than this many standard deviations, plus the margin [kg], outside
+/// [0, max_mass] is implausible. The margin is the identification's own tolerance (0.5 kg,
+/// docs/payload.md): the std says how well the data pin the fit down, not how well (27) fits
+/// the robot; the empty robot read −0.14 ± 0.05 kg in the live fast-20ms turn.
 const PLAUSIBLE_SIGMAS: f64 = 3.0;
+pub const PLAUSIBLE_MARGIN_KG: f64 = 0.5;
 /// The normalised innovation's averaging time [s] and the level that means a change.
 const CHANGE_TIME_S: f64 = 0.1;
 const CHANGE_NIS: f64 = 25.0;
+/// This many change resets within this time [s]: the estimate is diverging (a fault), goes
+/// back to the prior and is not confident again until the bag is forgotten (the next
+/// standstill, a reset): a model that does not fit can fit again in one motion and still be
+/// wrong in the next (a bag 0.1 m higher than the basket read 6.9 kg for 5 kg in the wiggle
+/// and 1.9 kg, confident, after a turn). A bag put in or taken out while driving is one
+/// change; two within 2 s were, in every run measured, a model that does not fit
+/// (docs/payload.md).
+pub const DIVERGE_CHANGES: usize = 2;
+pub const DIVERGE_WINDOW_S: f64 = 2.0;
 
 /// What the identifier needs from the configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -125,12 +148,32 @@ pub struct PayloadEstimate {
     pub info_age_s: f64,
     /// Informative samples since the last reset.
     pub informative_updates: u32,
-    /// Within [0, max_mass] widened by 3 std.
+    /// Within [0, max_mass] widened by 3 std and [`PLAUSIBLE_MARGIN_KG`] (or fewer than
+    /// `min_updates` informative samples since the last reset or change: not judged yet).
     pub plausible: bool,
     /// Good to plan with (see the module docs).
     pub confident: bool,
+    /// [`DIVERGE_CHANGES`] change resets within [`DIVERGE_WINDOW_S`] since the bag was last
+    /// forgotten.
+    pub diverging: bool,
     /// The residual's standard deviation σ [N·m].
     pub residual_std: f64,
+}
+
+impl PayloadEstimate {
+    /// What StateEstimate carries of it: a fault first (diverging, then implausible), then
+    /// confident or still identifying.
+    pub fn status(&self) -> PayloadStatus {
+        if self.diverging {
+            PayloadStatus::Diverging
+        } else if !self.plausible {
+            PayloadStatus::Implausible
+        } else if self.confident {
+            PayloadStatus::Confident
+        } else {
+            PayloadStatus::Identifying
+        }
+    }
 }
 
 /// The filter a² / (s + a)² as two states, x₁ = F[u], x₂ = s·F[u], discretised exactly.
@@ -203,6 +246,13 @@ pub struct PayloadIdentifier {
     /// The averaged normalised innovation e² / (σ² + ψ² P).
     nis: f64,
     changes: u64,
+    /// Time since the filters first started [s] (the clock of the change resets).
+    clock_s: f64,
+    /// The times of the last [`DIVERGE_CHANGES`] change resets (a ring, `changes` indexes it).
+    change_at_s: [f64; DIVERGE_CHANGES],
+    divergences: u64,
+    /// Found diverging since the last forget: latched (see [`DIVERGE_CHANGES`]).
+    diverged: bool,
 }
 
 impl PayloadIdentifier {
@@ -226,6 +276,10 @@ impl PayloadIdentifier {
             forgets: 0,
             nis: 1.0,
             changes: 0,
+            clock_s: 0.0,
+            change_at_s: [f64::NEG_INFINITY; DIVERGE_CHANGES],
+            divergences: 0,
+            diverged: false,
             p,
         }
     }
@@ -247,6 +301,9 @@ impl PayloadIdentifier {
         self.info_age_s = f64::INFINITY;
         self.nis = 1.0;
         self.forgets += 1;
+        // A bag put in or taken out: the changes before say nothing of the new one.
+        self.change_at_s = [f64::NEG_INFINITY; DIVERGE_CHANGES];
+        self.diverged = false;
     }
 
     /// Times the data stopped fitting the estimate and its variance went back to the prior's.
@@ -304,6 +361,7 @@ impl PayloadIdentifier {
         self.f_centrifugal.step(&z, centrifugal);
         self.f_tau.step(&z, s.tau);
         self.since_start_s += dt;
+        self.clock_s += dt;
         self.info_age_s += dt;
 
         // Standing still long enough: the bag may change.
@@ -342,11 +400,23 @@ impl PayloadIdentifier {
         // has settled again (min_updates).
         let ld = (-dt / CHANGE_TIME_S).exp();
         self.nis = ld * self.nis + (1.0 - ld) * e * e / s_e;
+        let mut e = e;
         let (var, r) = if self.updates >= self.p.min_updates && self.nis > CHANGE_NIS {
+            self.change_at_s[(self.changes % DIVERGE_CHANGES as u64) as usize] = self.clock_s;
             self.changes += 1;
             self.updates = 0;
             self.nis = 1.0;
             self.sigma2 = p.noise_floor * p.noise_floor;
+            if self.changes_within_window() {
+                self.diverged = true;
+                // The data keep failing to fit: nothing of the estimate is to be trusted, not
+                // even as the start of the next fit (a bag 0.1 m higher than the basket read
+                // 1.9 kg for 5 kg, confident, after its turn). Back to the prior, latched
+                // until the next standstill forgets the bag and the wiggle identifies it anew.
+                self.mass = p.prior_mean;
+                self.divergences += 1;
+                e = y - self.mass * psi;
+            }
             (prior_var, self.sigma2 / weight)
         } else {
             (var, r)
@@ -362,19 +432,43 @@ impl PayloadIdentifier {
         self.estimate()
     }
 
+    /// The last [`DIVERGE_CHANGES`] change resets within [`DIVERGE_WINDOW_S`].
+    fn changes_within_window(&self) -> bool {
+        let (oldest, newest) = self
+            .change_at_s
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
+                (lo.min(*t), hi.max(*t))
+            });
+        newest - oldest <= DIVERGE_WINDOW_S
+    }
+
+    /// Times the estimate was found diverging (and went back to the prior).
+    pub fn divergences(&self) -> u64 {
+        self.divergences
+    }
+
     /// The estimate now.
     pub fn estimate(&self) -> PayloadEstimate {
         let p = &self.p;
         let std = self.var.max(0.0).sqrt();
-        let plausible = self.mass >= -PLAUSIBLE_SIGMAS * std
-            && self.mass <= p.max_mass + PLAUSIBLE_SIGMAS * std;
+        // Judged only once the estimate has had `min_updates` informative samples, as its
+        // confidence: the first ones after a reset or a change carry the filters' and the
+        // roll loop's start (an empty robot read −1.2 ± 0.4 kg 30 samples into its first
+        // wiggle, 0 kg 0.2 s later).
+        let room = PLAUSIBLE_SIGMAS * std + PLAUSIBLE_MARGIN_KG;
+        let plausible =
+            self.updates < p.min_updates || (self.mass >= -room && self.mass <= p.max_mass + room);
+        let diverging = self.diverged;
         PayloadEstimate {
             mass: self.mass,
             std,
             info_age_s: self.info_age_s,
             informative_updates: self.updates,
             plausible,
+            diverging,
             confident: plausible
+                && !diverging
                 && self.updates >= p.min_updates
                 && std <= p.confident_std
                 && self.info_age_s <= p.max_info_age,

@@ -6,8 +6,11 @@ use core::f64::consts::TAU;
 use std::path::Path;
 
 use porter_config::Config;
-use porter_estimator::payload::{PayloadEstimate, PayloadIdentifier, RollSample};
+use porter_estimator::payload::{
+    DIVERGE_CHANGES, DIVERGE_WINDOW_S, PayloadEstimate, PayloadIdentifier, RollSample,
+};
 use porter_model::RollParameters;
+use porter_topics::PayloadStatus;
 
 const DT: f64 = 0.002;
 
@@ -215,6 +218,87 @@ fn forgetting_follows_a_load_change() {
     assert!(within.is_some_and(|t| t <= 1.0), "{within:?}");
     assert!((e2.mass - 12.0).abs() < 0.1 && e2.confident, "{e2:?}");
     assert_eq!(id.changes(), 1);
+    assert_eq!(e2.status(), PayloadStatus::Confident);
+}
+
+/// Data that keep failing to fit (the load jumping between 2 and 12 kg every 0.5 s, as a
+/// bag sliding in the basket would look to (27)): every jump is a change reset, the second
+/// within `DIVERGE_WINDOW_S` makes the estimate diverging (a fault, not confident) and sends
+/// it back to the prior; it stays so, latched, while the load holds, until the bag is
+/// forgotten (the standstill) and identified again.
+#[test]
+fn data_that_keep_failing_to_fit_are_diverging() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let mut id = PayloadIdentifier::from_config(&c);
+    let m = Motion::wiggle(1.0);
+    let (e, _) = run(&c, &mut id, (5.0, z), &m, (0.0, 4.0), None, 0.05);
+    assert_eq!(e.status(), PayloadStatus::Confident, "{e:?}");
+    let mut first_diverging = None;
+    for k in 0..6usize {
+        let t0 = 4.0 + 0.5 * k as f64;
+        let mass = if k % 2 == 0 { 12.0 } else { 2.0 };
+        let (e, _) = run(&c, &mut id, (mass, z), &m, (t0, t0 + 0.5), None, 0.05);
+        println!("{t0:.1} s, load {mass} kg: {e:?}, changes {}", id.changes());
+        if e.diverging {
+            first_diverging.get_or_insert((k, id.changes()));
+            assert!(!e.confident && e.status() == PayloadStatus::Diverging);
+        }
+    }
+    // Diverging from the DIVERGE_CHANGES-th jump, and back to the prior at it.
+    assert!(id.divergences() >= 1);
+    assert_eq!(
+        first_diverging,
+        Some((DIVERGE_CHANGES - 1, DIVERGE_CHANGES as u64)),
+        "{first_diverging:?}"
+    );
+    let (e, _) = run(
+        &c,
+        &mut id,
+        (2.0, z),
+        &m,
+        (7.0, 7.0 + DIVERGE_WINDOW_S + 1.0),
+        None,
+        0.05,
+    );
+    println!("the load held at 2 kg: {e:?}, changes {}", id.changes());
+    // The load holds: the estimate fits again, but stays diverging (latched) ...
+    assert!((e.mass - 2.0).abs() < 0.1);
+    assert_eq!(e.status(), PayloadStatus::Diverging, "{e:?}");
+    // ... until the bag is forgotten (the standstill), then it is identified again.
+    id.forget();
+    let (e, _) = run(&c, &mut id, (2.0, z), &m, (10.0, 12.0), None, 0.05);
+    assert_eq!(e.status(), PayloadStatus::Confident, "{e:?}");
+    assert!((e.mass - 2.0).abs() < 0.1);
+}
+
+/// An upper body lighter than Table I says (the data of a "bag" of −0.3 kg: a model error the
+/// identification's `PLAUSIBLE_MARGIN_KG` covers) is plausible and confident, though 3 std
+/// alone would call it a fault; −2 kg is implausible, a fault, not confident.
+#[test]
+fn implausible_is_beyond_three_std_and_the_margin() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    for (mass, status) in [
+        (-0.3, PayloadStatus::Confident),
+        (-2.0, PayloadStatus::Implausible),
+        (c.payload.max_mass + 2.0, PayloadStatus::Implausible),
+    ] {
+        let mut id = PayloadIdentifier::from_config(&c);
+        let (e, _) = run(
+            &c,
+            &mut id,
+            (mass, z),
+            &Motion::wiggle(1.0),
+            (0.0, 3.0),
+            None,
+            0.05,
+        );
+        println!("{mass} kg: {e:?}");
+        assert!((e.mass - mass).abs() < 0.05 && e.std < 0.1, "{e:?}");
+        assert_eq!(e.status(), status, "{mass} kg: {e:?}");
+        assert_eq!(e.status().is_fault(), status != PayloadStatus::Confident);
+    }
 }
 
 /// Standing still for `standstill_forget`, the bag may change: back to the prior.

@@ -13,6 +13,12 @@
 //!   combined rigid body of [`with_payload`] gets right in the first two and not in the third
 //!   (M'h'² = (M h + m z)² / (M + m) falls short by M m (z − h)² / (M + m): 0.14 kg·m² of 3.8
 //!   for 10 kg at z = 0.46 m). The simulated robot integrates the exact one.
+//! - A bag off the centre line, d to the side (+y at θ = 0), adds to (27) what the model above
+//!   leaves out: the moment m g d cos θ of its weight, the lateral and centrifugal ones through
+//!   its lever z cos θ − d sin θ, and m d² of inertia ([`BagOffset`]), and moves the ZMP
+//!   ([`BagOffset::q_y_shift`]). Standing upright it needs τ = −m g d from the posture drive.
+//!   Only the simulated robot carries it: the identifier, the MPC and control assume d = 0
+//!   (docs/payload.md measures what that costs).
 
 use porter_config::Robot;
 
@@ -29,6 +35,75 @@ pub fn with_payload(p: &Robot, mass: f64, height: f64) -> Robot {
     // J' = (J + M h² + m z²) − M' h'².
     let j = p.j + p.m * p.h * p.h + mass * height * height - m * h * h;
     Robot { m, j, h, ..*p }
+}
+
+/// A bag of `mass` [kg] at `height` z [m] above the roll axis and `lateral` d [m] to the side:
+/// what its offset adds to the centred bag's share of the roll equation and of the ZMP. Every
+/// term is 0 when d = 0 (the centred bag, bit for bit).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BagOffset {
+    pub mass: f64,
+    pub height: f64,
+    pub lateral: f64,
+}
+
+impl BagOffset {
+    /// The bag's lateral and vertical place about the roll axis at roll θ: y = z sin θ + d
+    /// cos θ, and its lever for a lateral force, ∂y/∂θ = z cos θ − d sin θ.
+    fn place(&self, s: f64, c: f64) -> (f64, f64) {
+        let (z, d) = (self.height, self.lateral);
+        (z * s + d * c, z * c - d * s)
+    }
+
+    /// m d²: the inertia about the roll axis the offset adds [kg·m²].
+    pub fn inertia(&self) -> f64 {
+        self.mass * self.lateral * self.lateral
+    }
+
+    /// The moment about the roll axis the offset adds to the right-hand side of (27) [N·m]:
+    /// the point mass's m g y + m (v ω + ω² y) ∂y/∂θ at (z, d) less the same at (z, 0).
+    pub fn torque(&self, g: f64, v: f64, omega: f64, theta: f64) -> f64 {
+        if self.lateral == 0.0 || self.mass == 0.0 {
+            return 0.0;
+        }
+        let (s, c) = theta.sin_cos();
+        let z = self.height;
+        let (y, lever) = self.place(s, c);
+        let (y0, lever0) = (z * s, z * c);
+        self.mass
+            * (g * (y - y0) + (v * omega + omega * omega * y) * lever
+                - (v * omega + omega * omega * y0) * lever0)
+    }
+
+    /// How far the offset moves the ZMP q_y (3) [m], with `p` the upper body carrying the
+    /// centred bag ([`with_payload`]): (3) is q_y = −N / F, N the moment about the ground line
+    /// of the bodies' lateral inertial forces and weights (less J θ̈), F their vertical force;
+    /// the point mass's share of N and F at (z, d) replaces its share at (z, 0), with the
+    /// θ̇² terms left out as (3) leaves them; the roll axis r above the ground line, as (3)'s
+    /// h cos θ + r has it.
+    pub fn q_y_shift(&self, p: &Robot, v: f64, omega: f64, theta: f64, theta_ddot: f64) -> f64 {
+        if self.lateral == 0.0 || self.mass == 0.0 {
+            return 0.0;
+        }
+        let (s, c) = theta.sin_cos();
+        let z = self.height;
+        // The point mass's (N, F) at lateral place y with lever ∂y/∂θ, which is also its height
+        // above the roll axis: lateral acceleration v ω + ω² y − θ̈ ∂y/∂θ at r + ∂y/∂θ above
+        // the ground line, vertical force m (g + Z̈) = m (g − θ̈ y).
+        let share = |y: f64, lever: f64| {
+            let a_y = v * omega + omega * omega * y - theta_ddot * lever;
+            let f = p.g - theta_ddot * y;
+            (self.mass * (a_y * (p.r + lever) + f * y), self.mass * f)
+        };
+        let (y, lever) = self.place(s, c);
+        let (n_d, f_d) = share(y, lever);
+        let (n_0, f_0) = share(z * s, z * c);
+        // The centred body's N and F by (3): F = M'(g − h' θ̈ sin θ), N = −q_y F.
+        let f_body = p.m * (p.g - p.h * theta_ddot * s);
+        let n_body = -crate::q_y_nonlinear(p, v, omega, theta, theta_ddot) * f_body;
+        let (f_without, n_without) = (f_body - f_0, n_body - n_0);
+        -(n_without + n_d) / (f_without + f_d) + n_body / f_body
+    }
 }
 
 /// The three parameters the roll equation (27) is linear in.

@@ -178,6 +178,9 @@ pub struct RobotPlant {
     pub body: Robot,
     /// The bag in the basket: (mass [kg], height of its CoG above the roll axis [m]).
     pub payload: (f64, f64),
+    /// ... and its CoG's lateral offset from the roll plane's centre line [m] (+y at θ = 0):
+    /// its roll moments and the ZMP's shift ([`crate::BagOffset`]).
+    pub payload_offset: crate::BagOffset,
     pub params: Plant,
     pub state: PlantState,
     /// Accelerations at the end of the last step, under that step's torques [rad/s², m/s²]
@@ -240,6 +243,11 @@ impl RobotPlant {
             robot,
             body,
             payload,
+            payload_offset: crate::BagOffset {
+                mass: params.payload.mass,
+                height: params.payload.height,
+                lateral: params.payload.lateral_offset,
+            },
             params,
             state: PlantState::default(),
             theta_ddot: 0.0,
@@ -253,10 +261,16 @@ impl RobotPlant {
         }
     }
 
-    /// A bag of `mass` [kg] at `height` [m] above the roll axis is put in (0: taken out), the
-    /// state unchanged: from the next step the dynamics, the ZMP and the tip-over use it.
-    pub fn set_payload(&mut self, mass: f64, height: f64) {
+    /// A bag of `mass` [kg] at `height` [m] above the roll axis, `lateral_offset` [m] to the
+    /// side, is put in (0: taken out), the state unchanged: from the next step the dynamics,
+    /// the ZMP and the tip-over use it.
+    pub fn set_payload(&mut self, mass: f64, height: f64, lateral_offset: f64) {
         self.payload = (mass, height);
+        self.payload_offset = crate::BagOffset {
+            mass,
+            height,
+            lateral: lateral_offset,
+        };
         self.robot = crate::with_payload(&self.body, mass, height);
         self.lumped = Lumped::new(&self.robot, &self.params);
         self.roll = RollTerms::new(&self.body, self.payload);
@@ -290,7 +304,9 @@ impl RobotPlant {
     /// The true ZMP q_y [m] by (3), from v, ω, θ and the last step's θ̈.
     pub fn q_y(&self) -> f64 {
         let (v, w) = self.current_v_omega();
-        q_y_nonlinear(&self.robot, v, w, self.state.theta, self.theta_ddot)
+        let (th, thdd) = (self.state.theta, self.theta_ddot);
+        q_y_nonlinear(&self.robot, v, w, th, thdd)
+            + self.payload_offset.q_y_shift(&self.robot, v, w, th, thdd)
     }
 
     /// The latched tip-over, if the robot fell.
@@ -354,11 +370,15 @@ impl RobotPlant {
             / k.yaw_inertia(x[2]);
         let (s, c) = x[3].sin_cos();
         // (27): (J + M h²) θ̈ = τ + h M g sin θ + h M (v ω + ω² h sin θ) cos θ − b_θ θ̇.
-        // The bag's share exact (RollTerms).
+        // The bag's share exact (RollTerms), its lateral offset's on top (BagOffset).
         let rt = &self.roll;
-        let theta_ddot = (u.posture + rt.m_h * p.g * s + rt.m_h * (v * w + w * w * rt.h_c * s) * c
+        let off = &self.payload_offset;
+        let theta_ddot = (u.posture
+            + rt.m_h * p.g * s
+            + rt.m_h * (v * w + w * w * rt.h_c * s) * c
+            + off.torque(p.g, v, w, x[3])
             - self.params.roll_damping * theta_dot)
-            / rt.i_axis;
+            / (rt.i_axis + off.inertia());
         Accel {
             v_dot,
             omega_dot,
@@ -538,6 +558,7 @@ mod tests {
                 payload: porter_config::PlantPayload {
                     mass: 0.0,
                     height: 0.46,
+                    lateral_offset: 0.0,
                 },
                 sensors: porter_config::PlantSensors {
                     seed: 7,
@@ -905,6 +926,79 @@ mod tests {
         let m = p.imu();
         assert!(close(m.accel[1], 9.81 * 0.35f64.sin(), 1e-12));
         assert!(close(m.accel[2], 9.81 * 0.35f64.cos(), 1e-12));
+    }
+
+    /// A 10 kg bag 0.46 m up and 0.05 m to the side, by hand: standing upright it needs
+    /// τ = −m g d = −4.905 N·m (then θ̈ = 0), its inertia about the axis grows by m d² =
+    /// 0.025 kg·m², and the ZMP moves by −m d / M' = −0.5 / 27.76 = −18.0 mm (q_y = −y of the
+    /// centre of gravity, as (3) at rest). Centred, the plant is the centred one bit for bit.
+    #[test]
+    fn a_bag_off_the_centre_line_by_hand() {
+        let (m, z, d, g) = (10.0, 0.46, 0.05, 9.81);
+        let mut centred = plant();
+        centred.set_payload(m, z, 0.0);
+        let mut p = plant();
+        p.set_payload(m, z, d);
+        assert_eq!(p.payload_offset.inertia(), m * d * d);
+        let tau = -m * g * d;
+        assert!(close(tau, -4.905, 1e-12));
+        p.step(
+            &PlantTorques {
+                posture: tau,
+                ..Default::default()
+            },
+            DT,
+        );
+        assert!(p.theta_ddot.abs() < 1e-12, "{}", p.theta_ddot);
+        assert!(p.state.theta.abs() < 1e-18, "{}", p.state.theta);
+        assert!(close(p.q_y(), -m * d / 27.76, 1e-12), "{}", p.q_y());
+        // Without the torque it rolls toward the bag: θ̈ = (m g d cos θ + (M h + m z) g sin θ)
+        // / (J + M h² + m z² + m d²), at the step's end (θ ≈ 5e-7 rad).
+        let mut p = plant();
+        p.set_payload(m, z, d);
+        p.step(&PlantTorques::default(), DT);
+        let i_axis = 1.12 + 17.76 * 0.31 * 0.31 + m * z * z + m * d * d;
+        let (s, c) = p.state.theta.sin_cos();
+        let expected = (m * g * d * c + (17.76 * 0.31 + m * z) * g * s) / i_axis;
+        assert!(s > 0.0 && s < 1e-6, "{s}");
+        assert!(close(p.theta_ddot, expected, 1e-12), "{}", p.theta_ddot);
+        // In a steady turn at θ = 0 the centrifugal part adds m ω² d z (v ω cancels at θ = 0).
+        let off = crate::BagOffset {
+            mass: m,
+            height: z,
+            lateral: d,
+        };
+        assert!(close(
+            off.torque(g, 1.667, 1.766, 0.0),
+            m * (g * d + 1.766 * 1.766 * d * z),
+            1e-12
+        ));
+        // d = 0: nothing added.
+        let zero = crate::BagOffset {
+            lateral: 0.0,
+            ..off
+        };
+        assert_eq!(zero.torque(g, 1.667, 1.766, -0.2), 0.0);
+        assert_eq!(zero.q_y_shift(&centred.robot, 1.667, 1.766, -0.2, 0.5), 0.0);
+        let mut q = plant();
+        q.set_payload(m, z, 0.0);
+        for _ in 0..100 {
+            q.step(
+                &PlantTorques {
+                    posture: 1.0,
+                    ..Default::default()
+                },
+                DT,
+            );
+            centred.step(
+                &PlantTorques {
+                    posture: 1.0,
+                    ..Default::default()
+                },
+                DT,
+            );
+        }
+        assert_eq!(q.state, centred.state);
     }
 
     #[test]

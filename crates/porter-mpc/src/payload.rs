@@ -14,8 +14,9 @@
 //! **The wiggle** (adaptive only): while the estimate is not confident and the robot is asked
 //! to go straight (ω_refc = 0 and the last ω_ref small), θ_ref is A·sin(2π f (t − t₀)) for whole
 //! periods: it ends at the end of a period once the estimate is confident, after `max_periods`
-//! at most (then a pause as long before the next), and at once when a turn is asked for. Pure:
-//! time in, no clock.
+//! at most (then a pause as long before the next), and at once when a turn is asked for. None
+//! starts while the estimator reports a fault of its estimate (`payload_status` implausible or
+//! diverging). Pure: time in, no clock.
 
 use core::f64::consts::TAU;
 
@@ -147,7 +148,11 @@ impl PayloadPlanner {
             let t = elapsed as f64 * 1e-9;
             return Some(self.amplitude * (TAU * self.frequency_hz * t).sin());
         }
-        let wanted = self.design == PayloadDesign::Adaptive && !confident && straight;
+        // Not while the identifier reports a fault: a diverging estimate cannot become
+        // confident before the bag is forgotten, an implausible one is the data's, not the
+        // wiggle's, to settle.
+        let fault = e.is_some_and(|e| e.payload_status().is_some_and(|s| s.is_fault()));
+        let wanted = self.design == PayloadDesign::Adaptive && !confident && straight && !fault;
         if wanted && e.is_some() && now_ns >= self.pause_until_ns {
             self.wiggle_from_ns = Some(now_ns);
             self.wiggles += 1;
@@ -240,6 +245,14 @@ mod tests {
             None,
             "no estimate: nothing to learn from"
         );
+        for s in [
+            porter_topics::PayloadStatus::Diverging,
+            porter_topics::PayloadStatus::Implausible,
+        ] {
+            let mut faulty = unsure;
+            faulty.set_payload_status(s);
+            assert_eq!(p.wiggle(0, 0.0, 0.0, Some(&faulty)), None, "{s}");
+        }
         let t0 = 1_000_000_000u64;
         let mut last = None;
         let mut n = 0;

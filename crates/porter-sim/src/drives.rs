@@ -398,7 +398,12 @@ impl Shell {
     fn take_bag(&mut self, now: u64) {
         let mut bags: [Option<SimPayload>; 1] = [None];
         let r = self.bag.drain(|b| {
-            if b.header.is_valid() && b.mass.is_finite() && b.mass >= 0.0 && b.height.is_finite() {
+            if b.header.is_valid()
+                && b.mass.is_finite()
+                && b.mass >= 0.0
+                && b.height.is_finite()
+                && b.lateral_offset.is_finite()
+            {
                 bags[0] = Some(*b);
             } else {
                 self.sum.bags_dropped += 1;
@@ -409,12 +414,15 @@ impl Shell {
             tracing::warn!(error = %e, topic = SIM_PAYLOAD.name(), "reading failed");
         }
         if let Some(b) = bags[0] {
-            self.robot.plant_mut().set_payload(b.mass, b.height);
+            self.robot
+                .plant_mut()
+                .set_payload(b.mass, b.height, b.lateral_offset);
             self.sum.bags += 1;
             tracing::info!(
                 t_s = format_args!("{:.3}", self.t_s(now)),
                 mass_kg = b.mass,
                 height_m = b.height,
+                lateral_offset_m = b.lateral_offset,
                 "a bag into the basket"
             );
         }

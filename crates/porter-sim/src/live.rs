@@ -349,6 +349,7 @@ pub fn run(cfg: &Config, ipc: &IpcConfig, opt: &LiveOptions) -> anyhow::Result<L
                 let mut b = SimPayload {
                     mass,
                     height: cfg.plant.payload.height,
+                    lateral_offset: cfg.plant.payload.lateral_offset,
                     ..Default::default()
                 };
                 b.header.set_valid(true);

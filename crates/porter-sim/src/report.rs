@@ -259,6 +259,10 @@ pub struct PayloadReport {
     pub within_half_kg_after_s: Option<f64>,
     /// The estimate first confident after the bag went in.
     pub confident_at: Option<f64>,
+    /// Observations whose estimate was at fault (implausible or diverging: the watchdog's
+    /// DEGRADED), and the first of them.
+    pub fault_samples: usize,
+    pub first_fault_at: Option<f64>,
     /// At the turn start: the estimate, its std, what the MPC planned with and from where.
     pub estimate_at_turn: f64,
     pub std_at_turn: f64,
@@ -284,11 +288,14 @@ pub fn write_payload(
     let mut w = std::io::BufWriter::new(
         std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?,
     );
-    writeln!(w, "t,bag,estimate,std,confident,planned,plan,excitation")?;
+    writeln!(
+        w,
+        "t,bag,estimate,std,confident,planned,plan,excitation,status"
+    )?;
     for p in &run.payload {
         writeln!(
             w,
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{}",
             p.t,
             p.bag,
             p.estimate,
@@ -296,7 +303,8 @@ pub fn write_payload(
             u8::from(p.confident),
             p.planned,
             p.plan,
-            u8::from(p.excitation)
+            u8::from(p.excitation),
+            p.status
         )?;
     }
     w.flush()?;
@@ -414,7 +422,9 @@ pub fn payload_report(
         .copied()
         .unwrap_or_default();
     let opt = |t: Option<f64>| t.map_or("never".to_owned(), |t| format!("{t:+.3} s"));
-    let line = format!(
+    let fault_samples = obs.iter().filter(|p| p.fault).count();
+    let first_fault_at = obs.iter().find(|p| p.fault).map(|p| p.t);
+    let mut line = format!(
         "{}: bag {bag} kg in at {}, wiggle from {}, estimate within 0.5 kg from {} ({} after \
          the bag; confident from {}); at the turn: {:.2} ± {:.2} kg, the MPC plans with {:.2} kg \
          ({})",
@@ -429,6 +439,12 @@ pub fn payload_report(
         at_turn.planned,
         at_turn.plan
     );
+    if fault_samples > 0 {
+        line.push_str(&format!(
+            "; the estimate AT FAULT (implausible or diverging) {fault_samples} samples from {}",
+            opt(first_fault_at)
+        ));
+    }
     PayloadReport {
         scenario: sc.name(),
         design: cfg.payload.design.name(),
@@ -438,6 +454,8 @@ pub fn payload_report(
         within_half_kg_at: within,
         within_half_kg_after_s: within.map(|t| t - obs[after].t),
         confident_at,
+        fault_samples,
+        first_fault_at,
         estimate_at_turn: at_turn.estimate,
         std_at_turn: at_turn.std,
         planned_at_turn: at_turn.planned,

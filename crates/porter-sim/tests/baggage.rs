@@ -38,6 +38,12 @@ struct Figures {
     tipped: bool,
     estimate_at_turn: f64,
     plan_at_turn: &'static str,
+    /// Observations with the estimate at fault (the watchdog's DEGRADED), the first one.
+    fault_samples: usize,
+    first_fault_at: Option<f64>,
+    /// The identifier's status and the MPC's plan at the end of the run.
+    status_at_end: &'static str,
+    plan_at_end: &'static str,
 }
 
 fn figures(c: &Config, sc: Scenario) -> Figures {
@@ -53,6 +59,10 @@ fn figures(c: &Config, sc: Scenario) -> Figures {
         tipped: run.tipped.is_some(),
         estimate_at_turn: rep.estimate_at_turn,
         plan_at_turn: rep.plan_at_turn,
+        fault_samples: rep.fault_samples,
+        first_fault_at: rep.first_fault_at,
+        status_at_end: run.payload.last().map_or("?", |p| p.status),
+        plan_at_end: run.payload.last().map_or("?", |p| p.plan),
     };
     println!("{} ({}): {f:?}", sc.name(), c.payload.design.name());
     f
@@ -80,6 +90,18 @@ fn misses(c: &Config, f: &Figures, identify: bool) -> Vec<String> {
     m
 }
 
+/// The identifier's fault (implausible, diverging: the watchdog's DEGRADED), where none is due.
+fn fault_miss(f: &Figures) -> Vec<String> {
+    let mut m = Vec::new();
+    if f.fault_samples > 0 {
+        m.push(format!(
+            "the bag's estimate at fault (implausible or diverging) {} samples from {:?} s",
+            f.fault_samples, f.first_fault_at
+        ));
+    }
+    m
+}
+
 #[test]
 fn adaptive_identifies_the_bag_and_holds_the_bounds() {
     let c = cfg();
@@ -98,7 +120,8 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
             let (t, t0) = (f.t90.unwrap(), empty.t90.unwrap());
             assert!(t <= 1.2 * t0, "t90 {t} s against the empty robot's {t0} s");
         }
-        let miss = misses(&c, &f, true);
+        let mut miss = misses(&c, &f, true);
+        miss.extend(fault_miss(&f));
         assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
     }
 }
@@ -110,7 +133,8 @@ fn the_robust_design_holds_the_bounds_and_the_nominal_one_breaks_them() {
     for sc in Scenario::BAGGAGE {
         let f = figures(&c, sc);
         assert_eq!(f.plan_at_turn, "robust");
-        let miss = misses(&c, &f, false);
+        let mut miss = misses(&c, &f, false);
+        miss.extend(fault_miss(&f));
         assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
     }
     c.payload.design = PayloadDesign::Nominal;
@@ -123,7 +147,10 @@ fn the_robust_design_holds_the_bounds_and_the_nominal_one_breaks_them() {
 
 /// The bag 0.10 m higher than the basket the identifier assumes: the estimate is the mass
 /// whose (27) torque at the basket's height matches the wiggle's (heavier than the bag), and
-/// the turn still holds the bounds with it.
+/// the turn still holds the bounds with it. In the turn the data stop fitting (the lateral and
+/// the gravity terms weigh a bag at the wrong height differently): after the turn's peak the
+/// identifier finds its estimate diverging (the watchdog's DEGRADED) and the MPC plans robust
+/// to the end of the run.
 #[test]
 fn a_higher_bag_is_over_estimated_and_the_turn_holds() {
     let mut c = cfg();
@@ -135,6 +162,16 @@ fn a_higher_bag_is_over_estimated_and_the_turn_holds() {
     );
     let miss = misses(&c, &f, false);
     assert!(miss.is_empty(), "{miss:?}");
+    let fault = f.first_fault_at.expect("the misfit found");
+    assert!(
+        fault > f.tau_peak.t,
+        "{fault} s: after the turn's peak demand"
+    );
+    assert_eq!(
+        (f.status_at_end, f.plan_at_end),
+        ("diverging", "robust"),
+        "{f:?}"
+    );
 }
 
 /// DEGRADED with a bag: the MPC node dies at several points of fig7's turn with the bag in the
@@ -183,6 +220,59 @@ fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
          ω_ref from there at the empty body's rate while the bag's body leans into the turn: \
          the posture drive is asked for more than its bound. The topic carries no plan beyond \
          the sample for control to go on with",
+        &format!("{measured} (bound 12.06)"),
+    );
+}
+
+/// A bag off the centre line (`plant.payload.lateral_offset`), which porter does not model:
+/// its standing moment m g d is a torque (27) has no term for, which the 1-parameter
+/// identifier reads as tens of kilograms. It is implausible before the turn (a fault: the
+/// watchdog's DEGRADED) and the MPC plans robust. The bounds hold for 10 kg 2 cm either side;
+/// the expected failures are the cases where the robust design alone cannot hold the τ bound
+/// because the posture drive carries −m g d on top of the turn's torque (fig7's turn asks for
+/// a negative τ, so they add for d > 0: 15 kg at +2 cm, 10 kg at +5 cm); for d < 0 the bag's
+/// moment helps the turn.
+#[test]
+fn a_bag_off_the_centre_line_is_a_fault_and_planned_robust() {
+    let mut failed = Vec::new();
+    for (sc, d) in [
+        (Scenario::Baggage10kg, 0.02),
+        (Scenario::Baggage10kg, -0.02),
+        (Scenario::Baggage10kg, 0.05),
+        (Scenario::Baggage10kg, -0.05),
+        (Scenario::Baggage15kg, 0.02),
+        (Scenario::Baggage15kg, -0.02),
+    ] {
+        let mut c = cfg();
+        c.plant.payload.lateral_offset = d;
+        let f = figures(&c, sc);
+        let fault = f
+            .first_fault_at
+            .expect("the offset bag's estimate is at fault");
+        assert!(fault < -1.0, "{} {d} m: fault from {fault} s", sc.name());
+        assert_eq!(f.plan_at_turn, "robust", "{} {d} m: {f:?}", sc.name());
+        let miss = misses(&c, &f, false);
+        if !miss.is_empty() {
+            failed.push((sc.name(), d, f.tau_demand, miss));
+        }
+    }
+    let cases: Vec<(&str, f64)> = failed.iter().map(|(s, d, _, _)| (*s, *d)).collect();
+    assert_eq!(
+        cases,
+        [("baggage-10kg", 0.05), ("baggage-15kg", 0.02)],
+        "{failed:?}"
+    );
+    let measured = failed
+        .iter()
+        .map(|(s, d, tau, _)| format!("{s} {:+.0} cm: τ asked {tau:.2} N·m", d * 100.0))
+        .collect::<Vec<_>>()
+        .join(", ");
+    expected_failure(
+        "baggage::a_bag_off_the_centre_line_is_a_fault_and_planned_robust",
+        "issue 12: a bag off the centre line is not modelled by the identifier, the MPC or \
+         control: its standing moment m g d (2.9 N·m for 15 kg at 2 cm, 4.9 for 10 kg at 5 cm) \
+         reads as an implausible mass (a fault, the robust design plans) and comes on top of \
+         the turn's torque, which the robust design does not budget for",
         &format!("{measured} (bound 12.06)"),
     );
 }

@@ -370,9 +370,11 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
             && now >= at
         {
             // Put in the basket (at the basket's height).
-            st.robot
-                .plant_mut()
-                .set_payload(m, cfg.plant.payload.height);
+            st.robot.plant_mut().set_payload(
+                m,
+                cfg.plant.payload.height,
+                cfg.plant.payload.lateral_offset,
+            );
             bag_in = true;
         }
         if death_ns.is_some_and(|d| now >= d) {
@@ -454,6 +456,8 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
                 estimate: st.estimate.payload_mass,
                 std: st.estimate.payload_std,
                 confident: st.estimate.has(porter_topics::estimate_valid::PAYLOAD_MASS),
+                status: st.estimate.payload_status().map_or("?", |s| s.name()),
+                fault: st.estimate.payload_status().is_some_and(|s| s.is_fault()),
                 planned: st.reference.planned_payload_mass,
                 plan: st.reference.payload_plan().map_or("?", |p| p.name()),
                 excitation: st.reference.excitation != 0,

@@ -7,7 +7,7 @@
 //! steps, and the figures' time axis starts there. Pure: time in, commands out.
 
 use porter_config::Config;
-use porter_model::{q_y_linear, q_y_nonlinear, tau_linear};
+use porter_model::{q_y_linear, tau_linear};
 use porter_topics::{Generator, PlantTruth};
 
 use crate::paper::{Row, SampleDiag, Scenario, Trajectory};
@@ -219,6 +219,10 @@ pub struct PayloadObservation {
     pub estimate: f64,
     pub std: f64,
     pub confident: bool,
+    /// The identifier's `payload_status` (its name).
+    pub status: &'static str,
+    /// ... implausible or diverging: the watchdog would go DEGRADED on it.
+    pub fault: bool,
     /// The bag the MPC's model carries [kg], where it came from, and the wiggle.
     pub planned: f64,
     pub plan: &'static str,
@@ -248,7 +252,8 @@ pub fn row(cfg: &Config, o: &Observation) -> Row {
             tr.theta,
             tr.theta_ddot,
         ),
-        q_y_nl: q_y_nonlinear(p, tr.v, tr.omega, tr.theta, tr.theta_ddot),
+        // The plant's own (3), which also has the bag's lateral offset (BagOffset).
+        q_y_nl: tr.q_y,
         tau: tau_linear(
             p,
             tr.v,
@@ -364,6 +369,7 @@ mod tests {
                     truth: PlantTruth {
                         v: 1.667,
                         omega: t.max(0.0),
+                        q_y: porter_model::q_y_nonlinear(&c.robot, 1.667, t.max(0.0), 0.0, 0.0),
                         ..Default::default()
                     },
                 }
@@ -379,9 +385,9 @@ mod tests {
                 "nearest of the 2 ms grid"
             );
         }
-        // q_y_nl is (3) of the true state.
+        // q_y_nl is the plant's own (3) of the true state.
         let r = &tr.samples[10];
-        let expect = q_y_nonlinear(&c.robot, 1.667, r.omega, 0.0, 0.0);
+        let expect = porter_model::q_y_nonlinear(&c.robot, 1.667, r.omega, 0.0, 0.0);
         assert_eq!(r.q_y_nl, expect);
         assert!(tip_over(&obs).is_none());
     }

@@ -145,14 +145,11 @@ pub fn table(s: &Snapshot) -> String {
                 match &v.payload {
                     None => "no estimate".to_owned(),
                     Some(p) => format!(
-                        "estimate {:.2} ± {:.2} kg{}",
+                        "estimate {:.2} ± {:.2} kg, {}{}",
                         p.mass,
                         p.std,
-                        if p.confident {
-                            ", confident"
-                        } else {
-                            ", not confident"
-                        }
+                        p.status,
+                        if p.fault { " (FAULT)" } else { "" }
                     ),
                 },
                 m.planned_payload_mass,

@@ -306,6 +306,11 @@ pub struct PayloadView {
     pub std: f64,
     /// Confident (`estimate_valid::PAYLOAD_MASS`): good to plan with.
     pub confident: bool,
+    /// The identifier's `payload_status` (identifying, confident, implausible, diverging;
+    /// unknown in a recording made before it existed).
+    pub status: &'static str,
+    /// Implausible or diverging: the watchdog goes DEGRADED on it.
+    pub fault: bool,
 }
 
 /// The watchdog's newest safety state.
@@ -556,6 +561,8 @@ fn values(obs: &Observations) -> SafetyValues {
             mass: e.payload_mass,
             std: e.payload_std,
             confident: e.has(porter_topics::estimate_valid::PAYLOAD_MASS),
+            status: e.payload_status().map_or("unknown", |s| s.name()),
+            fault: e.payload_status().is_some_and(|s| s.is_fault()),
         }),
         mpc,
         safety,

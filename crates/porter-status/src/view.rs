@@ -497,16 +497,19 @@ fn mpc_lines(s: &Snapshot) -> Vec<Line<'static>> {
             None => Span::styled("no estimate".to_owned(), dim()),
             Some(p) => Span::styled(
                 format!(
-                    "{:.2} ± {:.2} kg {}",
+                    "{:.2} ± {:.2} kg {}{}",
                     p.mass,
                     p.std,
-                    if p.confident {
-                        "confident"
-                    } else {
-                        "not confident"
-                    }
+                    p.status,
+                    if p.fault { " (FAULT)" } else { "" }
                 ),
-                if p.confident { good() } else { warn() },
+                if p.confident {
+                    good()
+                } else if p.fault {
+                    bad()
+                } else {
+                    warn()
+                },
             ),
         },
         Span::raw(format!(

@@ -57,8 +57,11 @@ fn observations() -> Observations {
     for seq in 1..=496u64 {
         let mut e = StateEstimate {
             q_y: -0.05,
+            payload_mass: 1.2,
+            payload_std: 0.3,
             ..StateEstimate::default()
         };
+        e.set_payload_status(porter_topics::PayloadStatus::Diverging);
         e.header = header(seq, START + (seq - 1) * 2 * MS, true);
         obs.note(index_of(STATE_ESTIMATE.name()), &e);
     }
@@ -277,6 +280,9 @@ fn json_and_table_carry_the_same_numbers() {
     assert!(j["values"]["mpc"]["predicted_q_y_peak"].is_null());
     assert_eq!(j["values"]["mpc"]["step_time_max_ns"], 950_000);
     assert_eq!(j["values"]["safety"]["level"], "degraded");
+    assert_eq!(j["values"]["payload"]["status"], "diverging");
+    assert_eq!(j["values"]["payload"]["fault"], true);
+    assert_eq!(j["values"]["payload"]["confident"], false);
     let watchdog = j["processes"]
         .as_array()
         .unwrap()
@@ -295,6 +301,7 @@ fn json_and_table_carry_the_same_numbers() {
         "last 300 µs, max 950 µs",
         "degraded (effective degraded), reason mpc-failing \"3 fallbacks in 1 s\"",
         "CiA 402 fault, statusword 0x0000, last EMCY 0x2310 (reg 0x03, 2 total)",
+        "payload                estimate 1.20 ± 0.30 kg, diverging (FAULT)",
         "(this tool)",
     ] {
         assert!(t.contains(needle), "missing {needle:?} in\n{t}");

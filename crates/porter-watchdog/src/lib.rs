@@ -9,7 +9,9 @@
 //!   q_y or τ bound by more than `watchdog.mpc_excess_q_y` / `mpc_excess_tau` (the soft bounds
 //!   let the MPC plan from any state; a plan that far out says the state is one it cannot bring
 //!   back); the MPC process died. Control switches to the conventional (5) with a rate-limited
-//!   ω_ref.
+//!   ω_ref. Also the payload identifier's estimate implausible or diverging (its
+//!   `payload_status`): the MPC plans with the robust design (the estimate is not confident)
+//!   and control keeps following it, the level and reason telling the operator.
 //! - **SAFE_STOP**: the motion command is dead or stale; a topic's rate left its bounds; the CAN
 //!   controller is error-passive (recoverable faults); the estimator is sure the bag is heavier
 //!   than `payload.max_mass` (its estimate minus 3 std above it, with a std within
@@ -821,6 +823,21 @@ impl Watchdog {
                 format_args!(
                     "{} MPC steps failed: {status}, fallback {fallback}, beyond q_y {q:.3} m / tau {t:.1} Nm",
                     self.mpc_failing_run
+                ),
+            );
+        }
+        // After the MPC's rules: at DEGRADED the first cause found names the level, and control
+        // keeps following the MPC (planning robust, the estimate not confident) only when the
+        // payload is that cause; an MPC cause means (5).
+        if let Some(e) = &self.estimate
+            && let Some(status) = e.payload_status().filter(|s| s.is_fault())
+        {
+            d.add(
+                SafetyLevel::Degraded,
+                SafetyReason::PayloadEstimateFault,
+                format_args!(
+                    "bag estimate {status}: {:.1} +- {:.1} kg (max {} kg)",
+                    e.payload_mass, e.payload_std, self.s.max_payload
                 ),
             );
         }

@@ -5,8 +5,9 @@
 use porter_config::Config;
 use porter_topics::testing::CountingAlloc;
 use porter_topics::{
-    Cia402State, DriveStatus, FallbackKind, Header, MpcReference, NodeRole, SafetyLevel,
-    SafetyReason, SafetyResetRequest, SensorFrame, StateEstimate, TOPICS, estimate_valid, missing,
+    Cia402State, DriveStatus, FallbackKind, Header, MpcReference, NodeRole, PayloadStatus,
+    SafetyLevel, SafetyReason, SafetyResetRequest, SensorFrame, StateEstimate, TOPICS,
+    estimate_valid, missing,
 };
 use porter_watchdog::{
     ESTIMATE_RULE, PROCESS_RULES, ProcessScan, RULES, ResetOutcome, Settings, UNWATCHED, Watchdog,
@@ -575,6 +576,50 @@ fn a_bag_over_the_maximum_is_safe_stop() {
     // Taken out: the stop lifts after recover_after.
     f.estimate.payload_mass = 0.0;
     f.until(SafetyLevel::Ok, 3000).unwrap();
+}
+
+/// The identifier reporting its estimate implausible or diverging: DEGRADED for the bag
+/// (control keeps the MPC, which plans robust); an MPC cause at the same time names the level
+/// instead (control then takes (5)); a confident estimate again lifts it after recover_after.
+#[test]
+fn a_faulty_bag_estimate_is_degraded() {
+    let mut f = Feed::started();
+    f.estimate.payload_mass = -4.0;
+    f.estimate.payload_std = 1.0;
+    f.estimate.set_payload_status(PayloadStatus::Identifying);
+    f.run(500);
+    assert_eq!(f.level(), SafetyLevel::Ok, "the estimator's status decides");
+    f.estimate.set_payload_status(PayloadStatus::Implausible);
+    let t = f.until(SafetyLevel::Degraded, 100).unwrap();
+    assert!(t <= 10, "{t} ms: the next tick");
+    assert_eq!(f.reason(), SafetyReason::PayloadEstimateFault);
+    assert_eq!(
+        f.wd.state().reason_text(),
+        "bag estimate implausible: -4.0 +- 1.0 kg (max 15 kg)"
+    );
+    f.estimate.payload_mass = 9.0;
+    f.estimate.payload_std = 0.3;
+    f.estimate.set_payload_status(PayloadStatus::Diverging);
+    f.run(100);
+    assert_eq!(f.level(), SafetyLevel::Degraded);
+    assert_eq!(
+        f.wd.state().reason_text(),
+        "bag estimate diverging: 9.0 +- 0.3 kg (max 15 kg)"
+    );
+    // With the MPC failing too, the MPC's cause names the level.
+    f.reference.set_fallback(FallbackKind::PreviousPlan);
+    f.run(400);
+    assert_eq!(
+        (f.level(), f.reason()),
+        (SafetyLevel::Degraded, SafetyReason::MpcFailing)
+    );
+    f.reference.set_fallback(FallbackKind::None);
+    f.run(100);
+    assert_eq!(f.reason(), SafetyReason::PayloadEstimateFault);
+    f.estimate.set_payload_status(PayloadStatus::Confident);
+    let t = f.until(SafetyLevel::Ok, 3000).unwrap();
+    println!("OK {t} ms after the estimate is confident again");
+    assert!(t >= 500, "{t} ms: not before recover_after");
 }
 
 #[test]

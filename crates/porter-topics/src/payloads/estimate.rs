@@ -2,7 +2,33 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+use crate::header::code_enum;
 use crate::{Header, impl_payload};
+
+code_enum! {
+    /// What the payload identifier says of its estimate (`porter_estimator::payload`).
+    pub enum PayloadStatus {
+        /// Not reported: a zeroed sample, or a recording made before StateEstimate v3.
+        Unknown = 0 => "unknown",
+        /// Not enough information yet (or the bag forgotten): the MPC plans robust.
+        Identifying = 1 => "identifying",
+        /// Confident: the [`estimate_valid::PAYLOAD_MASS`] bit is set with it.
+        Confident = 2 => "confident",
+        /// Outside [0, `payload.max_mass`] by more than 3 std + 0.5 kg: a fault (watchdog
+        /// DEGRADED).
+        Implausible = 3 => "implausible",
+        /// The data keep failing to fit the estimate (repeated change resets): a fault
+        /// (watchdog DEGRADED).
+        Diverging = 4 => "diverging",
+    }
+}
+
+impl PayloadStatus {
+    /// The identifier reports a fault in its estimate.
+    pub const fn is_fault(self) -> bool {
+        matches!(self, PayloadStatus::Implausible | PayloadStatus::Diverging)
+    }
+}
 
 /// Bits of [`StateEstimate::validity`]: which groups of quantities the estimator vouches for.
 /// `header.valid` = 1 only when every bit of [`estimate_valid::REQUIRED`] is set.
@@ -43,7 +69,7 @@ pub mod estimate_valid {
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::StateEstimate::v2")]
+#[type_name("porter::StateEstimate::v3")]
 pub struct StateEstimate {
     /// Header.
     pub header: Header,
@@ -80,11 +106,14 @@ pub struct StateEstimate {
     pub sensor_stamp_ns: u64,
     /// Bitmask, see [`estimate_valid`].
     pub validity: u32,
+    /// [`PayloadStatus`] code (absent in a v1 / v2 recording: unknown).
+    #[serde(default)]
+    pub payload_status: u8,
     /// Zero.
     #[serde(skip)]
-    pub _reserved: [u8; 4],
+    pub _reserved: [u8; 3],
 }
-impl_payload!(StateEstimate, "porter::StateEstimate::v2");
+impl_payload!(StateEstimate, "porter::StateEstimate::v3");
 
 /// `payload_std` of a recording made before it existed.
 fn unknown_std() -> f64 {
@@ -95,5 +124,15 @@ impl StateEstimate {
     /// True when every bit of `mask` is set in `validity`.
     pub const fn has(&self, mask: u32) -> bool {
         self.validity & mask == mask
+    }
+
+    /// The payload identifier's status; `None` for a code this build does not know.
+    pub const fn payload_status(&self) -> Option<PayloadStatus> {
+        PayloadStatus::from_code(self.payload_status)
+    }
+
+    /// Sets the payload identifier's status.
+    pub fn set_payload_status(&mut self, status: PayloadStatus) {
+        self.payload_status = status.code();
     }
 }

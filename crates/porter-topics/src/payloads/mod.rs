@@ -23,7 +23,7 @@ pub use drive::{
     BusCounters, BusState, Cia402State, DriveStatus, MasterPhase, NODE_COUNT, NmtState, NodeRole,
     NodeStatus, QuickStopReason,
 };
-pub use estimate::{StateEstimate, estimate_valid};
+pub use estimate::{PayloadStatus, StateEstimate, estimate_valid};
 pub use motion::MotionCommand;
 pub use mpc::{FallbackKind, Generator, MpcReference, PayloadPlan, SolvePath, SolverStatus};
 pub use safety::{REASON_TEXT_LEN, SafetyLevel, SafetyReason, SafetyResetRequest, SafetyState};
@@ -84,7 +84,7 @@ mod tests {
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);
         check::<PlantTruth>(160);
-        check::<SimPayload>(40);
+        check::<SimPayload>(48);
     }
 
     #[test]
@@ -110,6 +110,9 @@ mod tests {
         assert_eq!(offset_of!(DriveStatus, bus), 152);
         assert_eq!(offset_of!(DriveStatus, master_phase), 248);
         assert_eq!(offset_of!(SafetyState, reason_text), 40);
+        assert_eq!(offset_of!(StateEstimate, validity), 136);
+        assert_eq!(offset_of!(StateEstimate, payload_status), 140);
+        assert_eq!(offset_of!(SimPayload, lateral_offset), 40);
     }
 
     #[test]
@@ -151,6 +154,11 @@ mod tests {
             SafetyReason::ALL,
             SafetyReason::code,
             SafetyReason::from_code,
+        );
+        round_trip(
+            PayloadStatus::ALL,
+            PayloadStatus::code,
+            PayloadStatus::from_code,
         );
         assert_eq!(NodeRole::ALL.len(), NODE_COUNT);
     }
@@ -248,7 +256,7 @@ mod tests {
 
     /// A v1 recording's estimate (no `payload_std`, `payload_mass` = the upper body's 17.76 kg)
     /// reads with an unknown std, so the watchdog's over-maximum rule cannot take it for a bag;
-    /// a v2 estimate round-trips.
+    /// a v3 estimate round-trips, and a v2 one (no `payload_status`) reads as unknown.
     #[test]
     fn a_v1_estimate_reads_with_an_unknown_payload_std() {
         let mut e = StateEstimate {
@@ -256,12 +264,17 @@ mod tests {
             payload_std: 0.25,
             ..StateEstimate::default()
         };
+        e.set_payload_status(PayloadStatus::Diverging);
         let v2 = serde_json::to_string(&e).unwrap();
         assert_eq!(serde_json::from_str::<StateEstimate>(&v2).unwrap(), e);
         let mut v1: serde_json::Value = serde_json::from_str(&v2).unwrap();
+        v1.as_object_mut().unwrap().remove("payload_status");
+        let read: StateEstimate = serde_json::from_value(v1.clone()).unwrap();
+        assert_eq!(read.payload_status(), Some(PayloadStatus::Unknown));
         v1.as_object_mut().unwrap().remove("payload_std");
         let read: StateEstimate = serde_json::from_value(v1).unwrap();
         e.payload_std = f64::INFINITY;
+        e.payload_status = PayloadStatus::Unknown.code();
         assert_eq!(read, e);
     }
 }

@@ -76,6 +76,10 @@ code_enum! {
         /// The estimator is sure the bag is heavier than the robot may turn with
         /// (`payload.max_mass`): no design can hold the bounds.
         PayloadOverMax = 18 => "payload-over-max",
+        /// The payload identifier's estimate is implausible (outside [0, `payload.max_mass`]
+        /// by more than 3 std) or diverging: the MPC plans with the robust design, control
+        /// keeps following it.
+        PayloadEstimateFault = 19 => "payload-estimate-fault",
     }
 }
 

@@ -81,12 +81,12 @@ impl PlantTruth {
 /// A bag put into the simulated robot's basket (or taken out: `mass` 0), from the scenario
 /// player to `porter-sim drives` (simulation only: on a real robot a person does it).
 ///
-/// Layout: 40 bytes, align 8.
+/// Layout: 48 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::SimPayload::v1")]
+#[type_name("porter::SimPayload::v2")]
 pub struct SimPayload {
     /// Header (`valid` = 1: a request to act on).
     pub header: Header,
@@ -94,5 +94,8 @@ pub struct SimPayload {
     pub mass: f64,
     /// Its centre of gravity above the roll axis, m.
     pub height: f64,
+    /// ... and off the centre line, +y at roll 0, m (absent in a v1 recording: centred).
+    #[serde(default)]
+    pub lateral_offset: f64,
 }
-impl_payload!(SimPayload, "porter::SimPayload::v1");
+impl_payload!(SimPayload, "porter::SimPayload::v2");
