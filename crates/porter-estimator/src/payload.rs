@@ -459,16 +459,15 @@ impl PayloadIdentifier {
         let room = PLAUSIBLE_SIGMAS * std + PLAUSIBLE_MARGIN_KG;
         let plausible =
             self.updates < p.min_updates || (self.mass >= -room && self.mass <= p.max_mass + room);
-        let diverging = self.diverged;
         PayloadEstimate {
             mass: self.mass,
             std,
             info_age_s: self.info_age_s,
             informative_updates: self.updates,
             plausible,
-            diverging,
+            diverging: self.diverged,
             confident: plausible
-                && !diverging
+                && !self.diverged
                 && self.updates >= p.min_updates
                 && std <= p.confident_std
                 && self.info_age_s <= p.max_info_age,

@@ -16,7 +16,7 @@
 //! - A bag off the centre line, d to the side (+y at θ = 0), adds to (27) what the model above
 //!   leaves out: the moment m g d cos θ of its weight, the lateral and centrifugal ones through
 //!   its lever z cos θ − d sin θ, and m d² of inertia ([`BagOffset`]), and moves the ZMP
-//!   ([`BagOffset::q_y_shift`]). Standing upright it needs τ = −m g d from the posture drive.
+//!   ([`BagOffset::q_y`]). Standing upright it needs τ = −m g d from the posture drive.
 //!   Only the simulated robot carries it: the identifier, the MPC and control assume d = 0
 //!   (docs/payload.md measures what that costs).
 
@@ -75,15 +75,23 @@ impl BagOffset {
                 - (v * omega + omega * omega * y0) * lever0)
     }
 
-    /// How far the offset moves the ZMP q_y (3) [m], with `p` the upper body carrying the
-    /// centred bag ([`with_payload`]): (3) is q_y = −N / F, N the moment about the ground line
-    /// of the bodies' lateral inertial forces and weights (less J θ̈), F their vertical force;
-    /// the point mass's share of N and F at (z, d) replaces its share at (z, 0), with the
-    /// θ̇² terms left out as (3) leaves them; the roll axis r above the ground line, as (3)'s
-    /// h cos θ + r has it.
-    pub fn q_y_shift(&self, p: &Robot, v: f64, omega: f64, theta: f64, theta_ddot: f64) -> f64 {
+    /// The ZMP q_y (3) [m] with the offset, from `q_y_centred`, (3) of `p`, the upper body
+    /// carrying the centred bag ([`with_payload`]): (3) is q_y = −N / F, N the moment about
+    /// the ground line of the bodies' lateral inertial forces and weights (less J θ̈), F their
+    /// vertical force; the point mass's share of N and F at (z, d) replaces its share at
+    /// (z, 0), with the θ̇² terms left out as (3) leaves them; the roll axis r above the
+    /// ground line, as (3)'s h cos θ + r has it. `q_y_centred` itself when d = 0.
+    pub fn q_y(
+        &self,
+        p: &Robot,
+        q_y_centred: f64,
+        v: f64,
+        omega: f64,
+        theta: f64,
+        theta_ddot: f64,
+    ) -> f64 {
         if self.lateral == 0.0 || self.mass == 0.0 {
-            return 0.0;
+            return q_y_centred;
         }
         let (s, c) = theta.sin_cos();
         let z = self.height;
@@ -100,9 +108,8 @@ impl BagOffset {
         let (n_0, f_0) = share(z * s, z * c);
         // The centred body's N and F by (3): F = M'(g − h' θ̈ sin θ), N = −q_y F.
         let f_body = p.m * (p.g - p.h * theta_ddot * s);
-        let n_body = -crate::q_y_nonlinear(p, v, omega, theta, theta_ddot) * f_body;
-        let (f_without, n_without) = (f_body - f_0, n_body - n_0);
-        -(n_without + n_d) / (f_without + f_d) + n_body / f_body
+        let n_body = -q_y_centred * f_body;
+        -(n_body - n_0 + n_d) / (f_body - f_0 + f_d)
     }
 }
 

@@ -179,8 +179,8 @@ pub struct RobotPlant {
     /// The bag in the basket: (mass [kg], height of its CoG above the roll axis [m]).
     pub payload: (f64, f64),
     /// ... and its CoG's lateral offset from the roll plane's centre line [m] (+y at θ = 0):
-    /// its roll moments and the ZMP's shift ([`crate::BagOffset`]).
-    pub payload_offset: crate::BagOffset,
+    /// its roll moments and the ZMP's shift ([`RobotPlant::bag_offset`]).
+    pub payload_lateral_offset: f64,
     pub params: Plant,
     pub state: PlantState,
     /// Accelerations at the end of the last step, under that step's torques [rad/s², m/s²]
@@ -243,11 +243,7 @@ impl RobotPlant {
             robot,
             body,
             payload,
-            payload_offset: crate::BagOffset {
-                mass: params.payload.mass,
-                height: params.payload.height,
-                lateral: params.payload.lateral_offset,
-            },
+            payload_lateral_offset: params.payload.lateral_offset,
             params,
             state: PlantState::default(),
             theta_ddot: 0.0,
@@ -266,14 +262,19 @@ impl RobotPlant {
     /// the ZMP and the tip-over use it.
     pub fn set_payload(&mut self, mass: f64, height: f64, lateral_offset: f64) {
         self.payload = (mass, height);
-        self.payload_offset = crate::BagOffset {
-            mass,
-            height,
-            lateral: lateral_offset,
-        };
+        self.payload_lateral_offset = lateral_offset;
         self.robot = crate::with_payload(&self.body, mass, height);
         self.lumped = Lumped::new(&self.robot, &self.params);
         self.roll = RollTerms::new(&self.body, self.payload);
+    }
+
+    /// The bag's lateral offset as the roll equation and the ZMP take it.
+    pub fn bag_offset(&self) -> crate::BagOffset {
+        crate::BagOffset {
+            mass: self.payload.0,
+            height: self.payload.1,
+            lateral: self.payload_lateral_offset,
+        }
     }
 
     /// The lumped parameters the equations use.
@@ -305,8 +306,8 @@ impl RobotPlant {
     pub fn q_y(&self) -> f64 {
         let (v, w) = self.current_v_omega();
         let (th, thdd) = (self.state.theta, self.theta_ddot);
-        q_y_nonlinear(&self.robot, v, w, th, thdd)
-            + self.payload_offset.q_y_shift(&self.robot, v, w, th, thdd)
+        let centred = q_y_nonlinear(&self.robot, v, w, th, thdd);
+        self.bag_offset().q_y(&self.robot, centred, v, w, th, thdd)
     }
 
     /// The latched tip-over, if the robot fell.
@@ -372,7 +373,7 @@ impl RobotPlant {
         // (27): (J + M h²) θ̈ = τ + h M g sin θ + h M (v ω + ω² h sin θ) cos θ − b_θ θ̇.
         // The bag's share exact (RollTerms), its lateral offset's on top (BagOffset).
         let rt = &self.roll;
-        let off = &self.payload_offset;
+        let off = self.bag_offset();
         let theta_ddot = (u.posture
             + rt.m_h * p.g * s
             + rt.m_h * (v * w + w * w * rt.h_c * s) * c
@@ -939,7 +940,7 @@ mod tests {
         centred.set_payload(m, z, 0.0);
         let mut p = plant();
         p.set_payload(m, z, d);
-        assert_eq!(p.payload_offset.inertia(), m * d * d);
+        assert_eq!(p.bag_offset().inertia(), m * d * d);
         let tau = -m * g * d;
         assert!(close(tau, -4.905, 1e-12));
         p.step(
@@ -979,7 +980,10 @@ mod tests {
             ..off
         };
         assert_eq!(zero.torque(g, 1.667, 1.766, -0.2), 0.0);
-        assert_eq!(zero.q_y_shift(&centred.robot, 1.667, 1.766, -0.2, 0.5), 0.0);
+        assert_eq!(
+            zero.q_y(&centred.robot, 0.0123, 1.667, 1.766, -0.2, 0.5),
+            0.0123
+        );
         let mut q = plant();
         q.set_payload(m, z, 0.0);
         for _ in 0..100 {
