@@ -77,8 +77,8 @@ code_enum! {
         /// (`payload.max_mass`): no design can hold the bounds.
         PayloadOverMax = 18 => "payload-over-max",
         /// The payload identifier's estimate is implausible (outside [0, `payload.max_mass`]
-        /// by more than 3 std) or diverging: the MPC plans with the robust design, control
-        /// keeps following it.
+        /// by more than 3 std + 0.5 kg) or diverging: the MPC plans with the robust design,
+        /// control keeps following it.
         PayloadEstimateFault = 19 => "payload-estimate-fault",
     }
 }
