@@ -133,6 +133,9 @@ pub struct PayloadIdentifier {
     pub min_excitation: f64,
     /// Prior standard deviation of the bag's mass [kg] (the prior mean is max_mass / 2).
     pub prior_std: f64,
+    /// Prior standard deviation of the bag's lateral moment m d [kg·m] (the prior mean is 0:
+    /// centred).
+    pub moment_prior_std: f64,
     /// Floor of the torque residual's standard deviation [N·m].
     pub noise_floor: f64,
     /// Informative samples before the estimate may be confident.
@@ -714,7 +717,8 @@ pub struct PlantPayload {
     /// Its centre of gravity above the roll axis [m].
     pub height: f64,
     /// ... and off the roll plane's centre line, to the side +y at θ = 0 [m] (0: centred).
-    /// Only the simulated robot knows it: porter plans for a centred bag (docs/payload.md).
+    /// The estimator identifies its lateral moment m d, the MPC and control plan with it
+    /// (docs/payload.md).
     pub lateral_offset: f64,
 }
 
@@ -1144,6 +1148,7 @@ impl Config {
         v.positive("payload.identifier.forgetting_time", id.forgetting_time);
         v.positive("payload.identifier.min_excitation", id.min_excitation);
         v.positive("payload.identifier.prior_std", id.prior_std);
+        v.positive("payload.identifier.moment_prior_std", id.moment_prior_std);
         v.positive("payload.identifier.noise_floor", id.noise_floor);
         v.check(
             "payload.identifier.min_updates",

@@ -626,3 +626,28 @@ fn the_bags_lateral_offset_is_checked() {
     let c = Config::from_toml_str(&ok, Path::new("t.toml")).unwrap();
     assert_eq!(c.plant.payload.lateral_offset, -0.05);
 }
+
+#[test]
+fn the_lateral_moments_prior_is_checked() {
+    let text = shipped_text();
+    for (line, reason) in [
+        ("moment_prior_std = 0.0", "must be > 0, got 0"),
+        ("moment_prior_std = -1.0", "must be > 0"),
+    ] {
+        let e = err_of(&in_table(
+            &text,
+            "[payload.identifier]",
+            "moment_prior_std",
+            line,
+        ));
+        assert_eq!(e.key(), "payload.identifier.moment_prior_std", "{e}");
+        assert!(e.to_string().contains(reason), "{e}");
+    }
+    let without: String = text
+        .lines()
+        .filter(|l| !l.starts_with("moment_prior_std"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let e = err_of(&without);
+    assert!(e.to_string().contains("moment_prior_std"), "{e}");
+}

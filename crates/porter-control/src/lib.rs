@@ -381,6 +381,9 @@ pub struct Controller {
     /// The upper body with the bag the MPC plans with (its reference's
     /// `planned_payload_mass`): what the roll feed-forward (27) inverts.
     robot: Robot,
+    /// The bag's lateral moment the MPC plans with (`planned_payload_moment`): its moment
+    /// −μ ρ the feed-forward adds.
+    lateral: porter_model::LateralMoment,
     /// The empty upper body ([robot]), the basket's height and the heaviest bag allowed.
     body: Robot,
     basket_height: f64,
@@ -493,6 +496,10 @@ impl Controller {
         };
         Controller {
             robot: porter_model::with_payload(&cfg.robot, start_mass, cfg.payload.basket_height),
+            lateral: porter_model::LateralMoment {
+                mu: 0.0,
+                height: cfg.payload.basket_height,
+            },
             body: cfg.robot,
             basket_height: cfg.payload.basket_height,
             max_payload: cfg.payload.max_mass,
@@ -647,6 +654,9 @@ impl Controller {
         if ok && m.is_finite() && (0.0..=self.max_payload).contains(&m) {
             self.robot = porter_model::with_payload(&self.body, m, self.basket_height);
         }
+        if ok && r.planned_payload_moment.is_finite() {
+            self.lateral.mu = r.planned_payload_moment;
+        }
         self.reference = Some(Stamped {
             stamp_ns: r.header.stamp_ns,
             value: (r.theta_ref, omega_prev),
@@ -656,6 +666,11 @@ impl Controller {
     /// The upper body the roll feed-forward inverts (27) for.
     pub fn planned_robot(&self) -> &Robot {
         &self.robot
+    }
+
+    /// The bag's lateral moment μ [kg·m] whose moment the feed-forward cancels.
+    pub fn planned_lateral_moment(&self) -> f64 {
+        self.lateral.mu
     }
 
     /// The watchdog's safety state. Its level applies while fresh (see the crate doc); a grown
@@ -986,7 +1001,9 @@ impl Controller {
         // Roll 2-DOF: inverse of (27) where the torque will act (the crate doc), plus PD on
         // the error now.
         let (theta_ddot_a, theta_a, omega_a) = self.at_actuation(now_ns, source, theta_ref, e);
-        let tau_ff = tau_nonlinear(&self.robot, e.v, omega_a, theta_a, theta_ddot_a);
+        // A bag off the centre line: its moment μ ρ on the right of (27), cancelled.
+        let tau_ff = tau_nonlinear(&self.robot, e.v, omega_a, theta_a, theta_ddot_a)
+            - self.lateral.torque(self.robot.g, e.v, omega_a, theta_a);
         let tau_fb = -g.roll_kp * (e.theta - theta_d) - g.roll_kd * (e.theta_dot - theta_dot_d);
         let posture = (tau_ff + tau_fb).clamp(-self.posture_limit, self.posture_limit);
 

@@ -69,6 +69,8 @@ pub fn estimate_of(plant: &RobotPlant, seq: u64, stamp_ns: u64, tau: f64) -> Sta
         // A perfect estimator of the empty robot, which plans with no bag.
         payload_status: porter_topics::PayloadStatus::Identifying.code(),
         _reserved: [0; 3],
+        payload_moment: 0.0,
+        payload_moment_std: 0.0,
     }
 }
 

@@ -73,6 +73,71 @@ fn the_feed_forward_is_27_where_the_torque_acts() {
     );
 }
 
+/// A bag off the centre line: the reference's `planned_payload_moment` μ adds −μ ρ (ρ = g cos θ
+/// − v ω sin θ + ω² z cos 2θ, porter_model::LateralMoment) to the feed-forward where the torque
+/// acts; standing upright that is −μ g, the moment the posture drive holds (−4.905 N·m for
+/// 10 kg 5 cm off). A non-finite moment is not taken (the last one holds).
+#[test]
+fn the_feed_forward_cancels_the_bags_lateral_moment() {
+    let cfg = common::cfg();
+    let run = |mu: f64, e: &StateEstimate| {
+        let mut ctl = Controller::new(&cfg);
+        ctl.on_motion(T0, &motion_command(T0, 1.667, 1.766));
+        let mut r = mpc_reference(T0, -0.12, 1.1);
+        r.planned_payload_moment = mu;
+        ctl.on_reference(T0, &r);
+        let _ = ctl.on_estimate(T0, e);
+        *ctl.terms()
+    };
+    let e = estimate(T0, 1);
+    let (plain, off) = (run(0.0, &e), run(0.5, &e));
+    // The state where the torque acts, as the_feed_forward_is_27_where_the_torque_acts has it.
+    let period = 1.0 / cfg.can.control_rate_hz;
+    let l = 2.0 * period;
+    let horizon = l + 1.0 / (std::f64::consts::TAU * cfg.estimator.odometry_cutoff_hz);
+    let omega = 1.1 + (e.omega - 1.1) * (-horizon / cfg.control.yaw_time_constant).exp();
+    let theta = e.theta + l * e.theta_dot;
+    let z = cfg.payload.basket_height;
+    let (sn, cs) = theta.sin_cos();
+    let rho = cfg.robot.g * cs - e.v * omega * sn + omega * omega * z * (cs * cs - sn * sn);
+    let d = off.tau_ff - plain.tau_ff;
+    assert!((d + 0.5 * rho).abs() < 1e-12, "{d} vs {}", -0.5 * rho);
+    // Standing upright: −μ g.
+    let still = StateEstimate {
+        v: 0.0,
+        omega: 0.0,
+        theta: 0.0,
+        theta_dot: 0.0,
+        ..common::estimate(T0, 1)
+    };
+    let mut ctl = Controller::new(&cfg);
+    ctl.on_motion(T0, &motion_command(T0, 0.0, 0.0));
+    let mut r = mpc_reference(T0, 0.0, 0.0);
+    r.planned_payload_moment = 0.5;
+    ctl.on_reference(T0, &r);
+    let _ = ctl.on_estimate(T0, &still);
+    let standing = ctl.terms().tau_ff;
+    let mut r0 = r;
+    r0.planned_payload_moment = 0.0;
+    let mut ctl0 = Controller::new(&cfg);
+    ctl0.on_motion(T0, &motion_command(T0, 0.0, 0.0));
+    ctl0.on_reference(T0, &r0);
+    let _ = ctl0.on_estimate(T0, &still);
+    let diff = standing - ctl0.terms().tau_ff;
+    assert!((diff + 4.905).abs() < 1e-12, "{diff}");
+    let mut nan = r;
+    nan.planned_payload_moment = f64::NAN;
+    nan.header.seq += 1;
+    ctl.on_reference(T0 + 2 * MS, &nan);
+    let _ = ctl.on_estimate(T0 + 2 * MS, &common::estimate(T0 + 2 * MS, 2));
+    assert!(ctl.terms().tau_ff.is_finite());
+    assert_eq!(
+        ctl.planned_lateral_moment(),
+        0.5,
+        "the last finite one holds"
+    );
+}
+
 /// A reference that arrived before its plan starts counts in the preview from its start:
 /// the steps of (6) past it run on its θ_ref, those before on the current one.
 #[test]

@@ -44,7 +44,9 @@
 //!   estimated θ, θ̇, the unfiltered odometry's v, ω and the measured τ of every frame whose roll, odometry and torque
 //!   groups are valid (restarted with the filters). `payload_mass` / `payload_std` are its
 //!   estimate; `estimate_valid::PAYLOAD_MASS` is set when it is confident, `payload_status`
-//!   says which (identifying, confident, or a fault: implausible, diverging). The measured ZMP (3)
+//!   says which (identifying, confident, or a fault: implausible, diverging);
+//!   `payload_moment` / `payload_moment_std` its lateral moment m d, `PAYLOAD_MOMENT` set once
+//!   identified. The measured ZMP (3) (with the bag's offset μ / m once both are known)
 //!   uses the upper body with the bag once confident, the empty one until then.
 //!
 //! # Validity
@@ -452,6 +454,7 @@ impl Estimator {
             last_out: StateEstimate {
                 payload_mass: params.payload.prior_mean,
                 payload_std: params.payload.prior_std,
+                payload_moment_std: params.payload.moment_prior_std,
                 payload_status: porter_topics::PayloadStatus::Identifying.code(),
                 ..StateEstimate::default()
             },
@@ -795,6 +798,20 @@ impl Estimator {
         if bag.confident {
             validity |= estimate_valid::PAYLOAD_MASS;
         }
+        if bag.moment_identified {
+            validity |= estimate_valid::PAYLOAD_MOMENT;
+        }
+        // The bag's offset d = μ / m, for (3), once both are known (a bag of a few hundred
+        // grams has no offset worth dividing by).
+        let offset = porter_model::BagOffset {
+            mass: bag.mass,
+            height: p.payload.z,
+            lateral: if bag.confident && bag.moment_identified && bag.mass >= 0.5 {
+                bag.moment / bag.mass
+            } else {
+                0.0
+            },
+        };
         // (3) of the upper body with the bag once it is known.
         let body = if bag.confident {
             with_payload(&p.robot, bag.mass.max(0.0), p.payload.z)
@@ -811,10 +828,19 @@ impl Estimator {
             theta_ddot: x.theta_ddot,
             lateral_accel: x.v * x.omega,
             // (3)
-            q_y: q_y_nonlinear(&body, x.v, x.omega, theta, x.theta_ddot),
+            q_y: offset.q_y(
+                &body,
+                q_y_nonlinear(&body, x.v, x.omega, theta, x.theta_ddot),
+                x.v,
+                x.omega,
+                theta,
+                x.theta_ddot,
+            ),
             tau: self.held.tau,
             payload_mass: bag.mass,
             payload_std: bag.std,
+            payload_moment: bag.moment,
+            payload_moment_std: bag.moment_std,
             sensor_seq: frame.header.seq,
             sensor_stamp_ns: frame.header.stamp_ns,
             validity: 0,

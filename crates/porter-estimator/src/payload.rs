@@ -13,6 +13,13 @@
 //! motion (a 3-parameter fit needs much longer and does not converge in straight driving: M h²
 //! is excited only through ω² sin θ; see docs/payload.md).
 //!
+//! **The lateral moment.** A bag d off the centre line adds μ ρ to (27)'s right-hand side, μ =
+//! m d, ρ = g cos θ − v ω sin θ + ω² z cos 2θ ([`porter_model::LateralMoment`], to first order
+//! in d), so y = m ψ − μ ρ. ρ ≈ g whatever the robot does, ψ ≈ 0 standing or driving straight:
+//! the samples the mass cannot use (|ψ| < `min_excitation`) identify μ (scalar RLS on −F[ρ],
+//! y − m̂ ψ), the others the mass with μ̂'s moment taken out (y + μ̂ F[ρ]). Unmodelled, the
+//! standing moment m g d read as tens of kilograms (10 kg 5 cm off: 86 kg).
+//!
 //! - **Filters.** Every signal of (27) goes through the same filter F(s) = a² / (s + a)²
 //!   (a = 2π·`filter_cutoff_hz`), so the filtered signals obey the same linear relation (F is
 //!   linear and (27) holds at each instant): θ̇, the products in φ₂ and φ₃, and τ. θ̈ is never
@@ -64,9 +71,17 @@ const MOVING_OMEGA: f64 = 0.2;
 /// the robot; the empty robot read −0.14 ± 0.05 kg in the live fast-20ms turn.
 const PLAUSIBLE_SIGMAS: f64 = 3.0;
 pub const PLAUSIBLE_MARGIN_KG: f64 = 0.5;
+/// A sample without mass information updates the lateral moment only when |ψ| is below this
+/// fraction of `min_excitation`: the mass's error (m − m̂) ψ is in its residual (right after
+/// a load change 7 kg × 0.05 N·m/kg = 0.35 N·m, 17 times the noise floor: it made the moment
+/// change test fire with the mass's and the two of them diverge); at a tenth, 0.035 N·m.
+const QUIET_FRACTION: f64 = 0.1;
 /// The normalised innovation's averaging time [s] and the level that means a change.
 const CHANGE_TIME_S: f64 = 0.1;
 const CHANGE_NIS: f64 = 25.0;
+/// The averaged normalised innovation of data that fit the estimate is about 1; above this,
+/// an estimate is not judged implausible (see [`PayloadIdentifier::estimate`]).
+const FIT_NIS: f64 = 4.0;
 /// This many change resets within this time [s]: the estimate is diverging (a fault), goes
 /// back to the prior and is not confident again until the bag is forgotten (the next
 /// standstill, a reset): a model that does not fit can fit again in one motion and still be
@@ -95,6 +110,8 @@ pub struct PayloadParams {
     /// Prior mean [kg] (max_mass / 2) and standard deviation [kg].
     pub prior_mean: f64,
     pub prior_std: f64,
+    /// The lateral moment's prior standard deviation [kg·m] (its prior mean is 0).
+    pub moment_prior_std: f64,
     pub noise_floor: f64,
     pub min_updates: u32,
     pub confident_std: f64,
@@ -116,6 +133,7 @@ impl PayloadParams {
             min_excitation: id.min_excitation,
             prior_mean: 0.5 * cfg.payload.max_mass,
             prior_std: id.prior_std,
+            moment_prior_std: id.moment_prior_std,
             noise_floor: id.noise_floor,
             min_updates: id.min_updates,
             confident_std: id.confident_std,
@@ -158,6 +176,14 @@ pub struct PayloadEstimate {
     pub diverging: bool,
     /// The residual's standard deviation σ [N·m].
     pub residual_std: f64,
+    /// The bag's lateral moment μ = m d [kg·m] (0, centred, until the first sample without
+    /// mass information).
+    pub moment: f64,
+    /// Its standard deviation [kg·m].
+    pub moment_std: f64,
+    /// At least `min_updates` samples have updated μ since its last reset, the last at most
+    /// `max_info_age` ago.
+    pub moment_identified: bool,
 }
 
 impl PayloadEstimate {
@@ -226,11 +252,12 @@ impl Svf {
 pub struct PayloadIdentifier {
     p: PayloadParams,
     zoh: Zoh,
-    /// F[θ̇] (its x₂ is F[θ̈]), F[g sin θ + v ω cos θ], F[ω² sin θ cos θ], F[τ].
+    /// F[θ̇] (its x₂ is F[θ̈]), F[g sin θ + v ω cos θ], F[ω² sin θ cos θ], F[τ], F[ρ].
     f_theta_dot: Svf,
     f_lateral: Svf,
     f_centrifugal: Svf,
     f_tau: Svf,
+    f_moment: Svf,
     started: bool,
     /// Time since the filters started [s].
     since_start_s: f64,
@@ -253,6 +280,16 @@ pub struct PayloadIdentifier {
     divergences: u64,
     /// Found diverging since the last forget: latched (see [`DIVERGE_CHANGES`]).
     diverged: bool,
+    /// The lateral moment μ [kg·m], its variance, its covariance with the mass, the samples
+    /// that updated it since its reset, the time since the last, its averaged normalised
+    /// innovation (samples without mass information) and change resets.
+    moment: f64,
+    moment_var: f64,
+    cov: f64,
+    moment_updates: u32,
+    moment_age_s: f64,
+    moment_nis: f64,
+    moment_changes: u64,
 }
 
 impl PayloadIdentifier {
@@ -263,6 +300,7 @@ impl PayloadIdentifier {
             f_lateral: Svf::default(),
             f_centrifugal: Svf::default(),
             f_tau: Svf::default(),
+            f_moment: Svf::default(),
             started: false,
             since_start_s: 0.0,
             mass: p.prior_mean,
@@ -280,6 +318,13 @@ impl PayloadIdentifier {
             change_at_s: [f64::NEG_INFINITY; DIVERGE_CHANGES],
             divergences: 0,
             diverged: false,
+            moment: 0.0,
+            moment_var: p.moment_prior_std * p.moment_prior_std,
+            cov: 0.0,
+            moment_updates: 0,
+            moment_age_s: f64::INFINITY,
+            moment_nis: 1.0,
+            moment_changes: 0,
             p,
         }
     }
@@ -293,7 +338,17 @@ impl PayloadIdentifier {
     }
 
     /// Back to the prior (a bag may have been put in or taken out); the filters keep running.
+    /// The lateral moment keeps its mean (going back to 0 would step control's feed-forward
+    /// by μ g) with the prior's variance: a new bag has its own offset. Keeping μ's variance
+    /// too was tried: a centred 10 kg bag put in during the wiggle left μ at 0.033 ± 0.002
+    /// kg·m, fitted while the mass was still far off (−0.7 … 5.5 kg), kept through the
+    /// forget (the bag within 0.5 kg only 1.17 s after it went in, against 0.66 s).
     pub fn forget(&mut self) {
+        self.moment_var = self.p.moment_prior_std * self.p.moment_prior_std;
+        self.cov = 0.0;
+        self.moment_updates = 0;
+        self.moment_age_s = f64::INFINITY;
+        self.moment_nis = 1.0;
         self.mass = self.p.prior_mean;
         self.var = self.p.prior_std * self.p.prior_std;
         self.sigma2 = self.p.noise_floor * self.p.noise_floor;
@@ -309,6 +364,11 @@ impl PayloadIdentifier {
     /// Times the data stopped fitting the estimate and its variance went back to the prior's.
     pub fn changes(&self) -> u64 {
         self.changes
+    }
+
+    /// The same for the lateral moment.
+    pub fn moment_changes(&self) -> u64 {
+        self.moment_changes
     }
 
     /// [`forget`](Self::forget) and restart the filters from the next sample (a gap in the
@@ -341,6 +401,8 @@ impl PayloadIdentifier {
         let (sn, cs) = s.theta.sin_cos();
         let lateral = p.g * sn + s.v * s.omega * cs;
         let centrifugal = s.omega * s.omega * sn * cs;
+        // porter_model::LateralMoment::regressor with the sin and cos above.
+        let rho = p.g * cs - s.v * s.omega * sn + s.omega * s.omega * p.z * (cs * cs - sn * sn);
         if !self.started {
             // From rest at the current values: no start transient in the low-order signals
             // (θ̇'s derivative state starts at 0, which the settling time covers).
@@ -348,6 +410,7 @@ impl PayloadIdentifier {
             self.f_lateral = Svf::hold(lateral);
             self.f_centrifugal = Svf::hold(centrifugal);
             self.f_tau = Svf::hold(s.tau);
+            self.f_moment = Svf::hold(rho);
             self.started = true;
             self.since_start_s = 0.0;
             return self.estimate();
@@ -360,9 +423,11 @@ impl PayloadIdentifier {
         self.f_lateral.step(&z, lateral);
         self.f_centrifugal.step(&z, centrifugal);
         self.f_tau.step(&z, s.tau);
+        self.f_moment.step(&z, rho);
         self.since_start_s += dt;
         self.clock_s += dt;
         self.info_age_s += dt;
+        self.moment_age_s += dt;
 
         // Standing still long enough: the bag may change.
         if s.v.abs() < STILL_V && s.omega.abs() < STILL_OMEGA {
@@ -383,52 +448,134 @@ impl PayloadIdentifier {
         ];
         let y = self.f_tau.x1 - p.roll_damping * self.f_theta_dot.x1 - p.p0.dot(&phi);
         let psi = p.z * p.z * (phi[0] + phi[2]) + p.z * phi[1];
-        if self.since_start_s < 6.0 / p.a || psi.abs() < p.min_excitation {
+        if self.since_start_s < 6.0 / p.a {
             return self.estimate();
         }
         let lambda = (-dt / p.forgetting_time).exp();
-        let prior_var = p.prior_std * p.prior_std;
-        let var = (self.var / lambda).min(prior_var);
         let weight = (dt * p.a / 2.0).min(1.0);
-        let r = self.sigma2 / weight;
-        let e = y - self.mass * psi;
-        // Against the residual's own variance, not R's (which is inflated for the colour).
-        let s_e = self.sigma2 + psi * psi * var;
-        // The normalised innovation, averaged over CHANGE_TIME_S: far above 1, the data no
-        // longer fit the estimate (a bag put in or taken out while driving, a model error):
-        // back to the prior's variance so the estimate moves at once, not confident until it
-        // has settled again (min_updates).
-        let ld = (-dt / CHANGE_TIME_S).exp();
-        self.nis = ld * self.nis + (1.0 - ld) * e * e / s_e;
-        let mut e = e;
-        let (var, r) = if self.updates >= self.p.min_updates && self.nis > CHANGE_NIS {
-            self.change_at_s[(self.changes % DIVERGE_CHANGES as u64) as usize] = self.clock_s;
-            self.changes += 1;
-            self.updates = 0;
-            self.nis = 1.0;
-            self.sigma2 = p.noise_floor * p.noise_floor;
-            if self.changes_within_window() {
-                self.diverged = true;
-                // The data keep failing to fit: nothing of the estimate is to be trusted, not
-                // even as the start of the next fit (a bag 0.1 m higher than the basket read
-                // 1.9 kg for 5 kg, confident, after its turn). Back to the prior, latched
-                // until the next standstill forgets the bag and the wiggle identifies it anew.
-                self.mass = p.prior_mean;
-                self.divergences += 1;
-                e = y - self.mass * psi;
+        let excited = psi.abs() >= p.min_excitation;
+        // What each sample informs: the mass when excited; μ when the robot goes straight
+        // (standing, the wiggle: there ρ ≈ g stays while ψ swings about 0) and, without mass
+        // information, only when ψ is quiet (a wrong mass's (m − m̂) ψ would read as μ). In a
+        // turn ψ and ρ both follow the lean, a misfit of the mass (a bag higher than the
+        // basket) would read as a lateral moment: μ is held there.
+        let straight = s.omega.abs() <= MOVING_OMEGA;
+        let informs = [
+            excited,
+            straight && (excited || psi.abs() < QUIET_FRACTION * p.min_excitation),
+        ];
+        if !informs[0] && !informs[1] {
+            return self.estimate();
+        }
+        // y = m ψ − μ ρ: x, the regressor of [m, μ], 0 where the sample does not inform (a
+        // non-excited ψ is noise and model error: an IMU bias standing still read −13 kg over
+        // 7 s, the excitation test's very reason); the held parameter's share stays in the
+        // prediction.
+        let x = [
+            if informs[0] { psi } else { 0.0 },
+            if informs[1] { -self.f_moment.x1 } else { 0.0 },
+        ];
+        let prior = [
+            p.prior_std * p.prior_std,
+            p.moment_prior_std * p.moment_prior_std,
+        ];
+        // Forgetting where the data inform, nothing of a held parameter forgotten; each
+        // variance capped at its prior's (the row and column scaled together: P stays
+        // positive).
+        let mut pm = [[self.var, self.cov], [self.cov, self.moment_var]];
+        let forget = informs.map(|i| if i { 1.0 / lambda } else { 1.0 });
+        for (i, row) in pm.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v *= (forget[i] * forget[j]).sqrt();
             }
-            (prior_var, self.sigma2 / weight)
-        } else {
-            (var, r)
+        }
+        for i in 0..2 {
+            if pm[i][i] > prior[i] {
+                let f = (prior[i] / pm[i][i]).sqrt();
+                pm[i][0] *= f;
+                pm[0][i] *= f;
+                pm[i][1] *= f;
+                pm[1][i] *= f;
+            }
+        }
+        let quad = |pm: &[[f64; 2]; 2]| {
+            x[0] * (pm[0][0] * x[0] + pm[0][1] * x[1]) + x[1] * (pm[1][0] * x[0] + pm[1][1] * x[1])
         };
-        let k = var * psi / (r + psi * psi * var);
-        self.mass += k * e;
-        self.var = (1.0 - k * psi) * var;
-        let resid = y - self.mass * psi;
+        let mut e = y - (self.mass * psi - self.moment * self.f_moment.x1);
+        // The normalised innovation, against the residual's own variance (not R's, inflated
+        // for the colour), averaged over CHANGE_TIME_S: far above 1, the data no longer fit
+        // the estimate (a bag put in or taken out, a model error): back to the prior's
+        // variance so the estimate moves at once, not confident until it has settled again
+        // (min_updates). The mass's on the informative samples, μ's on the others.
+        let ld = (-dt / CHANGE_TIME_S).exp();
+        let nis = e * e / (self.sigma2 + quad(&pm));
+        if excited {
+            self.nis = ld * self.nis + (1.0 - ld) * nis;
+            if self.updates >= p.min_updates && self.nis > CHANGE_NIS {
+                self.change_at_s[(self.changes % DIVERGE_CHANGES as u64) as usize] = self.clock_s;
+                self.changes += 1;
+                self.updates = 0;
+                self.nis = 1.0;
+                self.sigma2 = p.noise_floor * p.noise_floor;
+                // Which parameter moved the data do not say (a bag put in has its own
+                // offset): both back to their priors' variance where the sample informs
+                // them, μ's mean kept.
+                pm[0] = [prior[0], 0.0];
+                pm[1][0] = 0.0;
+                if informs[1] {
+                    pm[1] = [0.0, prior[1]];
+                    self.moment_updates = 0;
+                    self.moment_nis = 1.0;
+                }
+                if self.changes_within_window() {
+                    self.diverged = true;
+                    // The data keep failing to fit: nothing of the estimate is to be trusted,
+                    // not even as the start of the next fit (a bag 0.1 m higher than the
+                    // basket read 1.9 kg for 5 kg, confident, after its turn). Back to the
+                    // prior, latched until the next standstill forgets the bag and the wiggle
+                    // identifies it anew.
+                    self.mass = p.prior_mean;
+                    self.divergences += 1;
+                    e = y - (self.mass * psi - self.moment * self.f_moment.x1);
+                }
+            }
+        } else {
+            self.moment_nis = ld * self.moment_nis + (1.0 - ld) * nis;
+            if self.moment_updates >= p.min_updates && self.moment_nis > CHANGE_NIS {
+                self.moment_changes += 1;
+                self.moment_updates = 0;
+                self.moment_nis = 1.0;
+                pm[1] = [0.0, prior[1]];
+                pm[0][1] = 0.0;
+            }
+        }
+        let r = self.sigma2 / weight;
+        let px = [
+            pm[0][0] * x[0] + pm[0][1] * x[1],
+            pm[1][0] * x[0] + pm[1][1] * x[1],
+        ];
+        let s_k = r + x[0] * px[0] + x[1] * px[1];
+        let k = [px[0] / s_k, px[1] / s_k];
+        self.mass += k[0] * e;
+        self.moment += k[1] * e;
+        // P − K xᵀP, symmetric by construction (xᵀP = (Px)ᵀ).
+        self.var = pm[0][0] - k[0] * px[0];
+        self.cov = pm[0][1] - k[0] * px[1];
+        self.moment_var = pm[1][1] - k[1] * px[1];
+        let resid = y - (self.mass * psi - self.moment * self.f_moment.x1);
         let floor = p.noise_floor * p.noise_floor;
-        self.sigma2 = (lambda * self.sigma2 + (1.0 - lambda) * resid * resid).max(floor);
-        self.updates = self.updates.saturating_add(1);
-        self.info_age_s = 0.0;
+        if informs[1] {
+            self.moment_updates = self.moment_updates.saturating_add(1);
+            self.moment_age_s = 0.0;
+        }
+        if excited {
+            // The residual's variance of the informative samples only (the quiet ones, standing
+            // or driving straight, would pull it to the sensors' noise and hide a misfit in
+            // the turns).
+            self.sigma2 = (lambda * self.sigma2 + (1.0 - lambda) * resid * resid).max(floor);
+            self.updates = self.updates.saturating_add(1);
+            self.info_age_s = 0.0;
+        }
         self.estimate()
     }
 
@@ -457,8 +604,12 @@ impl PayloadIdentifier {
         // roll loop's start (an empty robot read −1.2 ± 0.4 kg 30 samples into its first
         // wiggle, 0 kg 0.2 s later).
         let room = PLAUSIBLE_SIGMAS * std + PLAUSIBLE_MARGIN_KG;
-        let plausible =
-            self.updates < p.min_updates || (self.mass >= -room && self.mass <= p.max_mass + room);
+        let in_range = self.mass >= -room && self.mass <= p.max_mass + room;
+        // Nor while its data do not fit it (the averaged normalised innovation above
+        // FIT_NIS): that is a change under way, which the change test resolves within
+        // CHANGE_TIME_S, not a verdict on the bag (a 10 kg bag 5 cm off put in during the
+        // wiggle read −21.9 kg for one sample before its change reset).
+        let plausible = self.updates < p.min_updates || self.nis > FIT_NIS || in_range;
         PayloadEstimate {
             mass: self.mass,
             std,
@@ -467,11 +618,16 @@ impl PayloadIdentifier {
             plausible,
             diverging: self.diverged,
             confident: plausible
+                && in_range
                 && !self.diverged
                 && self.updates >= p.min_updates
                 && std <= p.confident_std
                 && self.info_age_s <= p.max_info_age,
             residual_std: self.sigma2.sqrt(),
+            moment: self.moment,
+            moment_std: self.moment_var.max(0.0).sqrt(),
+            moment_identified: self.moment_updates >= p.min_updates
+                && self.moment_age_s <= p.max_info_age,
         }
     }
 }

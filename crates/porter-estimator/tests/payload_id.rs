@@ -430,3 +430,65 @@ fn a_higher_bag_is_over_estimated_by_the_regressor_ratio() {
     );
     assert!((e.mass - 10.0 * ratio).abs() < 0.02 * 10.0 * ratio, "{e:?}");
 }
+
+/// A bag off the centre line (10 kg, 5 cm and −3 cm; 15 kg, 2 cm): (27) with the offset's
+/// exact moment and inertia ([`porter_model::BagOffset`]), the robot standing 1 s, then the
+/// wiggle while driving straight. Standing carries no mass information (the prior stays, bit
+/// for bit) but the lateral moment μ = m d (the posture drive's −μ g): identified within 1 %
+/// in the standstill; the wiggle then finds the mass with μ's moment taken out (the
+/// identifier without μ read 86 kg for the first bag, docs/payload.md).
+#[test]
+fn an_offset_bag_is_its_mass_and_lateral_moment() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let g = c.robot.g;
+    for (mass, d) in [(10.0, 0.05), (10.0, -0.03), (15.0, 0.02)] {
+        let off = porter_model::BagOffset {
+            mass,
+            height: z,
+            lateral: d,
+        };
+        let mu = mass * d;
+        let mut id = PayloadIdentifier::from_config(&c);
+        let mut est = id.estimate();
+        let still = Motion {
+            amplitude: 0.0,
+            ..Motion::wiggle(0.0)
+        };
+        let wiggle = Motion::wiggle(1.0);
+        let mut after_standing = None;
+        for k in 0..1500usize {
+            let t = k as f64 * DT;
+            let m = if t < 1.0 { &still } else { &wiggle };
+            if t >= 1.0 && after_standing.is_none() {
+                after_standing = Some(est);
+            }
+            let (th, thd, thdd) = m.at(t);
+            let tq =
+                tau(&c, mass, z, m, t) + off.inertia() * thdd - off.torque(g, m.v, m.omega, th);
+            est = id.update(
+                DT,
+                &RollSample {
+                    theta: th,
+                    theta_dot: thd,
+                    v: m.v,
+                    omega: m.omega,
+                    tau: tq,
+                },
+            );
+        }
+        let s = after_standing.unwrap();
+        println!(
+            "{mass} kg at {d} m (μ {mu:.3} kg·m): standing μ {:.5} ± {:.5}, mass {}; after the \
+             wiggle {:.3} ± {:.3} kg, μ {:.5}",
+            s.moment, s.moment_std, s.mass, est.mass, est.std, est.moment
+        );
+        assert!((s.moment - mu).abs() < 0.01 * mu.abs(), "{s:?}");
+        assert!(s.moment_identified, "{s:?}");
+        assert_eq!(s.mass, 0.5 * c.payload.max_mass, "{s:?}");
+        assert_eq!(s.informative_updates, 0);
+        assert!((est.mass - mass).abs() < 0.1, "{est:?}");
+        assert!((est.moment - mu).abs() < 0.01 * mu.abs(), "{est:?}");
+        assert_eq!(est.status(), PayloadStatus::Confident, "{est:?}");
+    }
+}

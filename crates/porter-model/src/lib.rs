@@ -9,7 +9,7 @@
 pub mod payload;
 pub mod plant;
 
-pub use payload::{BagOffset, RollParameters, with_payload};
+pub use payload::{BagOffset, LateralMoment, RollParameters, with_payload};
 
 use nalgebra::{Matrix3, Matrix4, SMatrix, Vector3};
 pub use porter_config::{Robot, RollLoop};

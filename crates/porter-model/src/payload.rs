@@ -17,8 +17,9 @@
 //!   leaves out: the moment m g d cos θ of its weight, the lateral and centrifugal ones through
 //!   its lever z cos θ − d sin θ, and m d² of inertia ([`BagOffset`]), and moves the ZMP
 //!   ([`BagOffset::q_y`]). Standing upright it needs τ = −m g d from the posture drive.
-//!   Only the simulated robot carries it: the identifier, the MPC and control assume d = 0
-//!   (docs/payload.md measures what that costs).
+//!   To first order in d it is the bag's lateral moment μ = m d times one regressor
+//!   ([`LateralMoment`]): what the identifier estimates, the MPC budgets and control's
+//!   feed-forward cancels (docs/payload.md).
 
 use porter_config::Robot;
 
@@ -110,6 +111,53 @@ impl BagOffset {
         let f_body = p.m * (p.g - p.h * theta_ddot * s);
         let n_body = -q_y_centred * f_body;
         -(n_body - n_0 + n_d) / (f_body - f_0 + f_d)
+    }
+}
+
+/// A bag's lateral moment μ = m d [kg·m] (d to the side, +y at θ = 0) at the basket's height z
+/// [m]: [`BagOffset`]'s moment to first order in d, μ·ρ with
+///
+/// ```text
+/// ρ = g cos θ − v ω sin θ + ω² z cos 2θ   [m/s²]
+/// ```
+///
+/// ([`BagOffset::torque`] is exactly μ ρ − m d² ω² sin θ cos θ). Linear in μ: the identifier's
+/// second parameter. 0 when μ = 0.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LateralMoment {
+    /// μ = m d [kg·m].
+    pub mu: f64,
+    /// z [m], the basket's height above the roll axis.
+    pub height: f64,
+}
+
+impl LateralMoment {
+    /// ρ [m/s²], the regressor of μ in the roll moment.
+    pub fn regressor(g: f64, height: f64, v: f64, omega: f64, theta: f64) -> f64 {
+        let (s, c) = theta.sin_cos();
+        g * c - v * omega * s + omega * omega * height * (c * c - s * s)
+    }
+
+    /// The moment μ ρ it adds to the right-hand side of (27) [N·m]: the posture drive gives
+    /// −μ ρ more than (27) asks for.
+    pub fn torque(&self, g: f64, v: f64, omega: f64, theta: f64) -> f64 {
+        if self.mu == 0.0 {
+            return 0.0;
+        }
+        self.mu * Self::regressor(g, self.height, v, omega, theta)
+    }
+
+    /// What it adds to (28)'s τ and to (14)'s q_y at θ = 0 with ω² = `omega_sq` held (the
+    /// MPC's linearisation, Appendix A): a constant over the horizon, −μ (g + ω² z) [N·m] and
+    /// −μ (g + ω² (r + z)) / (M' g) [m] for the upper body `p` carrying the bag
+    /// ([`with_payload`]), from [`BagOffset::q_y`]'s shares at θ = θ̈ = 0.
+    pub fn linear_shares(&self, p: &Robot, omega_sq: f64) -> (f64, f64) {
+        if self.mu == 0.0 {
+            return (0.0, 0.0);
+        }
+        let tau = -self.mu * (p.g + omega_sq * self.height);
+        let q_y = -self.mu * (p.g + omega_sq * (p.r + self.height)) / (p.m * p.g);
+        (tau, q_y)
     }
 }
 
@@ -223,5 +271,49 @@ mod tests {
         let pr = RollParameters::of(&r);
         let dd = pr.theta_ddot(g, v, w, th, tau, 0.0);
         assert!((crate::tau_nonlinear(&r, v, w, th, dd) - tau).abs() < 1e-12);
+    }
+
+    /// μ ρ is the offset's moment less its second-order m d² ω² sin θ cos θ, at any state;
+    /// the linear shares are the exact τ of (28) and q_y of [`BagOffset::q_y`] at θ = θ̈ = 0:
+    /// 10 kg 5 cm off at z = 0.46 m standing, −μ g = −4.905 N·m and −μ g / (M' g) =
+    /// −0.5 / 27.76 = −18.01 mm; at ω² = 3, −μ (g + 3 z) = −5.595 N·m.
+    #[test]
+    fn the_lateral_moment_is_the_offset_to_first_order() {
+        let (m, z, d) = (10.0, 0.46, 0.05);
+        let off = BagOffset {
+            mass: m,
+            height: z,
+            lateral: d,
+        };
+        let lm = LateralMoment {
+            mu: m * d,
+            height: z,
+        };
+        for (v, w, th) in [(0.0, 0.0, 0.0), (1.667, 1.2, -0.17), (-0.4, 1.9, 0.3)] {
+            let (s, c) = f64::sin_cos(th);
+            let exact = off.torque(9.81, v, w, th);
+            let first = lm.torque(9.81, v, w, th);
+            assert!(
+                (exact - (first - m * d * d * w * w * s * c)).abs() < 1e-12,
+                "{exact} {first}"
+            );
+        }
+        let body = with_payload(&table1(), m, z);
+        let (tau0, q0) = lm.linear_shares(&body, 0.0);
+        assert!((tau0 + 4.905).abs() < 1e-12, "{tau0}");
+        assert!((q0 + 0.5 / 27.76).abs() < 1e-12, "{q0}");
+        let (tau3, _) = lm.linear_shares(&body, 3.0);
+        assert!((tau3 + 0.5 * (9.81 + 3.0 * 0.46)).abs() < 1e-12, "{tau3}");
+        // The ZMP share against the plant's q_y at θ = θ̈ = 0, any v and ω.
+        for (v, w) in [(0.0, 0.0), (1.667, 1.766), (-0.5, -1.0)] {
+            let q_c = 0.0123;
+            let q = off.q_y(&body, q_c, v, w, 0.0, 0.0);
+            let (_, share) = lm.linear_shares(&body, w * w);
+            assert!((q - (q_c + share)).abs() < 1e-12, "{q} {}", q_c + share);
+        }
+        assert_eq!(
+            LateralMoment::default().linear_shares(&body, 3.0),
+            (0.0, 0.0)
+        );
     }
 }

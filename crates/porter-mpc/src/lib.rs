@@ -471,6 +471,8 @@ pub struct QpBuilder {
     free_state: [Vec<f64>; 4],
     free_q: Vec<f64>,
     free_tau: Vec<f64>,
+    /// A bag's lateral moment: its constant share of τ and q_y ([`Mpc::set_lateral_moment`]).
+    lateral: porter_model::LateralMoment,
     free_omega: Vec<f64>,
     free_jerk: Vec<f64>,
     h: DMatrix<f64>,
@@ -620,6 +622,7 @@ impl QpBuilder {
             free_state: std::array::from_fn(|_| vec![0.0; npc]),
             free_q: vec![0.0; npc],
             free_tau: vec![0.0; npc],
+            lateral: porter_model::LateralMoment::default(),
             free_omega: vec![0.0; np],
             free_jerk: vec![0.0; np],
             h: DMatrix::zeros(n_du, n_du),
@@ -714,9 +717,12 @@ impl QpBuilder {
             *f += w * input.omega_ref_prev2;
         }
         let [f_dd, f_th, f_w, f_ddp] = &self.free_state;
+        // A bag off the centre line: a constant over the horizon at ω_ref[k−1]² held, as c2,
+        // c5 take it (0 for a centred bag).
+        let (tau_mu, q_mu) = self.lateral.linear_shares(&self.params.robot, omega_sq);
         for i in 0..npc {
-            self.free_q[i] = cq[0] * f_dd[i] + cq[1] * f_th[i] + cq[2] * f_w[i];
-            self.free_tau[i] = ct[0] * f_dd[i] + ct[1] * f_th[i] + ct[2] * f_w[i];
+            self.free_q[i] = cq[0] * f_dd[i] + cq[1] * f_th[i] + cq[2] * f_w[i] + q_mu;
+            self.free_tau[i] = ct[0] * f_dd[i] + ct[1] * f_th[i] + ct[2] * f_w[i] + tau_mu;
         }
         for i in 0..np {
             self.free_omega[i] = f_w[i];
@@ -1103,6 +1109,13 @@ impl Mpc {
     /// [`Mpc::new`]'s (it only scales the rows).
     pub fn set_robot(&mut self, robot: Robot) {
         self.qp.params.robot = robot;
+    }
+
+    /// A bag's lateral moment (porter_model::LateralMoment), from the next step on: the
+    /// constant share −μ (g + ω² z) of τ and −μ (g + ω² (r + z)) / (M' g) of q_y it adds to
+    /// every prediction, so the bounds budget the standing moment. No allocation.
+    pub fn set_lateral_moment(&mut self, lateral: porter_model::LateralMoment) {
+        self.qp.lateral = lateral;
     }
 
     pub fn params(&self) -> &MpcParams {

@@ -493,6 +493,7 @@ impl ReferenceGenerator {
                 // (5) and control's feed-forward with it: the empty upper body (the paper's).
                 r.set_payload_plan(porter_topics::PayloadPlan::Nominal);
                 r.planned_payload_mass = 0.0;
+                r.planned_payload_moment = 0.0;
             }
             Generator::Mpc => {
                 let used = self.usable_estimate(now_ns).copied();
@@ -543,6 +544,7 @@ impl ReferenceGenerator {
                 self.last_input = Some(input);
                 let mpc = self.mpc.as_mut().expect("the MPC generator has an MPC");
                 mpc.set_robot(self.payload.robot());
+                mpc.set_lateral_moment(self.payload.lateral());
                 let out = mpc.step(&input);
                 // While the bag is unknown and the robot goes straight, θ_ref is the
                 // identification wiggle instead of the plan's (ω_ref stays the plan's).
@@ -566,6 +568,7 @@ impl ReferenceGenerator {
                 r.excitation = u8::from(wiggle.is_some());
                 r.set_payload_plan(self.payload.plan());
                 r.planned_payload_mass = self.payload.mass();
+                r.planned_payload_moment = self.payload.moment();
                 // A fallback predicts nothing: `predicted` = 0 says so (the peaks are 0, never
                 // NaN), so a reader never mistakes it for a plan with zero ZMP; nor does a
                 // wiggle (the plan's θ_ref was not published).

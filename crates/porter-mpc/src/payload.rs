@@ -11,6 +11,13 @@
 //! estimate moves or appears). The MPC's model is the upper body carrying it at the basket's
 //! height (porter_model::with_payload).
 //!
+//! **The lateral moment** μ = m d of a bag off the centre line (porter_model::LateralMoment):
+//! the robust and adaptive designs plan with the estimator's once it is identified
+//! (`estimate_valid::PAYLOAD_MOMENT`) and hold the last one while it is not (a forgotten bag
+//! re-identifies it within `min_updates` samples standing; 0, centred, before the first);
+//! the nominal design with 0. Not slewed: the estimate moves continuously (its RLS), and the
+//! standing moment is the posture drive's whatever the plan says.
+//!
 //! **The wiggle** (adaptive only): while the estimate is not confident and the robot is asked
 //! to go straight (ω_refc = 0 and the last ω_ref small), θ_ref is A·sin(2π f (t − t₀)) for whole
 //! periods: it ends at the end of a period once the estimate is confident, after `max_periods`
@@ -40,6 +47,8 @@ pub struct PayloadPlanner {
     /// The planned mass [kg] and where its target came from.
     mass: f64,
     plan: PayloadPlan,
+    /// The planned lateral moment μ [kg·m].
+    moment: f64,
     /// The wiggle's start [ns], while it runs.
     wiggle_from_ns: Option<u64>,
     /// No new wiggle before this [ns].
@@ -65,6 +74,7 @@ impl PayloadPlanner {
             max_periods: p.excitation.max_periods,
             mass,
             plan,
+            moment: 0.0,
             wiggle_from_ns: None,
             pause_until_ns: 0,
             wiggles: 0,
@@ -82,6 +92,19 @@ impl PayloadPlanner {
 
     pub fn plan(&self) -> PayloadPlan {
         self.plan
+    }
+
+    /// The planned lateral moment μ = m d [kg·m].
+    pub fn moment(&self) -> f64 {
+        self.moment
+    }
+
+    /// The lateral moment the MPC's model carries now, at the basket's height.
+    pub fn lateral(&self) -> porter_model::LateralMoment {
+        porter_model::LateralMoment {
+            mu: self.moment,
+            height: self.height,
+        }
     }
 
     /// The upper body the MPC's model carries now.
@@ -119,6 +142,13 @@ impl PayloadPlanner {
         let step = self.slew_rate * dt;
         self.mass += (target - self.mass).clamp(-step, step);
         self.plan = plan;
+        let identified =
+            e.filter(|e| e.has(estimate_valid::PAYLOAD_MOMENT) && e.payload_moment.is_finite());
+        match (self.design, identified) {
+            (PayloadDesign::Nominal, _) => self.moment = 0.0,
+            (_, Some(e)) => self.moment = e.payload_moment,
+            (_, None) => {}
+        }
     }
 
     /// The wiggle's θ_ref at the sample `now_ns` (None: no wiggle). `omega_refc` is what is
@@ -212,6 +242,25 @@ mod tests {
         assert_eq!(q.mass(), 15.0);
         // The model carries it.
         assert_eq!(q.robot(), porter_model::with_payload(&c.robot, 15.0, 0.46));
+        // The lateral moment: the identified one at once, held while not identified.
+        assert_eq!(q.moment(), 0.0);
+        let mut off = estimate(7.0, false);
+        off.payload_moment = 0.3;
+        q.update(ts, Some(&off));
+        assert_eq!(q.moment(), 0.0, "not identified: held");
+        off.validity |= estimate_valid::PAYLOAD_MOMENT;
+        q.update(ts, Some(&off));
+        assert_eq!(
+            q.lateral(),
+            porter_model::LateralMoment {
+                mu: 0.3,
+                height: 0.46
+            }
+        );
+        off.validity = 0;
+        off.payload_moment = 0.0;
+        q.update(ts, Some(&off));
+        assert_eq!(q.moment(), 0.3);
         for (d, m, plan) in [
             (PayloadDesign::Nominal, 0.0, PayloadPlan::Nominal),
             (PayloadDesign::Robust, 15.0, PayloadPlan::Robust),
@@ -219,10 +268,14 @@ mod tests {
             let mut c2 = c.clone();
             c2.payload.design = d;
             let mut p = PayloadPlanner::new(&c2);
+            let mut off = estimate(7.0, true);
+            off.payload_moment = 0.3;
+            off.validity |= estimate_valid::PAYLOAD_MOMENT;
             for _ in 0..10 {
-                p.update(ts, Some(&estimate(7.0, true)));
+                p.update(ts, Some(&off));
             }
             assert_eq!((p.mass(), p.plan()), (m, plan));
+            assert_eq!(p.moment(), if m == 0.0 { 0.0 } else { 0.3 });
             assert_eq!(p.wiggle(0, 0.0, 0.0, Some(&estimate(7.0, false))), None);
         }
     }

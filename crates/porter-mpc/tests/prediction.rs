@@ -221,3 +221,45 @@ fn per_second_weights_give_the_papers_per_step_weights() {
         );
     }
 }
+
+/// A bag's lateral moment (`Mpc::set_lateral_moment`) shifts every constraint point's free
+/// response of τ by −μ (g + ω_ref[k−1]² z) and of q_y by −μ (g + ω_ref[k−1]² (r + z)) / (M g),
+/// and changes nothing else of the QP: by hand for 10 kg 5 cm off at z = 0.46 m, the upper
+/// body carrying it; standing (X = 0), the free response is τ = −μ g = −4.905 N·m.
+#[test]
+fn a_lateral_moment_shifts_the_free_responses_by_its_share() {
+    let cfg = common::config();
+    let mut params = MpcParams::with_preset(&cfg, "robot-80ms").unwrap();
+    params.robot = porter_model::with_payload(&cfg.robot, 10.0, 0.46);
+    let body = params.robot;
+    let mut plain = Mpc::new(params.clone()).unwrap();
+    let mut offset = Mpc::new(params).unwrap();
+    let lm = porter_model::LateralMoment {
+        mu: 0.5,
+        height: 0.46,
+    };
+    offset.set_lateral_moment(lm);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut inputs: Vec<MpcInput> = (0..5).map(|_| random_input(&mut rng)).collect();
+    inputs.push(MpcInput::at_rest(0.0, 0.0));
+    for input in &inputs {
+        let _ = plain.step(input);
+        let _ = offset.step(input);
+        let w2 = input.x[4] * input.x[4];
+        let tau_share = -0.5 * (body.g + w2 * 0.46);
+        let q_share = -0.5 * (body.g + w2 * (body.r + 0.46)) / (body.m * body.g);
+        let (fq0, ft0, thq0, tht0) = plain.qp().constraint_rows();
+        let (fq1, ft1, thq1, tht1) = offset.qp().constraint_rows();
+        assert_eq!(
+            (thq0, tht0),
+            (thq1, tht1),
+            "the condensed rows do not change"
+        );
+        for i in 0..fq0.len() {
+            assert!((ft1[i] - ft0[i] - tau_share).abs() < 1e-12, "τ at {i}");
+            assert!((fq1[i] - fq0[i] - q_share).abs() < 1e-12, "q_y at {i}");
+        }
+    }
+    let (_, ft, _, _) = offset.qp().constraint_rows();
+    assert!(ft.iter().all(|t| (t + 4.905).abs() < 1e-12), "{ft:?}");
+}

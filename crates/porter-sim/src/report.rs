@@ -268,6 +268,9 @@ pub struct PayloadReport {
     pub std_at_turn: f64,
     pub planned_at_turn: f64,
     pub plan_at_turn: &'static str,
+    /// At the turn start: the estimated lateral moment m d [kg·m] and the planned one.
+    pub moment_at_turn: f64,
+    pub planned_moment_at_turn: f64,
     /// The peak |τ| control asked of the posture drive in the turn, before its clamp to
     /// `control.posture_torque_limit` [N·m] (the applied τ cannot exceed the clamp).
     pub peak_tau_demand_turn: f64,
@@ -290,12 +293,12 @@ pub fn write_payload(
     );
     writeln!(
         w,
-        "t,bag,estimate,std,confident,planned,plan,excitation,status"
+        "t,bag,estimate,std,confident,planned,plan,excitation,status,moment,moment_std,planned_moment"
     )?;
     for p in &run.payload {
         writeln!(
             w,
-            "{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
             p.t,
             p.bag,
             p.estimate,
@@ -304,7 +307,10 @@ pub fn write_payload(
             p.planned,
             p.plan,
             u8::from(p.excitation),
-            p.status
+            p.status,
+            p.moment,
+            p.moment_std,
+            p.planned_moment
         )?;
     }
     w.flush()?;
@@ -439,6 +445,12 @@ pub fn payload_report(
         at_turn.planned,
         at_turn.plan
     );
+    if at_turn.moment != 0.0 || at_turn.planned_moment != 0.0 {
+        line.push_str(&format!(
+            "; lateral moment {:.4} ± {:.4} kg·m, planned {:.4}",
+            at_turn.moment, at_turn.moment_std, at_turn.planned_moment
+        ));
+    }
     if fault_samples > 0 {
         line.push_str(&format!(
             "; the estimate AT FAULT (implausible or diverging) {fault_samples} samples from {}",
@@ -460,6 +472,8 @@ pub fn payload_report(
         std_at_turn: at_turn.std,
         planned_at_turn: at_turn.planned,
         plan_at_turn: at_turn.plan,
+        moment_at_turn: at_turn.moment,
+        planned_moment_at_turn: at_turn.planned_moment,
         peak_tau_demand_turn: f64::NAN,
         line,
     }

@@ -36,7 +36,10 @@ struct Figures {
     tau_peak: report::TauDemandPeak,
     t90: Option<f64>,
     tipped: bool,
+    /// The bag the scenario puts in [kg].
+    bag: f64,
     estimate_at_turn: f64,
+    moment_at_turn: f64,
     plan_at_turn: &'static str,
     /// Observations with the estimate at fault (the watchdog's DEGRADED), the first one.
     fault_samples: usize,
@@ -57,7 +60,9 @@ fn figures(c: &Config, sc: Scenario) -> Figures {
         tau_peak: report::tau_demand_peak(c, &run),
         t90: s.t90,
         tipped: run.tipped.is_some(),
+        bag: rep.bag,
         estimate_at_turn: rep.estimate_at_turn,
+        moment_at_turn: rep.moment_at_turn,
         plan_at_turn: rep.plan_at_turn,
         fault_samples: rep.fault_samples,
         first_fault_at: rep.first_fault_at,
@@ -224,16 +229,16 @@ fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
     );
 }
 
-/// A bag off the centre line (`plant.payload.lateral_offset`), which porter does not model:
-/// its standing moment m g d is a torque (27) has no term for, which the 1-parameter
-/// identifier reads as tens of kilograms. It is implausible before the turn (a fault: the
-/// watchdog's DEGRADED) and the MPC plans robust. The bounds hold for 10 kg 2 cm either side;
-/// the expected failures are the cases where the robust design alone cannot hold the τ bound
-/// because the posture drive carries −m g d on top of the turn's torque (fig7's turn asks for
-/// a negative τ, so they add for d > 0: 15 kg at +2 cm, 10 kg at +5 cm); for d < 0 the bag's
-/// moment helps the turn.
+/// A bag off the centre line (`plant.payload.lateral_offset`): the identifier's second
+/// parameter, its lateral moment μ = m d (docs/payload.md), is identified standing, the mass
+/// in the wiggle with μ's moment taken out, and the MPC budgets μ's standing moment −μ g in
+/// its τ and q_y: no fault, the estimate planned with, the bounds held (fig7's turn asks for
+/// a negative τ, so the bag's −m g d adds to it for d > 0: that turn is slower, the one
+/// toward d < 0 faster). Without μ, each of these read as an implausible mass (tens of kg)
+/// and the robust design asked the drive for 19.37 N·m (10 kg at +5 cm) and 16.32 N·m (15 kg
+/// at +2 cm). Expected failure: the τ demand of three cases (10 kg at +5 cm, 15 kg at ±5 cm).
 #[test]
-fn a_bag_off_the_centre_line_is_a_fault_and_planned_robust() {
+fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
     let mut failed = Vec::new();
     for (sc, d) in [
         (Scenario::Baggage10kg, 0.02),
@@ -242,37 +247,67 @@ fn a_bag_off_the_centre_line_is_a_fault_and_planned_robust() {
         (Scenario::Baggage10kg, -0.05),
         (Scenario::Baggage15kg, 0.02),
         (Scenario::Baggage15kg, -0.02),
+        (Scenario::Baggage15kg, 0.05),
+        (Scenario::Baggage15kg, -0.05),
     ] {
         let mut c = cfg();
         c.plant.payload.lateral_offset = d;
         let f = figures(&c, sc);
-        let fault = f
-            .first_fault_at
-            .expect("the offset bag's estimate is at fault");
-        assert!(fault < -1.0, "{} {d} m: fault from {fault} s", sc.name());
-        assert_eq!(f.plan_at_turn, "robust", "{} {d} m: {f:?}", sc.name());
-        let miss = misses(&c, &f, false);
+        let mut miss = misses(&c, &f, true);
+        miss.extend(fault_miss(&f));
+        if f.plan_at_turn != "estimate" {
+            miss.push(format!("planned {} at the turn", f.plan_at_turn));
+        }
+        let mu = f.bag * d;
+        if !(f.moment_at_turn - mu).abs().le(&(0.02 * mu.abs())) {
+            miss.push(format!(
+                "lateral moment {:.4} kg·m at the turn, {mu:.4} in the basket (spec 2 %)",
+                f.moment_at_turn
+            ));
+        }
+        println!(
+            "{} {d:+} m: t90 {:?} s, τ asked {:.2} N·m, q_y {:.4} m, μ {:.4} of {mu:.4} kg·m",
+            sc.name(),
+            f.t90,
+            f.tau_demand,
+            f.q_y_nl_fine,
+            f.moment_at_turn
+        );
         if !miss.is_empty() {
-            failed.push((sc.name(), d, f.tau_demand, miss));
+            failed.push((sc.name(), d, miss));
         }
     }
-    let cases: Vec<(&str, f64)> = failed.iter().map(|(s, d, _, _)| (*s, *d)).collect();
+    // Everything but the τ demand holds in every case; it misses in these three.
+    let cases: Vec<(&str, f64)> = failed.iter().map(|(s, d, _)| (*s, *d)).collect();
     assert_eq!(
         cases,
-        [("baggage-10kg", 0.05), ("baggage-15kg", 0.02)],
-        "{failed:?}"
+        [
+            ("baggage-10kg", 0.05),
+            ("baggage-15kg", 0.05),
+            ("baggage-15kg", -0.05)
+        ],
+        "{failed:#?}"
+    );
+    assert!(
+        failed
+            .iter()
+            .all(|(_, _, m)| m.len() == 1 && m[0].starts_with("τ demand")),
+        "{failed:#?}"
     );
     let measured = failed
         .iter()
-        .map(|(s, d, tau, _)| format!("{s} {:+.0} cm: τ asked {tau:.2} N·m", d * 100.0))
+        .map(|(s, d, m)| format!("{s} {:+.0} cm: {}", d * 100.0, m[0]))
         .collect::<Vec<_>>()
-        .join(", ");
+        .join("; ");
     expected_failure(
-        "baggage::a_bag_off_the_centre_line_is_a_fault_and_planned_robust",
-        "issue 12: a bag off the centre line is not modelled by the identifier, the MPC or \
-         control: its standing moment m g d (2.9 N·m for 15 kg at 2 cm, 4.9 for 10 kg at 5 cm) \
-         reads as an implausible mass (a fault, the robust design plans) and comes on top of \
-         the turn's torque, which the robust design does not budget for",
+        "baggage::a_bag_off_the_centre_line_is_identified_and_budgeted",
+        "issue 12: with the bag's lateral moment budgeted the MPC rides its τ bound (12.06 \
+         less the preset's 1 N·m margin) through the turn-in, and control's demand exceeds \
+         the plan by the PD's tracking error and by (27) where the torque acts against the \
+         plan's (28) (10 kg at +5 cm: τ_ff −11.12, τ_fb −1.29 N·m; 15 kg at −5 cm: τ_ff \
+         −12.17, τ_fb −0.93; the margin is sized for the gyro's noise); 15 kg at +5 cm \
+         is beyond a fig7 turn: no plan holds the τ bound in the steady turn (the MPC's soft \
+         bound gives, ω settles at 0.85 ω_refc, the roll loop saturates)",
         &format!("{measured} (bound 12.06)"),
     );
 }

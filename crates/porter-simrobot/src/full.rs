@@ -461,6 +461,9 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
                 planned: st.reference.planned_payload_mass,
                 plan: st.reference.payload_plan().map_or("?", |p| p.name()),
                 excitation: st.reference.excitation != 0,
+                moment: st.estimate.payload_moment,
+                moment_std: st.estimate.payload_moment_std,
+                planned_moment: st.reference.planned_payload_moment,
             });
             control.push(ControlSample {
                 source: st.control.source(),

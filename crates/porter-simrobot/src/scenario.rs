@@ -227,15 +227,25 @@ pub struct PayloadObservation {
     pub planned: f64,
     pub plan: &'static str,
     pub excitation: bool,
+    /// The estimated lateral moment m d and its std, and the planned one [kg·m].
+    pub moment: f64,
+    pub moment_std: f64,
+    pub planned_moment: f64,
 }
 
 /// A run's row in the paper's columns. On the whole robot: `q_y` = (4) and `tau` = (28) from
-/// the true v, ω, θ, θ̈ (the MPC's linearised outputs), `q_y_nl` = (3) the true ZMP,
+/// the true v, ω, θ, θ̈ (the MPC's linearised outputs, with the true bag's lateral moment's
+/// share as the MPC models it: porter_model::LateralMoment), `q_y_nl` = (3) the true ZMP,
 /// `tau_nl` = the torque the posture drive applies.
 pub fn row(cfg: &Config, o: &Observation) -> Row {
     // The upper body with what it really carries.
     let p = &porter_model::with_payload(&cfg.robot, o.bag, cfg.plant.payload.height);
     let tr = &o.truth;
+    let (tau_mu, q_mu) = porter_model::LateralMoment {
+        mu: o.bag * cfg.plant.payload.lateral_offset,
+        height: cfg.plant.payload.height,
+    }
+    .linear_shares(p, tr.omega * tr.omega);
     Row {
         t: o.t,
         omega_refc: o.omega_refc,
@@ -251,7 +261,7 @@ pub fn row(cfg: &Config, o: &Observation) -> Row {
             tr.omega * tr.omega,
             tr.theta,
             tr.theta_ddot,
-        ),
+        ) + q_mu,
         // The plant's own (3), which also has the bag's lateral offset (BagOffset).
         q_y_nl: tr.q_y,
         tau: tau_linear(
@@ -261,7 +271,7 @@ pub fn row(cfg: &Config, o: &Observation) -> Row {
             tr.omega * tr.omega,
             tr.theta,
             tr.theta_ddot,
-        ),
+        ) + tau_mu,
         tau_nl: tr.tau,
     }
 }

@@ -141,18 +141,26 @@ pub fn table(s: &Snapshot) -> String {
             }
             let _ = writeln!(
                 o,
-                "  payload                {}; the MPC plans with {:.2} kg ({}){}",
+                "  payload                {}; the MPC plans with {:.2} kg, {:+.3} kg·m ({}){}",
                 match &v.payload {
                     None => "no estimate".to_owned(),
                     Some(p) => format!(
-                        "estimate {:.2} ± {:.2} kg, {}{}",
+                        "estimate {:.2} ± {:.2} kg, {}{}, lateral moment {:+.3} ± {:.3} kg·m{}",
                         p.mass,
                         p.std,
                         p.status,
-                        if p.fault { " (FAULT)" } else { "" }
+                        if p.fault { " (FAULT)" } else { "" },
+                        p.moment,
+                        p.moment_std,
+                        if p.moment_identified {
+                            ""
+                        } else {
+                            " (identifying)"
+                        }
                     ),
                 },
                 m.planned_payload_mass,
+                m.planned_payload_moment,
                 m.payload_plan,
                 if m.excitation {
                     ", identification wiggle"

@@ -295,6 +295,8 @@ pub struct MpcView {
     /// carries the identification wiggle (docs/payload.md).
     pub payload_plan: String,
     pub planned_payload_mass: f64,
+    /// The bag's lateral moment m d the MPC plans with, kg·m.
+    pub planned_payload_moment: f64,
     pub excitation: bool,
 }
 
@@ -311,6 +313,11 @@ pub struct PayloadView {
     pub status: &'static str,
     /// Implausible or diverging: the watchdog goes DEGRADED on it.
     pub fault: bool,
+    /// The bag's lateral moment m d and its standard deviation, kg·m; identified
+    /// (`estimate_valid::PAYLOAD_MOMENT`).
+    pub moment: f64,
+    pub moment_std: f64,
+    pub moment_identified: bool,
 }
 
 /// The watchdog's newest safety state.
@@ -509,6 +516,7 @@ fn values(obs: &Observations) -> SafetyValues {
         valid: r.header.is_valid(),
         payload_plan: code_name(r.payload_plan(), r.payload_plan),
         planned_payload_mass: r.planned_payload_mass,
+        planned_payload_moment: r.planned_payload_moment,
         excitation: r.excitation != 0,
     });
     let safety = obs.safety.map(|s| SafetyView {
@@ -563,6 +571,9 @@ fn values(obs: &Observations) -> SafetyValues {
             confident: e.has(porter_topics::estimate_valid::PAYLOAD_MASS),
             status: e.payload_status().map_or("unknown", |s| s.name()),
             fault: e.payload_status().is_some_and(|s| s.is_fault()),
+            moment: e.payload_moment,
+            moment_std: e.payload_moment_std,
+            moment_identified: e.has(porter_topics::estimate_valid::PAYLOAD_MOMENT),
         }),
         mpc,
         safety,

@@ -497,11 +497,13 @@ fn mpc_lines(s: &Snapshot) -> Vec<Line<'static>> {
             None => Span::styled("no estimate".to_owned(), dim()),
             Some(p) => Span::styled(
                 format!(
-                    "{:.2} ± {:.2} kg {}{}",
+                    "{:.2} ± {:.2} kg {}{}, {:+.3} kg·m{}",
                     p.mass,
                     p.std,
                     p.status,
-                    if p.fault { " (FAULT)" } else { "" }
+                    if p.fault { " (FAULT)" } else { "" },
+                    p.moment,
+                    if p.moment_identified { "" } else { "?" }
                 ),
                 if p.confident {
                     good()
@@ -513,8 +515,9 @@ fn mpc_lines(s: &Snapshot) -> Vec<Line<'static>> {
             ),
         },
         Span::raw(format!(
-            "  plans with {:.2} kg ({}){}",
+            "  plans with {:.2} kg, {:+.3} kg·m ({}){}",
             m.planned_payload_mass,
+            m.planned_payload_moment,
             m.payload_plan,
             if m.excitation { "  wiggle" } else { "" }
         )),

@@ -59,6 +59,8 @@ fn observations() -> Observations {
             q_y: -0.05,
             payload_mass: 1.2,
             payload_std: 0.3,
+            payload_moment: 0.25,
+            payload_moment_std: 0.004,
             ..StateEstimate::default()
         };
         e.set_payload_status(porter_topics::PayloadStatus::Diverging);
@@ -301,7 +303,7 @@ fn json_and_table_carry_the_same_numbers() {
         "last 300 µs, max 950 µs",
         "degraded (effective degraded), reason mpc-failing \"3 fallbacks in 1 s\"",
         "CiA 402 fault, statusword 0x0000, last EMCY 0x2310 (reg 0x03, 2 total)",
-        "payload                estimate 1.20 ± 0.30 kg, diverging (FAULT)",
+        "payload                estimate 1.20 ± 0.30 kg, diverging (FAULT), lateral moment +0.250 ± 0.004 kg·m (identifying)",
         "(this tool)",
     ] {
         assert!(t.contains(needle), "missing {needle:?} in\n{t}");

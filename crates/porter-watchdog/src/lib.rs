@@ -215,6 +215,12 @@ pub struct Settings {
     /// `payload.max_mass` [kg] and `payload.identifier.confident_std` [kg].
     pub max_payload: f64,
     pub payload_confident_std: f64,
+    /// The bag's lateral moment m d [kg·m] whose standing moment m g d alone is the posture
+    /// drive's bound `mpc.bounds.tau_max`: beyond it not even standing holds the bounds.
+    pub max_lateral_moment: f64,
+    /// g [m/s²] and `mpc.bounds.tau_max` [N·m], for its text.
+    pub g: f64,
+    pub tau_max: f64,
 }
 
 fn ns(s: f64) -> u64 {
@@ -255,6 +261,9 @@ impl Settings {
             self_stall_ns: 3 * tick,
             max_payload: cfg.payload.max_mass,
             payload_confident_std: cfg.payload.identifier.confident_std,
+            max_lateral_moment: cfg.mpc.bounds.tau_max / cfg.robot.g,
+            g: cfg.robot.g,
+            tau_max: cfg.mpc.bounds.tau_max,
         }
     }
 }
@@ -805,6 +814,22 @@ impl Watchdog {
                 format_args!(
                     "bag {:.1} +- {:.1} kg over the maximum {} kg",
                     e.payload_mass, e.payload_std, self.s.max_payload
+                ),
+            );
+        }
+        if let Some(e) = &self.estimate
+            && e.has(porter_topics::estimate_valid::PAYLOAD_MOMENT)
+            && e.payload_moment.abs() - 3.0 * e.payload_moment_std > self.s.max_lateral_moment
+        {
+            d.add(
+                SafetyLevel::SafeStop,
+                SafetyReason::PayloadOverMax,
+                format_args!(
+                    "bag off centre {:.2} +- {:.2} kg m: {:.1} Nm to stand (max {})",
+                    e.payload_moment,
+                    e.payload_moment_std,
+                    e.payload_moment.abs() * self.s.g,
+                    self.s.tau_max
                 ),
             );
         }

@@ -578,6 +578,31 @@ fn a_bag_over_the_maximum_is_safe_stop() {
     f.until(SafetyLevel::Ok, 3000).unwrap();
 }
 
+/// A bag so far off the centre line that its standing moment m g d alone is over the posture
+/// drive's bound (|μ| > 12.06 / 9.81 = 1.229 kg·m by 3 std, the moment identified): SAFE_STOP,
+/// no design holds the bounds even standing; within 3 std of it, or not identified, is not.
+#[test]
+fn a_bag_too_far_off_the_centre_line_is_safe_stop() {
+    let mut f = Feed::started();
+    f.estimate.payload_moment = -1.3;
+    f.estimate.payload_moment_std = 0.01;
+    f.run(500);
+    assert_eq!(f.level(), SafetyLevel::Ok, "not identified: not judged");
+    f.estimate.validity |= porter_topics::estimate_valid::PAYLOAD_MOMENT;
+    f.estimate.payload_moment = -1.25;
+    f.run(500);
+    assert_eq!(f.level(), SafetyLevel::Ok, "within 3 std of the maximum");
+    f.estimate.payload_moment = -1.3;
+    f.until(SafetyLevel::SafeStop, 100).unwrap();
+    assert_eq!(f.reason(), SafetyReason::PayloadOverMax);
+    assert_eq!(
+        f.wd.state().reason_text(),
+        "bag off centre -1.30 +- 0.01 kg m: 12.8 Nm to stand (max 12.06)"
+    );
+    f.estimate.payload_moment = 0.0;
+    f.until(SafetyLevel::Ok, 3000).unwrap();
+}
+
 /// The identifier reporting its estimate implausible or diverging: DEGRADED for the bag
 /// (control keeps the MPC, which plans robust); an MPC cause at the same time names the level
 /// instead (control then takes (5)); a confident estimate again lifts it after recover_after.

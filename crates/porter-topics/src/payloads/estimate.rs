@@ -48,10 +48,12 @@ pub mod estimate_valid {
     /// The payload identifier is confident of `payload_mass` (porter_estimator::payload):
     /// enough informative samples, `payload_std` small, recent, plausible.
     pub const PAYLOAD_MASS: u32 = 1 << 6;
+    /// The identifier has identified `payload_moment` (enough samples since its reset, recent).
+    pub const PAYLOAD_MOMENT: u32 = 1 << 7;
     /// What control needs to balance: everything but the payload mass.
     pub const REQUIRED: u32 = ODOMETRY | PITCH | ROLL | LATERAL_ACCEL | ZMP | TORQUE;
     /// Name of each bit, index = bit number.
-    pub const NAMES: [&str; 7] = [
+    pub const NAMES: [&str; 8] = [
         "odometry",
         "pitch",
         "roll",
@@ -59,17 +61,18 @@ pub mod estimate_valid {
         "zmp",
         "torque",
         "payload_mass",
+        "payload_moment",
     ];
 }
 
 /// The robot's state as the estimator sees it, symbols as in the paper, SI units.
 ///
-/// Layout: 144 bytes, align 8.
+/// Layout: 160 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::StateEstimate::v3")]
+#[type_name("porter::StateEstimate::v4")]
 pub struct StateEstimate {
     /// Header.
     pub header: Header,
@@ -112,8 +115,15 @@ pub struct StateEstimate {
     /// Zero.
     #[serde(skip)]
     pub _reserved: [u8; 3],
+    /// The bag's lateral moment μ = m d, kg·m (d its offset from the centre line, +y at θ =
+    /// 0; porter_model::LateralMoment). Absent before v4: 0, centred.
+    #[serde(default)]
+    pub payload_moment: f64,
+    /// Its standard deviation, kg·m (absent before v4: unknown, ∞).
+    #[serde(default = "unknown_std")]
+    pub payload_moment_std: f64,
 }
-impl_payload!(StateEstimate, "porter::StateEstimate::v3");
+impl_payload!(StateEstimate, "porter::StateEstimate::v4");
 
 /// `payload_std` of a recording made before it existed.
 fn unknown_std() -> f64 {

@@ -78,8 +78,8 @@ mod tests {
         check::<SensorFrame>(192);
         check::<DriveStatus>(256);
         check::<ActuatorCommand>(112);
-        check::<StateEstimate>(144);
-        check::<MpcReference>(152);
+        check::<StateEstimate>(160);
+        check::<MpcReference>(160);
         check::<MotionCommand>(40);
         check::<SafetyState>(104);
         check::<SafetyResetRequest>(32);
@@ -112,6 +112,7 @@ mod tests {
         assert_eq!(offset_of!(SafetyState, reason_text), 40);
         assert_eq!(offset_of!(StateEstimate, validity), 136);
         assert_eq!(offset_of!(StateEstimate, payload_status), 140);
+        assert_eq!(offset_of!(StateEstimate, payload_moment), 144);
         assert_eq!(offset_of!(SimPayload, lateral_offset), 40);
     }
 
@@ -256,18 +257,27 @@ mod tests {
 
     /// A v1 recording's estimate (no `payload_std`, `payload_mass` = the upper body's 17.76 kg)
     /// reads with an unknown std, so the watchdog's over-maximum rule cannot take it for a bag;
-    /// a v3 estimate round-trips, and a v2 one (no `payload_status`) reads as unknown.
+    /// a v4 estimate round-trips, a v3 one (no `payload_moment`) reads centred with an unknown
+    /// std, and a v2 one (no `payload_status`) reads as unknown.
     #[test]
     fn a_v1_estimate_reads_with_an_unknown_payload_std() {
         let mut e = StateEstimate {
             payload_mass: 17.76,
             payload_std: 0.25,
+            payload_moment: 0.5,
+            payload_moment_std: 0.01,
             ..StateEstimate::default()
         };
         e.set_payload_status(PayloadStatus::Diverging);
-        let v2 = serde_json::to_string(&e).unwrap();
-        assert_eq!(serde_json::from_str::<StateEstimate>(&v2).unwrap(), e);
-        let mut v1: serde_json::Value = serde_json::from_str(&v2).unwrap();
+        let v4 = serde_json::to_string(&e).unwrap();
+        assert_eq!(serde_json::from_str::<StateEstimate>(&v4).unwrap(), e);
+        let mut v1: serde_json::Value = serde_json::from_str(&v4).unwrap();
+        v1.as_object_mut().unwrap().remove("payload_moment");
+        v1.as_object_mut().unwrap().remove("payload_moment_std");
+        let v3: StateEstimate = serde_json::from_value(v1.clone()).unwrap();
+        e.payload_moment = 0.0;
+        e.payload_moment_std = f64::INFINITY;
+        assert_eq!(v3, e);
         v1.as_object_mut().unwrap().remove("payload_status");
         let read: StateEstimate = serde_json::from_value(v1.clone()).unwrap();
         assert_eq!(read.payload_status(), Some(PayloadStatus::Unknown));

@@ -96,12 +96,12 @@ code_enum! {
 
 /// References for the inner loops, published by mpc once per sampling period Ts.
 ///
-/// Layout: 152 bytes, align 8.
+/// Layout: 160 bytes, align 8.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::MpcReference::v5")]
+#[type_name("porter::MpcReference::v6")]
 pub struct MpcReference {
     /// Header. `valid` = 0 when neither the solve nor a fallback gave a usable reference.
     pub header: Header,
@@ -166,8 +166,12 @@ pub struct MpcReference {
     /// The bag's mass the MPC's model carries, kg (`payload_plan` says where it comes from).
     #[serde(default)]
     pub planned_payload_mass: f64,
+    /// The bag's lateral moment m d the MPC's model and control's feed-forward carry, kg·m
+    /// (absent before v6: 0, centred).
+    #[serde(default)]
+    pub planned_payload_moment: f64,
 }
-impl_payload!(MpcReference, "porter::MpcReference::v5");
+impl_payload!(MpcReference, "porter::MpcReference::v6");
 
 impl MpcReference {
     /// Solver status (`None` for an unknown code).

@@ -74,7 +74,9 @@ code_enum! {
         /// robot cannot balance (canio's reason, when it names no other cause).
         DrivesNotEnabled = 17 => "drives-not-enabled",
         /// The estimator is sure the bag is heavier than the robot may turn with
-        /// (`payload.max_mass`): no design can hold the bounds.
+        /// (`payload.max_mass`), or so far off the centre line that standing alone needs
+        /// more than the posture drive's bound (m g d > `mpc.bounds.tau_max`): no design
+        /// can hold the bounds.
         PayloadOverMax = 18 => "payload-over-max",
         /// The payload identifier's estimate is implausible (outside [0, `payload.max_mass`]
         /// by more than 3 std + 0.5 kg) or diverging: the MPC plans with the robust design,
