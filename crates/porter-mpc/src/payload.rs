@@ -13,7 +13,8 @@
 //!
 //! **The lateral moment** μ = m d of a bag off the centre line (porter_model::LateralMoment):
 //! the robust and adaptive designs plan with the estimator's once it is identified
-//! (`estimate_valid::PAYLOAD_MOMENT`) and hold the last one while it is not (a forgotten bag
+//! (`estimate_valid::PAYLOAD_MOMENT`), as 0 while within 3 std of 0, and hold the last one
+//! while it is not identified (a forgotten bag
 //! re-identifies it within `min_updates` samples standing; 0, centred, before the first);
 //! the nominal design with 0. Not slewed: the estimate moves continuously (its RLS), and the
 //! standing moment is the posture drive's whatever the plan says.
@@ -29,6 +30,9 @@ use core::f64::consts::TAU;
 
 use porter_config::{Config, PayloadDesign, Robot};
 use porter_topics::{PayloadPlan, StateEstimate, estimate_valid};
+
+/// A lateral moment within this many of its standard deviations of 0 is planned as 0.
+const MOMENT_SIGMAS: f64 = 3.0;
 
 /// |ω_ref| [rad/s] below which the robot goes straight (the wiggle may run).
 const STRAIGHT_OMEGA: f64 = 0.02;
@@ -146,7 +150,16 @@ impl PayloadPlanner {
             e.filter(|e| e.has(estimate_valid::PAYLOAD_MOMENT) && e.payload_moment.is_finite());
         match (self.design, identified) {
             (PayloadDesign::Nominal, _) => self.moment = 0.0,
-            (_, Some(e)) => self.moment = e.payload_moment,
+            // Within 3 std of 0 it is planned as 0: the empty robot's μ̂ (±0.0002 kg·m) moved
+            // fig7's references by 2·10⁻⁴ rad/s and its 1 ms peaks by the posture encoder's
+            // quantisation (q_y 0.0695 → 0.0706 m); a bag's step out of it is 3 std, ~0.02 N·m.
+            (_, Some(e)) => {
+                self.moment = if e.payload_moment.abs() > MOMENT_SIGMAS * e.payload_moment_std {
+                    e.payload_moment
+                } else {
+                    0.0
+                }
+            }
             (_, None) => {}
         }
     }
@@ -261,6 +274,15 @@ mod tests {
         off.payload_moment = 0.0;
         q.update(ts, Some(&off));
         assert_eq!(q.moment(), 0.3);
+        // Within 3 std of 0: planned as 0.
+        off.validity = estimate_valid::PAYLOAD_MOMENT;
+        off.payload_moment = 0.0029;
+        off.payload_moment_std = 0.001;
+        q.update(ts, Some(&off));
+        assert_eq!(q.moment(), 0.0);
+        off.payload_moment = 0.0031;
+        q.update(ts, Some(&off));
+        assert_eq!(q.moment(), 0.0031);
         for (d, m, plan) in [
             (PayloadDesign::Nominal, 0.0, PayloadPlan::Nominal),
             (PayloadDesign::Robust, 15.0, PayloadPlan::Robust),
