@@ -15,9 +15,10 @@
 //!
 //! **The lateral moment.** A bag d off the centre line adds μ ρ to (27)'s right-hand side, μ =
 //! m d, ρ = g cos θ − v ω sin θ + ω² z cos 2θ ([`porter_model::LateralMoment`], to first order
-//! in d), so y = m ψ − μ ρ. ρ ≈ g whatever the robot does, ψ ≈ 0 standing or driving straight:
-//! the samples the mass cannot use (|ψ| < `min_excitation`) identify μ (scalar RLS on −F[ρ],
-//! y − m̂ ψ), the others the mass with μ̂'s moment taken out (y + μ̂ F[ρ]). Unmodelled, the
+//! in d), so y = m ψ − μ ρ: a 2×2 RLS of [m, μ] on [ψ, −F[ρ]]. ρ ≈ g whatever the robot does,
+//! ψ ≈ 0 standing or swinging about 0 in the wiggle: μ is identified while the robot goes
+//! straight (on samples without mass information only while ψ is quiet) and held in turns,
+//! the mass on the excited samples with μ̂'s moment in the prediction. Unmodelled, the
 //! standing moment m g d read as tens of kilograms (10 kg 5 cm off: 86 kg).
 //!
 //! - **Filters.** Every signal of (27) goes through the same filter F(s) = a² / (s + a)²
@@ -73,8 +74,8 @@ const PLAUSIBLE_SIGMAS: f64 = 3.0;
 pub const PLAUSIBLE_MARGIN_KG: f64 = 0.5;
 /// A sample without mass information updates the lateral moment only when |ψ| is below this
 /// fraction of `min_excitation`: the mass's error (m − m̂) ψ is in its residual (right after
-/// a load change 7 kg × 0.05 N·m/kg = 0.35 N·m, 17 times the noise floor: it made the moment
-/// change test fire with the mass's and the two of them diverge); at a tenth, 0.035 N·m.
+/// a load change up to 7 kg × 0.05 N·m/kg = 0.35 N·m; with the threshold at `min_excitation`
+/// itself a 5 → 12 kg load change ended diverging); at a tenth, 0.035 N·m.
 const QUIET_FRACTION: f64 = 0.1;
 /// The normalised innovation's averaging time [s] and the level that means a change.
 const CHANGE_TIME_S: f64 = 0.1;
@@ -176,8 +177,8 @@ pub struct PayloadEstimate {
     pub diverging: bool,
     /// The residual's standard deviation σ [N·m].
     pub residual_std: f64,
-    /// The bag's lateral moment μ = m d [kg·m] (0, centred, until the first sample without
-    /// mass information).
+    /// The bag's lateral moment μ = m d [kg·m] (0, centred, until the first sample that
+    /// informs it: standing or driving straight).
     pub moment: f64,
     /// Its standard deviation [kg·m].
     pub moment_std: f64,
@@ -401,8 +402,7 @@ impl PayloadIdentifier {
         let (sn, cs) = s.theta.sin_cos();
         let lateral = p.g * sn + s.v * s.omega * cs;
         let centrifugal = s.omega * s.omega * sn * cs;
-        // porter_model::LateralMoment::regressor with the sin and cos above.
-        let rho = p.g * cs - s.v * s.omega * sn + s.omega * s.omega * p.z * (cs * cs - sn * sn);
+        let rho = porter_model::LateralMoment::regressor(p.g, p.z, s.v, s.omega, s.theta);
         if !self.started {
             // From rest at the current values: no start transient in the low-order signals
             // (θ̇'s derivative state starts at 0, which the settling time covers).
