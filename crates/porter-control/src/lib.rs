@@ -22,7 +22,9 @@
 //! between its samples, as the paper's ZOH, each from where its plan starts: `plan_delay_ns`
 //! after its sample); otherwise from the conventional (5) with a
 //! rate-limited ω_ref (DEGRADED), its θ_ref moving from the last one applied toward (5) at the
-//! rate S α its limits are derived for (no step when the MPC's lean is handed over); a stale
+//! rate S α its limits are derived for (no step when the MPC's lean is handed over) and its
+//! ω_ref going at once as far as the turn whose (5) is the body's lean (no lean the MPC's
+//! turn-in left is held up without its turn, [`FallbackLimits::omega_for_lean`]); a stale
 //! motion command ramps v_ref and ω_ref to zero while balancing (SAFE_STOP). A stale, invalid
 //! or non-finite estimate disables the drives.
 //!
@@ -306,6 +308,26 @@ impl FallbackLimits {
         w
     }
 
+    /// The ω_ref whose steady turn (5) leans θ at speed v [rad/s]: (5) solved for ω, the root
+    /// of θ h ω² + v ω + θ a = 0 (a = h g/(h + r)) nearest zero; for a lean beyond the largest
+    /// (5) gives at v, the ω of that one, ω² = a/h. None standing (v = 0): no turn leans.
+    pub fn omega_for_lean(&self, v: f64, theta: f64) -> Option<f64> {
+        if v == 0.0 || !v.is_finite() || !theta.is_finite() {
+            return None;
+        }
+        if theta == 0.0 {
+            return Some(0.0);
+        }
+        let p = &self.robot;
+        let a = p.h * p.g / (p.h + p.r);
+        let disc = v * v - 4.0 * theta * theta * p.h * a;
+        if disc <= 0.0 {
+            return Some(-(theta * v).signum() * (a / p.h).sqrt());
+        }
+        // The smaller root in its cancellation-free form.
+        Some(-2.0 * theta * a / (v.abs() + disc.sqrt()) * v.signum())
+    }
+
     /// S = v (h + r)/(h g), the largest |∂θ_ref/∂ω_ref| of (5) at speed v [rad per rad/s]: with
     /// ω_ref ramping at α, θ_ref moves at most S α (see the type's doc).
     pub fn theta_ref_slope(&self, v: f64) -> f64 {
@@ -449,6 +471,9 @@ pub struct Controller {
     /// e^{−(L + the odometry filter's lag)/yaw_time_constant}: what is left of ω − ω_ref when
     /// the torque acts.
     omega_settle: f64,
+    /// How long ω takes to follow ω_ref: the actuation delay and the yaw loop's time
+    /// constant [s].
+    yaw_lag: f64,
     terms: Terms,
 }
 
@@ -551,6 +576,7 @@ impl Controller {
             preview_state,
             preview_input,
             omega_settle,
+            yaw_lag: f64::from(actuation_periods) * period + c.yaw_time_constant,
             terms: Terms::default(),
         }
     }
@@ -955,7 +981,22 @@ impl Controller {
                 } else {
                     omega_target.clamp(-omega_max, omega_max)
                 };
-                self.omega_ref = toward(self.omega_ref, target, alpha * dt);
+                let ramped = toward(self.omega_ref, target, alpha * dt);
+                // The lean leads, the turn follows (as the MPC plans it): toward the target,
+                // ω_ref goes at once as far as the turn whose (5) is the lean (6) will hold
+                // once ω has followed, θ_d + L θ̇_d (L the yaw lag), never faster. A body
+                // leaning ahead of its turn rate is held up by torque the turn would cancel.
+                // Handed over mid-turn-in (the MPC dying 0.1 s into fig7's turn with 15 kg:
+                // the body leaning, ω_ref the counter-steer), the rate limit alone left the
+                // lean unbalanced and asked for 14.45 N·m (docs/payload.md).
+                let lean_ahead = self.x_r[2] + self.yaw_lag * self.x_r[1];
+                let balanced = self.fallback.omega_for_lean(self.v_ref, lean_ahead);
+                self.omega_ref = match balanced {
+                    _ if source == ReferenceSource::Stopping => ramped,
+                    None => ramped,
+                    Some(b) if target >= ramped => ramped.max(b.min(target)),
+                    Some(b) => ramped.min(b.max(target)),
+                };
                 // Bumpless: from the θ_ref applied last (the MPC's, when it just went) toward (5)
                 // no faster than the ramp the limits are derived for, S α. Stepping to (5) mid-
                 // turn, with (6) mid-transient toward the MPC's lean, asked a 15 kg bag's body

@@ -705,3 +705,101 @@ fn a_held_reference_turns_at_its_own_omega_ref_after_one_sample() {
     c.on_reference(r3, &mpc_reference(r3, -0.14, 1.2));
     assert_eq!(omega_at(&mut c, r3 + after - 2 * MS), 0.9);
 }
+
+/// (5) solved for the turn rate, hand-derived at v = 1.667 m/s (a = h g/(h + r) = 0.31 · 9.81
+/// / 0.41 = 7.41732 m/s²): a lean of −0.1 rad is the steady turn of 0.448694 rad/s, the root
+/// of θ h ω² + v ω + θ a = 0 nearest zero (the other, 53.3 rad/s, lies past (5)'s largest
+/// lean, 0.549669 rad at √(a/h) = 4.891506 rad/s, which a lean beyond it gets).
+#[test]
+fn a_lean_gives_the_turn_rate_it_is_the_steady_lean_of() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let f = c.fallback();
+    let v = 1.667;
+    let w = |v: f64, th: f64| f.omega_for_lean(v, th).unwrap();
+    assert!((w(v, -0.1) - 0.448694).abs() < 1e-6, "{}", w(v, -0.1));
+    assert!((w(v, 0.1) + 0.448694).abs() < 1e-6);
+    assert!((w(-v, -0.1) + 0.448694).abs() < 1e-6, "backwards");
+    assert_eq!(w(v, 0.0), 0.0);
+    for th in [-0.549, -0.24, -0.01, 0.03, 0.3] {
+        let back = theta_ref_conventional(&cfg.robot, v, w(v, th));
+        assert!((back - th).abs() < 1e-12, "{th}: {back}");
+    }
+    assert!(
+        (w(v, -0.6) - 4.891506).abs() < 1e-6,
+        "past the largest lean"
+    );
+    assert_eq!(f.omega_for_lean(0.0, -0.1), None, "standing, no turn leans");
+}
+
+/// The MPC's reference goes stale mid-turn-in (fig7's turn with the body leaning into it,
+/// −0.1 rad, while the last ω_ref is the plan's counter-steer, −0.15 rad/s): the conventional
+/// fallback's ω_ref goes at once to the turn whose (5) is the lean (6) holds a yaw lag ahead
+/// (θ_d + L θ̇_d, L = the actuation delay + `control.yaw_time_constant`), far past one step
+/// of its rate limit, and from there on the fallback keeps (3) and (27) inside the MPC
+/// bounds with ideal inner loops (ω = ω_ref, θ = θ_d) and turns at the target.
+#[test]
+fn a_lean_handed_over_mid_turn_in_sets_the_fallbacks_turn_rate() {
+    let cfg = common::cfg();
+    let mut c = Controller::new(&cfg);
+    let (v, w_c) = (cfg.scenario.v_ref, cfg.scenario.omega_refc_fig7);
+    let period = 1.0 / cfg.can.control_rate_hz;
+    let lag =
+        f64::from(cfg.control.actuation_delay_periods) * period + cfg.control.yaw_time_constant;
+    let mut e = estimate(T0, 1);
+    e.v = v;
+    c.on_motion(T0, &motion_command(T0, v, w_c));
+    c.on_reference(T0, &mpc_reference(T0, -0.1, -0.15));
+    let alpha = c.fallback().omega_rate(v);
+    let (mut q_peak, mut tau_peak) = (0.0f64, 0.0f64);
+    let mut handover = None;
+    let mut prev = *c.terms();
+    for k in 0..2500u64 {
+        let now = T0 + 2 * MS * k;
+        if k % 40 == 0 {
+            c.on_motion(now, &motion_command(now, v, w_c));
+        }
+        e.header.stamp_ns = now;
+        e.sensor_stamp_ns = now;
+        e.sensor_seq = k + 1;
+        let _ = c.on_estimate(now, &e);
+        let t = *c.terms();
+        if c.source() == ReferenceSource::Conventional && handover.is_none() {
+            let lean = prev.theta_d + lag * prev.theta_dot_d;
+            let want = c.fallback().omega_for_lean(t.v_ref, lean).unwrap();
+            eprintln!(
+                "handover at {:.3} s: θ_d {:.4} rad, θ̇_d {:.4} rad/s, ω_ref {:.4} → {:.4} \
+                 rad/s (one step of α: {:.4})",
+                k as f64 * period,
+                prev.theta_d,
+                prev.theta_dot_d,
+                prev.omega_ref,
+                t.omega_ref,
+                alpha * period
+            );
+            assert!(lean < -0.05, "the body leans into the turn: {lean}");
+            assert!(
+                (t.omega_ref - want).abs() < 1e-12,
+                "{} vs {want}",
+                t.omega_ref
+            );
+            assert!(t.omega_ref - prev.omega_ref > 100.0 * alpha * period);
+            handover = Some(k);
+        }
+        if handover.is_some() {
+            let q = q_y_nonlinear(&cfg.robot, v, t.omega_ref, t.theta_d, t.theta_ddot_d);
+            let tau = tau_nonlinear(&cfg.robot, v, t.omega_ref, t.theta_d, t.theta_ddot_d);
+            q_peak = q_peak.max(q.abs());
+            tau_peak = tau_peak.max(tau.abs());
+        }
+        e.omega = t.omega_ref;
+        e.theta = t.theta_d;
+        e.theta_dot = t.theta_dot_d;
+        prev = t;
+    }
+    eprintln!("after the handover: peak |q_y| {q_peak:.4} m, peak |τ| {tau_peak:.3} N m");
+    assert!(handover.is_some());
+    assert!(q_peak <= cfg.mpc.bounds.q_y_max, "{q_peak}");
+    assert!(tau_peak <= cfg.mpc.bounds.tau_max, "{tau_peak}");
+    assert!((prev.omega_ref - w_c).abs() < 1e-9, "{}", prev.omega_ref);
+}

@@ -182,10 +182,10 @@ fn a_higher_bag_is_over_estimated_and_the_turn_holds() {
 /// DEGRADED with a bag: the MPC node dies at several points of fig7's turn with the bag in the
 /// basket from power-on (`[plant.payload]`), and control's conventional fallback takes over;
 /// the bounds (q_y by (3), the torque control asks for) hold as without a bag (issue 11's
-/// spec). Expected failure: the heaviest bag with the MPC dying 0.1 s into the turn, on its
-/// counter-steer (docs/payload.md). Every 10 kg case holds since the fallback takes the MPC's
-/// lean over without a step (14.82 / 16.91 N·m at 0.1 / 0.2 s before), and 15 kg at 0.2 and
-/// 0.3 s since the held reference turns at its own ω_ref after one sample (41.1 / 14.9 before).
+/// spec). The heaviest bag with the MPC dying 0.1 s into the turn, on its one-sample
+/// counter-steer, was this test's expected failure (14.45 N·m) until the fallback's ω_ref
+/// went at once to the turn rate whose (5) is the body's lean (`FallbackLimits::
+/// omega_for_lean`): now 10.87 N·m, its peak before the MPC died (docs/payload.md).
 #[test]
 fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
     let mut misses = Vec::new();
@@ -209,23 +209,10 @@ fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
             }
         }
     }
-    // The expected failure, and nothing else (it turns red when fixed: then remove this).
-    let cases: Vec<(f64, f64)> = misses.iter().map(|&(b, a, _)| (b, a)).collect();
-    assert_eq!(cases, [(15.0, 0.1)], "{misses:?}");
-    let measured = misses
-        .iter()
-        .map(|(_, at, tau)| format!("{tau:.2} N·m asked dying at {at} s"))
-        .collect::<Vec<_>>()
-        .join(", ");
-    expected_failure(
-        "baggage::the_mpc_dying_with_a_bag_falls_back_inside_the_bounds",
-        "issue 12: DEGRADED with the heaviest bag (15 kg) when the MPC dies 0.1 s into fig7's \
-         turn: control holds the dead MPC's last reference, its one-sample counter-steer \
-         (ω_ref −0.14 rad/s), until it is stale (3 Ts), then its conventional fallback ramps \
-         ω_ref from there at the empty body's rate while the bag's body leans into the turn: \
-         the posture drive is asked for more than its bound. The topic carries no plan beyond \
-         the sample for control to go on with",
-        &format!("{measured} (bound 12.06)"),
+    assert!(
+        misses.is_empty(),
+        "τ asked over {} N·m (bag kg, s, N·m): {misses:?}",
+        cfg().mpc.bounds.tau_max
     );
 }
 
