@@ -12,6 +12,19 @@ use porter_topics::{StateEstimate, estimate_valid};
 const MS: u64 = 1_000_000;
 const T0: u64 = 10_000 * MS;
 
+/// Control step k of a turn at (v_ref, ω_refc), 2 ms apart from T0, the motion command
+/// renewed every 80 ms: the estimate `e` stamped for it.
+fn turn_step(c: &mut Controller, e: &mut StateEstimate, k: u64, (v, w_c): (f64, f64)) {
+    let now = T0 + 2 * MS * k;
+    if k.is_multiple_of(40) {
+        c.on_motion(now, &motion_command(now, v, w_c));
+    }
+    e.header.stamp_ns = now;
+    e.sensor_stamp_ns = now;
+    e.sensor_seq = k + 1;
+    let _ = c.on_estimate(now, e);
+}
+
 #[test]
 fn fallback_limits_from_the_bounds() {
     let cfg = common::cfg();
@@ -57,14 +70,7 @@ fn fallback_turn_stays_inside_the_bounds() {
     c.on_motion(T0, &motion_command(T0, v, w_c));
     let (mut q_peak, mut tau_peak, mut t90) = (0.0f64, 0.0f64, None);
     for k in 0..2500u64 {
-        let now = T0 + 2 * MS * k;
-        if k % 40 == 0 {
-            c.on_motion(now, &motion_command(now, v, w_c));
-        }
-        e.header.stamp_ns = now;
-        e.sensor_stamp_ns = now;
-        e.sensor_seq = k + 1;
-        let _ = c.on_estimate(now, &e);
+        turn_step(&mut c, &mut e, k, (v, w_c));
         assert_eq!(c.source(), ReferenceSource::Conventional);
         let t = c.terms();
         let q = q_y_nonlinear(&cfg.robot, v, t.omega_ref, t.theta_d, t.theta_ddot_d);
@@ -755,14 +761,7 @@ fn a_lean_handed_over_mid_turn_in_sets_the_fallbacks_turn_rate() {
     let mut handover = None;
     let mut prev = *c.terms();
     for k in 0..2500u64 {
-        let now = T0 + 2 * MS * k;
-        if k % 40 == 0 {
-            c.on_motion(now, &motion_command(now, v, w_c));
-        }
-        e.header.stamp_ns = now;
-        e.sensor_stamp_ns = now;
-        e.sensor_seq = k + 1;
-        let _ = c.on_estimate(now, &e);
+        turn_step(&mut c, &mut e, k, (v, w_c));
         let t = *c.terms();
         if c.source() == ReferenceSource::Conventional && handover.is_none() {
             let lean = prev.theta_d + lag * prev.theta_dot_d;

@@ -501,7 +501,10 @@ impl PayloadIdentifier {
         let quad = |pm: &[[f64; 2]; 2]| {
             x[0] * (pm[0][0] * x[0] + pm[0][1] * x[1]) + x[1] * (pm[1][0] * x[0] + pm[1][1] * x[1])
         };
-        let mut e = y - (self.mass * psi - self.moment * self.f_moment.x1);
+        // y's innovation against [m, μ]: the whole regressor, held parameters included.
+        let rho_f = self.f_moment.x1;
+        let innovation = |mass: f64, moment: f64| y - (mass * psi - moment * rho_f);
+        let mut e = innovation(self.mass, self.moment);
         // The normalised innovation, against the residual's own variance (not R's, inflated
         // for the colour), averaged over CHANGE_TIME_S: far above 1, the data no longer fit
         // the estimate (a bag put in or taken out, a model error): back to the prior's
@@ -536,7 +539,7 @@ impl PayloadIdentifier {
                     // identifies it anew.
                     self.mass = p.prior_mean;
                     self.divergences += 1;
-                    e = y - (self.mass * psi - self.moment * self.f_moment.x1);
+                    e = innovation(self.mass, self.moment);
                 }
             }
         } else {
@@ -562,7 +565,7 @@ impl PayloadIdentifier {
         self.var = pm[0][0] - k[0] * px[0];
         self.cov = pm[0][1] - k[0] * px[1];
         self.moment_var = pm[1][1] - k[1] * px[1];
-        let resid = y - (self.mass * psi - self.moment * self.f_moment.x1);
+        let resid = innovation(self.mass, self.moment);
         let floor = p.noise_floor * p.noise_floor;
         if informs[1] {
             self.moment_updates = self.moment_updates.saturating_add(1);

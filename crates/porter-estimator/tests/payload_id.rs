@@ -41,6 +41,18 @@ impl Motion {
         }
     }
 
+    /// The identifier's input at t with the posture torque `tau` [N·m].
+    fn sample(&self, t: f64, tau: f64) -> RollSample {
+        let (theta, theta_dot, _) = self.at(t);
+        RollSample {
+            theta,
+            theta_dot,
+            v: self.v,
+            omega: self.omega,
+            tau,
+        }
+    }
+
     fn at(&self, t: f64) -> (f64, f64, f64) {
         let w = TAU * self.freq;
         let (s, c) = (w * t).sin_cos();
@@ -95,21 +107,11 @@ fn run(
     let mut est = id.estimate();
     for k in 0..n {
         let t = t0 + k as f64 * DT;
-        let (th, thd, _) = m.at(t);
         let mut tq = tau(c, mass, height, m, t);
         if let Some((g, sd)) = noise.as_mut() {
             tq += *sd * g.gauss();
         }
-        est = id.update(
-            DT,
-            &RollSample {
-                theta: th,
-                theta_dot: thd,
-                v: m.v,
-                omega: m.omega,
-                tau: tq,
-            },
-        );
+        est = id.update(DT, &m.sample(t, tq));
         if (est.mass - mass).abs() <= tol {
             within.get_or_insert(t - t0);
         } else {
@@ -463,19 +465,10 @@ fn an_offset_bag_is_its_mass_and_lateral_moment() {
             if t >= 1.0 && after_standing.is_none() {
                 after_standing = Some(est);
             }
-            let (th, thd, thdd) = m.at(t);
+            let (th, _, thdd) = m.at(t);
             let tq =
                 tau(&c, mass, z, m, t) + off.inertia() * thdd - off.torque(g, m.v, m.omega, th);
-            est = id.update(
-                DT,
-                &RollSample {
-                    theta: th,
-                    theta_dot: thd,
-                    v: m.v,
-                    omega: m.omega,
-                    tau: tq,
-                },
-            );
+            est = id.update(DT, &m.sample(t, tq));
         }
         let s = after_standing.unwrap();
         println!(

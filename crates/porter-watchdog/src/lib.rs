@@ -215,10 +215,8 @@ pub struct Settings {
     /// `payload.max_mass` [kg] and `payload.identifier.confident_std` [kg].
     pub max_payload: f64,
     pub payload_confident_std: f64,
-    /// The bag's lateral moment m d [kg·m] whose standing moment m g d alone is the posture
-    /// drive's bound `mpc.bounds.tau_max`: beyond it not even standing holds the bounds.
-    pub max_lateral_moment: f64,
-    /// g [m/s²] and `mpc.bounds.tau_max` [N·m], for its text.
+    /// g [m/s²] and `mpc.bounds.tau_max` [N·m]: the largest lateral moment of a bag, and
+    /// its text.
     pub g: f64,
     pub tau_max: f64,
 }
@@ -228,6 +226,12 @@ fn ns(s: f64) -> u64 {
 }
 
 impl Settings {
+    /// The bag's lateral moment m d [kg·m] whose standing moment m g d alone is the posture
+    /// drive's bound `mpc.bounds.tau_max`: beyond it not even standing holds the bounds.
+    pub fn max_lateral_moment(&self) -> f64 {
+        self.tau_max / self.g
+    }
+
     pub fn from_config(cfg: &Config) -> Settings {
         let rates = Rates::new(cfg.can.control_rate_hz, cfg.mpc.ts());
         let w = &cfg.watchdog;
@@ -261,7 +265,6 @@ impl Settings {
             self_stall_ns: 3 * tick,
             max_payload: cfg.payload.max_mass,
             payload_confident_std: cfg.payload.identifier.confident_std,
-            max_lateral_moment: cfg.mpc.bounds.tau_max / cfg.robot.g,
             g: cfg.robot.g,
             tau_max: cfg.mpc.bounds.tau_max,
         }
@@ -819,7 +822,7 @@ impl Watchdog {
         }
         if let Some(e) = &self.estimate
             && e.has(porter_topics::estimate_valid::PAYLOAD_MOMENT)
-            && e.payload_moment.abs() - 3.0 * e.payload_moment_std > self.s.max_lateral_moment
+            && e.payload_moment.abs() - 3.0 * e.payload_moment_std > self.s.max_lateral_moment()
         {
             d.add(
                 SafetyLevel::SafeStop,
