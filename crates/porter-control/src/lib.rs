@@ -180,11 +180,21 @@ impl Gains {
 /// Σ at all: it depends on ψ only (7.4 m/s² per rad for porter). Feeding v + L ψ̇ back instead of v removes
 /// the non-minimum-phase wheel kick-back (zeros at ±3.5 rad/s) from the speed loop, so the PI
 /// can be several times faster. The mass properties are the robot's own, given in `[plant]`
-/// (the simulator's model of it): the config has no other place for them.
+/// (the simulator's model of it): the config has no other place for them. For the empty upper
+/// body; control takes it for the body it plans with ([`speed_feedback_length_of`]).
 pub fn speed_feedback_length(cfg: &Config) -> f64 {
-    let k = porter_model::plant::Lumped::new(&cfg.robot, &cfg.plant);
+    speed_feedback_length_of(&cfg.robot, &cfg.plant)
+}
+
+/// [`speed_feedback_length`] with the upper body `robot` ([`porter_model::with_payload`]: a bag
+/// in the basket raises and weighs the pitching body). A bag's L kept at the empty body's left
+/// v + L ψ̇ seeing the common torque, and the speed loop rang: 15 kg at 0.46 m moves L from
+/// 0.590 to 0.683 m, and with 0.590 the robot's speed swung ±0.14 m/s (std) 1–3 s after fig7's
+/// turn, ±0.013 with 0.683 (docs/payload.md).
+pub fn speed_feedback_length_of(robot: &Robot, plant: &porter_config::Plant) -> f64 {
+    let k = porter_model::plant::Lumped::new(robot, plant);
     let ml = k.m_p * k.l;
-    let r = cfg.robot.r;
+    let r = robot.r;
     (k.i_a + ml * r) / (k.m_x * r + ml)
 }
 
@@ -408,6 +418,9 @@ pub struct Controller {
     lateral: porter_model::LateralMoment,
     /// The empty upper body ([robot]), the basket's height and the heaviest bag allowed.
     body: Robot,
+    /// The robot's own mass properties (`[plant]`), for the speed feedback's L of the planned
+    /// body.
+    plant: porter_config::Plant,
     basket_height: f64,
     max_payload: f64,
     gains: Gains,
@@ -519,8 +532,12 @@ impl Controller {
             porter_config::PayloadDesign::Nominal => 0.0,
             _ => cfg.payload.max_mass,
         };
+        let robot = porter_model::with_payload(&cfg.robot, start_mass, cfg.payload.basket_height);
+        let mut gains = Gains::from_config(cfg);
+        gains.speed_pitch_rate_length = speed_feedback_length_of(&robot, &cfg.plant);
         Controller {
-            robot: porter_model::with_payload(&cfg.robot, start_mass, cfg.payload.basket_height),
+            robot,
+            plant: cfg.plant,
             lateral: porter_model::LateralMoment {
                 mu: 0.0,
                 height: cfg.payload.basket_height,
@@ -528,7 +545,7 @@ impl Controller {
             body: cfg.robot,
             basket_height: cfg.payload.basket_height,
             max_payload: cfg.payload.max_mass,
-            gains: Gains::from_config(cfg),
+            gains,
             period,
             wheel_limit: c.wheel_torque_limit,
             posture_limit: c.posture_torque_limit,
@@ -679,6 +696,7 @@ impl Controller {
         let m = r.planned_payload_mass;
         if ok && m.is_finite() && (0.0..=self.max_payload).contains(&m) {
             self.robot = porter_model::with_payload(&self.body, m, self.basket_height);
+            self.gains.speed_pitch_rate_length = speed_feedback_length_of(&self.robot, &self.plant);
         }
         if ok && r.planned_payload_moment.is_finite() {
             self.lateral.mu = r.planned_payload_moment;

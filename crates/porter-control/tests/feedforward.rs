@@ -248,3 +248,41 @@ fn the_fallback_takes_over_the_lean_without_a_step() {
         assert!(d <= step * 1.0000001, "step {k}: {d:e} > {step:e}");
     }
 }
+
+/// The speed feedback's L (v + L ψ̇, blind to the common torque) of the body control plans
+/// with, by hand with 15 kg at 0.46 m: `with_payload` gives M' 32.76 kg, h' 0.378681 m, J'
+/// 1.302967 kg·m²; the pitching body m_p = 15 + 32.76 = 47.76 kg, m_p l = 15 · 0.20 + 32.76 ·
+/// (0.35 + h') = 26.8716 kg·m, I_a = 0.6 + 15 · 0.04 + J' + 32.76 (0.35 + h')² = 19.897756
+/// kg·m², m_x = 61.76 kg: L = (I_a + m_p l r)/(m_x r + m_p l) = 22.584916 / 33.0476 = 0.683406
+/// m (the empty body's 0.594322 m). Control starts on the robust design's (the heaviest bag)
+/// and takes each reference's planned mass.
+#[test]
+fn the_speed_feedback_takes_the_planned_bodys_length() {
+    use porter_control::{speed_feedback_length, speed_feedback_length_of};
+    let cfg = common::cfg();
+    assert_eq!(
+        (cfg.payload.max_mass, cfg.payload.basket_height),
+        (15.0, 0.46)
+    );
+    let loaded = porter_model::with_payload(&cfg.robot, 15.0, 0.46);
+    let l15 = speed_feedback_length_of(&loaded, &cfg.plant);
+    assert!((l15 - 0.683406).abs() < 1e-6, "{l15}");
+    let l0 = speed_feedback_length(&cfg);
+    assert!((l0 - 0.594322).abs() < 1e-6, "{l0}");
+    let mut c = Controller::new(&cfg);
+    assert_eq!(c.gains().speed_pitch_rate_length, l15, "robust until told");
+    let mut r = mpc_reference(T0, 0.0, 0.0);
+    c.on_reference(T0, &r);
+    assert_eq!(
+        c.gains().speed_pitch_rate_length,
+        l0,
+        "the empty body planned"
+    );
+    r.planned_payload_mass = 15.0;
+    c.on_reference(T0 + 80 * MS, &r);
+    assert_eq!(c.gains().speed_pitch_rate_length, l15);
+    // A planned mass outside [0, max_payload] is not taken (the body stays).
+    r.planned_payload_mass = 40.0;
+    c.on_reference(T0 + 160 * MS, &r);
+    assert_eq!(c.gains().speed_pitch_rate_length, l15);
+}

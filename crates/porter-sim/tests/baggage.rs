@@ -223,7 +223,12 @@ fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
 /// a negative τ, so the bag's −m g d adds to it for d > 0: that turn is slower, the one
 /// toward d < 0 faster). Without μ, each of these read as an implausible mass (tens of kg)
 /// and the robust design asked the drive for 19.37 N·m (10 kg at +5 cm) and 16.32 N·m (15 kg
-/// at +2 cm). Expected failure: the τ demand of three cases (10 kg at +5 cm, 15 kg at ±5 cm).
+/// at +2 cm). Expected failure: the τ demand of three cases (10 kg at +5 cm, 15 kg at +2 and
+/// +5 cm), all at the turn-in's counter-steer. Since control's speed feedback takes the
+/// planned body's L (the speed loop rang with a heavy bag) 15 kg at −5 cm holds (13.10 N·m
+/// before) and 15 kg at +5 cm makes the turn (78.9 N·m before, the roll loop saturated), but
+/// 15 kg at +2 cm, which starts its turn at v_ref now (1.663 m/s over its first 0.2 s, 1.773
+/// before), went from 11.95 to 12.29 N·m.
 #[test]
 fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
     let mut failed = Vec::new();
@@ -270,8 +275,8 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
         cases,
         [
             ("baggage-10kg", 0.05),
-            ("baggage-15kg", 0.05),
-            ("baggage-15kg", -0.05)
+            ("baggage-15kg", 0.02),
+            ("baggage-15kg", 0.05)
         ],
         "{failed:#?}"
     );
@@ -289,12 +294,13 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
     expected_failure(
         "baggage::a_bag_off_the_centre_line_is_identified_and_budgeted",
         "issue 12: with the bag's lateral moment budgeted the MPC rides its τ bound (12.06 \
-         less the preset's 1 N·m margin) through the turn-in, and control's demand exceeds \
-         the plan by the PD's tracking error and by (27) where the torque acts against the \
-         plan's (28) (10 kg at +5 cm: τ_ff −11.12, τ_fb −1.29 N·m; 15 kg at −5 cm: τ_ff \
-         −12.17, τ_fb −0.93; the margin is sized for the gyro's noise); 15 kg at +5 cm \
-         is beyond a fig7 turn: no plan holds the τ bound in the steady turn (the MPC's soft \
-         bound gives, ω settles at 0.85 ω_refc, the roll loop saturates)",
+         less the preset's 1 N·m margin) through the turn-in, and at its counter-steer (an \
+         ω_ref step of −0.42 to −0.73 rad/s) control's yaw loop lags the 0.03 s first-order \
+         response robot-80ms plans with: the step saturates the left wheel at its 10 N·m at \
+         +5 cm (ω then rises at ~11 rad/s²), and each rad/s of the lag weighs h M v (20.7 \
+         N·m per rad/s with 15 kg) in (27). The feed-forward's share of that lag reads −5.8 / \
+         −6.3 / −10.5 N·m at the peaks (10 kg +5, 15 kg +2, +5 cm), and the PD makes up \
+         what the plan did not count on: τ_fb −1.36 / −1.27 / −2.70 N·m",
         &format!("{measured} (bound 12.06)"),
     );
 }
