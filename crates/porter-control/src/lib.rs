@@ -532,11 +532,8 @@ impl Controller {
             porter_config::PayloadDesign::Nominal => 0.0,
             _ => cfg.payload.max_mass,
         };
-        let robot = porter_model::with_payload(&cfg.robot, start_mass, cfg.payload.basket_height);
-        let mut gains = Gains::from_config(cfg);
-        gains.speed_pitch_rate_length = speed_feedback_length_of(&robot, &cfg.plant);
-        Controller {
-            robot,
+        let mut controller = Controller {
+            robot: cfg.robot,
             plant: cfg.plant,
             lateral: porter_model::LateralMoment {
                 mu: 0.0,
@@ -545,7 +542,7 @@ impl Controller {
             body: cfg.robot,
             basket_height: cfg.payload.basket_height,
             max_payload: cfg.payload.max_mass,
-            gains,
+            gains: Gains::from_config(cfg),
             period,
             wheel_limit: c.wheel_torque_limit,
             posture_limit: c.posture_torque_limit,
@@ -595,7 +592,16 @@ impl Controller {
             omega_settle,
             yaw_lag: f64::from(actuation_periods) * period + c.yaw_time_constant,
             terms: Terms::default(),
-        }
+        };
+        controller.plan_with(start_mass);
+        controller
+    }
+
+    /// The bag the MPC plans with [kg]: the upper body the feed-forward (27) inverts, and the
+    /// speed feedback's L of that body.
+    fn plan_with(&mut self, mass: f64) {
+        self.robot = porter_model::with_payload(&self.body, mass, self.basket_height);
+        self.gains.speed_pitch_rate_length = speed_feedback_length_of(&self.robot, &self.plant);
     }
 
     pub fn gains(&self) -> &Gains {
@@ -695,8 +701,7 @@ impl Controller {
         self.omega_ref_prev_sample = ok.then_some(r.omega_ref);
         let m = r.planned_payload_mass;
         if ok && m.is_finite() && (0.0..=self.max_payload).contains(&m) {
-            self.robot = porter_model::with_payload(&self.body, m, self.basket_height);
-            self.gains.speed_pitch_rate_length = speed_feedback_length_of(&self.robot, &self.plant);
+            self.plan_with(m);
         }
         if ok && r.planned_payload_moment.is_finite() {
             self.lateral.mu = r.planned_payload_moment;
@@ -1008,9 +1013,10 @@ impl Controller {
                 // the body leaning, ω_ref the counter-steer), the rate limit alone left the
                 // lean unbalanced and asked for 14.45 N·m (docs/payload.md).
                 let lean_ahead = self.x_r[2] + self.yaw_lag * self.x_r[1];
-                let balanced = self.fallback.omega_for_lean(self.v_ref, lean_ahead);
+                let balanced = (source != ReferenceSource::Stopping)
+                    .then(|| self.fallback.omega_for_lean(self.v_ref, lean_ahead))
+                    .flatten();
                 self.omega_ref = match balanced {
-                    _ if source == ReferenceSource::Stopping => ramped,
                     None => ramped,
                     Some(b) if target >= ramped => ramped.max(b.min(target)),
                     Some(b) => ramped.min(b.max(target)),

@@ -185,7 +185,9 @@ fn a_higher_bag_is_over_estimated_and_the_turn_holds() {
 /// spec). The heaviest bag with the MPC dying 0.1 s into the turn, on its one-sample
 /// counter-steer, was this test's expected failure (14.45 N·m) until the fallback's ω_ref
 /// went at once to the turn rate whose (5) is the body's lean (`FallbackLimits::
-/// omega_for_lean`): now 10.87 N·m, its peak before the MPC died (docs/payload.md).
+/// omega_for_lean`): 10.87 N·m then (its peak at 0.262 s, while the dead MPC's counter-steer
+/// was still held), 10.49 since the speed feedback takes the planned body's L
+/// (docs/payload.md).
 #[test]
 fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
     let mut misses = Vec::new();
