@@ -404,6 +404,9 @@ pub struct Estimator {
     identifier: payload::PayloadIdentifier,
     /// The step the identifier's next sample is after [s] (0: none since its restart).
     payload_dt: f64,
+    /// That step was one SYNC period within [`payload::MAX_JITTER_PERIODS`] (a step that
+    /// spans frames the identifier did not see is not).
+    payload_regular: bool,
     /// This frame's v, ω before the odometry low-pass: the identifier filters every signal of
     /// (27) alike, and the low-pass's lag (5 ms at 30 Hz) would be a lag of v ω alone.
     raw_v_omega: (f64, f64),
@@ -460,6 +463,7 @@ impl Estimator {
             },
             identifier: payload::PayloadIdentifier::new(params.payload),
             payload_dt: 0.0,
+            payload_regular: true,
             raw_v_omega: (0.0, 0.0),
         }
     }
@@ -591,9 +595,12 @@ impl Estimator {
                 self.initialise(&raw, reason);
                 self.identifier.reset();
                 self.payload_dt = 0.0;
+                self.payload_regular = true;
             }
             None => {
                 let dt = self.params.period_s * elapsed.round().max(1.0);
+                self.payload_regular =
+                    self.payload_dt == 0.0 && (elapsed - 1.0).abs() <= payload::MAX_JITTER_PERIODS;
                 self.payload_dt += dt;
                 self.step(&raw, dt);
                 if !self.filters.all_finite() {
@@ -791,6 +798,9 @@ impl Estimator {
                 tau: self.held.tau,
             };
             let dt = core::mem::take(&mut self.payload_dt);
+            if !self.payload_regular {
+                self.identifier.irregular_step();
+            }
             self.identifier.update(dt, &s)
         } else {
             self.identifier.estimate()

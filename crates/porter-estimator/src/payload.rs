@@ -29,6 +29,13 @@
 //! - **Excitation test.** A sample updates the estimate only when |ψ| ≥ `min_excitation`
 //!   (standing upright, driving straight: ψ ≈ 0 and y is noise). The filters settle for 6/a
 //!   after a reset before the first update (their start transient breaks the relation).
+//! - **Regular samples only.** The filters are discretised for the step the estimator gives;
+//!   a step whose SYNC interval is off the control period by more than [`MAX_JITTER_PERIODS`]
+//!   (a late SYNC, a lost frame) breaks that: the samples do not fit (27) until the filters
+//!   have forgotten it (6/a), and nothing updates meanwhile ([`irregular_step`]
+//!   (PayloadIdentifier::irregular_step), counted). Measured in the CPU-starved emulated guest
+//!   (SYNC intervals 1–38 ms for 4, the roll loop chattering at the torque limit): an empty
+//!   robot read −1.9 ± 0.2 kg, implausible, and a lateral moment of 0.23 kg·m standing.
 //! - **Least squares.** Scalar RLS with exponential forgetting λ = exp(−dt / `forgetting_time`)
 //!   applied on informative samples only (no information, nothing forgotten), the variance
 //!   P [kg²] capped at the prior's `prior_std²`. The residual's variance σ² is an exponential
@@ -92,6 +99,11 @@ const FIT_NIS: f64 = 4.0;
 /// (docs/payload.md).
 pub const DIVERGE_CHANGES: usize = 2;
 pub const DIVERGE_WINDOW_S: f64 = 2.0;
+
+/// A step whose SYNC interval is further than this from one control period [periods] is
+/// irregular (see the module docs). On the robot and on the instruction-count rig the SYNC
+/// stamps are on their period within 0.5 % (3.98–4.02 ms for 4 ms, measured).
+pub const MAX_JITTER_PERIODS: f64 = 0.25;
 
 /// What the identifier needs from the configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -262,6 +274,9 @@ pub struct PayloadIdentifier {
     started: bool,
     /// Time since the filters started [s].
     since_start_s: f64,
+    /// The filters still carry an irregular step for this long [s].
+    unsettled_s: f64,
+    irregular: u64,
     mass: f64,
     var: f64,
     sigma2: f64,
@@ -304,6 +319,8 @@ impl PayloadIdentifier {
             f_moment: Svf::default(),
             started: false,
             since_start_s: 0.0,
+            unsettled_s: 0.0,
+            irregular: 0,
             mass: p.prior_mean,
             var: p.prior_std * p.prior_std,
             sigma2: p.noise_floor * p.noise_floor,
@@ -379,6 +396,22 @@ impl PayloadIdentifier {
         self.started = false;
     }
 
+    /// The step about to be given ([`update`](Self::update)) was irregular (see
+    /// [`MAX_JITTER_PERIODS`]): no update until the filters have settled from it. Before the
+    /// filters' start it is nothing (they start from that sample, their settling covers it).
+    pub fn irregular_step(&mut self) {
+        if !self.started {
+            return;
+        }
+        self.irregular += 1;
+        self.unsettled_s = 6.0 / self.p.a;
+    }
+
+    /// Irregular steps so far.
+    pub fn irregular_steps(&self) -> u64 {
+        self.irregular
+    }
+
     /// Samples ignored for a non-finite value or a non-positive step.
     pub fn ignored(&self) -> u64 {
         self.ignored
@@ -413,6 +446,7 @@ impl PayloadIdentifier {
             self.f_moment = Svf::hold(rho);
             self.started = true;
             self.since_start_s = 0.0;
+            self.unsettled_s = 0.0;
             return self.estimate();
         }
         if (self.zoh.dt - dt).abs() > 1e-9 {
@@ -448,7 +482,11 @@ impl PayloadIdentifier {
         ];
         let y = self.f_tau.x1 - p.roll_damping * self.f_theta_dot.x1 - p.p0.dot(&phi);
         let psi = p.z * p.z * (phi[0] + phi[2]) + p.z * phi[1];
-        if self.since_start_s < 6.0 / p.a {
+        // The filters' start, or an irregular step, still in their states: the samples do
+        // not fit (27) yet (the step's own dt is in the states from this sample on).
+        let unsettled = self.unsettled_s > 0.0;
+        self.unsettled_s -= dt;
+        if self.since_start_s < 6.0 / p.a || unsettled {
             return self.estimate();
         }
         let lambda = (-dt / p.forgetting_time).exp();

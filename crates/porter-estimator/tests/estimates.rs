@@ -329,3 +329,32 @@ fn roll_sinusoid() {
     // q_y: θ̈'s 9.4 ms delay at 1.5 Hz is 5.1° of an 8.9 rad/s² swing: ±0.78 rad/s², ±15 mm.
     assert!(q.max < 0.025, "{q:?}");
 }
+
+/// The identifier is told which steps were irregular: a SYNC 1.5 ms late makes two (its own
+/// interval 1.375 periods, the next 0.625), a lost frame one (2 periods); SYNCs on their period
+/// (the quantised, jittered frames of the shipped sensors) none.
+#[test]
+fn the_identifier_is_told_of_irregular_sync_intervals() {
+    let cfg = config();
+    let mut synth = Synth::new(&cfg, 7);
+    let mut est = porter_estimator::Estimator::new(&cfg);
+    let dt = synth.period_s();
+    let motion = |t: f64| Truth::at(t).with_roll_sine(0.02, 1.0);
+    for k in 0..600u64 {
+        if k == 400 {
+            continue; // lost
+        }
+        let mut frame = synth.frame(k, &motion(k as f64 * dt));
+        if k == 300 {
+            frame.sync_stamp_ns += 1_500_000;
+        }
+        est.update(&frame);
+        let want = match k {
+            0..300 => 0,
+            300 => 1,
+            301..401 => 2,
+            _ => 3,
+        };
+        assert_eq!(est.payload().irregular_steps(), want, "frame {k}");
+    }
+}

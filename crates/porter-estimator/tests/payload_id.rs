@@ -405,6 +405,44 @@ fn non_finite_input_is_ignored() {
     assert_eq!(id.ignored(), 4);
 }
 
+/// An irregular step (a late SYNC, a lost frame) holds the fit for the filters' settling time
+/// 6/a = 0.191 s (a = 2π · 5 Hz) from that step on, then it updates again; counted.
+#[test]
+fn an_irregular_step_holds_the_fit_while_the_filters_settle() {
+    let c = cfg();
+    let z = c.payload.basket_height;
+    let m = Motion::wiggle(1.0);
+    let mut id = PayloadIdentifier::from_config(&c);
+    let (before, _) = run(&c, &mut id, (10.0, z), &m, (0.0, 0.5), None, 0.05);
+    assert!(before.informative_updates > 0, "{before:?}");
+    let settle = 6.0 / (TAU * c.payload.identifier.filter_cutoff_hz);
+    assert!((settle - 0.190986).abs() < 1e-6, "{settle}");
+    id.irregular_step();
+    assert_eq!(id.irregular_steps(), 1);
+    let mut held_until = None;
+    for k in 0..200 {
+        let t = 0.5 + k as f64 * DT;
+        let e = id.update(DT, &m.sample(t, tau(&c, 10.0, z, &m, t)));
+        let since = (k + 1) as f64 * DT;
+        if e.informative_updates == before.informative_updates {
+            held_until = Some(since);
+        } else if held_until.is_none() {
+            panic!("updated at once after the irregular step: {e:?}");
+        }
+    }
+    // The samples over (0, 6/a] after it are held (the one whose time reaches it included),
+    // the next ones update (the wiggle excites most of them).
+    let held = held_until.unwrap();
+    println!("irregular step: held {held:.3} s (6/a = {settle:.4} s)");
+    assert!(held >= settle && held < settle + 10.0 * DT, "{held}");
+    assert!(id.estimate().informative_updates > before.informative_updates + 100);
+    assert!(
+        (id.estimate().mass - 10.0).abs() < 0.02,
+        "{:?}",
+        id.estimate()
+    );
+}
+
 /// The bag 0.10 m higher than the basket the identifier assumes: the one-parameter fit makes
 /// the configured height's bag produce the same torque for the motion it saw, so the mass is
 /// over-estimated by the ratio of the regressors, here (z'² ω₀² + z' g) / (z² ω₀² + z g) at the

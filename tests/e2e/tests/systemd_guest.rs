@@ -480,12 +480,26 @@ fn porter_under_systemd() {
     );
     std::thread::sleep(Duration::from_secs(3));
     let s = status_json(false);
-    assert_eq!(safety_level(&s), "ok", "{s:#}");
+    // The cause first: CI shows a failure's first and last lines only, and the whole JSON
+    // (processes, topics) would push the safety section out of them.
+    assert_eq!(
+        safety_level(&s),
+        "ok",
+        "safety {:#}\ntransitions since the start: {:?}\n{}",
+        s["values"]["safety"],
+        all_transitions(start_s),
+        dump_state()
+    );
     let v = &s["values"];
     assert_eq!(v["estimate_valid"], Value::Bool(true), "{v:#}");
     let q_y = v["q_y"].as_f64().unwrap();
     let q_y_max = v["q_y_max"].as_f64().unwrap();
-    assert!(q_y.abs() < 0.5 * q_y_max, "standing still, |q_y| {q_y} m");
+    assert!(
+        q_y.abs() < 0.5 * q_y_max,
+        "standing still, |q_y| {q_y} m; payload {:#}\nmpc {:#}",
+        v["payload"],
+        v["mpc"]
+    );
     let drives = v["canio"]["drives"].as_array().unwrap();
     for d in &drives[..3] {
         assert!(
