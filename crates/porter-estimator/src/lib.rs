@@ -177,6 +177,12 @@ pub enum EstimatorEvent {
         sensor_seq: u64,
         lost: u32,
     },
+    /// The bag identifier was held by irregular SYNC steps (`irregular_steps` since the last
+    /// such event; at most one per second of frame time): it needs samples on the period.
+    IdentifierHeld {
+        irregular_steps: u64,
+        sensor_seq: u64,
+    },
 }
 
 /// The events not popped yet, one slot per kind (no allocation).
@@ -185,6 +191,7 @@ struct PendingEvents {
     reset: Option<(ResetReason, u64)>,
     settled: Option<(u64, bool, u32)>,
     validity: Option<(bool, u64, u32)>,
+    held: Option<(u64, u64)>,
 }
 
 /// Logs an [`EstimatorEvent`] as the estimator process does. A validity change is DEBUG: a
@@ -221,6 +228,15 @@ pub fn log_event(e: &EstimatorEvent) {
             sensor_seq,
             lost = %format_args!("{lost:#04x}"),
             "estimate not valid"
+        ),
+        EstimatorEvent::IdentifierHeld {
+            irregular_steps,
+            sensor_seq,
+        } => tracing::warn!(
+            irregular_steps,
+            sensor_seq,
+            "bag identification held: SYNC steps off their period by more than a quarter of \
+             it (the identifier needs regular samples; logged at most once a second)"
         ),
     }
 }
@@ -407,6 +423,9 @@ pub struct Estimator {
     /// That step was one SYNC period within [`payload::MAX_JITTER_PERIODS`] (a step that
     /// spans frames the identifier did not see is not).
     payload_regular: bool,
+    /// The identifier's irregular steps at the last [`EstimatorEvent::IdentifierHeld`], and
+    /// that event's frame stamp [ns].
+    held_reported: (u64, Option<u64>),
     /// This frame's v, ω before the odometry low-pass: the identifier filters every signal of
     /// (27) alike, and the low-pass's lag (5 ms at 30 Hz) would be a lag of v ω alone.
     raw_v_omega: (f64, f64),
@@ -464,6 +483,7 @@ impl Estimator {
             identifier: payload::PayloadIdentifier::new(params.payload),
             payload_dt: 0.0,
             payload_regular: true,
+            held_reported: (0, None),
             raw_v_omega: (0.0, 0.0),
         }
     }
@@ -510,7 +530,8 @@ impl Estimator {
     }
 
     /// One sensor frame in, one estimate out. See the crate docs. Its transitions (a reset, the
-    /// filters settled, the estimate's validity) wait in [`Estimator::pop_event`].
+    /// filters settled, the estimate's validity, the bag identifier held) wait in
+    /// [`Estimator::pop_event`].
     pub fn update(&mut self, frame: &SensorFrame) -> StateEstimate {
         let resets = self.resets;
         let e = self.estimate(frame);
@@ -532,7 +553,8 @@ impl Estimator {
         e
     }
 
-    /// The next transition since the last pop (a reset, then the settling, then validity).
+    /// The next transition since the last pop (a reset, then the settling, then validity, then
+    /// the identifier held).
     pub fn pop_event(&mut self) -> Option<EstimatorEvent> {
         let ev = &mut self.events;
         if let Some((reason, sensor_seq)) = ev.reset.take() {
@@ -545,13 +567,19 @@ impl Estimator {
                 validity,
             });
         }
-        ev.validity
-            .take()
-            .map(|(valid, sensor_seq, lost)| EstimatorEvent::Validity {
+        if let Some((valid, sensor_seq, lost)) = ev.validity.take() {
+            return Some(EstimatorEvent::Validity {
                 valid,
                 sensor_seq,
                 lost,
-            })
+            });
+        }
+        ev.held.take().map(
+            |(irregular_steps, sensor_seq)| EstimatorEvent::IdentifierHeld {
+                irregular_steps,
+                sensor_seq,
+            },
+        )
     }
 
     fn estimate(&mut self, frame: &SensorFrame) -> StateEstimate {
@@ -800,6 +828,13 @@ impl Estimator {
             let dt = core::mem::take(&mut self.payload_dt);
             if !self.payload_regular {
                 self.identifier.irregular_step();
+                let (reported, at) = self.held_reported;
+                let stamp = frame.sync_stamp_ns;
+                let n = self.identifier.irregular_steps();
+                if n > reported && at.is_none_or(|t| stamp.saturating_sub(t) >= 1_000_000_000) {
+                    self.events.held = Some((n - reported, frame.header.seq));
+                    self.held_reported = (n, Some(stamp));
+                }
             }
             self.identifier.update(dt, &s)
         } else {

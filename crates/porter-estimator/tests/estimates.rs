@@ -331,30 +331,46 @@ fn roll_sinusoid() {
 }
 
 /// The identifier is told which steps were irregular: a SYNC 1.5 ms late makes two (its own
-/// interval 1.375 periods, the next 0.625), a lost frame one (2 periods); SYNCs on their period
-/// (the quantised, jittered frames of the shipped sensors) none.
+/// interval off by 1.5 ms, the next), a lost frame one (2 periods); SYNCs on their period
+/// (the quantised, jittered frames of the shipped sensors) none. Logged at most once a second
+/// of frame time, with the irregular steps since the last line.
 #[test]
 fn the_identifier_is_told_of_irregular_sync_intervals() {
+    use porter_estimator::EstimatorEvent;
     let cfg = config();
     let mut synth = Synth::new(&cfg, 7);
     let mut est = porter_estimator::Estimator::new(&cfg);
     let dt = synth.period_s();
     let motion = |t: f64| Truth::at(t).with_roll_sine(0.02, 1.0);
-    for k in 0..600u64 {
-        if k == 400 {
-            continue; // lost
+    let second = (1.0 / dt).round() as u64;
+    let (late_1, lost, late_2) = (300, 400, 300 + 2 * second);
+    let mut held = Vec::new();
+    for k in 0..late_2 + 100 {
+        if k == lost {
+            continue;
         }
         let mut frame = synth.frame(k, &motion(k as f64 * dt));
-        if k == 300 {
+        if k == late_1 || k == late_2 {
             frame.sync_stamp_ns += 1_500_000;
         }
         est.update(&frame);
+        while let Some(e) = est.pop_event() {
+            if let EstimatorEvent::IdentifierHeld {
+                irregular_steps, ..
+            } = e
+            {
+                held.push((k, irregular_steps));
+            }
+        }
         let want = match k {
-            0..300 => 0,
-            300 => 1,
-            301..401 => 2,
-            _ => 3,
+            _ if k < late_1 => 0,
+            _ if k == late_1 => 1,
+            _ if k <= lost => 2,
+            _ if k < late_2 => 3,
+            _ if k == late_2 => 4,
+            _ => 5,
         };
         assert_eq!(est.payload().irregular_steps(), want, "frame {k}");
     }
+    assert_eq!(held, [(late_1, 1), (late_2, 3)]);
 }
