@@ -323,6 +323,14 @@ fn porter_under_systemd() {
     let mut edits: Vec<(&str, &str)> = GUEST_RATES.to_vec();
     edits.extend(GUEST_STALLS);
     edits.push(("interface", "\"vcan0\""));
+    // The robust payload design: no roll wiggle. This guest's speed is the host's load; on a
+    // slow host the stack ran at 57-78 % of its rates, SYNC intervals 1-38 ms for 4, the roll
+    // loop chattering at the posture torque's limit (recorded, docs/payload.md), and every
+    // standing failure measured came during the adaptive design's wiggle (OK + 0.8-3 s;
+    // |q_y| 0.098 and 0.22 m, one fall), which repeats while the identifier, held by those
+    // steps, is never confident. The identification and the wiggle are the vcan suite's, on
+    // the instruction-count rig, whose SYNCs are on their period (live baggage).
+    edits.push(("design", "\"robust\""));
     // Real-time priorities for the whole stack starve an emulated guest's SCHED_OTHER side
     // (systemd, journald, the simulated drives, this test): as in the rest of the suite they
     // are off, except canio's, which shows the units grant SCHED_FIFO without capabilities.
