@@ -44,7 +44,8 @@
 //!   estimated θ, θ̇, the unfiltered odometry's v, ω and the measured τ of every frame whose roll, odometry and torque
 //!   groups are valid (restarted with the filters). `payload_mass` / `payload_std` are its
 //!   estimate; `estimate_valid::PAYLOAD_MASS` is set when it is confident, `payload_status`
-//!   says which (identifying, confident, or a fault: implausible, diverging);
+//!   says which (identifying, confident, held by irregular steps, or a fault: implausible,
+//!   diverging);
 //!   `payload_moment` / `payload_moment_std` its lateral moment m d, `PAYLOAD_MOMENT` set once
 //!   identified. The measured ZMP (3) (with the bag's offset μ / m once both are known)
 //!   uses the upper body with the bag once confident, the empty one until then.

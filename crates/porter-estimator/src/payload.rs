@@ -33,7 +33,9 @@
 //!   a step whose SYNC interval is off the control period by more than [`MAX_JITTER_PERIODS`]
 //!   (a late SYNC, a lost frame) breaks that: the samples do not fit (27) until the filters
 //!   have forgotten it (6/a), and nothing updates meanwhile ([`irregular_step`]
-//!   (PayloadIdentifier::irregular_step), counted). Measured in the CPU-starved emulated guest
+//!   (PayloadIdentifier::irregular_step), counted); for [`HELD_FOR_S`] after one the status
+//!   is held (not confident: the MPC plans robust and starts no wiggle, which could not
+//!   inform the estimate). Measured in the CPU-starved emulated guest
 //!   (SYNC intervals 1–38 ms for 4, the roll loop chattering at the torque limit): an empty
 //!   robot read −1.9 ± 0.2 kg, implausible, and a lateral moment of 0.23 kg·m standing.
 //! - **Least squares.** Scalar RLS with exponential forgetting λ = exp(−dt / `forgetting_time`)
@@ -104,6 +106,13 @@ pub const DIVERGE_WINDOW_S: f64 = 2.0;
 /// irregular (see the module docs). On the robot and on the instruction-count rig the SYNC
 /// stamps are on their period within 0.5 % (3.98–4.02 ms for 4 ms, measured).
 pub const MAX_JITTER_PERIODS: f64 = 0.25;
+
+/// After an irregular step the estimate is reported held ([`PayloadStatus::Held`]) this long
+/// [s]: one period of the 1 Hz identification wiggle. In the CPU-starved emulated guest one
+/// step in two was irregular (2354 of 4791), each holding the fit for 6/a = 0.19 s: the
+/// identifier was held nearly all the time, and the wiggle the MPC ran for it, never informed,
+/// came back every 4 s (2 periods and as long a pause) on a roll loop already at its limit.
+pub const HELD_FOR_S: f64 = 1.0;
 
 /// What the identifier needs from the configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -197,11 +206,14 @@ pub struct PayloadEstimate {
     /// At least `min_updates` samples have updated μ since its last reset, the last at most
     /// `max_info_age` ago.
     pub moment_identified: bool,
+    /// An irregular step within the last [`HELD_FOR_S`]: updates are held.
+    pub held: bool,
 }
 
 impl PayloadEstimate {
     /// What StateEstimate carries of it: a fault first (diverging, then implausible), then
-    /// confident or still identifying.
+    /// confident (a confident estimate stays so while held, until `max_info_age`), held, or
+    /// still identifying.
     pub fn status(&self) -> PayloadStatus {
         if self.diverging {
             PayloadStatus::Diverging
@@ -209,6 +221,8 @@ impl PayloadEstimate {
             PayloadStatus::Implausible
         } else if self.confident {
             PayloadStatus::Confident
+        } else if self.held {
+            PayloadStatus::Held
         } else {
             PayloadStatus::Identifying
         }
@@ -276,6 +290,8 @@ pub struct PayloadIdentifier {
     since_start_s: f64,
     /// The filters still carry an irregular step for this long [s].
     unsettled_s: f64,
+    /// Time since the last irregular step [s].
+    since_irregular_s: f64,
     irregular: u64,
     mass: f64,
     var: f64,
@@ -320,6 +336,7 @@ impl PayloadIdentifier {
             started: false,
             since_start_s: 0.0,
             unsettled_s: 0.0,
+            since_irregular_s: f64::INFINITY,
             irregular: 0,
             mass: p.prior_mean,
             var: p.prior_std * p.prior_std,
@@ -405,6 +422,7 @@ impl PayloadIdentifier {
         }
         self.irregular += 1;
         self.unsettled_s = 6.0 / self.p.a;
+        self.since_irregular_s = 0.0;
     }
 
     /// Irregular steps so far.
@@ -462,6 +480,7 @@ impl PayloadIdentifier {
         self.clock_s += dt;
         self.info_age_s += dt;
         self.moment_age_s += dt;
+        self.since_irregular_s += dt;
 
         // Standing still long enough: the bag may change.
         if s.v.abs() < STILL_V && s.omega.abs() < STILL_OMEGA {
@@ -669,6 +688,7 @@ impl PayloadIdentifier {
             moment_std: self.moment_var.max(0.0).sqrt(),
             moment_identified: self.moment_updates >= p.min_updates
                 && self.moment_age_s <= p.max_info_age,
+            held: self.since_irregular_s < HELD_FOR_S,
         }
     }
 }

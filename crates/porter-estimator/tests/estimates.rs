@@ -7,7 +7,7 @@ mod common;
 use std::f64::consts::TAU;
 
 use common::{Sample, Synth, Truth, best_lag, config, errors, fit_sine, run};
-use porter_topics::estimate_valid;
+use porter_topics::{PayloadStatus, estimate_valid};
 
 /// Samples from `t0` on (all settled by then).
 fn from(samples: &[Sample], t0: f64) -> &[Sample] {
@@ -333,7 +333,8 @@ fn roll_sinusoid() {
 /// The identifier is told which steps were irregular: a SYNC 1.5 ms late makes two (its own
 /// interval off by 1.5 ms, the next), a lost frame one (2 periods); SYNCs on their period
 /// (the quantised, jittered frames of the shipped sensors) none. Logged at most once a second
-/// of frame time, with the irregular steps since the last line.
+/// of frame time, with the irregular steps since the last line; the status reads held (when
+/// not confident) for HELD_FOR_S after each.
 #[test]
 fn the_identifier_is_told_of_irregular_sync_intervals() {
     use porter_estimator::EstimatorEvent;
@@ -345,6 +346,7 @@ fn the_identifier_is_told_of_irregular_sync_intervals() {
     let second = (1.0 / dt).round() as u64;
     let (late_1, lost, late_2) = (300, 400, 300 + 2 * second);
     let mut held = Vec::new();
+    let mut statuses = Vec::new();
     for k in 0..late_2 + 100 {
         if k == lost {
             continue;
@@ -353,7 +355,8 @@ fn the_identifier_is_told_of_irregular_sync_intervals() {
         if k == late_1 || k == late_2 {
             frame.sync_stamp_ns += 1_500_000;
         }
-        est.update(&frame);
+        let out = est.update(&frame);
+        statuses.push((k, out.payload_status().unwrap()));
         while let Some(e) = est.pop_event() {
             if let EstimatorEvent::IdentifierHeld {
                 irregular_steps, ..
@@ -373,4 +376,37 @@ fn the_identifier_is_told_of_irregular_sync_intervals() {
         assert_eq!(est.payload().irregular_steps(), want, "frame {k}");
     }
     assert_eq!(held, [(late_1, 1), (late_2, 3)]);
+    // The published status: held (unless confident) for HELD_FOR_S after each irregular step
+    // (the last of the burst: the step after the lost frame), never before the first or in
+    // the regular second before the next.
+    let held_frames = (porter_estimator::payload::HELD_FOR_S / dt).round() as u64;
+    let held_at = |k: u64| {
+        statuses
+            .iter()
+            .find(|(j, _)| *j == k)
+            .map(|(_, s)| *s == PayloadStatus::Held)
+            .unwrap()
+    };
+    // At late_1 the bag is not identified (forgotten standing still at that frame); by late_2
+    // it is again, and a confident estimate stays confident while held.
+    assert!(held_at(late_1), "{statuses:?}");
+    for &(k, s) in &statuses {
+        // Held from the step after the lost frame (k = lost + 1) until HELD_FOR_S later: the
+        // last frame or two at that edge go either way by the sum of the steps' rounding.
+        let window = (late_1..lost + held_frames - 1).contains(&k) || k >= late_2;
+        let edge = (lost + held_frames - 1..=lost + held_frames).contains(&k);
+        match s {
+            PayloadStatus::Held => assert!(window || edge, "frame {k}: held"),
+            PayloadStatus::Confident => {}
+            other => assert!(!window, "frame {k}: {other}"),
+        }
+    }
+    let count = |s| statuses.iter().filter(|(_, x)| *x == s).count();
+    println!(
+        "statuses: {} identifying, {} held, {} confident of {} frames",
+        count(PayloadStatus::Identifying),
+        count(PayloadStatus::Held),
+        count(PayloadStatus::Confident),
+        statuses.len()
+    );
 }

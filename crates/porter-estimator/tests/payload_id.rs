@@ -7,7 +7,7 @@ use std::path::Path;
 
 use porter_config::Config;
 use porter_estimator::payload::{
-    DIVERGE_CHANGES, DIVERGE_WINDOW_S, PayloadEstimate, PayloadIdentifier, RollSample,
+    DIVERGE_CHANGES, DIVERGE_WINDOW_S, HELD_FOR_S, PayloadEstimate, PayloadIdentifier, RollSample,
 };
 use porter_model::RollParameters;
 use porter_topics::PayloadStatus;
@@ -406,7 +406,8 @@ fn non_finite_input_is_ignored() {
 }
 
 /// An irregular step (a late SYNC, a lost frame) holds the fit for the filters' settling time
-/// 6/a = 0.191 s (a = 2π · 5 Hz) from that step on, then it updates again; counted.
+/// 6/a = 0.191 s (a = 2π · 5 Hz) from that step on, then it updates again; counted. The
+/// estimate is reported held for HELD_FOR_S = 1 s after it (status held until confident).
 #[test]
 fn an_irregular_step_holds_the_fit_while_the_filters_settle() {
     let c = cfg();
@@ -420,10 +421,23 @@ fn an_irregular_step_holds_the_fit_while_the_filters_settle() {
     id.irregular_step();
     assert_eq!(id.irregular_steps(), 1);
     let mut held_until = None;
-    for k in 0..200 {
+    let mut reported_held = None;
+    let mut statuses = std::collections::BTreeSet::new();
+    for k in 0..600 {
         let t = 0.5 + k as f64 * DT;
         let e = id.update(DT, &m.sample(t, tau(&c, 10.0, z, &m, t)));
         let since = (k + 1) as f64 * DT;
+        // Reported held for HELD_FOR_S (a confident estimate stays confident).
+        if e.held {
+            reported_held = Some(since);
+        }
+        let want = match (e.confident, e.held) {
+            (true, _) => PayloadStatus::Confident,
+            (false, true) => PayloadStatus::Held,
+            (false, false) => PayloadStatus::Identifying,
+        };
+        assert_eq!(e.status(), want, "{since} s: {e:?}");
+        statuses.insert(e.status().name());
         if e.informative_updates == before.informative_updates {
             held_until = Some(since);
         } else if held_until.is_none() {
@@ -435,6 +449,23 @@ fn an_irregular_step_holds_the_fit_while_the_filters_settle() {
     let held = held_until.unwrap();
     println!("irregular step: held {held:.3} s (6/a = {settle:.4} s)");
     assert!(held >= settle && held < settle + 10.0 * DT, "{held}");
+    let reported = reported_held.unwrap();
+    println!("reported held {reported:.3} s (HELD_FOR_S {HELD_FOR_S} s), statuses {statuses:?}");
+    assert!(
+        (HELD_FOR_S - 1.5 * DT..HELD_FOR_S).contains(&reported),
+        "{reported}"
+    );
+    assert_eq!(statuses.into_iter().collect::<Vec<_>>(), ["confident"]);
+    // Not yet confident (0.3 s of the wiggle: fewer than min_updates informative samples):
+    // held, then identifying again.
+    let mut young = PayloadIdentifier::from_config(&c);
+    let (e, _) = run(&c, &mut young, (10.0, z), &m, (0.0, 0.3), None, 0.05);
+    assert!(!e.confident && e.informative_updates > 0, "{e:?}");
+    assert_eq!(e.status(), PayloadStatus::Identifying);
+    young.irregular_step();
+    let t = 0.3 + DT;
+    let e = young.update(DT, &m.sample(t, tau(&c, 10.0, z, &m, t)));
+    assert_eq!(e.status(), PayloadStatus::Held, "{e:?}");
     assert!(id.estimate().informative_updates > before.informative_updates + 100);
     assert!(
         (id.estimate().mass - 10.0).abs() < 0.02,

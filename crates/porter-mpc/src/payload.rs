@@ -24,12 +24,13 @@
 //! periods: it ends at the end of a period once the estimate is confident, after `max_periods`
 //! at most (then a pause as long before the next), and at once when a turn is asked for. None
 //! starts while the estimator reports a fault of its estimate (`payload_status` implausible or
-//! diverging). Pure: time in, no clock.
+//! diverging) or holds its updates (held: irregular sample steps, which no wiggle can inform;
+//! a running one ends at its period's end, with its pause). Pure: time in, no clock.
 
 use core::f64::consts::TAU;
 
 use porter_config::{Config, PayloadDesign, Robot};
-use porter_topics::{PayloadPlan, StateEstimate, estimate_valid};
+use porter_topics::{PayloadPlan, PayloadStatus, StateEstimate, estimate_valid};
 
 /// A lateral moment within this many of its standard deviations of 0 is planned as 0.
 const MOMENT_SIGMAS: f64 = 3.0;
@@ -132,6 +133,11 @@ impl PayloadPlanner {
             .map(|e| e.payload_mass)
     }
 
+    /// The identifier's updates are held by irregular sample steps.
+    fn held(e: Option<&StateEstimate>) -> bool {
+        e.is_some_and(|e| e.payload_status() == Some(PayloadStatus::Held))
+    }
+
     /// One sample `dt` [s] after the last: moves the planned mass toward the design's target
     /// for the estimate `e` (None: no usable estimate).
     pub fn update(&mut self, dt: f64, e: Option<&StateEstimate>) {
@@ -180,7 +186,9 @@ impl PayloadPlanner {
             let elapsed = now_ns.saturating_sub(t0);
             let periods = elapsed / period_ns;
             let at_period_end = periods >= 1 && elapsed % period_ns < period_ns / 8;
-            let done = periods >= u64::from(self.max_periods) || (confident && at_period_end);
+            // Held (irregular sample steps): the rest of the wiggle cannot inform the estimate.
+            let done = periods >= u64::from(self.max_periods)
+                || ((confident || Self::held(e)) && at_period_end);
             if !straight || done {
                 self.wiggle_from_ns = None;
                 if !confident {
@@ -195,7 +203,11 @@ impl PayloadPlanner {
         // confident before the bag is forgotten, an implausible one is the data's, not the
         // wiggle's, to settle.
         let fault = e.is_some_and(|e| e.payload_status().is_some_and(|s| s.is_fault()));
-        let wanted = self.design == PayloadDesign::Adaptive && !confident && straight && !fault;
+        let wanted = self.design == PayloadDesign::Adaptive
+            && !confident
+            && straight
+            && !fault
+            && !Self::held(e);
         if wanted && e.is_some() && now_ns >= self.pause_until_ns {
             self.wiggle_from_ns = Some(now_ns);
             self.wiggles += 1;
@@ -303,8 +315,8 @@ mod tests {
     }
 
     /// The wiggle: A sin(2π f t) from its start while straight and not confident; at most
-    /// max_periods periods, then a pause as long; stopped at a period's end once confident;
-    /// at once by a turn.
+    /// max_periods periods, then a pause as long; stopped at a period's end once confident or
+    /// held; at once by a turn; none started on a faulty or held estimate.
     #[test]
     fn the_wiggle_runs_whole_periods_while_straight() {
         let c = cfg();
@@ -321,8 +333,9 @@ mod tests {
             "no estimate: nothing to learn from"
         );
         for s in [
-            porter_topics::PayloadStatus::Diverging,
-            porter_topics::PayloadStatus::Implausible,
+            PayloadStatus::Diverging,
+            PayloadStatus::Implausible,
+            PayloadStatus::Held,
         ] {
             let mut faulty = unsure;
             faulty.set_payload_status(s);
@@ -360,6 +373,17 @@ mod tests {
             }
         }
         assert_eq!(ended, Some(13), "the first sample past 1 s");
+        // Held by irregular steps: it ends at the end of the current period too, then pauses
+        // as long as it ran.
+        let mut held = unsure;
+        held.set_payload_status(PayloadStatus::Held);
+        let mut h = PayloadPlanner::new(&c);
+        assert!(h.wiggle(t0, 0.0, 0.0, Some(&unsure)).is_some());
+        let ended = (1..30u64).find(|&k| h.wiggle(t0 + k * ts_ns, 0.0, 0.0, Some(&held)).is_none());
+        assert_eq!(ended, Some(13), "the first sample past 1 s");
+        assert_eq!(h.wiggle(t0 + 25 * ts_ns, 0.0, 0.0, Some(&unsure)), None);
+        assert!(h.wiggle(t0 + 26 * ts_ns, 0.0, 0.0, Some(&unsure)).is_some());
+        assert_eq!(h.wiggles(), 2);
         // A turn ends it at once.
         let mut q = PayloadPlanner::new(&c);
         assert!(q.wiggle(t0, 0.0, 0.0, Some(&unsure)).is_some());

@@ -308,7 +308,7 @@ pub struct PayloadView {
     pub std: f64,
     /// Confident (`estimate_valid::PAYLOAD_MASS`): good to plan with.
     pub confident: bool,
-    /// The identifier's `payload_status` (identifying, confident, implausible, diverging;
+    /// The identifier's `payload_status` (identifying, confident, held, implausible, diverging;
     /// unknown in a recording made before it existed).
     pub status: &'static str,
     /// Implausible or diverging: the watchdog goes DEGRADED on it.

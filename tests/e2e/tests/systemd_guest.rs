@@ -323,14 +323,13 @@ fn porter_under_systemd() {
     let mut edits: Vec<(&str, &str)> = GUEST_RATES.to_vec();
     edits.extend(GUEST_STALLS);
     edits.push(("interface", "\"vcan0\""));
-    // The robust payload design: no roll wiggle. This guest's speed is the host's load; on a
-    // slow host the stack ran at 57-78 % of its rates, SYNC intervals 1-38 ms for 4, the roll
-    // loop chattering at the posture torque's limit (recorded, docs/payload.md), and every
-    // standing failure measured came during the adaptive design's wiggle (OK + 0.8-3 s;
-    // |q_y| 0.098 and 0.22 m, one fall), which repeats while the identifier, held by those
-    // steps, is never confident. The identification and the wiggle are the vcan suite's, on
-    // the instruction-count rig, whose SYNCs are on their period (live baggage).
-    edits.push(("design", "\"robust\""));
+    // The shipped adaptive payload design. This guest's speed is the host's load: on a slow
+    // host the stack ran at 57-78 % of its rates, SYNC intervals 1-38 ms for 4, and the
+    // identification wiggle, never informing an identifier held by those steps, repeated
+    // every 4 s on a roll loop at its torque limit (every standing failure measured came
+    // during it: |q_y| 0.098 and 0.22 m, one fall). The estimator now reports the estimate
+    // held for 1 s after an irregular step, and the MPC starts no wiggle on it
+    // (docs/payload.md).
     // Real-time priorities for the whole stack starve an emulated guest's SCHED_OTHER side
     // (systemd, journald, the simulated drives, this test): as in the rest of the suite they
     // are off, except canio's, which shows the units grant SCHED_FIFO without capabilities.
@@ -526,6 +525,12 @@ fn porter_under_systemd() {
         dump_state()
     );
     println!("measured: standing: q_y {:+.4} m (bound {q_y_max} m)", q_y);
+    // What the adaptive design did here: the held status (irregular SYNC steps) keeps the
+    // wiggle off; printed for the reader, the standing bound above is the check.
+    println!(
+        "measured: standing: payload {}, wiggle on: {}",
+        v["payload"], v["mpc"]["excitation"]
+    );
 
     // The package's iceoryx2 config for iceoryx2's own tools names the installed root: what
     // `porter-status iox2-config` prints on the robot for /etc/porter/porter.toml.

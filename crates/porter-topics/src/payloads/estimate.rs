@@ -20,6 +20,12 @@ code_enum! {
         /// The data keep failing to fit the estimate (repeated change resets): a fault
         /// (watchdog DEGRADED).
         Diverging = 4 => "diverging",
+        /// Not confident, and its updates held by irregular sample steps (late SYNCs, lost
+        /// frames: porter_estimator::payload::HELD_FOR_S): not a fault of the estimate, but
+        /// nothing can identify the bag meanwhile, so the MPC plans robust and starts no
+        /// identification wiggle. Added within StateEstimate v4 (same layout: a reader that
+        /// does not know the code reads it as unknown).
+        Held = 5 => "held",
     }
 }
 
