@@ -424,9 +424,8 @@ pub struct Estimator {
     /// That step was one SYNC period within [`payload::MAX_JITTER_PERIODS`] (a step that
     /// spans frames the identifier did not see is not).
     payload_regular: bool,
-    /// The identifier's irregular steps at the last [`EstimatorEvent::IdentifierHeld`], and
-    /// that event's frame stamp [ns].
-    held_reported: (u64, Option<u64>),
+    /// [`EstimatorEvent::IdentifierHeld`] at most once a second of frame time.
+    held_log: porter_proc::Throttle,
     /// This frame's v, ω before the odometry low-pass: the identifier filters every signal of
     /// (27) alike, and the low-pass's lag (5 ms at 30 Hz) would be a lag of v ω alone.
     raw_v_omega: (f64, f64),
@@ -484,7 +483,7 @@ impl Estimator {
             identifier: payload::PayloadIdentifier::new(params.payload),
             payload_dt: 0.0,
             payload_regular: true,
-            held_reported: (0, None),
+            held_log: porter_proc::Throttle::default(),
             raw_v_omega: (0.0, 0.0),
         }
     }
@@ -828,13 +827,14 @@ impl Estimator {
             };
             let dt = core::mem::take(&mut self.payload_dt);
             if !self.payload_regular {
+                let counted = self.identifier.irregular_steps();
                 self.identifier.irregular_step();
-                let (reported, at) = self.held_reported;
-                let stamp = frame.sync_stamp_ns;
-                let n = self.identifier.irregular_steps();
-                if n > reported && at.is_none_or(|t| stamp.saturating_sub(t) >= 1_000_000_000) {
-                    self.events.held = Some((n - reported, frame.header.seq));
-                    self.held_reported = (n, Some(stamp));
+                // Counted (the identifier has started), and the first line in a second: with
+                // the steps held back since the last one.
+                if self.identifier.irregular_steps() > counted
+                    && let Some(held_back) = self.held_log.hit(frame.sync_stamp_ns)
+                {
+                    self.events.held = Some((held_back + 1, frame.header.seq));
                 }
             }
             self.identifier.update(dt, &s)
