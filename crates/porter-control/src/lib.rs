@@ -807,6 +807,7 @@ impl Controller {
         let i = self.inputs;
         cmd.step_ns = step_ns;
         cmd.reference_seq = i.reference_seq;
+        cmd.pending_reference_seq = self.pending_reference.map_or(0, |(_, r)| r.header.seq);
         cmd.motion_seq = i.motion_seq;
         cmd.safety_seq = i.safety_seq;
         cmd.safety_rx_ns = i.safety_rx_ns;

@@ -40,6 +40,10 @@ struct Twist {
     mpc_publish_stall: Option<usize>,
     /// The motion layer publishes nothing from this many seconds into the run on.
     motion_stops_s: Option<f64>,
+    /// This MPC step (index) takes 0.1 ms: its reference reaches control before its plan's
+    /// start (the plan delay is the longest of the last steps', ~1.8 ms), with a control step
+    /// between, which holds it pending and previews its θ_ref.
+    quick_step: Option<usize>,
 }
 
 struct Publisher {
@@ -84,6 +88,8 @@ struct Run {
     references: usize,
     /// The references as published.
     refs: Vec<MpcReference>,
+    /// The commands' `pending_reference_seq`, where set.
+    pending_named: Vec<u64>,
     upright: bool,
 }
 
@@ -156,6 +162,7 @@ fn live_run(twist: Twist) -> Run {
     let mut mpc_motion = 0;
     let mut applied = PlantTorques::default();
     let (mut commands, mut enabled) = (0, 0);
+    let mut pending_named = Vec::new();
 
     while let Some(Reverse((now, ev))) = queue.pop() {
         match ev {
@@ -240,6 +247,9 @@ fn live_run(twist: Twist) -> Run {
                     write(&mut rec, p_cmd.topic, json.to_string(), &cmd.header);
                     commands += 1;
                     enabled += usize::from(cmd.is_enabled());
+                    if cmd.pending_reference_seq != 0 {
+                        pending_named.push(cmd.pending_reference_seq);
+                    }
                 }
             }
             Event::MpcTick(_) => {
@@ -256,7 +266,11 @@ fn live_run(twist: Twist) -> Run {
                 }
                 let t0 = now + 5_000;
                 let mut r = mpc.step(t0);
-                r.step_time_ns = 1_500_000 + (references.len() as u64 * 7_919) % 300_000;
+                r.step_time_ns = if twist.quick_step == Some(references.len()) {
+                    100_000
+                } else {
+                    1_500_000 + (references.len() as u64 * 7_919) % 300_000
+                };
                 let stall = if twist.mpc_publish_stall == Some(references.len()) {
                     50_000_000
                 } else {
@@ -316,6 +330,7 @@ fn live_run(twist: Twist) -> Run {
         enabled,
         references: references.len(),
         refs: references,
+        pending_named,
         upright: plant.tipped().is_none(),
     }
 }
@@ -390,6 +405,30 @@ fn a_reference_handed_over_late_replays_identically_by_the_seq_the_command_names
     // The other processes did not see it.
     let est = r.process("estimator").unwrap();
     assert_eq!(est.identical, est.recorded);
+}
+
+#[test]
+fn a_reference_received_before_its_start_replays_identically_by_the_pending_seq() {
+    // Reference 25 (in the turn: θ_ref moves) is published 0.1 ms after its sample, its plan
+    // starts ~1.8 ms after it, and control steps 0.215 ms after it: that step holds it
+    // pending and previews its θ_ref over the actuation delay. Its command names the applied
+    // reference (24) and the pending one (25); without the latter the replay previews 24's.
+    let run = live_run(Twist {
+        quick_step: Some(25),
+        ..Twist::default()
+    });
+    let seq = run.refs[25].header.seq;
+    assert!(
+        run.refs[25].plan_delay_ns > 1_000_000,
+        "{}",
+        run.refs[25].plan_delay_ns
+    );
+    assert_eq!(run.pending_named, vec![seq], "no step held it pending");
+    let r = replayed(&run);
+    let ctl = r.process("control").unwrap();
+    assert_eq!(ctl.compared, ctl.recorded);
+    assert_eq!(ctl.differing, 0, "{:#?}", ctl.first_difference);
+    assert_eq!(ctl.identical, ctl.compared, "{ctl:#?}");
 }
 
 #[test]

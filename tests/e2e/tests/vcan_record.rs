@@ -429,7 +429,7 @@ fn vcan_record_a_live_turn_and_replay_it_through_the_libraries() {
         }
     }
 
-    // Control: every command names every input of its step (ActuatorCommand v2), so without
+    // Control: every command names every input of its step (ActuatorCommand v3), so without
     // one the recorder missed every compared command is reproduced bit for bit.
     let ctl = process("control");
     let compared = count(ctl, "compared");

@@ -13,7 +13,9 @@
 //! benchmark's process to the state of a robot driving straight (unmeasured), the part after
 //! it, the turn's transient, is measured. Regenerate with
 //! `cargo run --release -p porter-perf -- fixture` (only when the inputs must change: the
-//! baselines were measured on these).
+//! baselines were measured on these). The actuator commands were recorded as
+//! `ActuatorCommand` v2; v3's `pending_reference_seq` was added to them as 0 (none named),
+//! which no benchmark reads, rather than re-recording inputs the baselines were measured on.
 
 use std::path::{Path, PathBuf};
 

@@ -1,7 +1,8 @@
 //! Control's replay: each recorded command names every input of its step (`ActuatorCommand`):
 //! the estimate it answers (`sensor_seq`, `sensor_stamp_ns`), the last MPC reference, motion
 //! command and safety state control had applied (`reference_seq`, `motion_seq`,
-//! `safety_seq`), that safety state's arrival (`safety_rx_ns`) and the step's time
+//! `safety_seq`), the reference it held pending (`pending_reference_seq`: received, its plan
+//! not started, previewed), that safety state's arrival (`safety_rx_ns`) and the step's time
 //! (`step_ns`). The replay applies each input topic's recorded samples in order up to the one
 //! named, then `Controller::step(step_ns, estimate)`: bit-identical, or a bug, or an input the
 //! recorder missed. The shutdown command (`step_ns` 0: no step) is `final_command`.
@@ -112,9 +113,16 @@ pub(super) fn replay(
         } else {
             c.step_ns
         };
+        // A pending reference is the one received after the applied one: feeding up to it
+        // leaves it pending in the replay too (on_reference by its stamp, before its start).
+        let reference_seq = if c.pending_reference_seq != 0 {
+            c.pending_reference_seq
+        } else {
+            c.reference_seq
+        };
         let mut complete = references.up_to(
             &s.references.typed,
-            c.reference_seq,
+            reference_seq,
             t,
             |r| &r.header,
             |r, _| ctl.on_reference(r.header.stamp_ns, r),

@@ -9,17 +9,19 @@ use crate::{Header, impl_payload};
 /// canio sends the latest one every SYNC cycle; when it is older than canio's limit, has
 /// `header.valid` = 0 or `enable` = 0, canio quick-stops the drives on its own.
 ///
-/// Layout: 112 bytes, align 8.
+/// Layout: 120 bytes, align 8.
 ///
 /// It names every input of its step (as `MpcReference` does): the estimate by its sensor
 /// frame, the latest MPC reference, motion command and safety state control had applied by
-/// their `header.seq`, the safety state's arrival and the step's own time, so that a replay
-/// (porter-record) feeds the controller exactly what the process had.
+/// their `header.seq`, the reference it held pending (received, its plan not started yet:
+/// control previews its θ_ref over the actuation delay), the safety state's arrival and the
+/// step's own time, so that a replay (porter-record) feeds the controller exactly what the
+/// process had.
 #[derive(
     Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize,
 )]
 #[repr(C)]
-#[type_name("porter::ActuatorCommand::v2")]
+#[type_name("porter::ActuatorCommand::v3")]
 pub struct ActuatorCommand {
     /// Header.
     pub header: Header,
@@ -38,6 +40,11 @@ pub struct ActuatorCommand {
     pub step_ns: u64,
     /// `header.seq` of the last MPC reference control had applied (0: none yet).
     pub reference_seq: u64,
+    /// `header.seq` of the MPC reference control held pending at this step: received before
+    /// its plan's start (`sample_ns + plan_delay_ns`), applied then, its θ_ref previewed over
+    /// the actuation delay meanwhile (0: none). Always the one received after
+    /// `reference_seq`'s (v3).
+    pub pending_reference_seq: u64,
     /// `header.seq` of the last motion command control had applied (0: none yet).
     pub motion_seq: u64,
     /// `header.seq` of the last safety state control had applied (0: none yet).
@@ -53,7 +60,7 @@ pub struct ActuatorCommand {
     #[serde(skip)]
     pub _reserved: [u8; 3],
 }
-impl_payload!(ActuatorCommand, "porter::ActuatorCommand::v2");
+impl_payload!(ActuatorCommand, "porter::ActuatorCommand::v3");
 
 impl ActuatorCommand {
     /// `enable` as a bool.

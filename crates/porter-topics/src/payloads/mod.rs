@@ -77,7 +77,7 @@ mod tests {
         assert_eq!(size_of::<BusCounters>(), 96);
         check::<SensorFrame>(192);
         check::<DriveStatus>(256);
-        check::<ActuatorCommand>(112);
+        check::<ActuatorCommand>(120);
         check::<StateEstimate>(160);
         check::<MpcReference>(160);
         check::<MotionCommand>(40);
