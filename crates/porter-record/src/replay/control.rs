@@ -74,8 +74,8 @@ pub(super) fn replay(
     ];
     rep.nondeterminism = vec![
         "none known within a run: each command names every input of its step (the estimate, \
-         the last reference, motion command and safety state applied, the safety state's \
-         arrival, the step's time). A difference is a bug, or an input the recorder missed \
+         the last reference, motion command and safety state applied, the reference pending, \
+         the safety state's arrival, the step's time). A difference is a bug, or an input the recorder missed \
          (not_replayed)",
         "estimates before the first command are not replayed: control publishes nothing until \
          its first enabled command (Controller::step, which the replay steps too), and a \

@@ -14,8 +14,9 @@
 //!   (`sample_ns`) and the step's duration (`step_time_ns`).
 //! - **control** ([`control`]): each command names the estimate it answers (`sensor_seq`,
 //!   `sensor_stamp_ns`), the last reference, motion command and safety state applied
-//!   (`reference_seq`, `motion_seq`, `safety_seq`), the safety state's arrival
-//!   (`safety_rx_ns`) and the step's time (`step_ns`).
+//!   (`reference_seq`, `motion_seq`, `safety_seq`), the reference held pending
+//!   (`pending_reference_seq`), the safety state's arrival (`safety_rx_ns`) and the step's time
+//!   (`step_ns`).
 //!
 //! Within a run that starts in the recording each replay is bit-identical, or a bug, or an
 //! input the recorder missed (`not_replayed`). The recording's messages stay in memory (their
