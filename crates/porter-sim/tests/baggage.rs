@@ -302,7 +302,9 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
          +5 cm (ω then rises at ~11 rad/s²), and each rad/s of the lag weighs h M v (20.7 \
          N·m per rad/s with 15 kg) in (27). The feed-forward's share of that lag reads −5.8 / \
          −6.3 / −10.5 N·m at the peaks (10 kg +5, 15 kg +2, +5 cm), and the PD makes up \
-         what the plan did not count on: τ_fb −1.36 / −1.27 / −2.70 N·m",
+         what the plan did not count on: τ_fb −1.36 / −1.27 / −2.70 N·m. Measured and not \
+         taken (docs/payload.md): the yaw loop's fitted dead time in the plan, a bound on each \
+         ω_ref step, both yaw responses at once; none holds all three cases",
         &format!("{measured} (bound 12.06)"),
     );
 }
