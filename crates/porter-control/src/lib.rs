@@ -387,6 +387,8 @@ pub struct Terms {
     /// Roll feed-forward (inverse (27)) and feedback parts [N·m], before the clamp.
     pub tau_ff: f64,
     pub tau_fb: f64,
+    /// The ω the feed-forward takes: its preview of ω where the torque acts [rad/s].
+    pub omega_ff: f64,
     pub speed_integral: f64,
     pub yaw_integral: f64,
 }
@@ -1087,6 +1089,7 @@ impl Controller {
             tau_diff,
             tau_ff,
             tau_fb,
+            omega_ff: omega_a,
             speed_integral: self.speed_integral,
             yaw_integral: self.yaw_integral,
         };

@@ -51,6 +51,7 @@ fn the_feed_forward_is_27_where_the_torque_acts() {
     let l = 2.0 * period;
     let horizon = l + 1.0 / (std::f64::consts::TAU * cfg.estimator.odometry_cutoff_hz);
     let omega = omega_ref + (e.omega - omega_ref) * (-horizon / c.yaw_time_constant).exp();
+    assert_eq!(t.omega_ff, omega);
     let theta = e.theta + l * e.theta_dot;
     let body = ctl.planned_robot();
     let expected = tau_nonlinear(body, e.v, omega, theta, ahead[0]);

@@ -480,15 +480,16 @@ pub fn payload_report(
 }
 
 /// Writes control's side of every period of `run` to `path`: its source, references, the
-/// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, and the
-/// plant's true ω, θ, q_y and τ.
+/// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, the ω
+/// its feed-forward took (previewed to where the torque acts), and the plant's true ω, θ, q_y
+/// and τ.
 pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
     let mut text = String::from(
-        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta\n",
+        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta,omega_ff\n",
     );
     for (o, c) in run.observations.iter().zip(&run.control) {
         text += &format!(
-            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
             o.t,
             c.source.name(),
             c.omega_ref,
@@ -500,7 +501,8 @@ pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
             c.tau_ff,
             c.tau_fb,
             c.theta_d,
-            o.truth.theta
+            o.truth.theta,
+            c.omega_ff
         );
     }
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
@@ -508,7 +510,7 @@ pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
 
 /// Writes `degraded_samples.csv`, `degraded_fine.csv`, `degraded.png` (the figures' columns and
 /// panels; ω_ref, θ_ref are control's), `degraded_whole.csv` (the whole run),
-/// `degraded_control.csv` (control's source and references every period) and `degraded.json`.
+/// `degraded_control.csv` (control's side every period: [`write_control_csv`]) and `degraded.json`.
 pub fn write_degraded(cfg: &Config, d: &DegradedRun, dir: &Path) -> anyhow::Result<()> {
     let tr = &d.run.trajectory;
     let name = DEGRADED_NAME;

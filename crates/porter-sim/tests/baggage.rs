@@ -304,7 +304,10 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
          −6.3 / −10.5 N·m at the peaks (10 kg +5, 15 kg +2, +5 cm), and the PD makes up \
          what the plan did not count on: τ_fb −1.36 / −1.27 / −2.70 N·m. Measured and not \
          taken (docs/payload.md): the yaw loop's fitted dead time in the plan, a bound on each \
-         ω_ref step, both yaw responses at once; none holds all three cases",
+         ω_ref step, both yaw responses at once, more constraint points, a feed-forward ω \
+         previewed on the torques acting then; none holds all three cases (15 kg +5 cm has \
+         two causes of its own: the counter-steer saturating a wheel, and the speed loop's \
+         ringing with the bag in the steady turn)",
         &format!("{measured} (bound 12.06)"),
     );
 }

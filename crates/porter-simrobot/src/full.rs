@@ -120,6 +120,8 @@ pub struct ControlSample {
     pub tau_fb: f64,
     /// θ_d of control's internal reference model (6) [rad].
     pub theta_d: f64,
+    /// The ω its feed-forward took, previewed to where the torque acts [rad/s].
+    pub omega_ff: f64,
 }
 
 /// What differs from the scenario's normal run.
@@ -473,6 +475,7 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
                 tau_ff: t.tau_ff,
                 tau_fb: t.tau_fb,
                 theta_d: t.theta_d,
+                omega_ff: t.omega_ff,
             });
         }
     }
