@@ -2,7 +2,9 @@
 //!
 //! - **WIP control**: speed PI (v_ref − v → pitch set-point ψ_ref, limited to
 //!   `control.pitch_ref_limit`, conditional-integration anti-windup) → balance PD (pitch error,
-//!   pitch rate → the common wheel torque τ_c = τ_L + τ_R).
+//!   pitch rate → the common wheel torque τ_c = τ_L + τ_R), its gains those of the configured
+//!   empty robot's closed pitch poles for the body with the bag the MPC plans with
+//!   ([`balance_gains_of`]).
 //! - **Yaw-rate control**: PI on ω_ref − ω → the differential torque τ_d (τ_R = τ_c/2 + τ_d,
 //!   τ_L = τ_c/2 − τ_d). Balance has priority: τ_d gets what the per-wheel limit leaves; the
 //!   integrator stops while τ_d is cut (anti-windup).
@@ -196,6 +198,26 @@ pub fn speed_feedback_length_of(robot: &Robot, plant: &porter_config::Plant) -> 
     let ml = k.m_p * k.l;
     let r = robot.r;
     (k.i_a + ml * r) / (k.m_x * r + ml)
+}
+
+/// The balance PD (`control.pitch_kp`, `pitch_kd`, given for the empty upper body `empty`) for
+/// the upper body `robot` (a bag in the basket, [`porter_model::with_payload`]): the gains that
+/// give its pitch, ψ̈ = a ψ − b Σ ([`porter_model::plant::Lumped::pitch_linear`]), the empty
+/// robot's closed loop s² + b₀ k_d₀ s + (b₀ k_p₀ − a₀): k_p = (b₀ k_p₀ − a₀ + a) / b, k_d =
+/// b₀ k_d₀ / b. A bag raises and weighs the pitching body (15 kg at 0.46 m: a 26.6 → 32.1
+/// 1/s², b 0.765 → 0.652), and with the empty robot's gains its closed pitch loop was slower
+/// and less damped: the speed rang in the turn (its std from t90 to the end of fig7's run
+/// 0.0111 m/s with 10 kg, 0.0072 empty; 0.0072 with these gains; docs/payload.md).
+pub fn balance_gains_of(
+    empty: &Robot,
+    robot: &Robot,
+    plant: &porter_config::Plant,
+    (kp0, kd0): (f64, f64),
+) -> (f64, f64) {
+    let pitch =
+        |body: &Robot| porter_model::plant::Lumped::new(body, plant).pitch_linear(body.g, body.r);
+    let ((a0, b0), (a, b)) = (pitch(empty), pitch(robot));
+    ((b0 * kp0 - a0 + a) / b, b0 * kd0 / b)
 }
 
 /// What (6) does with a unit-slope ramp of θ_ref: the lag it settles to and the peak θ̈ at the
@@ -490,6 +512,8 @@ pub struct Controller {
     /// constant [s].
     yaw_lag: f64,
     terms: Terms,
+    /// `control.pitch_kp`, `pitch_kd`: the balance PD of the empty upper body.
+    balance_empty: (f64, f64),
 }
 
 /// Row 0 of A_rⁿ, and row 0 of A_rⁿ⁻ⁱ b_r for i = 1..=n (zero beyond): θ̈ after n steps of
@@ -545,6 +569,7 @@ impl Controller {
             basket_height: cfg.payload.basket_height,
             max_payload: cfg.payload.max_mass,
             gains: Gains::from_config(cfg),
+            balance_empty: (c.pitch_kp, c.pitch_kd),
             period,
             wheel_limit: c.wheel_torque_limit,
             posture_limit: c.posture_torque_limit,
@@ -600,10 +625,12 @@ impl Controller {
     }
 
     /// The bag the MPC plans with [kg]: the upper body the feed-forward (27) inverts, and the
-    /// speed feedback's L of that body.
+    /// speed feedback's L and the balance PD of that body.
     fn plan_with(&mut self, mass: f64) {
         self.robot = porter_model::with_payload(&self.body, mass, self.basket_height);
         self.gains.speed_pitch_rate_length = speed_feedback_length_of(&self.robot, &self.plant);
+        (self.gains.pitch_kp, self.gains.pitch_kd) =
+            balance_gains_of(&self.body, &self.robot, &self.plant, self.balance_empty);
     }
 
     pub fn gains(&self) -> &Gains {

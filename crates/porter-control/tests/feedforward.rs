@@ -287,3 +287,60 @@ fn the_speed_feedback_takes_the_planned_bodys_length() {
     c.on_reference(T0 + 160 * MS, &r);
     assert_eq!(c.gains().speed_pitch_rate_length, l15);
 }
+
+/// The balance PD of the body control plans with, by hand with 15 kg at 0.46 m (the pitching
+/// body of the_speed_feedback_takes_the_planned_bodys_length: m_p l = 26.8716 kg·m, I_a =
+/// 19.897756 kg·m², m_x = 61.76 kg): D = I_a − (m_p l)²/m_x = 8.205999, a = m_p l g / D =
+/// 32.124106 1/s², b = (1 + m_p l/(m_x r))/D = 0.652080; the empty body's a₀ = 26.638634, b₀ =
+/// 0.765176 with k_p₀ 150, k_d₀ 20 close the pitch to s² + 15.3035 s + 88.1378 (9.39 rad/s,
+/// ζ 0.815). k_p = (88.1378 + a)/b = 184.428014, k_d = 15.3035/b = 23.468767: the same poles.
+/// Control starts on the robust design's body and takes each reference's planned mass.
+#[test]
+fn the_balance_pd_keeps_the_empty_robots_pitch_poles_with_the_planned_bag() {
+    use porter_control::balance_gains_of;
+    let cfg = common::cfg();
+    let c = &cfg.control;
+    assert_eq!((c.pitch_kp, c.pitch_kd), (150.0, 20.0));
+    let loaded = porter_model::with_payload(&cfg.robot, 15.0, 0.46);
+    let (kp, kd) = balance_gains_of(&cfg.robot, &loaded, &cfg.plant, (150.0, 20.0));
+    assert!((kp - 184.428_014).abs() < 1e-6, "{kp}");
+    assert!((kd - 23.468_767).abs() < 1e-6, "{kd}");
+    let (a, b) = porter_model::plant::Lumped::new(&loaded, &cfg.plant)
+        .pitch_linear(cfg.robot.g, cfg.robot.r);
+    assert!((b * kp - a - 88.137_789).abs() < 1e-5 && (b * kd - 15.303_523).abs() < 1e-6);
+    // The empty body: the configured gains.
+    let (kp0, kd0) = balance_gains_of(&cfg.robot, &cfg.robot, &cfg.plant, (150.0, 20.0));
+    assert!((kp0 - 150.0).abs() < 1e-12 && (kd0 - 20.0).abs() < 1e-12);
+
+    let mut ctl = Controller::new(&cfg);
+    let g = *ctl.gains();
+    assert_eq!((g.pitch_kp, g.pitch_kd), (kp, kd), "robust until told");
+    let mut r = mpc_reference(T0, 0.0, 0.0);
+    ctl.on_reference(T0, &r);
+    let g = *ctl.gains();
+    assert_eq!(
+        (g.pitch_kp, g.pitch_kd),
+        (kp0, kd0),
+        "the empty body planned"
+    );
+    r.planned_payload_mass = 15.0;
+    ctl.on_reference(T0 + 80 * MS, &r);
+    let g = *ctl.gains();
+    assert_eq!((g.pitch_kp, g.pitch_kd), (kp, kd));
+    // The balance torque of a pitch error is the scheduled PD's.
+    let e = StateEstimate {
+        v: 0.0,
+        pitch: 0.01,
+        pitch_rate: 0.1,
+        ..common::estimate(T0 + 80 * MS, 1)
+    };
+    ctl.on_motion(T0 + 80 * MS, &motion_command(T0 + 80 * MS, 0.0, 0.0));
+    let _ = ctl.on_estimate(T0 + 80 * MS, &e);
+    let t = *ctl.terms();
+    let expected = kp * (0.01 - t.pitch_ref) + kd * 0.1;
+    assert!(
+        (t.tau_common - expected).abs() < 1e-12,
+        "{} vs {expected}",
+        t.tau_common
+    );
+}

@@ -153,6 +153,16 @@ impl Lumped {
         (ml * g / (self.i_a - ml * ml / self.m_x)).sqrt()
     }
 
+    /// The pitch linearised at rest under the common wheel torque Σ, v̇ eliminated from the
+    /// first two equations: ψ̈ = a ψ − b Σ with D = I_a − (m_p l)² / m_x, a = m_p g l / D (=
+    /// λ², [`Lumped::unstable_pole`]) [1/s²] and b = (1 + m_p l / (m_x r)) / D [1/(kg·m²)].
+    /// The balance PD Σ = k_p ψ + k_d ψ̇ closes it to s² + b k_d s + (b k_p − a).
+    pub fn pitch_linear(&self, g: f64, r: f64) -> (f64, f64) {
+        let ml = self.m_p * self.l;
+        let d = self.i_a - ml * ml / self.m_x;
+        (ml * g / d, (1.0 + ml / (self.m_x * r)) / d)
+    }
+
     /// I_ω(ψ) = I_z cos²ψ + I_a sin²ψ + I_wheels [kg·m²].
     pub fn yaw_inertia(&self, pitch: f64) -> f64 {
         let (s, c) = pitch.sin_cos();
@@ -603,7 +613,7 @@ mod tests {
     #[test]
     fn free_wip_diverges_at_the_hand_derived_unstable_pole() {
         // λ² = m_p g l / (I_a − (m_p l)²/m_x) = 144.418896 / (10.056256 − 216.72551/46.76)
-        //    = 144.418896 / 5.4214818 = 26.638634 → λ = 5.161263 /s.
+        //    = 144.418896 / 5.4214077 = 26.638634 → λ = 5.161263 /s.
         let mut p = frictionless();
         let lambda = p.lumped().unstable_pole(9.81);
         assert!(close(lambda, 5.161_263, 1e-6), "{lambda}");
@@ -635,6 +645,29 @@ mod tests {
         assert!(v < 0.0, "{v}");
         let ratio = p.v_dot / p.pitch_ddot;
         assert!(close(ratio, -14.7216 / 46.76, 1e-3), "{ratio}");
+    }
+
+    #[test]
+    fn the_pitch_linearised_under_the_common_torque_by_hand() {
+        // D = 10.056256 − 14.7216² / 46.76 = 5.4214077; a = λ² = 144.418896 / D = 26.638634;
+        // b = (1 + 14.7216 / (46.76 · 0.1)) / D = 4.1483319 / 5.4214077 = 0.7651762.
+        let mut p = frictionless();
+        let (a, b) = p.lumped().pitch_linear(9.81, 0.1);
+        assert!(close(a, 26.638_634, 1e-6), "{a}");
+        assert!(close(b, 0.765_176_2, 1e-7), "{b}");
+        // At rest, Σ = 2 × 0.1 N·m: ψ̈ = −b Σ, and the axle's m_x v̇ = Σ / r − m_p l ψ̈.
+        let tau = PlantTorques {
+            wheel_left: 0.1,
+            wheel_right: 0.1,
+            posture: 0.0,
+        };
+        p.step(&tau, 1e-7);
+        assert!(
+            close(p.pitch_ddot, -b * 0.2, 1e-6),
+            "{} vs {}",
+            p.pitch_ddot,
+            -b * 0.2
+        );
     }
 
     /// Kinetic + potential energy of the wheels and the pitching body (the roll excluded).

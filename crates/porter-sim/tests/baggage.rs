@@ -47,6 +47,23 @@ struct Figures {
     /// The identifier's status and the MPC's plan at the end of the run.
     status_at_end: &'static str,
     plan_at_end: &'static str,
+    /// The speed's standard deviation over the steady turn, from t90 to the scenario's end
+    /// [m/s]: how much the balance and speed loops ring with the bag.
+    v_std_turn: f64,
+}
+
+/// [`Figures::v_std_turn`] of a run with its t90.
+fn v_std_turn(c: &Config, run: &full::FullRun, t90: Option<f64>) -> f64 {
+    let from = t90.unwrap_or(c.scenario.duration);
+    let v: Vec<f64> = run
+        .observations
+        .iter()
+        .filter(|o| o.t >= from && o.t <= c.scenario.duration)
+        .map(|o| o.truth.v)
+        .collect();
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt()
 }
 
 fn figures(c: &Config, sc: Scenario) -> Figures {
@@ -68,6 +85,7 @@ fn figures(c: &Config, sc: Scenario) -> Figures {
         first_fault_at: rep.first_fault_at,
         status_at_end: run.payload.last().map_or("?", |p| p.status),
         plan_at_end: run.payload.last().map_or("?", |p| p.plan),
+        v_std_turn: v_std_turn(c, &run, s.t90),
     };
     println!("{} ({}): {f:?}", sc.name(), c.payload.design.name());
     f
@@ -115,7 +133,10 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
         PayloadDesign::Adaptive,
         "the shipped design"
     );
-    let empty = Summary::of(&c, &full::run(&c, Scenario::Fig7).unwrap().trajectory);
+    let empty_run = full::run(&c, Scenario::Fig7).unwrap();
+    let empty = Summary::of(&c, &empty_run.trajectory);
+    let empty_v_std = v_std_turn(&c, &empty_run, empty.t90);
+    println!("fig7, the empty robot: v std over the turn {empty_v_std:.5} m/s");
     for sc in Scenario::BAGGAGE {
         let bag = sc.bag(&c).unwrap();
         let f = figures(&c, sc);
@@ -127,6 +148,16 @@ fn adaptive_identifies_the_bag_and_holds_the_bounds() {
         }
         let mut miss = misses(&c, &f, true);
         miss.extend(fault_miss(&f));
+        // The balance PD scheduled with the planned bag keeps the empty robot's pitch poles:
+        // the speed rings in the turn (t90 to the end) no more than a quarter over the empty
+        // robot's: 0.99 / 1.00 / 0.91 times with 5 / 10 / 15 kg; with the empty robot's gains
+        // 1.14 / 1.55 / ~2.5 times (docs/payload.md).
+        if f.v_std_turn > 1.25 * empty_v_std {
+            miss.push(format!(
+                "v std over the turn {:.5} m/s > 1.25 × the empty robot's {empty_v_std:.5}",
+                f.v_std_turn
+            ));
+        }
         assert!(miss.is_empty(), "{}: {miss:?}", sc.name());
     }
 }
@@ -300,9 +331,9 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
          ω_ref step of −0.42 to −0.73 rad/s) control's yaw loop lags the 0.03 s first-order \
          response robot-80ms plans with: the step saturates the left wheel at its 10 N·m at \
          +5 cm (ω then rises at ~11 rad/s²), and each rad/s of the lag weighs h M v (20.7 \
-         N·m per rad/s with 15 kg) in (27). The feed-forward's share of that lag reads −5.8 / \
-         −6.3 / −10.5 N·m at the peaks (10 kg +5, 15 kg +2, +5 cm), and the PD makes up \
-         what the plan did not count on: τ_fb −1.36 / −1.27 / −2.70 N·m. Measured and not \
+         N·m per rad/s with 15 kg) in (27). The feed-forward's share of that lag reads −5.9 / \
+         −6.4 / −10.7 N·m at the peaks (10 kg +5, 15 kg +2, +5 cm), and the PD makes up \
+         what the plan did not count on: τ_fb −1.23 / −1.27 / −2.72 N·m. Measured and not \
          taken (docs/payload.md): the yaw loop's fitted dead time in the plan, a bound on each \
          ω_ref step, both yaw responses at once, more constraint points, a feed-forward ω \
          previewed on the torques acting then; none holds all three cases (15 kg +5 cm has \
