@@ -336,9 +336,9 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
          what the plan did not count on: τ_fb −1.23 / −1.27 / −2.72 N·m. Measured and not \
          taken (docs/payload.md): the yaw loop's fitted dead time in the plan, a bound on each \
          ω_ref step, both yaw responses at once, more constraint points, a feed-forward ω \
-         previewed on the torques acting then; none holds all three cases (15 kg +5 cm has \
-         two causes of its own: the counter-steer saturating a wheel, and the speed loop's \
-         ringing with the bag in the steady turn)",
+         previewed on the torques acting then; none holds all three cases (15 kg +5 cm's \
+         counter-steer saturates a wheel; with a bound on each ω_ref step it does not, and \
+         the others lose what it gains)",
         &format!("{measured} (bound 12.06)"),
     );
 }
