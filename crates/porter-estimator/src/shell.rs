@@ -29,6 +29,9 @@ struct Watch {
     gap_log: Throttle,
     /// The last stop was logged, so its resumption is.
     stop_logged: bool,
+    /// Frames found pending on a deadline wake-up, without a notification, and their log.
+    unnotified: u64,
+    unnotified_log: Throttle,
 }
 
 impl Watch {
@@ -50,7 +53,11 @@ pub fn run(
     let mut sensor_in = Input::attach_with_deadline(&ws, &ports.sensor, stale_after)?;
     let mut watch = Watch::default();
     let exit = run_waitset(&ws, |id| {
-        if sensor_in.woke(&id) {
+        let missed = sensor_in.missed_deadline(&id);
+        // A deadline wake-up drains too: frames pending without a notification (one lost
+        // between canio's notifier and this listener) are estimated, counted and logged, not
+        // left to stall the loop until the next notification, which may never come.
+        if sensor_in.woke(&id) || missed {
             let before = watch.frames;
             let drained = sensor_in.drain(|frame| {
                 let e = estimator.update(frame);
@@ -61,6 +68,17 @@ pub fn run(
                 }
                 watch.on_estimate(&mut estimator);
             });
+            if missed && watch.frames > before {
+                watch.unnotified += watch.frames - before;
+                if let Some(held) = watch.unnotified_log.hit_now() {
+                    tracing::warn!(
+                        frames = watch.frames - before,
+                        total = watch.unnotified,
+                        held_back = held,
+                        "sensor frames pending without a notification (found at the deadline)"
+                    );
+                }
+            }
             if let Some(wake) = drained {
                 if wake.publisher_died {
                     tracing::warn!("the sensor-frame publisher (canio) died");
@@ -79,18 +97,8 @@ pub fn run(
                     porter_proc::sd::status(format_args!("estimating (sensor frames resumed)"));
                 }
             }
-        } else if sensor_in.missed_deadline(&id) && watch.flowing {
-            watch.flowing = false;
-            watch.gaps += 1;
-            if watch.gap_log.hit_now().is_some() {
-                watch.stop_logged = true;
-                tracing::warn!(
-                    stale_after_ms = stale_after.as_secs_f64() * 1e3,
-                    frames = watch.frames,
-                    gaps = watch.gaps,
-                    "sensor frames stopped (gaps: all so far; logged at most once a second)"
-                );
-                porter_proc::sd::status(format_args!("waiting: sensor frames stopped"));
+            if missed && watch.frames == before && watch.flowing {
+                watch.on_stop(stale_after);
             }
         }
         CallbackProgression::Continue
@@ -100,4 +108,22 @@ pub fn run(
     }
     drop(sensor_in);
     Ok(watch.frames)
+}
+
+impl Watch {
+    /// A deadline passed with no frame.
+    fn on_stop(&mut self, stale_after: Duration) {
+        self.flowing = false;
+        self.gaps += 1;
+        if self.gap_log.hit_now().is_some() {
+            self.stop_logged = true;
+            tracing::warn!(
+                stale_after_ms = stale_after.as_secs_f64() * 1e3,
+                frames = self.frames,
+                gaps = self.gaps,
+                "sensor frames stopped (gaps: all so far; logged at most once a second)"
+            );
+            porter_proc::sd::status(format_args!("waiting: sensor frames stopped"));
+        }
+    }
 }

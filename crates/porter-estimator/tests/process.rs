@@ -216,6 +216,72 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
     assert_eq!(count(&all, "estimator stopped"), 1, "{all:?}");
 }
 
+/// Frames whose notification was lost (published without it) are estimated at the next
+/// deadline wake-up, counted and logged, instead of waiting for a notification that may never
+/// come (a CI run's systemd guest: the estimator stopped estimating while canio kept publishing,
+/// and the robot fell; docs/deployment.md).
+#[test]
+fn frames_without_their_notification_are_estimated_at_the_deadline() {
+    let cfg = config();
+    let root = ScratchRoot::new("estimator-unnotified");
+    let (_, root_path) = root.env();
+    let mut proc = Proc::spawn(&["--config", CONFIG, "--iox2-root", root_path]);
+    let ipc = IpcNode::open(process::CANIO, root.config()).unwrap();
+    let frames = ipc.publisher(SENSOR_FRAME).unwrap();
+    let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
+    let estimates = control.subscriber(STATE_ESTIMATE).unwrap();
+    let t = Instant::now();
+    while frames.subscriber_count() < 1 || estimates.publisher_count() < 1 {
+        assert!(proc.alive(), "estimator exited: {:?}", proc.new_lines());
+        assert!(t.elapsed() < LONG, "estimator never connected");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let mut synth = Synth::new(&cfg, 5);
+    synth.t0_ns = monotonic_ns();
+    let mut received: Vec<StateEstimate> = Vec::new();
+    let wait_for = |n: usize, received: &mut Vec<StateEstimate>| {
+        let t = Instant::now();
+        while received.len() < n && t.elapsed() < LONG {
+            estimates.drain(|e| received.push(*e)).unwrap();
+            std::thread::sleep(Duration::from_micros(500));
+        }
+    };
+    for i in 0..5 {
+        frames
+            .publish(synth.frame(i, &Truth::at(i as f64 * 0.002)))
+            .unwrap();
+    }
+    wait_for(5, &mut received);
+    assert_eq!(received.len(), 5, "notified frames: {:?}", proc.new_lines());
+    for i in 5..10 {
+        frames
+            .publish_unnotified(synth.frame(i, &Truth::at(i as f64 * 0.002)))
+            .unwrap();
+    }
+    wait_for(10, &mut received);
+    let seqs: Vec<u64> = received.iter().map(|e| e.sensor_seq).collect();
+    assert_eq!(
+        seqs,
+        (1..=10).collect::<Vec<u64>>(),
+        "{:?}",
+        proc.new_lines()
+    );
+    std::thread::sleep(Duration::from_millis(100));
+    let lines = proc.new_lines();
+    let all: Vec<String> = proc.seen.clone();
+    println!("{}", all.join("\n"));
+    assert_eq!(
+        count(&all, "sensor frames pending without a notification"),
+        1,
+        "{lines:?}"
+    );
+    assert!(
+        all.iter()
+            .any(|l| l.contains("pending without a notification") && l.contains("frames=5")),
+        "{all:?}"
+    );
+}
+
 #[test]
 fn start_up_errors_are_exit_1_and_a_bad_command_line_exit_2() {
     let out = Command::new(BIN)

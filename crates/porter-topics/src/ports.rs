@@ -192,7 +192,25 @@ impl<T: Payload> Publisher<T> {
     }
 
     /// Publishes `payload` with an explicit stamp (time as an input: replay, simulation).
-    pub fn publish_at(&self, stamp_ns: u64, mut payload: T) -> Result<u64, TopicsError> {
+    pub fn publish_at(&self, stamp_ns: u64, payload: T) -> Result<u64, TopicsError> {
+        let seq = self.send_at(stamp_ns, payload)?;
+        self.notifier
+            .notify()
+            .map_err(|source| TopicsError::Notify {
+                service: self.topic.name(),
+                source,
+            })?;
+        Ok(seq)
+    }
+
+    /// [`publish`](Self::publish) without the notification: what a notification lost between
+    /// this notifier and a subscriber's listener looks like to the subscriber.
+    #[cfg(feature = "fault-injection")]
+    pub fn publish_unnotified(&self, payload: T) -> Result<u64, TopicsError> {
+        self.send_at(monotonic_ns(), payload)
+    }
+
+    fn send_at(&self, stamp_ns: u64, mut payload: T) -> Result<u64, TopicsError> {
         let service = self.topic.name();
         let seq = self.seq.get() + 1;
         let header = payload.header_mut();
@@ -208,9 +226,6 @@ impl<T: Payload> Publisher<T> {
             .send()
             .map_err(|source| TopicsError::Send { service, source })?;
         self.seq.set(seq);
-        self.notifier
-            .notify()
-            .map_err(|source| TopicsError::Notify { service, source })?;
         Ok(seq)
     }
 
