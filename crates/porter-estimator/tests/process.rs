@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 use common::{CONFIG, Synth, Truth, config};
 use porter_estimator::Estimator;
 use porter_topics::{
-    IpcNode, SENSOR_FRAME, STATE_ESTIMATE, ScratchRoot, StateEstimate, monotonic_ns, process,
+    IpcNode, Publisher, SENSOR_FRAME, STATE_ESTIMATE, ScratchRoot, SensorFrame, StateEstimate,
+    Subscriber, monotonic_ns, process,
 };
 
 const BIN: &str = env!("CARGO_BIN_EXE_porter-estimator");
@@ -83,6 +84,43 @@ impl Drop for Proc {
     }
 }
 
+/// The estimator running under a scratch iceoryx2 root, with this test as canio (the
+/// publisher of porter/sensor_frame) and as control (reading its estimates), both connected.
+struct Connected {
+    _root: ScratchRoot,
+    proc: Proc,
+    _canio: IpcNode,
+    frames: Publisher<SensorFrame>,
+    _control: IpcNode,
+    estimates: Subscriber<StateEstimate>,
+}
+
+impl Connected {
+    fn start(root_name: &str) -> Connected {
+        let root = ScratchRoot::new(root_name);
+        let (_, root_path) = root.env();
+        let mut proc = Proc::spawn(&["--config", CONFIG, "--iox2-root", root_path]);
+        let canio = IpcNode::open(process::CANIO, root.config()).unwrap();
+        let frames = canio.publisher(SENSOR_FRAME).unwrap();
+        let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
+        let estimates = control.subscriber(STATE_ESTIMATE).unwrap();
+        let t = Instant::now();
+        while frames.subscriber_count() < 1 || estimates.publisher_count() < 1 {
+            assert!(proc.alive(), "estimator exited: {:?}", proc.new_lines());
+            assert!(t.elapsed() < LONG, "estimator never connected");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Connected {
+            _root: root,
+            proc,
+            _canio: canio,
+            frames,
+            _control: control,
+            estimates,
+        }
+    }
+}
+
 fn count(lines: &[String], what: &str) -> usize {
     lines.iter().filter(|l| l.contains(what)).count()
 }
@@ -90,21 +128,14 @@ fn count(lines: &[String], what: &str) -> usize {
 #[test]
 fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
     let cfg = config();
-    let root = ScratchRoot::new("estimator");
-    let (_, root_path) = root.env();
-    let mut proc = Proc::spawn(&["--config", CONFIG, "--iox2-root", root_path]);
-
-    let ipc = IpcNode::open(process::CANIO, root.config()).unwrap();
-    let frames = ipc.publisher(SENSOR_FRAME).unwrap();
-    // The test reads the estimator's output as control does.
-    let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
-    let estimates = control.subscriber(STATE_ESTIMATE).unwrap();
-    let t = Instant::now();
-    while frames.subscriber_count() < 1 || estimates.publisher_count() < 1 {
-        assert!(proc.alive(), "estimator exited: {:?}", proc.new_lines());
-        assert!(t.elapsed() < LONG, "estimator never connected");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let Connected {
+        _root,
+        mut proc,
+        frames,
+        estimates,
+        _canio,
+        _control,
+    } = Connected::start("estimator");
 
     let t_start = monotonic_ns();
     let mut synth = Synth::new(&cfg, 31);
@@ -223,19 +254,14 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
 #[test]
 fn frames_without_their_notification_are_estimated_at_the_deadline() {
     let cfg = config();
-    let root = ScratchRoot::new("estimator-unnotified");
-    let (_, root_path) = root.env();
-    let mut proc = Proc::spawn(&["--config", CONFIG, "--iox2-root", root_path]);
-    let ipc = IpcNode::open(process::CANIO, root.config()).unwrap();
-    let frames = ipc.publisher(SENSOR_FRAME).unwrap();
-    let control = IpcNode::open(process::CONTROL, root.config()).unwrap();
-    let estimates = control.subscriber(STATE_ESTIMATE).unwrap();
-    let t = Instant::now();
-    while frames.subscriber_count() < 1 || estimates.publisher_count() < 1 {
-        assert!(proc.alive(), "estimator exited: {:?}", proc.new_lines());
-        assert!(t.elapsed() < LONG, "estimator never connected");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    let Connected {
+        _root,
+        mut proc,
+        frames,
+        estimates,
+        _canio,
+        _control,
+    } = Connected::start("estimator-unnotified");
     let mut synth = Synth::new(&cfg, 5);
     synth.t0_ns = monotonic_ns();
     let mut received: Vec<StateEstimate> = Vec::new();
