@@ -1,5 +1,6 @@
-//! The WaitSet loop: the estimate drives the control step (one command per estimate, in order);
-//! the MPC reference and the motion command are drained on their notifications. Every decision
+//! The WaitSet loop: the estimate drives the control step (one command per estimate, in order),
+//! drained on its notification and on its deadline; the MPC reference, the motion command and
+//! the safety state are drained on their notifications. Every decision
 //! is the library's; this file moves samples and time in and out.
 
 use std::time::Duration;
@@ -38,6 +39,9 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
     let mut estimate_gaps = 0u64;
     let mut gap_log = Throttle::default();
     let mut publish_trouble = Throttle::default();
+    // Estimates found pending on a deadline wake-up, without a notification, and their log.
+    let mut unnotified = 0u64;
+    let mut unnotified_log = Throttle::default();
     let exit = run_waitset(&ws, |id| {
         if motion_in.woke(&id) {
             motion_in.drain(|m| core.on_motion(monotonic_ns(), m));
@@ -49,8 +53,14 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
         if reference_in.woke(&id) {
             reference_in.drain(|m| core.on_reference(monotonic_ns(), m));
         }
-        if estimate_in.woke(&id) {
+        let missed = estimate_in.missed_deadline(&id);
+        // A deadline wake-up drains too: estimates pending without a notification (one lost
+        // between the estimator's notifier and this listener) are stepped, counted and logged,
+        // not left until a notification that may never come (docs/deployment.md).
+        let mut stepped = 0u64;
+        if estimate_in.woke(&id) || missed {
             estimate_in.drain(|e| {
+                stepped += 1;
                 // Silent until the first enabled command (Controller::step says why).
                 let cmd = core.step(monotonic_ns(), e);
                 // Ports open and the first input in: ready (systemd), armed or not.
@@ -66,8 +76,22 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
                 }
                 report_events(&mut core);
             });
-            estimate_missing = false;
-        } else if estimate_in.missed_deadline(&id) && !estimate_missing {
+            if stepped > 0 {
+                estimate_missing = false;
+                if missed {
+                    unnotified += stepped;
+                    if let Some(held) = unnotified_log.hit_now() {
+                        tracing::warn!(
+                            estimates = stepped,
+                            total = unnotified,
+                            held_back = held,
+                            "state estimates pending without a notification (found at the deadline)"
+                        );
+                    }
+                }
+            }
+        }
+        if missed && stepped == 0 && !estimate_missing {
             // canio quick-stops on its own when the commands stop (can.command_stale_cycles).
             estimate_missing = true;
             estimate_gaps += 1;

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use porter_control::Controller;
 use porter_topics::{
-    ACTUATOR_COMMAND, ActuatorCommand, Header, IpcNode, MOTION_COMMAND, MotionCommand,
+    ACTUATOR_COMMAND, ActuatorCommand, Header, IpcNode, MOTION_COMMAND, MotionCommand, Publisher,
     STATE_ESTIMATE, ScratchRoot, StateEstimate, Subscriber, estimate_valid, monotonic_ns, process,
 };
 
@@ -44,48 +44,123 @@ fn command_for(sub: &Subscriber<ActuatorCommand>, seq: u64) -> ActuatorCommand {
     found.unwrap()
 }
 
+/// control under a scratch iceoryx2 root with a config of generous staleness (a slow machine
+/// does not change the decisions under test), and this test as the estimator and the motion
+/// source (publishing) and as canio (reading the commands), all connected.
+struct Rig {
+    dir: std::path::PathBuf,
+    cfg: porter_config::Config,
+    child: Kill,
+    est_pub: Publisher<StateEstimate>,
+    mot_pub: Publisher<MotionCommand>,
+    cmd_sub: Subscriber<ActuatorCommand>,
+    _nodes: [IpcNode; 3],
+    _root: ScratchRoot,
+}
+
+impl Rig {
+    fn start(name: &str) -> Rig {
+        let dir = std::env::temp_dir().join(format!("porter-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("porter.toml");
+        let text = std::fs::read_to_string(CONFIG)
+            .unwrap()
+            .replace(
+                "estimate_stale_periods = 5.0",
+                "estimate_stale_periods = 2500.0",
+            )
+            .replace("motion_stale = 0.5 ", "motion_stale = 60.0 ");
+        assert!(
+            text.contains("estimate_stale_periods = 2500.0")
+                && text.contains("motion_stale = 60.0")
+        );
+        std::fs::write(&path, &text).unwrap();
+        let cfg = porter_config::Config::load(&path).unwrap();
+
+        let root = ScratchRoot::new(name);
+        let (k, v) = root.env();
+        let child = Command::new(BIN)
+            .args(["--config", path.to_str().unwrap()])
+            .env(k, v)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut child = Kill(child);
+        let estimator = IpcNode::open(process::ESTIMATOR, root.config()).unwrap();
+        let motion = IpcNode::open(process::MOTION, root.config()).unwrap();
+        let est_pub = estimator.publisher(STATE_ESTIMATE).unwrap();
+        let mot_pub = motion.publisher(MOTION_COMMAND).unwrap();
+        let canio = IpcNode::open(process::CANIO, root.config()).unwrap();
+        let cmd_sub = canio.subscriber(ACTUATOR_COMMAND).unwrap();
+        wait_for("control's subscribers", || {
+            assert!(child.0.try_wait().unwrap().is_none(), "control exited");
+            est_pub.subscriber_count() >= 1 && mot_pub.subscriber_count() >= 1
+        });
+        Rig {
+            dir,
+            cfg,
+            child,
+            est_pub,
+            mot_pub,
+            cmd_sub,
+            _nodes: [estimator, motion, canio],
+            _root: root,
+        }
+    }
+
+    /// SIGTERM: exit 0, a last disabled command; returns that command and control's stderr.
+    fn stop(mut self) -> (Option<ActuatorCommand>, String) {
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(self.child.0.id() as i32, libc::SIGTERM) };
+        let mut code = None;
+        wait_for("exit after SIGTERM", || {
+            code = self.child.0.try_wait().unwrap().map(|s| s.code());
+            code.is_some()
+        });
+        assert_eq!(code.unwrap(), Some(0));
+        let mut last = None;
+        while let Some(c) = self.cmd_sub.receive().unwrap() {
+            last = Some(c);
+        }
+        let mut err = String::new();
+        use std::io::Read;
+        self.child
+            .0
+            .stderr
+            .take()
+            .unwrap()
+            .read_to_string(&mut err)
+            .unwrap();
+        let _ = std::fs::remove_dir_all(&self.dir);
+        (last, err)
+    }
+}
+
+fn estimate(i: u64, base_ns: u64) -> StateEstimate {
+    StateEstimate {
+        header: Header {
+            valid: 1,
+            ..Header::default()
+        },
+        v: 0.1 + 0.01 * i as f64,
+        omega: 0.02 * i as f64,
+        pitch: 0.03 * (i as f64 * 0.3).sin(),
+        pitch_rate: 0.1 * (i as f64 * 0.3).cos(),
+        theta: -0.01 * i as f64 / 60.0,
+        theta_dot: 0.001,
+        sensor_seq: 1000 + i,
+        sensor_stamp_ns: base_ns + 2 * MS * i,
+        validity: estimate_valid::REQUIRED,
+        ..StateEstimate::default()
+    }
+}
+
 #[test]
 fn one_command_per_estimate_then_a_clean_stop() {
-    // Generous staleness so a slow machine does not change the decisions under test.
-    let dir = std::env::temp_dir().join(format!("porter-control-proc-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("porter.toml");
-    let text = std::fs::read_to_string(CONFIG)
-        .unwrap()
-        .replace(
-            "estimate_stale_periods = 5.0",
-            "estimate_stale_periods = 2500.0",
-        )
-        .replace("motion_stale = 0.5 ", "motion_stale = 60.0 ");
-    assert!(
-        text.contains("estimate_stale_periods = 2500.0") && text.contains("motion_stale = 60.0")
-    );
-    std::fs::write(&path, &text).unwrap();
-    let cfg = porter_config::Config::load(&path).unwrap();
-
-    let root = ScratchRoot::new("control-proc");
-    let (k, v) = root.env();
-    let child = Command::new(BIN)
-        .args(["--config", path.to_str().unwrap()])
-        .env(k, v)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut child = Kill(child);
-    let estimator = IpcNode::open(process::ESTIMATOR, root.config()).unwrap();
-    let motion = IpcNode::open(process::MOTION, root.config()).unwrap();
-    let est_pub = estimator.publisher(STATE_ESTIMATE).unwrap();
-    let mot_pub = motion.publisher(MOTION_COMMAND).unwrap();
-    // The test reads control's output as canio does.
-    let canio = IpcNode::open(process::CANIO, root.config()).unwrap();
-    let cmd_sub = canio.subscriber(ACTUATOR_COMMAND).unwrap();
-    wait_for("control's subscribers", || {
-        assert!(child.0.try_wait().unwrap().is_none(), "control exited");
-        est_pub.subscriber_count() >= 1 && mot_pub.subscriber_count() >= 1
-    });
-
-    let mut replica = Controller::new(&cfg);
+    let rig = Rig::start("control-proc");
+    let (cfg, est_pub, mot_pub, cmd_sub) = (&rig.cfg, &rig.est_pub, &rig.mot_pub, &rig.cmd_sub);
+    let mut replica = Controller::new(cfg);
     let m_stamp = monotonic_ns();
     let m = MotionCommand {
         header: Header {
@@ -107,23 +182,8 @@ fn one_command_per_estimate_then_a_clean_stop() {
     let mut enabled = 0;
     let mut turning = 0;
     for i in 0..60u64 {
-        let seq = 1000 + i;
-        let mut e = StateEstimate {
-            header: Header {
-                valid: 1,
-                ..Header::default()
-            },
-            v: 0.1 + 0.01 * i as f64,
-            omega: 0.02 * i as f64,
-            pitch: 0.03 * (i as f64 * 0.3).sin(),
-            pitch_rate: 0.1 * (i as f64 * 0.3).cos(),
-            theta: -0.01 * i as f64 / 60.0,
-            theta_dot: 0.001,
-            sensor_seq: seq,
-            sensor_stamp_ns: base + 2 * MS * i,
-            validity: estimate_valid::REQUIRED,
-            ..StateEstimate::default()
-        };
+        let mut e = estimate(i, base);
+        let seq = e.sensor_seq;
         // Estimate 40 is invalid: disabled, zero torque.
         if i == 40 {
             e.header.valid = 0;
@@ -135,7 +195,7 @@ fn one_command_per_estimate_then_a_clean_stop() {
         let want = replica
             .step(stamp, &e)
             .expect("control is armed from the first valid estimate");
-        let got = command_for(&cmd_sub, seq);
+        let got = command_for(cmd_sub, seq);
         assert_eq!(got.sensor_seq, seq);
         assert_eq!(got.sensor_stamp_ns, e.sensor_stamp_ns);
         assert_eq!(got.enable, want.enable, "estimate {i}");
@@ -172,18 +232,7 @@ fn one_command_per_estimate_then_a_clean_stop() {
     );
     assert_eq!(replica.source().name(), "conventional");
 
-    // SAFETY: signalling our own child.
-    unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
-    let mut code = None;
-    wait_for("exit after SIGTERM", || {
-        code = child.0.try_wait().unwrap().map(|s| s.code());
-        code.is_some()
-    });
-    assert_eq!(code.unwrap(), Some(0));
-    let mut last = None;
-    while let Some(c) = cmd_sub.receive().unwrap() {
-        last = Some(c);
-    }
+    let (last, err) = rig.stop();
     let last = last.expect("a final command");
     assert_eq!(last.enable, 0);
     assert!(last.header.is_valid());
@@ -196,19 +245,58 @@ fn one_command_per_estimate_then_a_clean_stop() {
         ),
         (0.0, 0.0, 0.0)
     );
-    let mut err = String::new();
-    use std::io::Read;
-    child
-        .0
-        .stderr
-        .take()
-        .unwrap()
-        .read_to_string(&mut err)
-        .unwrap();
     assert!(err.contains("reference source changed"), "{err}");
     assert!(
         err.contains("to=\"conventional\"") || err.contains("to=conventional"),
         "{err}"
     );
-    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Estimates whose notification was lost (published without it) are stepped at the next
+/// deadline wake-up, one command each in order, counted and logged once, instead of waiting for
+/// a notification that may never come (the estimator's twin: docs/deployment.md).
+#[test]
+fn estimates_without_their_notification_are_stepped_at_the_deadline() {
+    let rig = Rig::start("control-unnotified");
+    let m = MotionCommand {
+        header: Header {
+            valid: 1,
+            ..Header::default()
+        },
+        v_ref: 0.5,
+        omega_refc: 0.3,
+    };
+    rig.mot_pub.publish(m).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let base = monotonic_ns();
+    for i in 0..5 {
+        rig.est_pub.publish(estimate(i, base)).unwrap();
+        assert_eq!(
+            command_for(&rig.cmd_sub, 1000 + i).enable,
+            1,
+            "notified {i}"
+        );
+    }
+    for i in 5..10 {
+        rig.est_pub.publish_unnotified(estimate(i, base)).unwrap();
+    }
+    let mut seqs = Vec::new();
+    wait_for("the commands for the unnotified estimates", || {
+        while let Some(c) = rig.cmd_sub.receive().unwrap() {
+            seqs.push((c.sensor_seq, c.enable));
+        }
+        seqs.len() >= 5
+    });
+    assert_eq!(
+        seqs,
+        (1005..1010).map(|s| (s, 1)).collect::<Vec<_>>(),
+        "one enabled command per estimate, in order"
+    );
+    let (_, err) = rig.stop();
+    let found: Vec<&str> = err
+        .lines()
+        .filter(|l| l.contains("state estimates pending without a notification"))
+        .collect();
+    assert_eq!(found.len(), 1, "{err}");
+    assert!(found[0].contains("estimates=5"), "{err}");
 }
