@@ -137,6 +137,18 @@ impl Rig {
     }
 }
 
+/// The motion command both tests drive with.
+fn motion() -> MotionCommand {
+    MotionCommand {
+        header: Header {
+            valid: 1,
+            ..Header::default()
+        },
+        v_ref: 0.5,
+        omega_refc: 0.3,
+    }
+}
+
 fn estimate(i: u64, base_ns: u64) -> StateEstimate {
     StateEstimate {
         header: Header {
@@ -162,14 +174,7 @@ fn one_command_per_estimate_then_a_clean_stop() {
     let (cfg, est_pub, mot_pub, cmd_sub) = (&rig.cfg, &rig.est_pub, &rig.mot_pub, &rig.cmd_sub);
     let mut replica = Controller::new(cfg);
     let m_stamp = monotonic_ns();
-    let m = MotionCommand {
-        header: Header {
-            valid: 1,
-            ..Header::default()
-        },
-        v_ref: 0.5,
-        omega_refc: 0.3,
-    };
+    let m = motion();
     let m_seq = mot_pub.publish_at(m_stamp, m).unwrap();
     let mut m_sent = m;
     m_sent.header.stamp_ns = m_stamp;
@@ -258,14 +263,7 @@ fn one_command_per_estimate_then_a_clean_stop() {
 #[test]
 fn estimates_without_their_notification_are_stepped_at_the_deadline() {
     let rig = Rig::start("control-unnotified");
-    let m = MotionCommand {
-        header: Header {
-            valid: 1,
-            ..Header::default()
-        },
-        v_ref: 0.5,
-        omega_refc: 0.3,
-    };
+    let m = motion();
     rig.mot_pub.publish(m).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let base = monotonic_ns();
