@@ -39,9 +39,8 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
     let mut estimate_gaps = 0u64;
     let mut gap_log = Throttle::default();
     let mut publish_trouble = Throttle::default();
-    // Estimates found pending on a deadline wake-up, without a notification, and their log.
-    let mut unnotified = 0u64;
-    let mut unnotified_log = Throttle::default();
+    // Estimates found at deadline wake-ups without their notifications.
+    let mut unnotified = porter_proc::Unnotified::default();
     let exit = run_waitset(&ws, |id| {
         if motion_in.woke(&id) {
             motion_in.drain(|m| core.on_motion(monotonic_ns(), m));
@@ -54,12 +53,12 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             reference_in.drain(|m| core.on_reference(monotonic_ns(), m));
         }
         let missed = estimate_in.missed_deadline(&id);
-        // A deadline wake-up drains too: estimates pending without a notification (one lost
-        // between the estimator's notifier and this listener) are stepped, counted and logged,
-        // not left until a notification that may never come (docs/deployment.md).
+        // A deadline wake-up drains too: estimates whose notifications no longer arrive are
+        // stepped, counted and logged, not left for a notification that may never come
+        // (docs/deployment.md).
         let mut stepped = 0u64;
         if estimate_in.woke(&id) || missed {
-            estimate_in.drain(|e| {
+            let wake = estimate_in.drain(|e| {
                 stepped += 1;
                 // Silent until the first enabled command (Controller::step says why).
                 let cmd = core.step(monotonic_ns(), e);
@@ -78,17 +77,14 @@ pub fn run(mut core: Controller, ports: &Ports, rates: &Rates) -> anyhow::Result
             });
             if stepped > 0 {
                 estimate_missing = false;
-                if missed {
-                    unnotified += stepped;
-                    if let Some(held) = unnotified_log.hit_now() {
-                        tracing::warn!(
-                            estimates = stepped,
-                            total = unnotified,
-                            held_back = held,
-                            "state estimates pending without a notification (found at the deadline)"
-                        );
-                    }
-                }
+            }
+            if let Some(r) = unnotified.on_drain(monotonic_ns(), missed, wake.as_ref()) {
+                tracing::warn!(
+                    estimates = r.samples,
+                    total = r.total,
+                    held_back = r.held_back,
+                    "state estimates arriving without their notifications (found at the deadline)"
+                );
             }
         }
         if missed && stepped == 0 && !estimate_missing {

@@ -257,8 +257,8 @@ fn one_command_per_estimate_then_a_clean_stop() {
     );
 }
 
-/// Estimates whose notification was lost (published without it) are stepped at the next
-/// deadline wake-up, one command each in order, counted and logged once, instead of waiting for
+/// Estimates whose notifications were lost (published without them) are stepped at the next
+/// deadline wake-ups, one command each in order, counted and logged once, instead of waiting for
 /// a notification that may never come (the estimator's twin: docs/deployment.md).
 #[test]
 fn estimates_without_their_notification_are_stepped_at_the_deadline() {
@@ -275,26 +275,31 @@ fn estimates_without_their_notification_are_stepped_at_the_deadline() {
             "notified {i}"
         );
     }
-    for i in 5..10 {
-        rig.est_pub.publish_unnotified(estimate(i, base)).unwrap();
-    }
+    // Two deadlines' worth, the second found with no notification between: a stream of
+    // notifications that no longer arrive, not an estimate that beat its notification.
     let mut seqs = Vec::new();
-    wait_for("the commands for the unnotified estimates", || {
-        while let Some(c) = rig.cmd_sub.receive().unwrap() {
-            seqs.push((c.sensor_seq, c.enable));
+    for batch in [5..10, 10..15] {
+        let n = seqs.len() + batch.clone().count();
+        for i in batch {
+            rig.est_pub.publish_unnotified(estimate(i, base)).unwrap();
         }
-        seqs.len() >= 5
-    });
+        wait_for("the commands for the unnotified estimates", || {
+            while let Some(c) = rig.cmd_sub.receive().unwrap() {
+                seqs.push((c.sensor_seq, c.enable));
+            }
+            seqs.len() >= n
+        });
+    }
     assert_eq!(
         seqs,
-        (1005..1010).map(|s| (s, 1)).collect::<Vec<_>>(),
+        (1005..1015).map(|s| (s, 1)).collect::<Vec<_>>(),
         "one enabled command per estimate, in order"
     );
     let (_, err) = rig.stop();
     let found: Vec<&str> = err
         .lines()
-        .filter(|l| l.contains("state estimates pending without a notification"))
+        .filter(|l| l.contains("state estimates arriving without their notifications"))
         .collect();
     assert_eq!(found.len(), 1, "{err}");
-    assert!(found[0].contains("estimates=5"), "{err}");
+    assert!(found[0].contains("estimates=10"), "{err}");
 }

@@ -7,7 +7,7 @@ use porter_estimator::Estimator;
 use porter_proc::{Input, Throttle};
 use porter_topics::{
     CallbackProgression, Exit, Publisher, STATE_ESTIMATE, SensorFrame, StateEstimate, Subscriber,
-    TopicsError, run as run_waitset, waitset,
+    TopicsError, monotonic_ns, run as run_waitset, waitset,
 };
 
 pub struct Ports {
@@ -29,9 +29,8 @@ struct Watch {
     gap_log: Throttle,
     /// The last stop was logged, so its resumption is.
     stop_logged: bool,
-    /// Frames found pending on a deadline wake-up, without a notification, and their log.
-    unnotified: u64,
-    unnotified_log: Throttle,
+    /// Frames found at deadline wake-ups without their notifications.
+    unnotified: porter_proc::Unnotified,
 }
 
 impl Watch {
@@ -54,9 +53,9 @@ pub fn run(
     let mut watch = Watch::default();
     let exit = run_waitset(&ws, |id| {
         let missed = sensor_in.missed_deadline(&id);
-        // A deadline wake-up drains too: frames pending without a notification (one lost
+        // A deadline wake-up drains too: frames whose notifications no longer arrive (lost
         // between canio's notifier and this listener) are estimated, counted and logged, not
-        // left to stall the loop until the next notification, which may never come.
+        // left to stall the loop until a notification that may never come.
         if sensor_in.woke(&id) || missed {
             let before = watch.frames;
             let drained = sensor_in.drain(|frame| {
@@ -68,16 +67,16 @@ pub fn run(
                 }
                 watch.on_estimate(&mut estimator);
             });
-            if missed && watch.frames > before {
-                watch.unnotified += watch.frames - before;
-                if let Some(held) = watch.unnotified_log.hit_now() {
-                    tracing::warn!(
-                        frames = watch.frames - before,
-                        total = watch.unnotified,
-                        held_back = held,
-                        "sensor frames pending without a notification (found at the deadline)"
-                    );
-                }
+            if let Some(r) = watch
+                .unnotified
+                .on_drain(monotonic_ns(), missed, drained.as_ref())
+            {
+                tracing::warn!(
+                    frames = r.samples,
+                    total = r.total,
+                    held_back = r.held_back,
+                    "sensor frames arriving without their notifications (found at the deadline)"
+                );
             }
             if let Some(wake) = drained {
                 if wake.publisher_died {

@@ -247,8 +247,8 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
     assert_eq!(count(&all, "estimator stopped"), 1, "{all:?}");
 }
 
-/// Frames whose notification was lost (published without it) are estimated at the next
-/// deadline wake-up, counted and logged, instead of waiting for a notification that may never
+/// Frames whose notifications were lost (published without them) are estimated at the next
+/// deadline wake-ups, counted and logged, instead of waiting for a notification that may never
 /// come (a CI run's systemd guest: the estimator stopped estimating while canio kept publishing,
 /// and the robot fell; docs/deployment.md).
 #[test]
@@ -279,16 +279,21 @@ fn frames_without_their_notification_are_estimated_at_the_deadline() {
     }
     wait_for(5, &mut received);
     assert_eq!(received.len(), 5, "notified frames: {:?}", proc.new_lines());
-    for i in 5..10 {
-        frames
-            .publish_unnotified(synth.frame(i, &Truth::at(i as f64 * 0.002)))
-            .unwrap();
+    // Two deadlines' worth, the second found with no notification between: a stream of
+    // notifications that no longer arrive, not a frame that beat its notification.
+    for batch in [5..10, 10..15] {
+        let n = batch.end as usize;
+        for i in batch {
+            frames
+                .publish_unnotified(synth.frame(i, &Truth::at(i as f64 * 0.002)))
+                .unwrap();
+        }
+        wait_for(n, &mut received);
     }
-    wait_for(10, &mut received);
     let seqs: Vec<u64> = received.iter().map(|e| e.sensor_seq).collect();
     assert_eq!(
         seqs,
-        (1..=10).collect::<Vec<u64>>(),
+        (1..=15).collect::<Vec<u64>>(),
         "{:?}",
         proc.new_lines()
     );
@@ -297,13 +302,13 @@ fn frames_without_their_notification_are_estimated_at_the_deadline() {
     let all: Vec<String> = proc.seen.clone();
     println!("{}", all.join("\n"));
     assert_eq!(
-        count(&all, "sensor frames pending without a notification"),
+        count(&all, "sensor frames arriving without their notifications"),
         1,
         "{lines:?}"
     );
     assert!(
         all.iter()
-            .any(|l| l.contains("pending without a notification") && l.contains("frames=5")),
+            .any(|l| l.contains("without their notifications") && l.contains("frames=10")),
         "{all:?}"
     );
 }

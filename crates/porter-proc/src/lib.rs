@@ -14,7 +14,7 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-pub use input::{Input, drain_logged};
+pub use input::{Input, Unnotified, UnnotifiedReport, drain_logged};
 
 use porter_config::Config;
 use porter_topics::IpcConfig;
