@@ -807,6 +807,12 @@ pub struct Control {
     /// The yaw loop's closed-loop response to a step of ω_ref, first order [s]: how the
     /// feed-forward predicts ω over the actuation delay.
     pub yaw_time_constant: f64,
+    /// The roll observer's cut-off for θ̇ [Hz]: (27) run forward with the measured posture
+    /// torque, pulled toward the estimate's θ̇ this fast (porter_control::RollObserver). 0:
+    /// the roll PD on the estimate's θ, θ̇.
+    pub roll_observer_rate_hz: f64,
+    /// Its cut-off for θ [Hz], toward the estimate's (the posture encoder's) θ.
+    pub roll_observer_angle_hz: f64,
 }
 
 /// The safety policy of DESIGN section 5 (`porter-watchdog`, docs/safety.md): how long each
@@ -1220,6 +1226,21 @@ impl Config {
             },
         );
         v.positive("control.yaw_time_constant", c.yaw_time_constant);
+        let nyquist = self.can.control_rate_hz / 2.0;
+        for (key, hz) in [
+            ("control.roll_observer_rate_hz", c.roll_observer_rate_hz),
+            ("control.roll_observer_angle_hz", c.roll_observer_angle_hz),
+        ] {
+            v.non_negative(key, hz);
+            v.check(key, hz < nyquist, || {
+                format!("must be below half the control rate ({nyquist} Hz), got {hz}")
+            });
+        }
+        v.check(
+            "control.roll_observer_angle_hz",
+            c.roll_observer_rate_hz == 0.0 || c.roll_observer_angle_hz > 0.0,
+            || "must be positive when roll_observer_rate_hz is (0 only with it)".to_string(),
+        );
         let w = &self.watchdog;
         v.non_negative("watchdog.deadline_floor", w.deadline_floor);
         v.positive("watchdog.rate_window", w.rate_window);

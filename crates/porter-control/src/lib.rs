@@ -19,6 +19,9 @@
 //!   due by then), θ + L θ̇, and ω run toward ω_ref over L and the odometry filter's lag with
 //!   `control.yaw_time_constant`. Evaluated now, it came 4 ms late: at a 15 kg bag's turn-in
 //!   v ω grows 16 rad/s² × 12.4 kg·m of M h, and the PD made up 1–2 N·m of it (docs/payload.md).
+//!   The PD acts on θ, θ̇ of the [`RollObserver`] ((27) run forward with the measured posture
+//!   torque, pulled toward the estimate): the gyro's and the encoder's noise through the PD's
+//!   gains was ~0.33 N·m (std) of posture torque, most of what the MPC's 1 N·m τ margin is for.
 //!
 //! The references (θ_ref, ω_ref) come from the MPC while its reference is valid and fresh (held
 //! between its samples, as the paper's ZOH, each from where its plan starts: `plan_delay_ns`
@@ -171,6 +174,82 @@ impl Gains {
             roll_kp: inertia * w_e * w_e,
             roll_kd: 2.0 * ROLL_ERROR_ZETA * w_e * inertia,
         }
+    }
+}
+
+/// θ, θ̇ for the roll PD with less of the sensors' noise: (27) run forward from the measured
+/// posture torque (the estimate's `tau`, the drive's torque actual) predicts θ̇ one step on,
+/// (J + M h²) θ̈ = τ + h M g sin θ + h M (v ω + ω² h sin θ) cos θ + μ ρ − c θ̇, and the
+/// estimate's θ̇ pulls the prediction back through a first-order gain at `rate_hz`; θ is the
+/// prediction's integral pulled toward the estimate's θ at `angle_hz`. A complementary filter
+/// whose fast path is the model: no lag while the model holds, the sensors' white noise cut to
+/// √(k/(2 − k)) of itself (k = 1 − e^(−2π f dt); 10 Hz at 500 Hz: 0.25), and a torque the model
+/// misses, δτ, costs a steady θ̇ error of (1 − k) dt δτ / (k I) (5 mrad/s per N·m with the
+/// empty body). The model is the body the MPC plans with (the robust one until the bag is
+/// identified). Measured on the whole robot: the τ control asks for with a 10 kg bag 5 cm
+/// off the centre line 12.40 → 11.98 N·m, fig7's peak q_y 0.0693 → 0.0655 m (docs/payload.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RollObserver {
+    /// 2π f [rad/s] of the θ̇ and θ corrections (0: off, the estimate passes through).
+    rate_w: f64,
+    angle_w: f64,
+    /// c [N·m·s/rad]: the roll joint's viscous friction (27) leaves out
+    /// (`payload.identifier.roll_damping`).
+    damping: f64,
+    /// (θ, θ̇) after the last step; None until the first (and after a reset).
+    state: Option<(f64, f64)>,
+}
+
+impl RollObserver {
+    /// `rate_hz` 0: off.
+    pub fn new(rate_hz: f64, angle_hz: f64, damping: f64) -> Self {
+        RollObserver {
+            rate_w: core::f64::consts::TAU * rate_hz,
+            angle_w: core::f64::consts::TAU * angle_hz,
+            damping,
+            state: None,
+        }
+    }
+
+    pub fn from_config(cfg: &Config) -> Self {
+        Self::new(
+            cfg.control.roll_observer_rate_hz,
+            cfg.control.roll_observer_angle_hz,
+            cfg.payload.identifier.roll_damping,
+        )
+    }
+
+    /// The next step starts from the estimate.
+    pub fn reset(&mut self) {
+        self.state = None;
+    }
+
+    /// One step `dt` [s] after the last with the estimate `e`; the body `robot` and the bag's
+    /// lateral moment `lateral` as planned. Returns (θ [rad], θ̇ [rad/s]).
+    pub fn step(
+        &mut self,
+        dt: f64,
+        robot: &Robot,
+        lateral: &porter_model::LateralMoment,
+        e: &StateEstimate,
+    ) -> (f64, f64) {
+        if self.rate_w == 0.0 {
+            return (e.theta, e.theta_dot);
+        }
+        let (theta, theta_dot) = self.state.unwrap_or((e.theta, e.theta_dot));
+        // (27) solved for θ̈: tau_nonlinear at θ̈ = 0 is −(the right-hand side but τ).
+        let inertia = robot.j + robot.m * robot.h * robot.h;
+        let rest = tau_nonlinear(robot, e.v, e.omega, theta, 0.0)
+            - lateral.torque(robot.g, e.v, e.omega, theta);
+        let theta_ddot = (e.tau - rest - self.damping * theta_dot) / inertia;
+        let k_rate = -(-dt * self.rate_w).exp_m1();
+        let k_angle = -(-dt * self.angle_w).exp_m1();
+        let predicted_rate = theta_dot + dt * theta_ddot;
+        let rate = predicted_rate + k_rate * (e.theta_dot - predicted_rate);
+        let predicted = theta + dt * 0.5 * (theta_dot + rate);
+        let angle = predicted + k_angle * (e.theta - predicted);
+        self.state = Some((angle, rate));
+        (angle, rate)
     }
 }
 
@@ -411,6 +490,9 @@ pub struct Terms {
     pub tau_fb: f64,
     /// The ω the feed-forward takes: its preview of ω where the torque acts [rad/s].
     pub omega_ff: f64,
+    /// θ [rad], θ̇ [rad/s] the roll PD took ([`RollObserver`]).
+    pub theta_fb: f64,
+    pub theta_dot_fb: f64,
     pub speed_integral: f64,
     pub yaw_integral: f64,
 }
@@ -512,6 +594,8 @@ pub struct Controller {
     /// constant [s].
     yaw_lag: f64,
     terms: Terms,
+    /// θ, θ̇ of the roll PD.
+    roll_observer: RollObserver,
     /// `control.pitch_kp`, `pitch_kd`: the balance PD of the empty upper body.
     balance_empty: (f64, f64),
 }
@@ -619,6 +703,7 @@ impl Controller {
             omega_settle,
             yaw_lag: f64::from(actuation_periods) * period + c.yaw_time_constant,
             terms: Terms::default(),
+            roll_observer: RollObserver::from_config(cfg),
         };
         controller.plan_with(start_mass);
         controller
@@ -789,6 +874,7 @@ impl Controller {
         self.engaged = false;
         self.speed_integral = 0.0;
         self.yaw_integral = 0.0;
+        self.roll_observer.reset();
         self.terms = Terms::default();
         let mut cmd = ActuatorCommand {
             sensor_seq: e.sensor_seq,
@@ -1099,7 +1185,8 @@ impl Controller {
         // A bag off the centre line: its moment μ ρ on the right of (27), cancelled.
         let tau_ff = tau_nonlinear(&self.robot, e.v, omega_a, theta_a, theta_ddot_a)
             - self.lateral.torque(self.robot.g, e.v, omega_a, theta_a);
-        let tau_fb = -g.roll_kp * (e.theta - theta_d) - g.roll_kd * (e.theta_dot - theta_dot_d);
+        let (theta, theta_dot) = self.roll_observer.step(dt, &self.robot, &self.lateral, e);
+        let tau_fb = -g.roll_kp * (theta - theta_d) - g.roll_kd * (theta_dot - theta_dot_d);
         let posture = (tau_ff + tau_fb).clamp(-self.posture_limit, self.posture_limit);
 
         let wheel_left = (half - tau_diff).clamp(-self.wheel_limit, self.wheel_limit);
@@ -1117,6 +1204,8 @@ impl Controller {
             tau_ff,
             tau_fb,
             omega_ff: omega_a,
+            theta_fb: theta,
+            theta_dot_fb: theta_dot,
             speed_integral: self.speed_integral,
             yaw_integral: self.yaw_integral,
         };

@@ -481,15 +481,15 @@ pub fn payload_report(
 
 /// Writes control's side of every period of `run` to `path`: its source, references, the
 /// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, the ω
-/// its feed-forward took (previewed to where the torque acts), and the plant's true ω, θ, q_y
-/// and τ.
+/// its feed-forward took (previewed to where the torque acts), the θ and θ̇ its roll PD took
+/// (the roll observer's), and the plant's true ω, θ, θ̇, q_y and τ.
 pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
     let mut text = String::from(
-        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta,omega_ff\n",
+        "t,source,omega_ref,theta_ref,posture_demand,omega,q_y_nl,tau_nl,tau_ff,tau_fb,theta_d,theta,omega_ff,theta_fb,theta_dot,theta_dot_fb\n",
     );
     for (o, c) in run.observations.iter().zip(&run.control) {
         text += &format!(
-            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
+            "{:.6},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}\n",
             o.t,
             c.source.name(),
             c.omega_ref,
@@ -502,7 +502,10 @@ pub fn write_control_csv(run: &FullRun, path: &Path) -> anyhow::Result<()> {
             c.tau_fb,
             c.theta_d,
             o.truth.theta,
-            c.omega_ff
+            c.omega_ff,
+            c.theta_fb,
+            o.truth.theta_dot,
+            c.theta_dot_fb
         );
     }
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))

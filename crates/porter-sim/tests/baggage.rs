@@ -256,12 +256,11 @@ fn the_mpc_dying_with_a_bag_falls_back_inside_the_bounds() {
 /// a negative τ, so the bag's −m g d adds to it for d > 0: that turn is slower, the one
 /// toward d < 0 faster). Without μ, each of these read as an implausible mass (tens of kg)
 /// and the robust design asked the drive for 19.37 N·m (10 kg at +5 cm) and 16.32 N·m (15 kg
-/// at +2 cm). Expected failure: the τ demand of three cases (10 kg at +5 cm, 15 kg at +2 and
-/// +5 cm), all at the turn-in's counter-steer. Since control's speed feedback takes the
-/// planned body's L (the speed loop rang with a heavy bag) 15 kg at −5 cm holds (13.10 N·m
-/// before) and 15 kg at +5 cm makes the turn (78.9 N·m before, the roll loop saturated), but
-/// 15 kg at +2 cm, which starts its turn at v_ref now (1.663 m/s over its first 0.2 s, 1.773
-/// before), went from 11.95 to 12.29 N·m.
+/// at +2 cm). Expected failure: the τ demand of 15 kg at +5 cm, at the turn-in's
+/// counter-steer. 10 kg at +5 cm and 15 kg at +2 cm failed on it too (12.40, 12.23 N·m) until
+/// the roll PD acted on control's roll observer instead of the sensors' θ, θ̇ (11.98, 11.69:
+/// the gyro's and the encoder's noise through the PD was what the plan's 1 N·m margin did not
+/// cover at its bound).
 #[test]
 fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
     let mut failed = Vec::new();
@@ -302,17 +301,9 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
             failed.push((sc.name(), d, miss));
         }
     }
-    // Everything but the τ demand holds in every case; it misses in these three.
+    // Everything but the τ demand holds in every case; it misses in this one.
     let cases: Vec<(&str, f64)> = failed.iter().map(|(s, d, _)| (*s, *d)).collect();
-    assert_eq!(
-        cases,
-        [
-            ("baggage-10kg", 0.05),
-            ("baggage-15kg", 0.02),
-            ("baggage-15kg", 0.05)
-        ],
-        "{failed:#?}"
-    );
+    assert_eq!(cases, [("baggage-15kg", 0.05)], "{failed:#?}");
     assert!(
         failed
             .iter()
@@ -327,18 +318,15 @@ fn a_bag_off_the_centre_line_is_identified_and_budgeted() {
     expected_failure(
         "baggage::a_bag_off_the_centre_line_is_identified_and_budgeted",
         "issue 12: with the bag's lateral moment budgeted the MPC rides its τ bound (12.06 \
-         less the preset's 1 N·m margin) through the turn-in, and at its counter-steer (an \
-         ω_ref step of −0.42 to −0.73 rad/s) control's yaw loop lags the 0.03 s first-order \
-         response robot-80ms plans with: the step saturates the left wheel at its 10 N·m at \
-         +5 cm (ω then rises at ~11 rad/s²), and each rad/s of the lag weighs h M v (20.7 \
-         N·m per rad/s with 15 kg) in (27). The feed-forward's share of that lag reads −5.9 / \
-         −6.4 / −10.7 N·m at the peaks (10 kg +5, 15 kg +2, +5 cm), and the PD makes up \
-         what the plan did not count on: τ_fb −1.23 / −1.27 / −2.72 N·m. Measured and not \
-         taken (docs/payload.md): the yaw loop's fitted dead time in the plan, a bound on each \
-         ω_ref step, both yaw responses at once, more constraint points, a feed-forward ω \
-         previewed on the torques acting then; none holds all three cases (15 kg +5 cm's \
-         counter-steer saturates a wheel; with a bound on each ω_ref step it does not, and \
-         the others lose what it gains)",
+         less the preset's 1 N·m margin) through the turn-in, and at its counter-steer's \
+         ω_ref step control's yaw loop lags the 0.03 s first-order response robot-80ms plans \
+         with: the step saturates the left wheel at its 10 N·m (ω then rises at ~11 rad/s²), and each rad/s of the lag weighs h M v (20.7 \
+         N·m per rad/s with 15 kg) in (27). The feed-forward's share of that lag reads −10.7 \
+         N·m at the peak, and the PD makes up what the plan did not count on (τ_fb −2.20 \
+         N·m). Measured and not taken (docs/payload.md): the yaw loop's fitted dead time in \
+         the plan, a bound on each ω_ref step (it removes the saturation, and the other cases \
+         lose what it gains), both yaw responses at once, more constraint points, a \
+         feed-forward ω previewed on the torques acting then",
         &format!("{measured} (bound 12.06)"),
     );
 }

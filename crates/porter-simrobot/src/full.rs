@@ -122,6 +122,9 @@ pub struct ControlSample {
     pub theta_d: f64,
     /// The ω its feed-forward took, previewed to where the torque acts [rad/s].
     pub omega_ff: f64,
+    /// θ [rad], θ̇ [rad/s] its roll PD took (the roll observer's).
+    pub theta_fb: f64,
+    pub theta_dot_fb: f64,
 }
 
 /// What differs from the scenario's normal run.
@@ -476,6 +479,8 @@ pub fn run_with(cfg: &Config, scenario: Scenario, opts: &Options) -> Result<Full
                 tau_fb: t.tau_fb,
                 theta_d: t.theta_d,
                 omega_ff: t.omega_ff,
+                theta_fb: t.theta_fb,
+                theta_dot_fb: t.theta_dot_fb,
             });
         }
     }
