@@ -198,16 +198,24 @@ pub struct RollObserver {
     damping: f64,
     /// (θ, θ̇) after the last step; None until the first (and after a reset).
     state: Option<(f64, f64)>,
+    /// The control period [s] and the two gains over it (a step spanning missed periods
+    /// computes its own).
+    period: f64,
+    gains: (f64, f64),
 }
 
 impl RollObserver {
-    /// `rate_hz` 0: off.
-    pub fn new(rate_hz: f64, angle_hz: f64, damping: f64) -> Self {
+    /// `rate_hz` 0: off. `period` [s]: the usual step.
+    pub fn new(rate_hz: f64, angle_hz: f64, damping: f64, period: f64) -> Self {
+        let rate_w = core::f64::consts::TAU * rate_hz;
+        let angle_w = core::f64::consts::TAU * angle_hz;
         RollObserver {
-            rate_w: core::f64::consts::TAU * rate_hz,
-            angle_w: core::f64::consts::TAU * angle_hz,
+            rate_w,
+            angle_w,
             damping,
             state: None,
+            period,
+            gains: Self::gains_over(period, rate_w, angle_w),
         }
     }
 
@@ -216,7 +224,13 @@ impl RollObserver {
             cfg.control.roll_observer_rate_hz,
             cfg.control.roll_observer_angle_hz,
             cfg.payload.identifier.roll_damping,
+            1.0 / cfg.can.control_rate_hz,
         )
+    }
+
+    /// k = 1 − e^(−2π f dt) of the θ̇ and the θ correction.
+    fn gains_over(dt: f64, rate_w: f64, angle_w: f64) -> (f64, f64) {
+        (-(-dt * rate_w).exp_m1(), -(-dt * angle_w).exp_m1())
     }
 
     /// The next step starts from the estimate.
@@ -242,8 +256,11 @@ impl RollObserver {
         let rest = tau_nonlinear(robot, e.v, e.omega, theta, 0.0)
             - lateral.torque(robot.g, e.v, e.omega, theta);
         let theta_ddot = (e.tau - rest - self.damping * theta_dot) / inertia;
-        let k_rate = -(-dt * self.rate_w).exp_m1();
-        let k_angle = -(-dt * self.angle_w).exp_m1();
+        let (k_rate, k_angle) = if dt == self.period {
+            self.gains
+        } else {
+            Self::gains_over(dt, self.rate_w, self.angle_w)
+        };
         let predicted_rate = theta_dot + dt * theta_ddot;
         let rate = predicted_rate + k_rate * (e.theta_dot - predicted_rate);
         let predicted = theta + dt * 0.5 * (theta_dot + rate);

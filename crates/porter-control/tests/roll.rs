@@ -181,7 +181,7 @@ mod observer {
     #[test]
     fn off_it_passes_the_estimate_and_a_reset_starts_from_it() {
         let h = held();
-        let mut off = RollObserver::new(0.0, 0.0, h.damping);
+        let mut off = RollObserver::new(0.0, 0.0, h.damping, DT);
         let e = at(0.3, 5.0);
         assert_eq!(off.step(DT, &h.robot, &h.lateral, &e), (THETA0, 0.3));
         let mut on = h.observer;
