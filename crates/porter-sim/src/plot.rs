@@ -203,57 +203,173 @@ pub fn write_png(
     ];
 
     for (area, (caption, ylabel, legend_at, series)) in panels.iter().zip(specs) {
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for s in &series {
-            for &(_, y) in &s.points {
-                lo = lo.min(y);
-                hi = hi.max(y);
-            }
-        }
-        let pad = 0.08 * (hi - lo).max(1e-6);
-        let mut chart = ChartBuilder::on(area)
-            .caption(caption, (FONT, 20))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
-            .map_err(|e| err(&e))?;
-        chart
-            .configure_mesh()
-            .x_desc("t [s]")
-            .y_desc(ylabel)
-            .label_style((FONT, 14))
-            .axis_desc_style((FONT, 16))
-            .light_line_style(RGBColor(235, 235, 235))
-            .draw()
-            .map_err(|e| err(&e))?;
-        for s in series {
-            let style = ShapeStyle::from(&s.color).stroke_width(2);
-            let anno = if s.dashed {
-                chart
-                    .draw_series(DashedLineSeries::new(s.points, 8, 6, style))
-                    .map_err(|e| err(&e))?
-            } else {
-                chart
-                    .draw_series(LineSeries::new(s.points, style))
-                    .map_err(|e| err(&e))?
-            };
-            if !s.label.is_empty() {
-                let c = s.color;
-                anno.label(s.label).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
-            }
-        }
-        chart
-            .configure_series_labels()
-            .position(legend_at)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(|e| err(&e))?;
+        draw_panel(area, caption, ylabel, legend_at, series, (0.0, t_end), path)?;
     }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// One panel of [`Series`] over `x` (its y range fitted to them, padded), with a legend of the
+/// labelled ones at `legend_at`.
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    caption: &str,
+    ylabel: &str,
+    legend_at: SeriesLabelPosition,
+    series: Vec<Series>,
+    x: (f64, f64),
+    path: &Path,
+) -> Result<(), PlotError> {
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for s in &series {
+        for &(_, y) in &s.points {
+            lo = lo.min(y);
+            hi = hi.max(y);
+        }
+    }
+    let pad = 0.08 * (hi - lo).max(1e-6);
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, (FONT, 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x.0..x.1, (lo - pad)..(hi + pad))
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("t [s]")
+        .y_desc(ylabel)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 16))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+    for s in series {
+        let style = ShapeStyle::from(&s.color).stroke_width(2);
+        let anno = if s.dashed {
+            chart
+                .draw_series(DashedLineSeries::new(s.points, 8, 6, style))
+                .map_err(|e| err(&e))?
+        } else {
+            chart
+                .draw_series(LineSeries::new(s.points, style))
+                .map_err(|e| err(&e))?
+        };
+        if !s.label.is_empty() {
+            let c = s.color;
+            anno.label(s.label).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+            });
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(legend_at)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FONT, 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// Control's roll feedback on the whole robot, `t` [s] from the turn's start within `x`:
+/// [a] θ̇ of the plant and θ̇ the roll PD took (the roll observer's, `theta_dot_fb`), [b] the
+/// posture torque control asked for (τ_ff + τ_fb) and its PD share τ_fb, the τ bounds dashed.
+/// Rows of (t, θ̇ plant, θ̇ PD, τ_ff, τ_fb).
+pub fn write_roll_feedback_png(
+    rows: &[(f64, f64, f64, f64, f64)],
+    bounds: &Bounds,
+    x: (f64, f64),
+    title: &str,
+    path: &Path,
+) -> Result<(), PlotError> {
+    register_font();
+    let err = |e: &dyn std::fmt::Display| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (head, body) = root.split_vertically(40);
+    head.draw(&Text::new(
+        title.to_owned(),
+        (20, 10),
+        (FONT, 24).into_font(),
+    ))
+    .map_err(|e| err(&e))?;
+    let panels = body.split_evenly((2, 1));
+    let inside: Vec<_> = rows.iter().filter(|r| r.0 >= x.0 && r.0 <= x.1).collect();
+    let line = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
+        inside.iter().map(|r| (r.0, f(r))).collect::<Vec<_>>()
+    };
+    let hline = |y: f64| vec![(x.0, y), (x.1, y)];
+    let blue = RGBColor(31, 119, 180);
+    let red = RGBColor(214, 39, 40);
+    let magenta = RGBColor(200, 0, 200);
+    let grey = RGBColor(90, 90, 90);
+    let rate = vec![
+        Series {
+            label: "θ̇ of the plant",
+            color: blue,
+            points: line(|r| r.1),
+            dashed: false,
+        },
+        Series {
+            label: "θ̇ the roll PD took (roll observer)",
+            color: red,
+            points: line(|r| r.2),
+            dashed: false,
+        },
+    ];
+    let torque = vec![
+        Series {
+            label: "τ asked for (τ_ff + τ_fb)",
+            color: magenta,
+            points: line(|r| r.3 + r.4),
+            dashed: false,
+        },
+        Series {
+            label: "τ_fb (the PD)",
+            color: red,
+            points: line(|r| r.4),
+            dashed: false,
+        },
+        Series {
+            label: "bounds",
+            color: grey,
+            points: hline(bounds.tau_min),
+            dashed: true,
+        },
+        Series {
+            label: "",
+            color: grey,
+            points: hline(bounds.tau_max),
+            dashed: true,
+        },
+    ];
+    draw_panel(
+        &panels[0],
+        "[a] roll rate",
+        "θ̇ [rad/s]",
+        SeriesLabelPosition::UpperRight,
+        rate,
+        x,
+        path,
+    )?;
+    draw_panel(
+        &panels[1],
+        "[b] posture torque control asks for",
+        "τ [N·m]",
+        SeriesLabelPosition::UpperRight,
+        torque,
+        x,
+        path,
+    )?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }

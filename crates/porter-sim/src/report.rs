@@ -479,6 +479,24 @@ pub fn payload_report(
     }
 }
 
+/// Writes `path`, control's roll feedback from 0.5 s before the turn to 1.5 s into it
+/// ([`crate::plot::write_roll_feedback_png`]).
+pub fn write_roll_feedback_png(
+    cfg: &Config,
+    run: &FullRun,
+    title: &str,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let rows: Vec<_> = run
+        .observations
+        .iter()
+        .zip(&run.control)
+        .map(|(o, c)| (o.t, o.truth.theta_dot, c.theta_dot_fb, c.tau_ff, c.tau_fb))
+        .collect();
+    crate::plot::write_roll_feedback_png(&rows, &cfg.mpc.bounds, (-0.5, 1.5), title, path)?;
+    Ok(())
+}
+
 /// Writes control's side of every period of `run` to `path`: its source, references, the
 /// posture torque it asked for (τ_ff + τ_fb, before the clamp) and its two parts, θ_d, the ω
 /// its feed-forward took (previewed to where the torque acts), the θ and θ̇ its roll PD took

@@ -203,6 +203,12 @@ fn run_full(
                 &run,
                 &out.join(format!("{}_control.csv", sc.name())),
             )?;
+            porter_sim::report::write_roll_feedback_png(
+                cfg,
+                &run,
+                &format!("{}: control's roll feedback (whole robot, 1 ms)", sc.name()),
+                &out.join(format!("{}_roll.png", sc.name())),
+            )?;
             let p = porter_sim::report::write_payload(cfg, sc, &run, out)?;
             println!("{}", p.line);
         }
