@@ -33,6 +33,17 @@ struct Series<'a> {
     dashed: bool,
 }
 
+/// A lower and an upper bound over `x`, dashed grey, one legend entry for both.
+fn bound_lines(lo: f64, hi: f64, x: (f64, f64)) -> [Series<'static>; 2] {
+    let grey = RGBColor(90, 90, 90);
+    [("bounds", lo), ("", hi)].map(|(label, y)| Series {
+        label,
+        color: grey,
+        points: vec![(x.0, y), (x.1, y)],
+        dashed: true,
+    })
+}
+
 /// ZOH steps of a per-sample reference, drawn as a staircase.
 fn staircase(
     tr: &Trajectory,
@@ -74,7 +85,6 @@ pub fn write_png(
     let fine = |f: fn(&porter_simrobot::paper::Row) -> f64| {
         tr.fine.iter().map(|r| (r.t, f(r))).collect::<Vec<_>>()
     };
-    let hline = |y: f64| vec![(0.0, y), (t_end, y)];
     let blue = RGBColor(31, 119, 180);
     let red = RGBColor(214, 39, 40);
     let green = RGBColor(44, 160, 44);
@@ -111,7 +121,7 @@ pub fn write_png(
             "[b] roll angle",
             "θ [rad]",
             SeriesLabelPosition::UpperRight,
-            vec![
+            [
                 Series {
                     label: "θ",
                     color: blue,
@@ -124,25 +134,20 @@ pub fn write_png(
                     points: staircase(tr, |r| r.theta_ref, t_end),
                     dashed: false,
                 },
-                Series {
-                    label: "bounds",
-                    color: grey,
-                    points: hline(bounds.theta_ref_min),
-                    dashed: true,
-                },
-                Series {
-                    label: "",
-                    color: grey,
-                    points: hline(bounds.theta_ref_max),
-                    dashed: true,
-                },
-            ],
+            ]
+            .into_iter()
+            .chain(bound_lines(
+                bounds.theta_ref_min,
+                bounds.theta_ref_max,
+                (0.0, t_end),
+            ))
+            .collect(),
         ),
         (
             "[c] zero moment point",
             "q_y [m]",
             SeriesLabelPosition::UpperRight,
-            vec![
+            [
                 Series {
                     label: "q_y linear (26)",
                     color: green,
@@ -155,25 +160,16 @@ pub fn write_png(
                     points: fine(|r| r.q_y_nl),
                     dashed: false,
                 },
-                Series {
-                    label: "bounds",
-                    color: grey,
-                    points: hline(bounds.q_y_min),
-                    dashed: true,
-                },
-                Series {
-                    label: "",
-                    color: grey,
-                    points: hline(bounds.q_y_max),
-                    dashed: true,
-                },
-            ],
+            ]
+            .into_iter()
+            .chain(bound_lines(bounds.q_y_min, bounds.q_y_max, (0.0, t_end)))
+            .collect(),
         ),
         (
             "[d] actuator torque",
             "τ [N·m]",
             SeriesLabelPosition::UpperRight,
-            vec![
+            [
                 Series {
                     label: "τ linear (28)",
                     color: green,
@@ -186,19 +182,10 @@ pub fn write_png(
                     points: fine(|r| r.tau_nl),
                     dashed: false,
                 },
-                Series {
-                    label: "bounds",
-                    color: grey,
-                    points: hline(bounds.tau_min),
-                    dashed: true,
-                },
-                Series {
-                    label: "",
-                    color: grey,
-                    points: hline(bounds.tau_max),
-                    dashed: true,
-                },
-            ],
+            ]
+            .into_iter()
+            .chain(bound_lines(bounds.tau_min, bounds.tau_max, (0.0, t_end)))
+            .collect(),
         ),
     ];
 
@@ -307,11 +294,9 @@ pub fn write_roll_feedback_png(
     let line = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
         inside.iter().map(|r| (r.0, f(r))).collect::<Vec<_>>()
     };
-    let hline = |y: f64| vec![(x.0, y), (x.1, y)];
     let blue = RGBColor(31, 119, 180);
     let red = RGBColor(214, 39, 40);
     let magenta = RGBColor(200, 0, 200);
-    let grey = RGBColor(90, 90, 90);
     let rate = vec![
         Series {
             label: "θ̇ of the plant",
@@ -326,7 +311,7 @@ pub fn write_roll_feedback_png(
             dashed: false,
         },
     ];
-    let torque = vec![
+    let torque = [
         Series {
             label: "τ asked for (τ_ff + τ_fb)",
             color: magenta,
@@ -339,19 +324,10 @@ pub fn write_roll_feedback_png(
             points: line(|r| r.4),
             dashed: false,
         },
-        Series {
-            label: "bounds",
-            color: grey,
-            points: hline(bounds.tau_min),
-            dashed: true,
-        },
-        Series {
-            label: "",
-            color: grey,
-            points: hline(bounds.tau_max),
-            dashed: true,
-        },
-    ];
+    ]
+    .into_iter()
+    .chain(bound_lines(bounds.tau_min, bounds.tau_max, x))
+    .collect();
     draw_panel(
         &panels[0],
         "[a] roll rate",
