@@ -3,6 +3,7 @@
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use porter_config::Bounds;
@@ -66,20 +67,9 @@ pub fn write_png(
     path: &Path,
 ) -> Result<(), PlotError> {
     register_font();
-    let err = |e: &dyn std::fmt::Display| PlotError {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
+    let err = plot_error(path);
     let t_end = tr.fine.last().map_or(1.0, |r| r.t);
-    let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let (head, body) = root.split_vertically(40);
-    head.draw(&Text::new(
-        title.to_owned(),
-        (20, 10),
-        (FONT, 24).into_font(),
-    ))
-    .map_err(|e| err(&e))?;
+    let (root, body) = titled_canvas(path, (1400, 1000), title)?;
     let panels = body.split_evenly((2, 2));
 
     let fine = |f: fn(&porter_simrobot::paper::Row) -> f64| {
@@ -196,6 +186,93 @@ pub fn write_png(
     Ok(())
 }
 
+/// What went wrong plotting `path`, from a plotters error.
+fn plot_error(path: &Path) -> impl Fn(&dyn std::fmt::Display) -> PlotError + '_ {
+    move |e| PlotError {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
+}
+
+/// A drawing area of a PNG file.
+type Canvas<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A white `size` canvas on `path` with `title` across its top: the root (to present) and the
+/// area below the title.
+fn titled_canvas<'a>(
+    path: &'a Path,
+    size: (u32, u32),
+    title: &str,
+) -> Result<(Canvas<'a>, Canvas<'a>), PlotError> {
+    let err = plot_error(path);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let (head, body) = root.split_vertically(40);
+    head.draw(&Text::new(
+        title.to_owned(),
+        (20, 10),
+        (FONT, 24).into_font(),
+    ))
+    .map_err(|e| err(&e))?;
+    Ok((root, body))
+}
+
+/// A chart on `area` over `x` × `y` in the house style: the caption, the axes' labels, a light
+/// mesh; `(margin, y label area)` in pixels.
+#[allow(clippy::too_many_arguments)]
+fn styled_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, plotters::coord::Shift>,
+    caption: &str,
+    x_desc: &str,
+    y_desc: &str,
+    x: (f64, f64),
+    y: (f64, f64),
+    (margin, y_label): (u32, u32),
+    path: &Path,
+) -> Result<ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>, PlotError> {
+    let err = plot_error(path);
+    let mut chart = ChartBuilder::on(area)
+        .caption(caption, (FONT, 20))
+        .margin(margin)
+        .x_label_area_size(40)
+        .y_label_area_size(y_label)
+        .build_cartesian_2d(x.0..x.1, y.0..y.1)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 16))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| err(&e))?;
+    Ok(chart)
+}
+
+/// A panel of a multi-panel figure: [`styled_chart`] over t [s] = `x`, its y range `y` padded
+/// by 8 %.
+fn panel_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, plotters::coord::Shift>,
+    caption: &str,
+    ylabel: &str,
+    x: (f64, f64),
+    (lo, hi): (f64, f64),
+    path: &Path,
+) -> Result<ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>, PlotError> {
+    let pad = 0.08 * (hi - lo).max(1e-6);
+    styled_chart(
+        area,
+        caption,
+        "t [s]",
+        ylabel,
+        x,
+        (lo - pad, hi + pad),
+        (12, 70),
+        path,
+    )
+}
+
 /// One panel of [`Series`] over `x` (its y range fitted to them, padded), with a legend of the
 /// labelled ones at `legend_at`.
 fn draw_panel<DB: DrawingBackend>(
@@ -207,10 +284,7 @@ fn draw_panel<DB: DrawingBackend>(
     x: (f64, f64),
     path: &Path,
 ) -> Result<(), PlotError> {
-    let err = |e: &dyn std::fmt::Display| PlotError {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
+    let err = plot_error(path);
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for s in &series {
         for &(_, y) in &s.points {
@@ -218,23 +292,7 @@ fn draw_panel<DB: DrawingBackend>(
             hi = hi.max(y);
         }
     }
-    let pad = 0.08 * (hi - lo).max(1e-6);
-    let mut chart = ChartBuilder::on(area)
-        .caption(caption, (FONT, 20))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(x.0..x.1, (lo - pad)..(hi + pad))
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("t [s]")
-        .y_desc(ylabel)
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 16))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(|e| err(&e))?;
+    let mut chart = panel_chart(area, caption, ylabel, (x.0, x.1), (lo, hi), path)?;
     for s in series {
         let style = ShapeStyle::from(&s.color).stroke_width(2);
         let anno = if s.dashed {
@@ -276,19 +334,8 @@ pub fn write_roll_feedback_png(
     path: &Path,
 ) -> Result<(), PlotError> {
     register_font();
-    let err = |e: &dyn std::fmt::Display| PlotError {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
-    let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let (head, body) = root.split_vertically(40);
-    head.draw(&Text::new(
-        title.to_owned(),
-        (20, 10),
-        (FONT, 24).into_font(),
-    ))
-    .map_err(|e| err(&e))?;
+    let err = plot_error(path);
+    let (root, body) = titled_canvas(path, (1400, 900), title)?;
     let panels = body.split_evenly((2, 1));
     let inside: Vec<_> = rows.iter().filter(|r| r.0 >= x.0 && r.0 <= x.1).collect();
     let line = |f: fn(&(f64, f64, f64, f64, f64)) -> f64| {
@@ -359,10 +406,7 @@ pub fn write_roll_step_png(
     path: &Path,
 ) -> Result<(), PlotError> {
     register_font();
-    let err = |e: &dyn std::fmt::Display| PlotError {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
+    let err = plot_error(path);
     let t_end = rows.last().map_or(1.0, |r| r.0);
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for r in rows {
@@ -378,22 +422,16 @@ pub fn write_roll_step_png(
         "roll loop step response: whole robot vs (6) (ω_r = {:.2} rad/s, ζ_r = {zeta_r})",
         omega_r
     );
-    let mut chart = ChartBuilder::on(&root)
-        .caption(caption, (FONT, 20))
-        .margin(16)
-        .x_label_area_size(40)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("t [s]")
-        .y_desc("θ [rad]")
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 16))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(|e| err(&e))?;
+    let mut chart = styled_chart(
+        &root,
+        &caption,
+        "t [s]",
+        "θ [rad]",
+        (0.0, t_end),
+        ((lo - pad), (hi + pad)),
+        (16, 70),
+        path,
+    )?;
     type Pick = fn(&(f64, f64, f64, f64)) -> f64;
     let series: [(&str, RGBColor, Pick, bool); 3] = [
         ("θ_ref", RGBColor(90, 90, 90), |r| r.1, true),
@@ -442,24 +480,13 @@ pub fn write_compare_png(
     path: &Path,
 ) -> Result<(), PlotError> {
     register_font();
-    let err = |e: &dyn std::fmt::Display| PlotError {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
+    let err = plot_error(path);
     let t_end = runs
         .iter()
         .filter_map(|(_, tr)| tr.fine.last().map(|r| r.t))
         .fold(0.0f64, f64::max)
         .clamp(0.1, 1.5);
-    let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let (head, body) = root.split_vertically(40);
-    head.draw(&Text::new(
-        title.to_owned(),
-        (20, 10),
-        (FONT, 24).into_font(),
-    ))
-    .map_err(|e| err(&e))?;
+    let (root, body) = titled_canvas(path, (1400, 1000), title)?;
     let panels = body.split_evenly((2, 2));
     let colors = [
         RGBColor(31, 119, 180),
@@ -522,23 +549,7 @@ pub fn write_compare_png(
                 hi = hi.max(bhi);
             }
         }
-        let pad = 0.08 * (hi - lo).max(1e-6);
-        let mut chart = ChartBuilder::on(area)
-            .caption(caption, (FONT, 20))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0.0..t_end, (lo - pad)..(hi + pad))
-            .map_err(|e| err(&e))?;
-        chart
-            .configure_mesh()
-            .x_desc("t [s]")
-            .y_desc(ylabel)
-            .label_style((FONT, 14))
-            .axis_desc_style((FONT, 16))
-            .light_line_style(RGBColor(235, 235, 235))
-            .draw()
-            .map_err(|e| err(&e))?;
+        let mut chart = panel_chart(area, caption, ylabel, (0.0, t_end), (lo, hi), path)?;
         for (i, ((name, _), pts)) in runs.iter().zip(series).enumerate() {
             let c = colors[i % colors.len()];
             chart
@@ -551,7 +562,7 @@ pub fn write_compare_png(
         }
         if let Some((blo, bhi)) = bound {
             for y in [blo, bhi] {
-                if y >= lo - pad && y <= hi + pad {
+                if chart.y_range().contains(&y) {
                     chart
                         .draw_series(DashedLineSeries::new(
                             vec![(0.0, y), (t_end, y)],
@@ -587,10 +598,7 @@ pub fn write_payload_png(
     path: &Path,
 ) -> Result<(), PlotError> {
     register_font();
-    let err = |e: &dyn std::fmt::Display| PlotError {
-        path: path.display().to_string(),
-        reason: e.to_string(),
-    };
+    let err = plot_error(path);
     let (t0, t1) = (
         obs.first().map_or(0.0, |p| p.t),
         obs.last().map_or(1.0, |p| p.t),
@@ -603,22 +611,16 @@ pub fn write_payload_png(
         sc.title(),
         cfg.payload.design.name()
     );
-    let mut chart = ChartBuilder::on(&root)
-        .caption(caption, (FONT, 20))
-        .margin(16)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(t0..t1, -1.0..hi)
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("t [s] (0: the turn starts)")
-        .y_desc("bag [kg]")
-        .label_style((FONT, 14))
-        .axis_desc_style((FONT, 16))
-        .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(|e| err(&e))?;
+    let mut chart = styled_chart(
+        &root,
+        &caption,
+        "t [s] (0: the turn starts)",
+        "bag [kg]",
+        (t0, t1),
+        (-1.0, hi),
+        (16, 60),
+        path,
+    )?;
     // The wiggle's samples, shaded.
     let shade = RGBColor(255, 230, 180);
     chart
