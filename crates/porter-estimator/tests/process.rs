@@ -87,12 +87,11 @@ impl Drop for Proc {
 /// The estimator running under a scratch iceoryx2 root, with this test as canio (the
 /// publisher of porter/sensor_frame) and as control (reading its estimates), both connected.
 struct Connected {
-    _root: ScratchRoot,
     proc: Proc,
-    _canio: IpcNode,
     frames: Publisher<SensorFrame>,
-    _control: IpcNode,
     estimates: Subscriber<StateEstimate>,
+    /// What must live as long as the ports: canio's and control's nodes, the root.
+    _keep: (IpcNode, IpcNode, ScratchRoot),
 }
 
 impl Connected {
@@ -111,12 +110,10 @@ impl Connected {
             std::thread::sleep(Duration::from_millis(5));
         }
         Connected {
-            _root: root,
             proc,
-            _canio: canio,
             frames,
-            _control: control,
             estimates,
+            _keep: (canio, control, root),
         }
     }
 }
@@ -129,12 +126,10 @@ fn count(lines: &[String], what: &str) -> usize {
 fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
     let cfg = config();
     let Connected {
-        _root,
         mut proc,
         frames,
         estimates,
-        _canio,
-        _control,
+        _keep,
     } = Connected::start("estimator");
 
     let t_start = monotonic_ns();
@@ -255,12 +250,10 @@ fn one_estimate_per_frame_as_the_library_computes_it_and_sigterm_exits_0() {
 fn frames_without_their_notification_are_estimated_at_the_deadline() {
     let cfg = config();
     let Connected {
-        _root,
         mut proc,
         frames,
         estimates,
-        _canio,
-        _control,
+        _keep,
     } = Connected::start("estimator-unnotified");
     let mut synth = Synth::new(&cfg, 5);
     synth.t0_ns = monotonic_ns();
